@@ -1,0 +1,38 @@
+"""Frozen dataclass pytrees: array leaves are data, fields marked static are program choices."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+
+
+def static_field(**kwargs):
+    """A dataclass field that is part of the program (treedef), not an array leaf."""
+    return dataclasses.field(metadata={"static": True}, **kwargs)
+
+
+def pytree_dataclass(cls):
+    """Make ``cls`` a frozen dataclass registered as a pytree with a ``.replace`` method.
+
+    Fields created with :func:`static_field` are metadata (hashable, change the compiled
+    program); every other field is a child (array leaf or nested pytree).
+    """
+    cls = dataclasses.dataclass(frozen=True)(cls)
+    data, meta = [], []
+    for f in dataclasses.fields(cls):
+        (meta if f.metadata.get("static") else data).append(f.name)
+    jax.tree_util.register_dataclass(cls, data_fields=data, meta_fields=meta)
+
+    def replace(self, **changes):
+        """A copy with the named fields changed (``dataclasses.replace``)."""
+        return dataclasses.replace(self, **changes)
+
+    cls.replace = replace
+    return cls
+
+
+def array_field(value):
+    """A dataclass field whose default is a fresh float64 NumPy array of ``value``."""
+    return dataclasses.field(default_factory=lambda: np.array(value, dtype=np.float64))

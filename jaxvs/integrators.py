@@ -1,0 +1,30 @@
+"""Fixed-step integrators over tuples of arrays (SPEC §8: classical RK4 by default).
+
+Each takes ``f(x, t) -> (dx, aux)`` and returns ``(x_next, aux)`` where ``aux`` is the
+auxiliary output of the first stage (the observation at the start of the step).
+"""
+
+from __future__ import annotations
+
+
+def _axpy(a, xs, ys):
+    return tuple(x + a * y for x, y in zip(xs, ys))
+
+
+def rk4(f, x, t, dt):
+    """One classical 4th-order Runge–Kutta step."""
+    k1, aux = f(x, t)
+    k2, _ = f(_axpy(0.5 * dt, x, k1), t + 0.5 * dt)
+    k3, _ = f(_axpy(0.5 * dt, x, k2), t + 0.5 * dt)
+    k4, _ = f(_axpy(dt, x, k3), t + dt)
+    w = dt / 6.0
+    return tuple(xi + w * (a + 2.0 * (b + c) + d) for xi, a, b, c, d in zip(x, k1, k2, k3, k4)), aux
+
+
+def euler(f, x, t, dt):
+    """One explicit Euler step (first order; for comparisons)."""
+    k1, aux = f(x, t)
+    return _axpy(dt, x, k1), aux
+
+
+INTEGRATORS = {"rk4": rk4, "euler": euler}
