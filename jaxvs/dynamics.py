@@ -129,7 +129,7 @@ def _unstack(th):
 def inertia(plant: Plant, q):
     """Inertia matrix ``H(q)``, shape ``(..., 2, 2)`` (kg m²)."""
     th = _unstack(theta_from_plant(plant))
-    h11, h12, h22 = inertia_terms(th, plant.l1, jnp.cos(q[..., 1]))
+    h11, h12, h22 = jnp.broadcast_arrays(*inertia_terms(th, plant.l1, jnp.cos(q[..., 1])))
     return jnp.stack([jnp.stack([h11, h12], -1), jnp.stack([h12, h22], -1)], -2)
 
 

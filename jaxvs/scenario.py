@@ -214,3 +214,18 @@ def _initial_det_rel(v):
     # det J = k l1 (xi1 c2 - xi2 s2 + k l2 s2) (closed form of camera.image_jacobian_terms)
     det = kh * l1 * (xi1 * np.cos(q2) - xi2 * np.sin(q2) + kh * l2 * np.sin(q2))
     return det / (kh**2 * l1 * l2)
+
+
+def scenario_to_dict(sc: Scenario) -> dict:
+    """The scenario as plain nested lists and numbers (for JSON beside results)."""
+    out = {}
+    for f in dataclasses.fields(sc):
+        v = getattr(sc, f.name)
+        if dataclasses.is_dataclass(v):
+            out[f.name] = {g.name: np.asarray(getattr(v, g.name)).tolist()
+                           for g in dataclasses.fields(v)}
+        elif f.metadata.get("static"):
+            out[f.name] = v
+        else:
+            out[f.name] = np.asarray(v).tolist()
+    return out

@@ -1,0 +1,78 @@
+"""Invalid scenarios are refused with a message naming the field and the valid range, before
+anything is traced or compiled."""
+
+import numpy as np
+import pytest
+
+import jaxvs
+from jaxvs import ScenarioError, rollout
+
+SC = jaxvs.paper_scenario()
+
+CASES = [
+    (SC.replace(plant=SC.plant.replace(m1=-1.0)), r"plant\.m1 must be > 0"),
+    (SC.replace(plant=SC.plant.replace(I2=0.0)), r"plant\.I2 must be > 0"),
+    (SC.replace(gains=SC.gains.replace(K=np.diag([100.0, -5.0]))),
+     r"gains\.K must be positive definite"),
+    (SC.replace(gains=SC.gains.replace(Lambda=np.zeros((2, 2)))),
+     r"gains\.Lambda must be positive definite"),
+    (SC.replace(gains=SC.gains.replace(Gamma=-np.eye(7))), r"gains\.Gamma must be positive"),
+    (SC.replace(gains=SC.gains.replace(Kk=np.array([30.0, 0.0]))), r"gains\.Kk must be > 0"),
+    (SC.replace(camera=SC.camera.replace(depth=0.0)), r"camera\.depth must be > 0"),
+    (SC.replace(camera_model=SC.camera_model.replace(focal=-0.008)),
+     r"camera_model\.focal must be > 0"),
+    (SC.replace(q0=np.array([0.5, 0.0]), path=SC.path.replace(radius=0.0),
+                theta_hat0=SC.theta_hat0),
+     None),  # filled below: object centred under the camera at q2 = 0
+    (SC.replace(dt=0.02, duration=20.0), r"dt=0\.02 s is too large for the filter poles"),
+    (SC.replace(gains=SC.gains.replace(b0=1e7, b1=6400.0)),
+     r"too large for the filter poles of gains\.b0/gains\.b1"),
+    (SC.replace(theta_hat0=np.ones(6)), r"theta_hat0 must have shape \(7,\)"),
+    (SC.replace(gains=SC.gains.replace(Gamma=np.eye(6))), r"gains\.Gamma must have shape \(7, 7\)"),
+    (SC.replace(q0=np.array([np.nan, 0.3])), r"q0 must be finite"),
+    (SC.replace(duration=1.0005), r"duration must be a whole number of steps"),
+    (SC.replace(dt=-1e-3), r"dt must be a positive finite number"),
+    (SC.replace(force_mode="repulsive"), r"force_mode must be one of"),
+    (SC.replace(dtype="float16"), r"dtype must be one of"),
+    (SC.replace(pixel_noise=-1.0), r"pixel_noise must be >= 0"),
+]
+
+
+def _singular_start():
+    """A start where the object is centred in the image and q2 = 0: J is singular."""
+    q0 = np.array([0.5, 0.0])
+    p = jaxvs.camera.end_effector(SC.plant, q0)
+    return SC.replace(q0=q0, path=SC.path.replace(center=np.asarray(p) - [0.2, 0.0]))
+
+
+CASES[8] = (_singular_start(), r"q0 starts at a singular image Jacobian")
+
+
+@pytest.mark.parametrize("scenario,pattern", CASES)
+def test_invalid_scenario_is_refused_before_compiling(scenario, pattern):
+    before = rollout.TRACE_COUNT[0]
+    with pytest.raises(ScenarioError, match=pattern):
+        jaxvs.simulate(scenario)
+    with pytest.raises(ScenarioError, match=pattern):
+        jaxvs.validate(scenario)
+    assert rollout.TRACE_COUNT[0] == before
+
+
+def test_paper_scenario_validates_its_changes():
+    with pytest.raises(ScenarioError, match=r"plant\.m2 must be > 0"):
+        jaxvs.paper_scenario(plant=jaxvs.Plant(m2=0.0))
+
+
+def test_batched_leaves_are_checked_elementwise():
+    ok = SC.replace(plant=SC.plant.replace(m1=np.array([20.0, 25.0])))
+    jaxvs.validate(ok)
+    bad = SC.replace(plant=SC.plant.replace(m1=np.array([20.0, -25.0])))
+    with pytest.raises(ScenarioError, match=r"plant\.m1 must be > 0, got min -25"):
+        jaxvs.validate(bad)
+
+
+def test_simulate_arguments_are_checked():
+    with pytest.raises(ValueError, match="save_every"):
+        jaxvs.simulate(SC, save_every=-1)
+    with pytest.raises(ValueError, match="checkpoint_every"):
+        jaxvs.simulate(SC, checkpoint_every=1.5)
