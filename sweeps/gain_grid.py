@@ -1,0 +1,147 @@
+#!/usr/bin/env python
+"""Gain grid of the paper scenario (jaxvs.studies.gain_grid), optionally crossed with a
+Monte Carlo sample at every point.
+
+Axes are NAME=RANGE: NAME one of Lambda, K, Gamma, L (value times identity, or one diagonal
+entry as K[0]), Mm, Bb, Kk (both entries, or Kk[1]), b0, b1; RANGE a:b:n (linspace),
+log:a:b:n (logspace) or v1,v2,... Writes into --out: summary.json (best point under the
+stated criterion and headline figures; host/device facts and timings under "run_info"),
+points.csv (every grid point with its metrics), runs.csv (every run), gain_grid_heatmap.png
+(2-D product grids) or gain_grid_lines.png (1-D grids, --mode one_at_a_time),
+study_config.json and chunks/ (resume data).
+
+    python sweeps/gain_grid.py --out results/grid           # Lambda x K, 16 x 16 points
+    python sweeps/gain_grid.py --out results/grid_mc --mc-runs 16 --spread 0.5
+    python sweeps/gain_grid.py --out results/kk --axis Kk=log:3:300:12 --mc-runs 0
+    python sweeps/gain_grid.py --out results/big --axis Lambda=log:2:200:30 \\
+        --axis K=log:10:1000:30 --mc-runs 64 --chunk 2048
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import add_common_args, default_model, fail, start  # noqa: E402
+
+DEFAULT_AXES = ["Lambda=log:2:200:16", "K=log:10:1000:16"]
+
+
+def parse(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                epilog=__doc__.split("\n\n", 1)[1],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_common_args(p, default_out="results/gain_grid", default_chunk=200)
+    p.add_argument("--axis", action="append", default=None, metavar="NAME=RANGE",
+                   help=f"a grid axis (repeat for more; default: {' '.join(DEFAULT_AXES)})")
+    p.add_argument("--mode", choices=("product", "one_at_a_time"), default="product",
+                   help="cartesian product of the axes, or each axis alone (default: product)")
+    p.add_argument("--mc-runs", type=int, default=0,
+                   help="Monte Carlo samples per grid point (the same at every point; 0: the "
+                        "nominal scenario only) (default: 0)")
+    p.add_argument("--spread", type=float, default=1.0,
+                   help="scale every spread of the uncertainty model (default: 1)")
+    p.add_argument("--metric", default="ise",
+                   help="criterion metric: the best point minimises its mean over the point's "
+                        "runs, among points with no divergence and no zone entry "
+                        "(default: ise)")
+    return p.parse_args(argv)
+
+
+def main(argv=None):
+    args = parse(argv)
+    is_main = start(args)
+
+    import jaxvs
+    from jaxvs import studies, study_plots
+    from jaxvs._io import run_info, savefig, write_json, write_text
+
+    t0 = time.perf_counter()
+    try:
+        axes = {}
+        for spec in args.axis or DEFAULT_AXES:
+            name, sep, rng = spec.partition("=")
+            if not sep:
+                fail(f"--axis must be NAME=RANGE, got {spec!r}")
+            studies.parse_gain_name(name)
+            axes[name.strip()] = studies.parse_range(rng)
+        if args.metric not in studies.REPORT_METRICS:
+            fail(f"--metric must be one of {studies.REPORT_METRICS}, got {args.metric!r}")
+        if args.mc_runs < 0:
+            fail("--mc-runs must be >= 0")
+        base = jaxvs.paper_scenario(duration=args.duration, dt=args.dt, dtype=args.dtype)
+        model = default_model(args.spread) if args.mc_runs else None
+        grid, res = studies.gain_grid(base, axes, mode=args.mode, model=model,
+                                      mc_runs=args.mc_runs, seed=args.seed, chunk=args.chunk,
+                                      out_dir=args.out, resume=args.resume,
+                                      overwrite=args.overwrite, max_chunks=args.max_chunks,
+                                      progress=not args.no_progress)
+    except (ValueError, jaxvs.ScenarioError) as exc:
+        fail(str(exc))
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: finished chunks are saved in {args.out}; rerun with --resume",
+              file=sys.stderr)
+        raise SystemExit(130)
+    if not res.complete:
+        print(f"stopped after {res.chunks_run} new chunks (--max-chunks); rerun with --resume",
+              file=sys.stderr)
+        return 3
+    if not is_main:
+        return 0
+
+    out = Path(args.out)
+    table = studies.grid_table(grid, res, zone_margin=args.zone_margin)
+    best = studies.best_point(table, metric=args.metric)
+    criterion = (f"lowest mean {args.metric} over the point's runs among points with no "
+                 f"diverged run and no zone entry (min clearance >= r - {args.zone_margin} m)")
+    write_text(out / "points.csv", studies.table_csv(table))
+    runs = studies.runs_table(res)
+    p, j = np.divmod(runs["run"], grid.runs_per_point)
+    runs = {"run": runs.pop("run"), "point": p, "sample": j,
+            **{a: v[p] for a, v in grid.points.items()}, **runs}
+    write_text(out / "runs.csv", studies.table_csv(runs))
+    files = ["summary.json", "points.csv", "runs.csv", "study_config.json"]
+    names = list(axes)
+    if not args.no_plots:
+        if len(names) == 2 and args.mode == "product":
+            savefig(study_plots.grid_heatmap(table, names[0], names[1], f"mean_{args.metric}",
+                                             best=best), out / "gain_grid_heatmap.png", dpi=110)
+            savefig(study_plots.grid_heatmap(table, names[0], names[1], "worst_max_err",
+                                             best=best), out / "gain_grid_heatmap_max_err.png",
+                    dpi=110)
+            files += ["gain_grid_heatmap.png", "gain_grid_heatmap_max_err.png"]
+        else:
+            savefig(study_plots.grid_lines(table, names), out / "gain_grid_lines.png", dpi=110)
+            files.append("gain_grid_lines.png")
+
+    all_runs = studies.summarize(res.metrics, zone_margin=args.zone_margin)
+    info = run_info()
+    info["command"] = " ".join(["python", "sweeps/gain_grid.py", *sys.argv[1:]])
+    info["timings"] = {**res.timings, "wall_s": time.perf_counter() - t0,
+                       "chunks_loaded": res.chunks_loaded, "chunks_run": res.chunks_run}
+    write_json(out / "summary.json", {
+        "study": "gain_grid", "config": res.config, "axes": {k: v for k, v in axes.items()},
+        "mode": args.mode, "mc_runs_per_point": args.mc_runs, "n_points": grid.n_points,
+        "n_runs": grid.n_runs, "criterion": criterion, "best_point": best,
+        "n_points_with_divergence": int((table["frac_diverged"] > 0).sum()),
+        "n_points_with_zone_entry": int((table["frac_zone_entered"] > 0).sum()),
+        "all_runs": {k: all_runs[k] for k in ("frac_diverged", "diverged_reasons",
+                                              "frac_zone_entered")},
+        "files": files, "run_info": info})
+    if best is None:
+        print(f"{grid.n_points} points: no point meets the criterion ({criterion}); wrote {out}")
+    else:
+        print(f"{grid.n_points} points x {grid.runs_per_point} runs; best ("
+              + ", ".join(f"{a}={best[a]:.4g}" for a in names)
+              + f"): mean {args.metric} {best['mean_' + args.metric]:.4g}; "
+              f"{int((table['frac_diverged'] > 0).sum())} points with divergence; wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

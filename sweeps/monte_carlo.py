@@ -1,0 +1,153 @@
+#!/usr/bin/env python
+"""Monte Carlo robustness study of the paper scenario (jaxvs.studies.monte_carlo).
+
+Samples the true plant, payload, initial estimate, initial joints, object path, obstacle
+position and camera (see --help for the model), streams the runs in chunks over all devices,
+and writes into --out: summary.json (headline figures; host/device facts and timings under
+"run_info"), runs.csv (every run: sampled values, metrics, failure reason), percentiles.csv,
+trajectories.npz (decimated trajectories of the nominal, the worst and --traj-runs runs),
+monte_carlo_ecdf.png, monte_carlo_hist.png, monte_carlo_worst.png, study_config.json and
+chunks/ (resume data).
+
+    python sweeps/monte_carlo.py --out results/mc                 # 1000 runs x 20 s
+    python sweeps/monte_carlo.py --out results/mc --resume        # after Ctrl-C
+    python sweeps/monte_carlo.py --out results/mc100k --runs 100000 --chunk 4096
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import add_common_args, default_model, fail, start  # noqa: E402
+
+
+def parse(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                epilog=default_model.__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_common_args(p, default_out="results/monte_carlo", default_chunk=250)
+    p.add_argument("--runs", type=int, default=1000, help="number of runs (default: 1000)")
+    p.add_argument("--spread", type=float, default=1.0,
+                   help="scale every spread of the uncertainty model (default: 1)")
+    p.add_argument("--worst", type=int, default=5,
+                   help="replay and plot the K worst runs (by ISE; diverged first) (default: 5)")
+    p.add_argument("--traj-runs", default="",
+                   help="comma-separated run indices whose decimated trajectories to save")
+    p.add_argument("--save-every", type=int, default=20,
+                   help="trajectory decimation in steps (default: 20, i.e. 50 Hz)")
+    return p.parse_args(argv)
+
+
+def main(argv=None):
+    args = parse(argv)
+    is_main = start(args)
+
+    import jax
+
+    import jaxvs
+    from jaxvs import studies, study_plots
+    from jaxvs._io import run_info, savefig, write_json, write_npz, write_text
+
+    try:
+        traj_runs = [int(x) for x in args.traj_runs.split(",") if x.strip()]
+        if any(not 0 <= i < args.runs for i in traj_runs):
+            fail(f"--traj-runs must lie in [0, {args.runs})")
+        if args.save_every < 1 or args.worst < 0:
+            fail("--save-every must be >= 1 and --worst >= 0")
+        base = jaxvs.paper_scenario(duration=args.duration, dt=args.dt, dtype=args.dtype)
+        model = default_model(args.spread)
+        t0 = time.perf_counter()
+        mc, res = studies.monte_carlo(base, model, args.runs, seed=args.seed, chunk=args.chunk,
+                                      out_dir=args.out, resume=args.resume,
+                                      overwrite=args.overwrite, max_chunks=args.max_chunks,
+                                      progress=not args.no_progress)
+    except (ValueError, jaxvs.ScenarioError) as exc:
+        fail(str(exc))
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: finished chunks are saved in {args.out}; rerun with --resume",
+              file=sys.stderr)
+        raise SystemExit(130)
+    if not res.complete:
+        print(f"stopped after {res.chunks_run} new chunks (--max-chunks); rerun with --resume",
+              file=sys.stderr)
+        return 3
+    if not is_main:
+        return 0
+
+    out = Path(args.out)
+    m = res.metrics
+    summary = studies.summarize(m, zone_margin=args.zone_margin)
+    t1 = time.perf_counter()
+    worst = studies.worst_runs(m, args.worst)
+    replay = sorted(set(worst.tolist()) | set(traj_runs))
+    # One replay batch: the nominal run first, then the chosen runs (keyed: the same runs).
+    both = studies.simulate_runs(
+        lambda idx: studies.concat_batches(studies.constant_build(base)([0]),
+                                           mc.build(idx[1:])),
+        [0, *replay], save_every=args.save_every, noise_seed=args.seed + 1)
+    nominal = jax.tree_util.tree_map(lambda a: a[:1], both)
+    trajs = jax.tree_util.tree_map(lambda a: a[1:], both) if replay else None
+    nominal_metrics = {k: float(np.asarray(getattr(nominal.metrics, k))[0])
+                       for k in studies.METRIC_NAMES}
+    t_replay = time.perf_counter() - t1
+
+    table = studies.runs_table(res, sorted(model.dists), mc.build)
+    write_text(out / "runs.csv", studies.table_csv(table))
+    pct = {"metric": list(summary["metrics"])}
+    for key in next(v for v in summary["metrics"].values() if v):
+        pct[key] = [None if v is None else v[key] for v in summary["metrics"].values()]
+    write_text(out / "percentiles.csv", studies.table_csv(pct))
+    if trajs is not None:
+        write_npz(out / "trajectories.npz", runs=np.asarray(replay),
+                  nominal_t=nominal.t[0], nominal_ee=nominal.ee[0],
+                  nominal_xi_err=nominal.xi_err[0], nominal_target=nominal.target[0],
+                  **{f"{k}": getattr(trajs, k) for k in ("t", "q", "dq", "theta_hat", "xi_err",
+                                                          "ee", "target", "tau", "clearance")})
+    files = ["summary.json", "runs.csv", "percentiles.csv", "study_config.json"]
+    if trajs is not None:
+        files.append("trajectories.npz")
+    if not args.no_plots:
+        savefig(study_plots.metric_ecdfs(m, nominal_metrics, zone_margin=args.zone_margin),
+                out / "monte_carlo_ecdf.png", dpi=110)
+        savefig(study_plots.metric_histograms(m, nominal_metrics), out / "monte_carlo_hist.png",
+                dpi=110)
+        files += ["monte_carlo_ecdf.png", "monte_carlo_hist.png"]
+        if len(worst):
+            sel = [replay.index(i) for i in worst]
+            sub = jax.tree_util.tree_map(lambda a: a[np.asarray(sel)], trajs)
+            labels = [f"run {i}: ISE {m['ise'][i]:.3g}, "
+                      f"{jaxvs.describe_status(m['status'][i])}" for i in worst]
+            fig = study_plots.worst_runs(nominal, sub, labels,
+                                         obstacle=(np.asarray(base.obstacle.center),
+                                                   float(base.obstacle.r)))
+            savefig(fig, out / "monte_carlo_worst.png", dpi=110)
+            files.append("monte_carlo_worst.png")
+
+    info = run_info()
+    info["command"] = " ".join(["python", "sweeps/monte_carlo.py", *sys.argv[1:]])
+    info["timings"] = {**res.timings, "replay_s": t_replay,
+                       "wall_s": time.perf_counter() - t0,
+                       "chunks_loaded": res.chunks_loaded, "chunks_run": res.chunks_run}
+    write_json(out / "summary.json", {
+        "study": "monte_carlo", "config": res.config, "uncertainty_model": default_model.__doc__.split("\n\n")[1]
+        .replace("\n   ", "").strip(),
+        "nominal": nominal_metrics, **summary,
+        "worst_runs": [{"run": int(i), "reason": jaxvs.describe_status(m["status"][i]),
+                        **{k: m[k][i] for k in studies.METRIC_NAMES}} for i in worst],
+        "files": files, "run_info": info})
+    h = summary["metrics"]
+    print(f"{summary['n_runs']} runs: {summary['frac_diverged']:.2%} diverged, "
+          f"{summary['frac_zone_entered']:.2%} entered the zone; ISE p50 "
+          f"{h['ise']['p50']:.4g} p95 {h['ise']['p95']:.4g} px² s; max_err p95 "
+          f"{h['max_err']['p95']:.3g} px; wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

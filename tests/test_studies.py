@@ -1,0 +1,228 @@
+"""Batched studies (jaxvs.studies, jaxvs.uncertainty): keyed sampling, chunking, resume,
+divergence handling, sharding over 2 devices, and input errors before compilation.
+
+Every study here uses 0.5 s runs and chunks of 4 runs, so they share one compiled
+executable (the cache in jaxvs.studies is keyed by the batch structure and shapes).
+"""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import jaxvs
+from jaxvs import rollout, studies
+from jaxvs.uncertainty import (Fixed, LogNormal, Normal, Uniform, UncertaintyError,
+                               UncertaintyModel)
+
+ROOT = Path(__file__).resolve().parents[1]
+DURATION = 0.5
+CHUNK = 4
+N = 10
+
+
+# The 2-device program is XLA's SPMD compilation of the same per-device shard_map body; it
+# contracts one accumulation (effort += dt |tau|^2) differently, so `effort` may differ in
+# the last float32 ulp. Everything else (trajectories, so every other metric and the
+# status) is bitwise equal; the tolerance is a few float32 ulps.
+SHARD_ULP_METRICS = ("effort",)
+SHARD_RTOL = 1e-6
+
+
+def base():
+    return jaxvs.paper_scenario(duration=DURATION)
+
+
+def model():
+    return UncertaintyModel({
+        "plant.m1": Uniform(20), "plant.payload": Uniform(low=0.0, high=1.0),
+        "theta_hat0": Uniform(30), "q0": Normal(np.radians(2.0)),
+        "path.center": Normal(0.01), "path.radius": Uniform(10), "path.omega": Fixed(1.2),
+        "obstacle.center": Normal(0.01), "camera.depth": LogNormal(0.05),
+        "camera.scale": Uniform(5)})
+
+
+@pytest.fixture(scope="module")
+def full():
+    """The reference study: N runs in chunks of CHUNK, uninterrupted, one device."""
+    return studies.monte_carlo(base(), model(), N, seed=3, chunk=CHUNK, progress=False)[1]
+
+
+def assert_same(a, b):
+    assert set(a) == set(b)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_keyed_sampling_independent_of_batch():
+    m, sc = model(), base()
+    whole = m.sample(sc, 7, np.arange(12))
+    part = m.sample(sc, 7, np.arange(5, 9))
+    for name in ("plant.m1", "plant.payload", "q0", "theta_hat0", "camera.depth", "path.omega"):
+        from jaxvs.uncertainty import get_field
+        np.testing.assert_array_equal(get_field(whole, name)[5:9], get_field(part, name))
+    assert np.all(whole.path.omega == 1.2)
+    assert np.ptp(whole.plant.m1) > 0 and np.all(np.abs(whole.plant.m1 / 23.9 - 1) <= 0.2)
+    # A field's draws do not depend on which other fields are sampled.
+    only = UncertaintyModel({"plant.m1": Uniform(20)}).sample(sc, 7, np.arange(12))
+    np.testing.assert_array_equal(only.plant.m1, whole.plant.m1)
+    # Unsampled leaves are the base values.
+    np.testing.assert_array_equal(whole.gains.K, np.broadcast_to(sc.gains.K, (12, 2, 2)))
+
+
+def test_chunk_size_does_not_change_results(full):
+    assert full.complete and full.metrics["ise"].shape == (N,)
+    assert np.all(full.metrics["status"] == 0)
+    other = studies.monte_carlo(base(), model(), N, seed=3, chunk=5, progress=False)[1]
+    assert_same(full.metrics, other.metrics)
+
+
+def test_resume_equals_uninterrupted(full, tmp_path):
+    out = tmp_path / "mc"
+    part = studies.monte_carlo(base(), model(), N, seed=3, chunk=CHUNK, out_dir=out,
+                               max_chunks=1, progress=False)[1]
+    assert not part.complete and part.metrics is None
+    assert sorted(p.name for p in (out / "chunks").iterdir()) == ["chunk_000000.npz"]
+    with pytest.raises(studies.StudyError, match="resume"):  # no silent overwrite
+        studies.monte_carlo(base(), model(), N, seed=3, chunk=CHUNK, out_dir=out)
+    with pytest.raises(studies.StudyError, match="seed"):    # resume checks the config
+        studies.monte_carlo(base(), model(), N, seed=4, chunk=CHUNK, out_dir=out, resume=True)
+    done = studies.monte_carlo(base(), model(), N, seed=3, chunk=CHUNK, out_dir=out,
+                               resume=True, progress=False)[1]
+    assert done.complete and done.chunks_loaded == 1 and done.chunks_run == 2
+    assert_same(full.metrics, done.metrics)
+    assert json.loads((out / "study_config.json").read_text())["seed"] == 3
+
+
+def test_diverging_run_is_flagged_and_isolated(full):
+    # Lambda = 3000 / s makes the reference velocity explode: joint overspeed within 0.5 s.
+    grid, res = studies.gain_grid(base(), {"Lambda": [15.0, 3000.0]}, model=model(),
+                                  mc_runs=2, seed=3, chunk=CHUNK, progress=False)
+    m = res.metrics
+    assert list(m["status"][:2]) == [0, 0]
+    assert np.all(m["status"][2:] == rollout.OVERSPEED)
+    assert jaxvs.describe_status(m["status"][2]) == "joint speed above max_joint_speed"
+    assert np.all(np.isfinite(m["t_fail"][2:])) and np.all(m["t_fail"][2:] < DURATION)
+    # The stable point's runs are the Monte Carlo runs 0 and 1 (same samples), bit for bit.
+    for k in studies.METRIC_NAMES:
+        np.testing.assert_array_equal(m[k][:2], full.metrics[k][:2], err_msg=k)
+        assert k == "t_fail" or np.all(np.isfinite(m[k][:2]))
+    rep = studies.summarize(m)
+    assert rep["frac_diverged"] == 0.5
+    assert rep["diverged_reasons"] == {"joint speed above max_joint_speed": 2}
+    ok = studies.summarize({k: v[:2] for k, v in m.items()})
+    assert rep["metrics"] == ok["metrics"]  # percentiles over the runs that did not diverge
+    table = studies.grid_table(grid, res)
+    assert list(table["frac_diverged"]) == [0.0, 1.0]
+    assert np.isnan(table["mean_ise"][1]) and table["reasons"][1] != "ok"
+    best = studies.best_point(table)
+    assert best is None or best["Lambda"] == 15.0
+    assert list(studies.worst_runs(m, 2)) in ([2, 3], [3, 2])
+
+
+def test_two_devices_equal_one_device(full, tmp_path):
+    script = textwrap.dedent(f"""
+        import jax, numpy as np, sys
+        jax.config.update("jax_enable_x64", True)  # as tests/conftest.py
+        sys.path.insert(0, {str(ROOT / 'tests')!r})
+        import test_studies as t
+        from jaxvs import studies
+        assert jax.device_count() == 2, jax.devices()
+        out = {{}}
+        for chunk in (4, 3):  # 3 is padded to 4 (a multiple of the device count)
+            r = studies.monte_carlo(t.base(), t.model(), t.N, seed=3, chunk=chunk,
+                                    progress=False)[1]
+            assert r.timings["devices"] == 2 and r.timings["padded_chunk"] == 4
+            out.update({{f"{{k}}_{{chunk}}": v for k, v in r.metrics.items()}})
+        np.savez({str(tmp_path / 'two.npz')!r}, **out)
+    """)
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               JAX_PLATFORMS="cpu")
+    subprocess.run([sys.executable, "-c", script], check=True, env=env, cwd=ROOT, timeout=300)
+    with np.load(tmp_path / "two.npz") as z:
+        for chunk in (4, 3):
+            two = {k: z[f"{k}_{chunk}"] for k in full.metrics}
+            for k in full.metrics:
+                if k in SHARD_ULP_METRICS:
+                    np.testing.assert_allclose(two[k], full.metrics[k], rtol=SHARD_RTOL,
+                                               err_msg=k)
+                else:
+                    np.testing.assert_array_equal(two[k], full.metrics[k], err_msg=k)
+
+
+def test_bad_input_raises_before_compiling():
+    traces = rollout.TRACE_COUNT[0]
+    sc = base()
+    with pytest.raises(studies.StudyError, match="unknown gain name 'Kp'"):
+        studies.gain_grid(sc, {"Kp": [1.0]})
+    with pytest.raises(studies.StudyError, match="index 2 out of range"):
+        studies.gain_grid(sc, {"Kk[2]": [1.0]})
+    with pytest.raises(studies.StudyError, match="empty range"):
+        studies.gain_grid(sc, {"K": []})
+    with pytest.raises(studies.StudyError, match="empty range"):
+        studies.parse_range("10:100:0")
+    with pytest.raises(studies.StudyError, match="same entry"):
+        studies.gain_grid(sc, {"K": [1.0], "K[0]": [2.0]})
+    with pytest.raises(UncertaintyError, match="std must be >= 0"):
+        studies.monte_carlo(sc, {"q0": Normal(-0.1)}, 4)
+    with pytest.raises(UncertaintyError, match="unknown scenario field 'plant.m3'"):
+        UncertaintyModel({"plant.m3": Uniform(10)})
+    with pytest.raises(UncertaintyError, match="low must be <= high"):
+        UncertaintyModel({"plant.payload": Uniform(low=1.0, high=0.5)})
+    with pytest.raises(studies.StudyError, match="chunk"):
+        studies.monte_carlo(sc, model(), 4, chunk=0)
+    with pytest.raises(studies.StudyError, match="chunk"):
+        studies.gain_grid(sc, {"K": [100.0]}, chunk=0)
+    # A grid point whose dt is unstable for the velocity filter names the field.
+    with pytest.raises(jaxvs.ScenarioError, match=r"grid point 1 .*gains\.b0/gains\.b1"):
+        studies.gain_grid(sc, {"b0": [4e4, 1e8]})
+    # A sample outside a field's valid range names the run and the field.
+    with pytest.raises(jaxvs.ScenarioError, match=r"run \d+: plant\.m1 must be > 0"):
+        studies.monte_carlo(sc, {"plant.m1": Normal(30.0)}, 40, chunk=CHUNK)
+    assert rollout.TRACE_COUNT[0] == traces
+
+
+def test_gain_addressing():
+    g = jaxvs.Gains()
+    batched = studies.jax.tree_util.tree_map(lambda a: np.broadcast_to(a, (2, *np.shape(a))),
+                                             g)
+    out = studies.set_gain(batched, "K[1]", [7.0, 8.0])
+    np.testing.assert_array_equal(out.K[:, 1, 1], [7.0, 8.0])
+    np.testing.assert_array_equal(out.K[:, 0, 0], [100.0, 100.0])
+    out = studies.set_gain(batched, "Gamma", [2.0, 3.0])
+    np.testing.assert_array_equal(out.Gamma[1], 3.0 * np.eye(7))
+    out = studies.set_gain(batched, "Kk", [5.0, 6.0])
+    np.testing.assert_array_equal(out.Kk, [[5.0, 5.0], [6.0, 6.0]])
+    pts = studies.grid_points({"Lambda": [1.0, 2.0], "b1": [3.0, 4.0, 5.0]})
+    assert len(pts["Lambda"]) == 6 and list(pts["b1"][:3]) == [3.0, 4.0, 5.0]
+    one = studies.grid_points({"Lambda": [1.0, 2.0], "b1": [3.0]}, mode="one_at_a_time")
+    assert np.isnan(one["b1"][0]) and np.isnan(one["Lambda"][2])
+    np.testing.assert_allclose(studies.parse_range("log:1:100:3"), [1.0, 10.0, 100.0])
+
+
+def test_plots_smoke(full):
+    from jaxvs import study_plots
+    nominal = {k: v[0] for k, v in full.metrics.items()}
+    study_plots.metric_ecdfs(full.metrics, nominal)
+    study_plots.metric_histograms(full.metrics, nominal)
+    table = {"a": np.repeat([1.0, 2.0], 2), "b": np.tile([3.0, 4.0], 2),
+             "mean_ise": np.array([1.0, 2.0, 3.0, np.nan]), "frac_diverged": np.array(
+                 [0, 0, 0, 1.0]), "frac_zone_entered": np.zeros(4),
+             "mean_max_err": np.ones(4), "worst_min_clearance": np.ones(4),
+             "mean_max_tau": np.ones(4)}
+    study_plots.grid_heatmap(table, "a", "b", best={"a": 1.0, "b": 3.0})
+    study_plots.grid_lines(table, ["a", "b"])
+
+
+@pytest.mark.parametrize("script", ["monte_carlo.py", "gain_grid.py"])
+def test_script_help(script):
+    out = subprocess.run([sys.executable, str(ROOT / "sweeps" / script), "--help"],
+                         capture_output=True, text=True, check=True, timeout=60).stdout
+    for flag in ("--out", "--seed", "--chunk", "--resume", "--distributed"):
+        assert flag in out
+    assert ("--runs" in out) == (script == "monte_carlo.py")
