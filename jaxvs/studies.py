@@ -660,6 +660,29 @@ def gain_grid(base: Scenario, axes: dict, *, mode="product", model=None, mc_runs
     return grid, res
 
 
+def step_check(grid: GainGrid, points, *, factor=4, chunk=256, progress=False):
+    """Re-run every run of grid ``points`` with the step ``dt / factor`` (same samples).
+
+    A fixed RK4 step can be too coarse for stiff gains (large ``Lambda`` or ``K`` make the
+    adaptation and joint loops fast at the start): a point that diverges at ``dt`` but not at
+    ``dt / factor``, or whose metrics move, is limited by the integrator, not the controller.
+    Returns ``(run indices (n,), metrics {name: (n,)})``.
+    """
+    if not isinstance(factor, int) or factor < 2:
+        raise StudyError(f"factor must be an integer >= 2, got {factor!r}")
+    base = grid.base
+    fine = GainGrid(base.replace(dt=base.dt / factor), grid.axes, grid.mode, grid.model,
+                    grid.mc_runs, grid.seed)
+    pts = np.asarray(points, np.int64).reshape(-1)
+    runs = (pts[:, None] * grid.runs_per_point + np.arange(grid.runs_per_point)).reshape(-1)
+    if runs.size == 0:
+        return runs, None
+    res = run_study(lambda idx: fine.build(runs[np.asarray(idx)]), runs.size, chunk=chunk,
+                    config={"step_check": factor}, noise_seed=grid.seed + 1,
+                    progress=progress, desc=f"step check dt/{factor}")
+    return runs, res.metrics
+
+
 def grid_table(grid: GainGrid, result: StudyResult, *, zone_margin=ZONE_MARGIN) -> dict:
     """One row per grid point: axis values, run counts, fractions diverged / zone entered,
     and per metric the mean and the worst value over the point's non-diverged runs (NaN

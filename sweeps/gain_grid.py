@@ -50,6 +50,10 @@ def parse(argv=None):
                    help="criterion metric: the best point minimises its mean over the point's "
                         "runs, among points with no divergence and no zone entry "
                         "(default: ise)")
+    p.add_argument("--check-step", type=int, default=4, metavar="F",
+                   help="re-run the best point and every diverged point with dt/F to tell "
+                        "integrator-limited results from controller limits (0: skip) "
+                        "(default: 4)")
     return p.parse_args(argv)
 
 
@@ -119,6 +123,17 @@ def main(argv=None):
             savefig(study_plots.grid_lines(table, names), out / "gain_grid_lines.png", dpi=110)
             files.append("gain_grid_lines.png")
 
+    check = None
+    if args.check_step:
+        check = _step_check(studies, grid, table, best, args)
+        if check["diverged_points"]:
+            print(f"step check: of {check['diverged_points']} points that diverged at dt="
+                  f"{args.dt:g} s, {check['diverged_points_ok_at_fine_step']} run without "
+                  f"divergence at dt/{args.check_step} (integrator-limited)")
+        if best is not None:
+            print(f"step check: best point mean {args.metric} {check['best_metric_dt']:.4g} at "
+                  f"dt, {check['best_metric_fine']:.4g} at dt/{args.check_step}")
+
     all_runs = studies.summarize(res.metrics, zone_margin=args.zone_margin)
     info = run_info()
     info["command"] = " ".join(["python", "sweeps/gain_grid.py", *sys.argv[1:]])
@@ -130,6 +145,7 @@ def main(argv=None):
         "n_runs": grid.n_runs, "criterion": criterion, "best_point": best,
         "n_points_with_divergence": int((table["frac_diverged"] > 0).sum()),
         "n_points_with_zone_entry": int((table["frac_zone_entered"] > 0).sum()),
+        "step_check": check,
         "all_runs": {k: all_runs[k] for k in ("frac_diverged", "diverged_reasons",
                                               "frac_zone_entered")},
         "files": files, "run_info": info})
@@ -141,6 +157,28 @@ def main(argv=None):
               + f"): mean {args.metric} {best['mean_' + args.metric]:.4g}; "
               f"{int((table['frac_diverged'] > 0).sum())} points with divergence; wrote {out}")
     return 0
+
+
+def _step_check(studies, grid, table, best, args):
+    """Re-run the best point and the diverged points at dt / --check-step."""
+    diverged = np.flatnonzero(table["frac_diverged"] > 0)
+    pts = diverged if best is None else np.concatenate([[best["point"]], diverged])
+    runs, m = studies.step_check(grid, pts, factor=args.check_step, chunk=args.chunk,
+                                 progress=not args.no_progress)
+    out = {"factor": args.check_step, "dt_fine": args.dt / args.check_step,
+           "diverged_points": int(diverged.size)}
+    if m is None:
+        out["diverged_points_ok_at_fine_step"] = 0
+        return out
+    point = runs // grid.runs_per_point
+    ok = np.asarray(m["status"]) == 0
+    out["diverged_points_ok_at_fine_step"] = int(sum(ok[point == p].all() for p in diverged))
+    if best is not None:
+        sel = point == best["point"]
+        out["best_metric_dt"] = float(best[f"mean_{args.metric}"])
+        out["best_metric_fine"] = float(np.mean(np.asarray(m[args.metric])[sel]))
+        out["best_diverged_at_fine_step"] = bool(not ok[sel].all())
+    return out
 
 
 if __name__ == "__main__":

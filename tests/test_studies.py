@@ -226,3 +226,18 @@ def test_script_help(script):
     for flag in ("--out", "--seed", "--chunk", "--resume", "--distributed"):
         assert flag in out
     assert ("--runs" in out) == (script == "monte_carlo.py")
+
+
+def test_step_check_tells_integrator_limits_from_controller_limits():
+    """Lambda = 147 with K = 100 diverges within 5 ms at dt = 1 ms (the start-up adaptation is
+    too stiff for the fixed step) but runs at dt / 4; the paper's gains are unaffected."""
+    base = jaxvs.paper_scenario(duration=0.05)
+    grid, res = studies.gain_grid(base, {"Lambda": np.array([15.0, 147.0])}, chunk=4,
+                                  progress=False)
+    np.testing.assert_array_equal(res.metrics["status"] != 0, [False, True])
+    runs, fine = studies.step_check(grid, [0, 1], factor=4, chunk=4)
+    np.testing.assert_array_equal(runs, [0, 1])
+    np.testing.assert_array_equal(fine["status"], [0, 0])
+    # ISE is a left-rectangle sum (first order in dt) of an error falling fast from 108 px in
+    # these 50 ms: dt and dt/4 differ by 0.5 %.
+    np.testing.assert_allclose(fine["ise"][0], res.metrics["ise"][0], rtol=1e-2)
