@@ -9,6 +9,7 @@ from . import camera as camera
 from . import dynamics as dynamics
 from . import studies as studies
 from . import study_plots as study_plots
+from . import tuning as tuning
 from .camera import Camera as Camera
 from .closed_loop import State as State
 from .controller import Gains as Gains
@@ -35,6 +36,13 @@ from .studies import simulate_runs as simulate_runs
 from .studies import summarize as summarize
 from .studies import worst_runs as worst_runs
 from .target import CirclePath as CirclePath
+from .tuning import Objective as Objective
+from .tuning import TuneResult as TuneResult
+from .tuning import TuningError as TuningError
+from .tuning import evaluate as evaluate
+from .tuning import grid_search as grid_search
+from .tuning import plant_batch as plant_batch
+from .tuning import tune as tune
 from .uncertainty import Fixed as Fixed
 from .uncertainty import LogNormal as LogNormal
 from .uncertainty import Normal as Normal
