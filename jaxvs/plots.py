@@ -36,19 +36,26 @@ def plot_path(rollout, scenario, ax=None):
     return ax
 
 
-def plot_image_error(rollout, ax=None):
-    """Fig. 3: image error components ``xi_r - xi`` (px) against time."""
+def _time_pair(ax, t, y, labels, ylabel, title):
+    """Two components of ``y`` (n, 2) against time ``t`` (s) on ``ax`` (or a new one)."""
     ax = ax or plt.subplots(figsize=(6, 3.5))[1]
-    t, e = np.asarray(rollout.t), np.asarray(rollout.xi_err)
-    ax.plot(t, e[:, 0], label=r"$\tilde\xi_x$")
-    ax.plot(t, e[:, 1], label=r"$\tilde\xi_y$")
+    for k in range(2):
+        ax.plot(t, y[:, k], label=labels[k])
     ax.set_xlabel("t [s]")
-    ax.set_ylabel("image error [px]")
-    lim = np.nanmax(np.abs(e[t >= min(2.0, t[-1])])) if len(t) else 1.0
-    ax.set_ylim(-1.5 * lim, 1.5 * lim)
-    ax.set_title("Evolution of the control error (initial transient clipped)")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
+    return ax
+
+
+def plot_image_error(rollout, ax=None):
+    """Fig. 3: image error components ``xi_r - xi`` (px) against time."""
+    t, e = np.asarray(rollout.t), np.asarray(rollout.xi_err)
+    ax = _time_pair(ax, t, e, (r"$\tilde\xi_x$", r"$\tilde\xi_y$"), "image error [px]",
+                    "Evolution of the control error (initial transient clipped)")
+    lim = np.nanmax(np.abs(e[t >= min(2.0, t[-1])])) if len(t) else 1.0
+    ax.set_ylim(-1.5 * lim, 1.5 * lim)
     return ax
 
 
@@ -70,16 +77,8 @@ def plot_parameters(rollout, scenario, indices, ax=None):
 
 def plot_torques(rollout, ax=None):
     """Joint torques (N m) against time."""
-    ax = ax or plt.subplots(figsize=(6, 3.5))[1]
-    t, tau = np.asarray(rollout.t), np.asarray(rollout.tau)
-    ax.plot(t, tau[:, 0], label=r"$\tau_1$")
-    ax.plot(t, tau[:, 1], label=r"$\tau_2$")
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("torque [N m]")
-    ax.set_title("Joint torques")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    return ax
+    return _time_pair(ax, np.asarray(rollout.t), np.asarray(rollout.tau),
+                      (r"$\tau_1$", r"$\tau_2$"), "torque [N m]", "Joint torques")
 
 
 def paper_figures(rollout, scenario, out_dir) -> list[Path]:

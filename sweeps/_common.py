@@ -4,6 +4,7 @@ the default uncertainty model, summary writing)."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 
 import numpy as np
@@ -82,6 +83,30 @@ def default_model(spread: float = 1.0):
         "camera.scale": LogNormal(0.05 * s),
     })
     return UncertaintyModel(d)
+
+
+@contextlib.contextmanager
+def script_errors(args):
+    """Bad input inside the block becomes a one-line error (exit 2) and Ctrl-C a hint to
+    ``--resume`` (exit 130)."""
+    from jaxvs import ScenarioError
+
+    try:
+        yield
+    except (ValueError, ScenarioError) as exc:
+        fail(str(exc))
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: finished chunks are saved in {args.out}; rerun with --resume",
+              file=sys.stderr)
+        raise SystemExit(130)
+
+
+def require_complete(res):
+    """Exit 3 with a hint when a study stopped early (``--max-chunks``)."""
+    if not res.complete:
+        print(f"stopped after {res.chunks_run} new chunks (--max-chunks); rerun with --resume",
+              file=sys.stderr)
+        raise SystemExit(3)
 
 
 def fail(msg, code=2):

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import add_common_args, default_model, fail, start  # noqa: E402
+from _common import add_common_args, default_model, fail, require_complete, script_errors, start  # noqa: E402
 
 DEFAULT_AXES = ["Lambda=log:2:200:16", "K=log:10:1000:16"]
 
@@ -66,7 +66,7 @@ def main(argv=None):
     from jaxvs._io import run_info, savefig, write_json, write_text
 
     t0 = time.perf_counter()
-    try:
+    with script_errors(args):
         axes = {}
         for spec in args.axis or DEFAULT_AXES:
             name, sep, rng = spec.partition("=")
@@ -85,16 +85,7 @@ def main(argv=None):
                                       out_dir=args.out, resume=args.resume,
                                       overwrite=args.overwrite, max_chunks=args.max_chunks,
                                       progress=not args.no_progress)
-    except (ValueError, jaxvs.ScenarioError) as exc:
-        fail(str(exc))
-    except KeyboardInterrupt:
-        print(f"\ninterrupted: finished chunks are saved in {args.out}; rerun with --resume",
-              file=sys.stderr)
-        raise SystemExit(130)
-    if not res.complete:
-        print(f"stopped after {res.chunks_run} new chunks (--max-chunks); rerun with --resume",
-              file=sys.stderr)
-        return 3
+    require_complete(res)
     if not is_main:
         return 0
 

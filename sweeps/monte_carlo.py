@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import add_common_args, default_model, fail, start  # noqa: E402
+from _common import add_common_args, default_model, fail, require_complete, script_errors, start  # noqa: E402
 
 
 def parse(argv=None):
@@ -54,7 +54,7 @@ def main(argv=None):
     from jaxvs import studies, study_plots
     from jaxvs._io import run_info, savefig, write_json, write_npz, write_text
 
-    try:
+    with script_errors(args):
         traj_runs = [int(x) for x in args.traj_runs.split(",") if x.strip()]
         if any(not 0 <= i < args.runs for i in traj_runs):
             fail(f"--traj-runs must lie in [0, {args.runs})")
@@ -67,16 +67,7 @@ def main(argv=None):
                                       out_dir=args.out, resume=args.resume,
                                       overwrite=args.overwrite, max_chunks=args.max_chunks,
                                       progress=not args.no_progress)
-    except (ValueError, jaxvs.ScenarioError) as exc:
-        fail(str(exc))
-    except KeyboardInterrupt:
-        print(f"\ninterrupted: finished chunks are saved in {args.out}; rerun with --resume",
-              file=sys.stderr)
-        raise SystemExit(130)
-    if not res.complete:
-        print(f"stopped after {res.chunks_run} new chunks (--max-chunks); rerun with --resume",
-              file=sys.stderr)
-        return 3
+    require_complete(res)
     if not is_main:
         return 0
 
