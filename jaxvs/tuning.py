@@ -1,4 +1,4 @@
-"""Gradient-based tuning of the controller gains through the whole closed loop (issue 5).
+"""Gradient-based tuning of the controller gains through the whole closed loop.
 
 The objective of one run is a weighted sum of the streaming metrics of :func:`jaxvs.simulate`
 (SPEC §8) and of any metric a user adds as a function of the :class:`~jaxvs.Rollout`:

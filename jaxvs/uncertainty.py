@@ -38,7 +38,7 @@ import numpy as np
 
 from .scenario import Scenario, ScenarioError, _field_values, validate
 
-# The quantities the issue lists; any other array leaf of Scenario may be sampled as well.
+# The documented quantities; any other array leaf of Scenario may be sampled as well.
 COMMON_FIELDS = ("plant.m1", "plant.m2", "plant.lc1", "plant.lc2", "plant.I1", "plant.I2",
                  "plant.payload", "theta_hat0", "q0", "path.center", "path.radius",
                  "path.omega", "obstacle.center", "camera.depth", "camera.scale")

@@ -1,4 +1,4 @@
-"""Tune the controller gains by gradient descent through the closed loop (issue 5).
+"""Tune the controller gains by gradient descent through the closed loop.
 
 Starts from the paper's gains (SPEC §6–§7), minimises the objective of :mod:`jaxvs.tuning`
 (weighted ISE + effort + r-zone penalty) over a batch of Monte Carlo plants (masses, centres

@@ -1,4 +1,4 @@
-"""Gradient tests of the tuning objective (jaxvs.tuning, issue 5), in float64.
+"""Gradient tests of the tuning objective (jaxvs.tuning), in float64.
 
 All gradient tests share one batch shape (2 runs), one horizon (0.6 s) and the explicit Euler
 step, so each compiled program (reverse checkpointed, reverse plain, forward, forward-only
