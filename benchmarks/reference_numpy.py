@@ -257,8 +257,9 @@ def _closed_loop(x, t, c, out):
 
     # §4 object path, measured through the camera, and the velocity filter (eq. 13)
     wt = c.omega * t
-    so1 = c.cx + c.rd * np.cos(wt)
-    so2 = c.cy + c.rd * np.sin(wt)
+    # (as arrays of the state's dtype, so that a float32 state stays float32 under NEP 50)
+    so1 = np.asarray(c.cx + c.rd * np.cos(wt), dtype=x.dtype)
+    so2 = np.asarray(c.cy + c.rd * np.sin(wt), dtype=x.dtype)
     (xi1, xi2), J, Jo, Jd, Jod = _camera(kin, so1, so2, dq1, dq2, v1, v2, c.kc, c.l1, c.l2)
     sm1 = p1 + (c12 * xi1 - s12 * xi2) / c.kc
     sm2 = p2 + (s12 * xi1 + c12 * xi2) / c.kc
@@ -374,9 +375,12 @@ def _rk4(x, dt, n_steps, c, record=None):
     return x
 
 
-def simulate_rk4(p, x0, dt, n_steps):
-    """Integrate the closed loop with classical RK4 (SPEC §8); returns the final state (B, 19)."""
-    x = np.array(np.asarray(x0, dtype=float).T, order="C")
+def simulate_rk4(p, x0, dt, n_steps, dtype=np.float64):
+    """Integrate the closed loop with classical RK4 (SPEC §8); returns the final state (B, 19).
+
+    ``dtype`` is the floating type of the whole computation (float64 or float32).
+    """
+    x = np.array(np.asarray(x0, dtype=dtype).T, order="C")
     return _rk4(x, dt, n_steps, _consts(p)).T.copy()
 
 

@@ -41,23 +41,21 @@ class Gains:
 
 
 def matvec2(A, x1, x2):
-    """``A (x1, x2)`` for an array ``A`` of shape (2, 2)."""
-    return A[0, 0] * x1 + A[0, 1] * x2, A[1, 0] * x1 + A[1, 1] * x2
+    """``A (x1, x2)`` for a (2, 2) array ``A`` or a nested 2-tuple of its entries."""
+    return A[0][0] * x1 + A[0][1] * x2, A[1][0] * x1 + A[1][1] * x2
 
 
-def control_terms(gains: Gains, kc, l1, l2, gravity, trig, dq, xi, e, dxo, ddxo, v, dv,
-                  theta_hat):
-    """Joint torque of eq. (15) from scalar components.
+def reference_terms(gains: Gains, kc, l1, l2, trig, dq, xi, e, dxo, ddxo, v, dv):
+    """Reference joint rates ``qr'`` and ``qr''`` (eq. 14, 16, 17) from scalar components.
 
     ``trig = (s1, c2, s2, s12, c12)``; ``kc`` the controller's camera gain (px/m); ``dq``
     joint rates; ``xi`` measured image (px); ``e`` image error (px); ``dxo``, ``ddxo``
     impedance-filter rates (px/s, px/s²); ``v``, ``dv`` estimated object velocity and
-    acceleration (m/s, m/s²); ``theta_hat`` 7 components. Each argument pair is a 2-tuple.
+    acceleration (m/s, m/s²). Each argument pair is a 2-tuple.
 
-    Returns ``(tau, nu, (row1, row2), detJ)`` with ``nu = nu'`` (rad/s) and the sparse
-    regressor rows of :func:`jaxvs.dynamics.regressor_terms` for the adaptation law.
+    Returns ``(qr', qr'', detJ)``.
     """
-    s1, c2, s2, s12, c12 = trig
+    _, c2, s2, s12, c12 = trig
     dq1, dq2 = dq
     j11, j12, j21, j22 = image_jacobian_terms(kc, l1, l2, c2, s2, xi[0], xi[1])
     i11, i12, i21, i22, det = inverse2(j11, j12, j21, j22)
@@ -75,8 +73,29 @@ def control_terms(gains: Gains, kc, l1, l2, gravity, trig, dq, xi, e, dxo, ddxo,
     b1 = ddxo[0] - dphi * jov2 - jodv1 + lde1 - (dj11 * dqr1 + dj12 * dqr2)
     b2 = ddxo[1] + dphi * jov1 - jodv2 + lde2 - (dj21 * dqr1 + dj22 * dqr2)
     ddqr1, ddqr2 = i11 * b1 + i12 * b2, i21 * b1 + i22 * b2         # qr''
-    nu1, nu2 = dqr1 - dq1, dqr2 - dq2                                # nu' (eq. 16)
-    rows = regressor_terms(l1, gravity, s1, c2, s2, s12, dq1, dq2, ddqr1, ddqr2, dqr1, dqr2)
+    return (dqr1, dqr2), (ddqr1, ddqr2), det
+
+
+def torque_terms(gains: Gains, l1, gravity, trig, dq, dqr, ddqr, theta_hat):
+    """Joint torque of eq. (15), ``tau = K nu' + Y(q, q', qr'', qr') theta^``.
+
+    Returns ``(tau, nu, (row1, row2))`` with ``nu = nu' = qr' - q'`` (eq. 16, rad/s) and the
+    sparse regressor rows of :func:`jaxvs.dynamics.regressor_terms` for the adaptation law.
+    """
+    s1, c2, s2, s12, _ = trig
+    dq1, dq2 = dq
+    nu1, nu2 = dqr[0] - dq1, dqr[1] - dq2                            # nu' (eq. 16)
+    rows = regressor_terms(l1, gravity, s1, c2, s2, s12, dq1, dq2, ddqr[0], ddqr[1], dqr[0],
+                           dqr[1])
     y1, y2 = regressor_apply(*rows, theta_hat)
     k1, k2 = matvec2(gains.K, nu1, nu2)
-    return (k1 + y1, k2 + y2), (nu1, nu2), rows, det
+    return (k1 + y1, k2 + y2), (nu1, nu2), rows
+
+
+def control_terms(gains: Gains, kc, l1, l2, gravity, trig, dq, xi, e, dxo, ddxo, v, dv,
+                  theta_hat):
+    """Joint torque of eq. (15) from scalar components: :func:`reference_terms` then
+    :func:`torque_terms`. Returns ``(tau, nu, (row1, row2), detJ)``."""
+    dqr, ddqr, det = reference_terms(gains, kc, l1, l2, trig, dq, xi, e, dxo, ddxo, v, dv)
+    tau, nu, rows = torque_terms(gains, l1, gravity, trig, dq, dqr, ddqr, theta_hat)
+    return tau, nu, rows, det

@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._pytree import array_field, pytree_dataclass
+from .target import pair
 
 FORCE_MODES = ("refractory", "attractive", "off")
 
@@ -31,9 +32,11 @@ class Obstacle:
 
 def obstacle_distance_terms(obstacle: Obstacle, px, py):
     """``(|d|, d_hat_x, d_hat_y)``: distance from ``(px, py)`` to the obstacle surface and the
-    unit vector from the end effector towards the obstacle."""
-    dx = obstacle.center[..., 0] - px
-    dy = obstacle.center[..., 1] - py
+    unit vector from the end effector towards the obstacle; ``obstacle.center`` may be a
+    2-tuple."""
+    cx, cy = pair(obstacle.center)
+    dx = cx - px
+    dy = cy - py
     dc = jnp.sqrt(dx * dx + dy * dy)
     inv = 1.0 / dc
     return dc - obstacle.radius, dx * inv, dy * inv

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from ._pytree import pytree_dataclass
-from .closed_loop import State, derive, rhs
+from .closed_loop import State, derive, materialize, rhs
 from .integrators import INTEGRATORS
 from .scenario import Scenario, ScenarioError, is_concrete, validate
 from .target import position_terms
@@ -155,6 +155,7 @@ def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Roll
                 | jnp.where(jnp.maximum(jnp.abs(xn[2]), jnp.abs(xn[3])) > sc.max_joint_speed,
                             OVERSPEED, 0)
                 | jnp.where(jnp.abs(out.det_rel) < sc.min_det_rel, SINGULAR, 0))
+        code = materialize(code, t)  # computed once, not in each of the 19 selects below
         ok = alive & (code == 0)
         x = tuple(jnp.where(ok, a, b) for a, b in zip(xn, x))
         acc = _accumulate(acc, out, t, dt, alive, sc)

@@ -20,11 +20,16 @@ class CirclePath:
     phase: object = 0.0
 
 
+def pair(v):
+    """``(v[..., 0], v[..., 1])`` of a (..., 2) array; a 2-tuple is returned as it is."""
+    return tuple(v) if isinstance(v, tuple) else (v[..., 0], v[..., 1])
+
+
 def position_terms(path: CirclePath, t):
-    """Object position ``(x, y)`` at time ``t`` (s)."""
+    """Object position ``(x, y)`` at time ``t`` (s); ``path.center`` may be a 2-tuple."""
     a = path.omega * t + path.phase
-    return (path.center[..., 0] + path.radius * jnp.cos(a),
-            path.center[..., 1] + path.radius * jnp.sin(a))
+    cx, cy = pair(path.center)
+    return cx + path.radius * jnp.cos(a), cy + path.radius * jnp.sin(a)
 
 
 def position(path: CirclePath, t):

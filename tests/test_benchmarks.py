@@ -1,0 +1,31 @@
+"""The benchmark command runs and its implementations agree (speed is not tested here)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_quick_benchmark_runs_and_agrees(tmp_path):
+    out = tmp_path / "quick.json"
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench.py"), "--quick",
+                           "--reps", "1", "--out", str(out)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
+    res = json.loads(out.read_text())
+    assert res["all_agree"] is True
+    # jaxvs float64 against the NumPy batch version and against solve_ivp, before timing
+    assert res["correctness"]["numpy_float64"]["max_rel_err"] <= 1e-8
+    assert res["correctness"]["scipy_rk45_rtol1e-10"]["max_abs_err_q_rad"] <= 1e-6
+    assert res["forward"] and all(r["batch_agrees_with_single_run"] for r in res["forward"])
+    assert {r["dtype"] for r in res["numpy"]} == {"float32", "float64"}
+    assert all(r["agree"] for r in res["numpy"] + res["scipy"])
+    assert res["gradient"]["gradients_agree"] is True
+    assert len(res["scaling"]) >= 2
+    for r in res["forward"]:
+        assert r["compile_s"] > 0 and r["run_steps_per_s"] > 0
+    assert "Forward throughput" in proc.stdout and "NumPy batch baseline" in proc.stdout
