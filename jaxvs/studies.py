@@ -660,27 +660,25 @@ def gain_grid(base: Scenario, axes: dict, *, mode="product", model=None, mc_runs
     return grid, res
 
 
-def step_check(grid: GainGrid, points, *, factor=4, chunk=256, progress=False):
-    """Re-run every run of grid ``points`` with the step ``dt / factor`` (same samples).
+def step_check(study, runs, *, factor=4, chunk=256, progress=False):
+    """Re-run runs ``runs`` of a :class:`MonteCarlo` or :class:`GainGrid` study with the step
+    ``dt / factor`` (same samples, same gains).
 
-    A fixed RK4 step can be too coarse for stiff gains (large ``Lambda`` or ``K`` make the
-    adaptation and joint loops fast at the start): a point that diverges at ``dt`` but not at
-    ``dt / factor``, or whose metrics move, is limited by the integrator, not the controller.
-    Returns ``(run indices (n,), metrics {name: (n,)})``.
+    A fixed RK4 step can be too coarse for stiff runs (large ``Lambda`` or ``K``, or a large
+    start-up error, make the adaptation and joint loops fast): a run that diverges at ``dt``
+    but not at ``dt / factor``, or whose metrics move, is limited by the integrator, not the
+    controller. Returns the metrics ``{name: (len(runs),)}`` (``None`` for no runs).
     """
     if not isinstance(factor, int) or factor < 2:
         raise StudyError(f"factor must be an integer >= 2, got {factor!r}")
-    base = grid.base
-    fine = GainGrid(base.replace(dt=base.dt / factor), grid.axes, grid.mode, grid.model,
-                    grid.mc_runs, grid.seed)
-    pts = np.asarray(points, np.int64).reshape(-1)
-    runs = (pts[:, None] * grid.runs_per_point + np.arange(grid.runs_per_point)).reshape(-1)
+    runs = np.asarray(runs, np.int64).reshape(-1)
     if runs.size == 0:
-        return runs, None
+        return None
+    fine = dataclasses.replace(study, base=study.base.replace(dt=study.base.dt / factor))
     res = run_study(lambda idx: fine.build(runs[np.asarray(idx)]), runs.size, chunk=chunk,
-                    config={"step_check": factor}, noise_seed=grid.seed + 1,
+                    config={"step_check": factor}, noise_seed=study.seed + 1,
                     progress=progress, desc=f"step check dt/{factor}")
-    return runs, res.metrics
+    return res.metrics
 
 
 def grid_table(grid: GainGrid, result: StudyResult, *, zone_margin=ZONE_MARGIN) -> dict:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import sys
 
 import numpy as np
@@ -23,6 +24,10 @@ def add_common_args(p: argparse.ArgumentParser, default_out: str, default_chunk:
     p.add_argument("--zone-margin", type=float, default=0.01,
                    help="a run entered the obstacle zone if min clearance < r - margin, m "
                         "(default: 0.01)")
+    p.add_argument("--check-step", type=int, default=4, metavar="F",
+                   help="re-run the diverged runs (and a grid's best point) with dt/F to tell "
+                        "integrator-limited results from controller limits (0: skip) "
+                        "(default: 4)")
     p.add_argument("--resume", action="store_true",
                    help="continue from the chunks saved in --out (config must match)")
     p.add_argument("--overwrite", action="store_true",
@@ -31,6 +36,10 @@ def add_common_args(p: argparse.ArgumentParser, default_out: str, default_chunk:
                    help="stop after this many new chunks (then --resume); for testing")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    p.add_argument("--host-devices", type=int, default=os.cpu_count() or 1, metavar="N",
+                   help="on a CPU, split the batch over N host devices (XLA's own threads use "
+                        "few of the cores; ignored on accelerators and when XLA_FLAGS already "
+                        "sets the count) (default: the number of cores, %(default)s)")
     g = p.add_argument_group("multi-host (jax.distributed)")
     g.add_argument("--distributed", action="store_true",
                    help="call jax.distributed.initialize() first (one process per host; the "
@@ -41,7 +50,14 @@ def add_common_args(p: argparse.ArgumentParser, default_out: str, default_chunk:
 
 
 def start(args):
-    """Start jax.distributed if asked (before any JAX work) and enable x64 if asked."""
+    """Before any JAX work: set the CPU host-device count, start jax.distributed if asked,
+    and enable x64 if asked."""
+    if args.host_devices < 1:
+        fail("--host-devices must be >= 1")
+    flags = os.environ.get("XLA_FLAGS", "")
+    if args.host_devices > 1 and "xla_force_host_platform_device_count" not in flags:
+        os.environ["XLA_FLAGS"] = (
+            f"{flags} --xla_force_host_platform_device_count={args.host_devices}".strip())
     import jax
 
     if args.distributed:

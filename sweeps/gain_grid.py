@@ -50,10 +50,6 @@ def parse(argv=None):
                    help="criterion metric: the best point minimises its mean over the point's "
                         "runs, among points with no divergence and no zone entry "
                         "(default: ise)")
-    p.add_argument("--check-step", type=int, default=4, metavar="F",
-                   help="re-run the best point and every diverged point with dt/F to tell "
-                        "integrator-limited results from controller limits (0: skip) "
-                        "(default: 4)")
     return p.parse_args(argv)
 
 
@@ -115,7 +111,7 @@ def main(argv=None):
             files.append("gain_grid_lines.png")
 
     check = None
-    if args.check_step:
+    if args.check_step:  # the best point and every diverged point
         check = _step_check(studies, grid, table, best, args)
         if check["diverged_points"]:
             print(f"step check: of {check['diverged_points']} points that diverged at dt="
@@ -154,8 +150,9 @@ def _step_check(studies, grid, table, best, args):
     """Re-run the best point and the diverged points at dt / --check-step."""
     diverged = np.flatnonzero(table["frac_diverged"] > 0)
     pts = diverged if best is None else np.concatenate([[best["point"]], diverged])
-    runs, m = studies.step_check(grid, pts, factor=args.check_step, chunk=args.chunk,
-                                 progress=not args.no_progress)
+    runs = (pts[:, None] * grid.runs_per_point + np.arange(grid.runs_per_point)).reshape(-1)
+    m = studies.step_check(grid, runs, factor=args.check_step, chunk=args.chunk,
+                           progress=not args.no_progress)
     out = {"factor": args.check_step, "dt_fine": args.dt / args.check_step,
            "diverged_points": int(diverged.size)}
     if m is None:

@@ -88,6 +88,18 @@ def main(argv=None):
                        for k in studies.METRIC_NAMES}
     t_replay = time.perf_counter() - t1
 
+    check = None
+    diverged = np.flatnonzero(np.asarray(m["status"]) != 0)
+    if args.check_step and diverged.size:
+        fine = studies.step_check(mc, diverged, factor=args.check_step, chunk=args.chunk,
+                                  progress=not args.no_progress)
+        ok = int((np.asarray(fine["status"]) == 0).sum())
+        check = {"factor": args.check_step, "dt_fine": args.dt / args.check_step,
+                 "diverged_runs": int(diverged.size), "ok_at_fine_step": ok,
+                 "frac_diverged_at_fine_step": (diverged.size - ok) / args.runs}
+        print(f"step check: of {diverged.size} runs that diverged at dt={args.dt:g} s, {ok} run "
+              f"without divergence at dt/{args.check_step} (integrator-limited)")
+
     table = studies.runs_table(res, sorted(model.dists), mc.build)
     write_text(out / "runs.csv", studies.table_csv(table))
     pct = {"metric": list(summary["metrics"])}
@@ -128,7 +140,7 @@ def main(argv=None):
     write_json(out / "summary.json", {
         "study": "monte_carlo", "config": res.config, "uncertainty_model": default_model.__doc__.split("\n\n")[1]
         .replace("\n   ", "").strip(),
-        "nominal": nominal_metrics, **summary,
+        "nominal": nominal_metrics, **summary, "step_check": check,
         "worst_runs": [{"run": int(i), "reason": jaxvs.describe_status(m["status"][i]),
                         **{k: m[k][i] for k in studies.METRIC_NAMES}} for i in worst],
         "files": files, "run_info": info})

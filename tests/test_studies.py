@@ -237,8 +237,7 @@ def test_step_check_tells_integrator_limits_from_controller_limits():
     grid, res = studies.gain_grid(base, {"Lambda": np.array([15.0, 147.0])}, chunk=4,
                                   progress=False)
     np.testing.assert_array_equal(res.metrics["status"] != 0, [False, True])
-    runs, fine = studies.step_check(grid, [0, 1], factor=4, chunk=4)
-    np.testing.assert_array_equal(runs, [0, 1])
+    fine = studies.step_check(grid, [0, 1], factor=4, chunk=4)
     np.testing.assert_array_equal(fine["status"], [0, 0])
     # ISE is a left-rectangle sum (first order in dt) of an error falling fast from 108 px in
     # these 50 ms: dt and dt/4 differ by 0.5 %.
