@@ -184,12 +184,14 @@ def main(argv=None):
 
     grid = None
     if not args.no_grid:
-        print(f"grid sweep: {args.iters} points x {args.batch} plants "
-              f"(same {res.n_simulations} closed-loop simulations)", flush=True)
+        print(f"grid sweep: at most {args.iters} points x {args.batch} plants (at most the "
+              f"{res.n_simulations} closed-loop simulations of the gradient run)", flush=True)
         grid = grid_search(pmap, train, objective, budget=args.iters, span=args.grid_span,
                            tied=not args.grid_per_entry)
-        print(f"grid counts {grid['counts']} ({'per entry' if not grid['tied'] else 'one factor per gain'}),"
-              f" best training J = {grid['objective']:.4f}", flush=True)
+        kind = "per entry" if not grid["tied"] else "one factor per gain"
+        print(f"grid counts {grid['counts']} ({kind}): {grid['n_points']} points, "
+              f"{grid['n_simulations']} simulations; best training J = {grid['objective']:.4f}",
+              flush=True)
 
     t_eval = time.perf_counter()
     candidates = {"paper": pmap.init, "tuned": res.params}
