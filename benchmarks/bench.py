@@ -1,4 +1,4 @@
-"""The jaxvs benchmark: forward throughput, baselines, gradient cost and scaling (issue 3).
+"""The jaxvs benchmark: forward throughput, baselines, gradient cost and scaling.
 
     python benchmarks/bench.py            # full run (about 10 min on 2 CPU cores)
     python benchmarks/bench.py --quick    # small run (< 1 min), used by tests/test_benchmarks.py
