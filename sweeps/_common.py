@@ -117,6 +117,13 @@ def script_errors(args):
         raise SystemExit(130)
 
 
+def study_options(args) -> dict:
+    """The keyword arguments every study takes from the common command-line options."""
+    return dict(seed=args.seed, chunk=args.chunk, out_dir=args.out, resume=args.resume,
+                overwrite=args.overwrite, max_chunks=args.max_chunks,
+                progress=not args.no_progress)
+
+
 def require_complete(res):
     """Exit 3 with a hint when a study stopped early (``--max-chunks``)."""
     if not res.complete:

@@ -27,7 +27,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import add_common_args, default_model, fail, require_complete, script_errors, start  # noqa: E402
+from _common import (add_common_args, default_model, fail, require_complete,  # noqa: E402
+                     script_errors, start, study_options)
 
 DEFAULT_AXES = ["Lambda=log:2:200:16", "K=log:10:1000:16"]
 
@@ -77,10 +78,7 @@ def main(argv=None):
         base = jaxvs.paper_scenario(duration=args.duration, dt=args.dt, dtype=args.dtype)
         model = default_model(args.spread) if args.mc_runs else None
         grid, res = studies.gain_grid(base, axes, mode=args.mode, model=model,
-                                      mc_runs=args.mc_runs, seed=args.seed, chunk=args.chunk,
-                                      out_dir=args.out, resume=args.resume,
-                                      overwrite=args.overwrite, max_chunks=args.max_chunks,
-                                      progress=not args.no_progress)
+                                      mc_runs=args.mc_runs, **study_options(args))
     require_complete(res)
     if not is_main:
         return 0

@@ -24,7 +24,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import add_common_args, default_model, fail, require_complete, script_errors, start  # noqa: E402
+from _common import (add_common_args, default_model, fail, require_complete,  # noqa: E402
+                     script_errors, start, study_options)
 
 
 def parse(argv=None):
@@ -63,10 +64,7 @@ def main(argv=None):
         base = jaxvs.paper_scenario(duration=args.duration, dt=args.dt, dtype=args.dtype)
         model = default_model(args.spread)
         t0 = time.perf_counter()
-        mc, res = studies.monte_carlo(base, model, args.runs, seed=args.seed, chunk=args.chunk,
-                                      out_dir=args.out, resume=args.resume,
-                                      overwrite=args.overwrite, max_chunks=args.max_chunks,
-                                      progress=not args.no_progress)
+        mc, res = studies.monte_carlo(base, model, args.runs, **study_options(args))
     require_complete(res)
     if not is_main:
         return 0
