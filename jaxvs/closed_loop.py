@@ -36,7 +36,8 @@ def materialize(values, t):
     :func:`rhs` uses five per evaluation and the rollout step one; each point trades a few
     extra kernels for less recomputation (measured in ``benchmarks/README.md``).
     """
-    return lax.cond(t > -1.0, lambda v: v, lambda v: jax.tree_util.tree_map(jnp.zeros_like, v), values)
+    never = lambda v: jax.tree_util.tree_map(jnp.zeros_like, v)  # noqa: E731 (t >= 0 always)
+    return lax.cond(t > -1.0, lambda v: v, never, values)
 
 
 @pytree_dataclass
