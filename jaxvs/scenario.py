@@ -217,15 +217,10 @@ def _initial_det_rel(v):
 
 
 def scenario_to_dict(sc: Scenario) -> dict:
-    """The scenario as plain nested lists and numbers (for JSON beside results)."""
-    out = {}
+    """A JSON-able record of a scenario (for the files beside results): every array leaf under
+    its dotted field name (``"plant.m1"``) as nested lists, and every static field."""
+    out = {name: np.asarray(v, np.float64).tolist() for name, v in _field_values(sc)}
     for f in dataclasses.fields(sc):
-        v = getattr(sc, f.name)
-        if dataclasses.is_dataclass(v):
-            out[f.name] = {g.name: np.asarray(getattr(v, g.name)).tolist()
-                           for g in dataclasses.fields(v)}
-        elif f.metadata.get("static"):
-            out[f.name] = v
-        else:
-            out[f.name] = np.asarray(v).tolist()
+        if f.metadata.get("static"):
+            out[f.name] = getattr(sc, f.name)
     return out

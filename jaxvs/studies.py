@@ -37,9 +37,9 @@ from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
-from ._io import write_json, write_npz
+from ._io import _jsonable, write_json, write_npz
 from .rollout import Metrics, describe_status, simulate
-from .scenario import Scenario, ScenarioError, _field_values, validate
+from .scenario import Scenario, ScenarioError, scenario_to_dict, validate
 from .uncertainty import UncertaintyModel, validate_batch
 
 METRIC_NAMES = tuple(f.name for f in dataclasses.fields(Metrics))
@@ -147,19 +147,6 @@ def _compiled(batch, keys, mesh):
     return exe, time.perf_counter() - t0
 
 
-def _jsonable(obj):
-    return json.loads(json.dumps(obj, default=lambda o: np.asarray(o).tolist()))
-
-
-def scenario_config(sc: Scenario) -> dict:
-    """A JSON-able record of a (single) scenario: every array leaf and static field."""
-    out = {name: np.asarray(v, np.float64).tolist() for name, v in _field_values(sc)}
-    for f in dataclasses.fields(sc):
-        if f.metadata.get("static"):
-            out[f.name] = getattr(sc, f.name)
-    return out
-
-
 def _check_chunk(chunk):
     if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
         raise StudyError(f"chunk (runs per chunk) must be an integer >= 1, got {chunk!r}")
@@ -233,6 +220,7 @@ def run_study(build, n_runs, *, chunk=256, config=None, out_dir=None, resume=Fal
         raise StudyError("pixel_noise > 0 needs a noise_seed")
     t_validate = time.perf_counter() - t_start
 
+    # As write_json stores it, so that a saved config compares equal on resume.
     config = _jsonable({**(config or {}), "n_runs": int(n_runs), "chunk": int(chunk)})
     done = _prepare_out_dir(out_dir, config, n_chunks, resume, overwrite)
     sharding = NamedSharding(mesh, PartitionSpec("batch"))
@@ -449,7 +437,7 @@ class MonteCarlo:
 
     def config(self):
         return {"study": "monte_carlo", "seed": int(self.seed),
-                "base": scenario_config(self.base), "uncertainty": self.model.describe()}
+                "base": scenario_to_dict(self.base), "uncertainty": self.model.describe()}
 
 
 def monte_carlo(base: Scenario, model, n_runs, *, seed=0, chunk=256, out_dir=None,
@@ -641,7 +629,7 @@ class GainGrid:
     def config(self):
         return {"study": "gain_grid", "seed": int(self.seed), "mode": self.mode,
                 "axes": {k: np.asarray(v, np.float64).tolist() for k, v in self.axes.items()},
-                "mc_runs": int(self.mc_runs), "base": scenario_config(self.base),
+                "mc_runs": int(self.mc_runs), "base": scenario_to_dict(self.base),
                 "uncertainty": None if self.model is None else self.model.describe()}
 
 
