@@ -18,10 +18,12 @@ from .dynamics import theta_from_plant as theta_from_plant
 from .impedance import Obstacle as Obstacle
 from .rollout import Metrics as Metrics
 from .rollout import Rollout as Rollout
-from .rollout import describe_status as describe_status
+from .status import Status as Status
+from .status import describe_status as describe_status
 from .rollout import simulate as simulate
 from .scenario import Scenario as Scenario
-from .scenario import ScenarioError as ScenarioError
+from .errors import JaxvsError as JaxvsError
+from .errors import ScenarioError as ScenarioError
 from .scenario import paper_scenario as paper_scenario
 from .scenario import validate as validate
 from .studies import StudyError as StudyError

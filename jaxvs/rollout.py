@@ -17,21 +17,13 @@ from jax import lax
 from ._pytree import pytree_dataclass
 from .closed_loop import State, derive, materialize, rhs
 from .integrators import INTEGRATORS
-from .scenario import Scenario, ScenarioError, is_concrete, validate
+from .errors import ScenarioError
+from .scenario import Scenario, is_concrete, validate
+from .status import Status, describe_status  # noqa: F401 (re-exported)
 from .target import position_terms
 
-# Failure reasons (bit flags of ``Metrics.status``).
-NONFINITE, OVERSPEED, SINGULAR = 1, 2, 4
-STATUS_REASONS = {NONFINITE: "non-finite state", OVERSPEED: "joint speed above max_joint_speed",
-                  SINGULAR: "image Jacobian near singular"}
-
-
-def describe_status(code: int) -> str:
-    """Human-readable reasons for a status bit mask (``"ok"`` for 0)."""
-    code = int(code)
-    if code == 0:
-        return "ok"
-    return "; ".join(r for bit, r in STATUS_REASONS.items() if code & bit)
+# Failure reasons (bit flags of ``Metrics.status``), kept under their old names.
+NONFINITE, OVERSPEED, SINGULAR = int(Status.NONFINITE), int(Status.OVERSPEED), int(Status.SINGULAR)
 
 
 @pytree_dataclass

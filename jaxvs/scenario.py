@@ -19,6 +19,7 @@ from ._pytree import array_field, pytree_dataclass, static_field
 from .camera import Camera
 from .controller import Gains
 from .dynamics import Plant, theta_components
+from .errors import ScenarioError
 from .filters import velocity_filter_poles
 from .impedance import FORCE_MODES, Obstacle, impedance_poles
 from .integrators import INTEGRATORS
@@ -82,10 +83,6 @@ def paper_scenario(**changes) -> Scenario:
     sc = Scenario(**changes)
     validate(sc)
     return sc
-
-
-class ScenarioError(ValueError):
-    """An invalid scenario; the message names the field and the valid range."""
 
 
 def _field_values(sc):

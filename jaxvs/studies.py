@@ -38,6 +38,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
 from ._io import _jsonable, write_json, write_npz
+from .errors import StudyError
 from .rollout import Metrics, describe_status, simulate
 from .scenario import Scenario, ScenarioError, scenario_to_dict, validate
 from .uncertainty import UncertaintyModel, validate_batch
@@ -48,10 +49,6 @@ REPORT_METRICS = ("ise", "max_err", "min_clearance", "max_tau", "param_error", "
                   "zone_penalty")
 ZONE_MARGIN = 0.01  # m: a run "entered the zone" when min_clearance < obstacle.r - margin
 PERCENTILES = (0, 1, 5, 25, 50, 75, 95, 99, 100)
-
-
-class StudyError(ValueError):
-    """Bad study input (chunk size, ranges, names) or a resume that does not match."""
 
 
 def init_distributed(**kwargs):

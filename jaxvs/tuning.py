@@ -86,6 +86,7 @@ import optax
 from jax.flatten_util import ravel_pytree
 
 from .controller import Gains
+from .errors import TuningError
 from .rollout import simulate
 from .scenario import Scenario, ScenarioError, validate
 
@@ -95,10 +96,6 @@ TUNABLE = {"Lambda": ("matrix", 2), "K": ("matrix", 2), "Gamma": ("matrix", 7),
 TRANSFORMS = ("log", "softplus")
 MODES = ("reverse", "forward", "auto")
 AUTO_FORWARD_MAX = 192  # mode="auto": forward mode while batch × tuned scalars <= this
-
-
-class TuningError(ValueError):
-    """A badly stated tuning problem; the message names the field and what is allowed."""
 
 
 # --- parametrisation ----------------------------------------------------------------------

@@ -36,7 +36,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .scenario import Scenario, ScenarioError, _field_values, validate
+from .errors import ScenarioError, UncertaintyError
+from .scenario import Scenario, _field_values, validate
 
 # The documented quantities; any other array leaf of Scenario may be sampled as well.
 COMMON_FIELDS = ("plant.m1", "plant.m2", "plant.lc1", "plant.lc2", "plant.I1", "plant.I2",
@@ -45,10 +46,6 @@ COMMON_FIELDS = ("plant.m1", "plant.m2", "plant.lc1", "plant.lc2", "plant.I1", "
 
 
 _SAMPLERS = {}
-
-
-class UncertaintyError(ValueError):
-    """A badly stated uncertainty model (unknown field, negative spread, bad bounds)."""
 
 
 def _arr(x, what):

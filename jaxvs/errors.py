@@ -1,0 +1,25 @@
+"""One error family: every bad input raises a subclass of :class:`JaxvsError` whose message
+names the field or option and its valid range (``docs/model.md`` gives the ranges)."""
+
+from __future__ import annotations
+
+
+class JaxvsError(ValueError):
+    """Base class of every jaxvs input error (a ``ValueError``)."""
+
+
+class ScenarioError(JaxvsError):
+    """An invalid scenario; the message names the field and the valid range."""
+
+
+class UncertaintyError(JaxvsError):
+    """A badly stated uncertainty model (unknown field, negative spread, bad bounds)."""
+
+
+class StudyError(JaxvsError):
+    """Bad study input (chunk size, ranges, names, output folder) or a resume that does not
+    match."""
+
+
+class TuningError(JaxvsError):
+    """A badly stated tuning problem; the message names the field and what is allowed."""
