@@ -59,7 +59,7 @@ def paper_params(**overrides):
         # §3 camera
         f=0.008, alpha=72727.0, depth=0.5,
         # §4 object path and velocity filter
-        center=(0.6, -0.45), radius=0.2, omega=1.05, b0=4e4, b1=400.0,
+        center=(0.5, -0.45), radius=0.2, omega=1.05, b0=4e4, b1=400.0,
         # §5 obstacle, fictitious force, impedance filter
         obstacle=(0.67, -0.6), obstacle_radius=0.0, r_act=0.1, k_force=300.0,
         Mm=0.01, Bb=1.0, Kk=30.0, force_mode="refractory",
@@ -119,16 +119,24 @@ def _consts(p):
 def initial_state(p, batch=1):
     """Initial state (SPEC §8), shape (batch, 19).
 
-    q = (30°, 45°), q' = 0, theta_hat = theta_hat0, z = s_o(0), z' = 0,
-    xi_o = xi_o' = 0.
+    q = (30°, 45°), q' = 0, theta_hat = theta_hat0, z' = 0, xi_o = xi_o' = 0,
+    and (SPEC §4, revision 2) z = the object position reconstructed from the
+    first image, p(q) + R(phi) xi(0) / k_c.
     """
     x = np.zeros((19, batch))
-    x[0] = np.deg2rad(30.0)
-    x[1] = np.deg2rad(45.0)
+    q1, q2 = np.deg2rad(30.0), np.deg2rad(45.0)
+    x[0], x[1] = q1, q2
     for j, th in enumerate(p["theta_hat0"]):
         x[4 + j] = th
-    x[11] = p["center"][0] + p["radius"]
-    x[12] = p["center"][1]
+    kc = p["alpha"] * p["f"] / p["depth"]
+    phi = q1 + q2
+    ex = p["l1"] * np.sin(q1) + p["l2"] * np.sin(phi)
+    ey = -p["l1"] * np.cos(q1) - p["l2"] * np.cos(phi)
+    sx, sy = p["center"][0] + p["radius"], p["center"][1]
+    xi1 = kc * (np.cos(phi) * (sx - ex) + np.sin(phi) * (sy - ey))
+    xi2 = kc * (-np.sin(phi) * (sx - ex) + np.cos(phi) * (sy - ey))
+    x[11] = ex + (np.cos(phi) * xi1 - np.sin(phi) * xi2) / kc
+    x[12] = ey + (np.sin(phi) * xi1 + np.cos(phi) * xi2) / kc
     return x.T.copy()
 
 

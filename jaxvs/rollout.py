@@ -82,12 +82,17 @@ def _cast(sc: Scenario) -> Scenario:
     return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), sc)
 
 
-def initial_state(sc: Scenario):
-    """Flat initial state (SPEC §8): ``q0, dq0, theta_hat0, z = s_o(0), z' = 0, xi_o = 0``."""
+def initial_state(sc: Scenario, noise=(0.0, 0.0)):
+    """Flat initial state (SPEC §8): ``q0, dq0, theta_hat0, z' = 0, xi_o = 0`` and ``z`` the
+    object position reconstructed from the first measured image (noise ``noise`` px) with the
+    controller's camera model (SPEC §4, revision 2)."""
+    from .camera import reconstruct_object, project
     zero = jnp.zeros_like(sc.q0[0])
     ox, oy = position_terms(sc.path, zero)
+    xi = project(sc.plant, sc.camera, sc.q0, jnp.stack([ox, oy], -1)) + jnp.stack(noise, -1)
+    z = reconstruct_object(sc.plant, sc.camera_model, sc.q0, xi)
     th = tuple(sc.theta_hat0[i] for i in range(7))
-    return (sc.q0[0], sc.q0[1], sc.dq0[0], sc.dq0[1], *th, ox + zero, oy + zero, zero, zero,
+    return (sc.q0[0], sc.q0[1], sc.dq0[0], sc.dq0[1], *th, z[0] + zero, z[1] + zero, zero, zero,
             zero, zero, zero, zero)
 
 
@@ -125,7 +130,6 @@ def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Roll
     dtype = jnp.dtype(sc.dtype)
     n, dt = sc.n_steps, sc.dt
     der = derive(sc)
-    x0 = initial_state(sc)
     integrate = INTEGRATORS[sc.integrator]
     inf = jnp.asarray(jnp.inf, dtype)
 
@@ -134,6 +138,8 @@ def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Roll
             return (0.0, 0.0)
         w = jax.random.normal(jax.random.fold_in(key, i), (2,), dtype) * sc.pixel_noise
         return (w[0], w[1])
+
+    x0 = initial_state(sc, noise_at(0))
 
     def step(carry, i):
         x, acc = carry

@@ -77,7 +77,7 @@ def paper_scenario(**changes) -> Scenario:
     """The Section 6 simulation of the paper (SPEC defaults), optionally with fields changed.
 
     Values the paper leaves open are SPEC's **[chosen]** ones: object-circle centre
-    (0.6, -0.45) m, camera depth 0.5 m, obstacle radius 0 and force stiffness 300,
+    (0.5, -0.45) m, camera depth 0.5 m, obstacle radius 0 and force stiffness 300,
     ``theta_hat0 = 0.6 theta``, ``dt = 1 ms`` RK4, 20 s.
     """
     sc = Scenario(**changes)

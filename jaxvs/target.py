@@ -11,10 +11,10 @@ from ._pytree import array_field, pytree_dataclass
 class CirclePath:
     """``s_o(t) = center + radius [cos(omega t + phase), sin(omega t + phase)]``.
 
-    ``center`` (2,) m **[chosen: (0.6, -0.45)]**, ``radius`` m, ``omega`` rad/s, ``phase`` rad.
+    ``center`` (2,) m **[chosen: (0.5, -0.45)]**, ``radius`` m, ``omega`` rad/s, ``phase`` rad.
     """
 
-    center: object = array_field((0.6, -0.45))
+    center: object = array_field((0.5, -0.45))
     radius: object = 0.2
     omega: object = 1.05
     phase: object = 0.0
