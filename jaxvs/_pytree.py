@@ -36,3 +36,13 @@ def pytree_dataclass(cls):
 def array_field(value):
     """A dataclass field whose default is a fresh float64 NumPy array of ``value``."""
     return dataclasses.field(default_factory=lambda: np.array(value, dtype=np.float64))
+
+
+def components(a, rank):
+    """The scalar entries of the trailing ``rank`` axes of ``a`` as nested tuples, so that
+    ``components(a, 2)[i][j]`` is ``a[..., i, j]`` (``rank = 0`` returns ``a``). Under ``vmap``
+    each entry is one contiguous vector of the batch."""
+    if rank == 0:
+        return a
+    return tuple(components(a[(Ellipsis, i) + (slice(None),) * (rank - 1)], rank - 1)
+                 for i in range(a.shape[a.ndim - rank]))

@@ -1,4 +1,4 @@
-"""Camera in hand (paper eq. 5–7; SPEC §3).
+"""Camera in hand (paper eq. 5–7; docs/model.md §3).
 
 The optical axis is normal to the motion plane; the object moves in a parallel plane at depth
 ``Z``; the camera frame turns with link 2 (``phi = q1 + q2``). With ``k_c = alpha f / Z``
@@ -22,6 +22,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from ._pytree import pytree_dataclass
+from .kinematics import Trig, end_effector, end_effector_terms, trig  # noqa: F401
 
 
 @pytree_dataclass
@@ -38,21 +39,29 @@ class Camera:
         return self.scale * self.focal / self.depth
 
 
-# --- scalar-form terms ------------------------------------------------------------------------
-
-def end_effector_terms(l1, l2, s1, c1, s12, c12):
-    """Forward kinematics ``p(q)`` (SPEC §1) from the sines and cosines of q1 and q1+q2."""
-    return l1 * s1 + l2 * s12, -l1 * c1 - l2 * c12
-
+# --- stages of the closed loop (scalar form: one array per component) ------------------------
 
 def rotate_t(c, s, x, y):
-    """``R(phi)^T (x, y)``."""
+    """``R(phi)^T (x, y)`` given ``c, s = cos phi, sin phi``."""
     return c * x + s * y, -s * x + c * y
 
 
 def rotate(c, s, x, y):
     """``R(phi) (x, y)``."""
     return c * x - s * y, s * x + c * y
+
+
+def project_terms(kc, tr: Trig, p, s_o):
+    """Image ``xi = k_c R(phi)^T (s_o - p)`` (eq. 5) of the object at ``s_o`` seen from the
+    end effector at ``p`` (pairs, m); returns a pair (px)."""
+    return rotate_t(tr.c12, tr.s12, kc * (s_o[0] - p[0]), kc * (s_o[1] - p[1]))
+
+
+def reconstruct_terms(kc, tr: Trig, p, xi):
+    """Object position from an image point and the joints, ``p + R(phi) xi / k_c`` (docs/model.md
+    §3), with the camera gain ``kc`` the controller assumes; returns a pair (m)."""
+    rx, ry = rotate(tr.c12, tr.s12, xi[0] / kc, xi[1] / kc)
+    return p[0] + rx, p[1] + ry
 
 
 def image_jacobian_terms(kc, l1, l2, c2, s2, xi1, xi2):
@@ -65,25 +74,21 @@ def image_jacobian_rate_terms(kc, l1, c2, s2, dq2, dxi1, dxi2):
     return dxi2 + kc * l1 * s2 * dq2, dxi2, -dxi1 + kc * l1 * c2 * dq2, -dxi1
 
 
-# --- public functions -------------------------------------------------------------------------
+# --- public vector functions (shapes (..., 2) and (..., 2, 2)) -------------------------------
 
 def _trig(q):
-    q1, q2 = q[..., 0], q[..., 1]
-    return jnp.sin(q1), jnp.cos(q1), jnp.sin(q2), jnp.cos(q2), jnp.sin(q1 + q2), jnp.cos(q1 + q2)
+    return trig(q[..., 0], q[..., 1])
 
 
-def end_effector(plant, q):
-    """End-effector (= camera) position ``p(q)``, shape ``(..., 2)`` (m)."""
-    s1, c1, _, _, s12, c12 = _trig(q)
-    return jnp.stack(end_effector_terms(plant.l1, plant.l2, s1, c1, s12, c12), -1)
+def _pair(v):
+    return v[..., 0], v[..., 1]
 
 
 def project(plant, camera: Camera, q, s_o):
     """Image ``xi`` (px) of the object at ``s_o`` (m) seen from joint angles ``q``, ``(..., 2)``."""
-    s1, c1, _, _, s12, c12 = _trig(q)
-    px, py = end_effector_terms(plant.l1, plant.l2, s1, c1, s12, c12)
-    xi1, xi2 = rotate_t(c12, s12, s_o[..., 0] - px, s_o[..., 1] - py)
-    return camera.kc * jnp.stack([xi1, xi2], -1)
+    tr = _trig(q)
+    p = end_effector_terms(plant.l1, plant.l2, tr)
+    return jnp.stack(jnp.broadcast_arrays(*project_terms(camera.kc, tr, p, _pair(s_o))), -1)
 
 
 def image_jacobian(plant, camera: Camera, q, s_o):
@@ -123,7 +128,6 @@ def object_jacobian_rate(camera: Camera, q, dq):
 
 def reconstruct_object(plant, camera: Camera, q, xi):
     """Object position from the image and the joints, ``s_o = p(q) + R(phi) xi / k_c`` (m)."""
-    s1, c1, _, _, s12, c12 = _trig(q)
-    px, py = end_effector_terms(plant.l1, plant.l2, s1, c1, s12, c12)
-    ox, oy = rotate(c12, s12, xi[..., 0] / camera.kc, xi[..., 1] / camera.kc)
-    return jnp.stack([px + ox, py + oy], -1)
+    tr = _trig(q)
+    p = end_effector_terms(plant.l1, plant.l2, tr)
+    return jnp.stack(jnp.broadcast_arrays(*reconstruct_terms(camera.kc, tr, p, _pair(xi))), -1)

@@ -1,50 +1,45 @@
-"""The closed loop as one right-hand side (SPEC §8), read top to bottom:
+"""The closed loop as one right-hand side (docs/model.md §8), read top to bottom:
 
 camera → velocity filter → fictitious force → impedance filter → controller → adaptation →
-plant. The state (19 numbers) is ``q, q', theta^, z, z', xi_o, xi_o'``. Internally the state
-travels as a flat tuple of 19 scalars (one array per component, so a batch of runs is a set of
-contiguous vectors); :class:`State` is the public, vector-valued view.
+plant. Each stage is a function of its concept module (the same function the public vector
+form of that module wraps); this file only wires them together.
+
+Two pytrees travel through the time loop: :class:`Params`, the per-run constants computed
+once by :func:`derive` (like MJX's ``Model``), and :class:`State`, the 19 state components
+(like MJX's ``Data``). Both hold one array per scalar component, so a vmapped batch of runs is
+a set of contiguous vectors.
 """
 
 from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
-from jax import lax
 
-from ._pytree import pytree_dataclass
+from ._fusion import materialize
+from ._pytree import components, pytree_dataclass, static_field
 from .adaptation import adaptation_terms
-from .camera import end_effector_terms, rotate, rotate_t
-from .controller import reference_terms, torque_terms
-from .dynamics import coriolis_h, gravity_terms, inertia_terms, inverse2, theta_from_plant
+from .camera import project_terms, reconstruct_terms, rotate_t
+from .controller import GAIN_SHAPES, reference_terms, torque_terms
+from .dynamics import forward_dynamics_terms, theta_from_plant
 from .filters import velocity_filter_accel
 from .impedance import fictitious_force_terms, impedance_accel, obstacle_distance_terms
+from .kinematics import end_effector_terms, trig
 from .target import position_terms
 
-N_STATE = 19
-
-
-def materialize(values, t):
-    """Identity that makes XLA compute ``values`` once and store them.
-
-    XLA's CPU fusion copies shared elementwise subexpressions into every consuming fusion; a
-    conditional is a fusion boundary, so its operands are computed once. The predicate
-    depends only on the (unbatched) time so that ``vmap`` keeps the conditional.
-    (``lax.optimization_barrier`` is no substitute: XLA's CPU fusion goes through it.)
-    :func:`rhs` uses five per evaluation and the rollout step one; each point trades a few
-    extra kernels for less recomputation (measured in ``benchmarks/README.md``).
-    """
-    never = lambda v: jax.tree_util.tree_map(jnp.zeros_like, v)  # noqa: E731 (t >= 0 always)
-    return lax.cond(t > -1.0, lambda v: v, never, values)
+STATE_SIZES = {"q": 2, "dq": 2, "theta_hat": 7, "z": 2, "dz": 2, "xi_o": 2, "dxi_o": 2}
 
 
 @pytree_dataclass
 class State:
-    """Closed-loop state: ``q`` (2,) rad, ``dq`` (2,) rad/s, ``theta_hat`` (7,),
-    ``z``, ``dz`` (2,) velocity-filter state (m, m/s), ``xi_o``, ``dxi_o`` (2,) impedance
-    filter output (px, px/s)."""
+    """Closed-loop state (docs/model.md §8): ``q`` (2) rad, ``dq`` (2) rad/s, ``theta_hat``
+    (7), ``z``, ``dz`` (2) velocity-filter state (m, m/s), ``xi_o``, ``dxi_o`` (2) impedance
+    filter output (px, px/s).
+
+    In the time loop each field is a tuple of its scalar components (one array each);
+    :meth:`stacked` gives the vector view, each field an array ``(..., k)``, which is what
+    :attr:`jaxvs.Rollout.final` holds.
+    """
 
     q: object
     dq: object
@@ -54,59 +49,103 @@ class State:
     xi_o: object
     dxi_o: object
 
+    def stacked(self) -> "State":
+        """The vector view: each field an array ``(..., k)`` of its components."""
+        return State(*(jnp.stack(jnp.broadcast_arrays(*getattr(self, n)), -1)
+                       for n in STATE_SIZES))
+
+    def unstacked(self) -> "State":
+        """The component view (inverse of :meth:`stacked`)."""
+        return State(*(tuple(getattr(self, n)[..., i] for i in range(k))
+                       for n, k in STATE_SIZES.items()))
+
     def flat(self):
-        """The 19 scalar components, in field order."""
-        return tuple(a[..., i] for a in (self.q, self.dq, self.theta_hat, self.z, self.dz,
-                                        self.xi_o, self.dxi_o) for i in range(a.shape[-1]))
-
-    @classmethod
-    def from_flat(cls, x):
-        """Inverse of :meth:`flat`."""
-        v = lambda a, b: jnp.stack(x[a:b], -1)  # noqa: E731
-        return cls(v(0, 2), v(2, 4), v(4, 11), v(11, 13), v(13, 15), v(15, 17), v(17, 19))
+        """All 19 components of the vector view as one array ``(..., 19)``, in field order."""
+        return jnp.concatenate([jnp.asarray(getattr(self, n)) for n in STATE_SIZES], -1)
 
 
-class Derived(NamedTuple):
-    """Per-run constants computed once before the time loop.
+@pytree_dataclass
+class Params:
+    """Per-run constants of the closed loop, from :func:`derive` (docs/model.md §2–§7).
 
-    Vector and matrix leaves the step reads (gains, centres, ``xi_d``) are split here into
-    tuples of their scalar entries: under ``vmap`` each entry is then one contiguous vector,
-    read by the step without strided access into the ``(batch, 7, 7)`` etc. leaves.
+    Every field is a scalar array or a (nested) tuple of them: ``theta`` (7) true
+    parameters; ``l1``, ``l2`` (m), ``gravity`` (m/s²); ``kc`` true and ``kc_hat`` the
+    controller's camera gain (px/m); the object path (``path_center`` pair, m;
+    ``path_radius`` m, ``path_omega`` rad/s, ``path_phase`` rad); the obstacle
+    (``obstacle_center`` pair, ``obstacle_radius``, activation distance ``obstacle_r`` m,
+    ``obstacle_stiffness``); ``xi_d`` pair (px); the gains with matrices as nested tuples of
+    entries (``Lambda``, ``K`` 2×2, ``Gamma``, ``L`` 7×7), ``Mm``, ``Bb``, ``Kk`` pairs and
+    ``b0``, ``b1``. Static: ``force_mode``.
     """
 
-    theta: tuple    # true parameter vector, 7 components
-    kc: object      # true camera gain, px/m
-    kc_hat: object  # the controller's camera gain, px/m
-    gains: object   # scenario.gains with Lambda, K, Gamma, L as nested tuples, Mm, Bb, Kk pairs
-    path: object    # scenario.path with its centre as a pair
-    obstacle: object  # scenario.obstacle with its centre as a pair
-    xi_d: tuple     # desired image point, pair (px)
+    theta: tuple
+    l1: object
+    l2: object
+    gravity: object
+    kc: object
+    kc_hat: object
+    path_center: tuple
+    path_radius: object
+    path_omega: object
+    path_phase: object
+    obstacle_center: tuple
+    obstacle_radius: object
+    obstacle_r: object
+    obstacle_stiffness: object
+    xi_d: tuple
+    Lambda: tuple
+    K: tuple
+    Gamma: tuple
+    L: tuple
+    Mm: tuple
+    Bb: tuple
+    Kk: tuple
+    b0: object
+    b1: object
+    force_mode: str = static_field(default="refractory")
 
 
-def _entries(a):
-    """The scalar entries of a (per-run) vector or matrix ``a`` as (nested) tuples, so that
-    ``_entries(a)[i][j]`` is ``a[i, j]``."""
-    if a.ndim == 0:
-        return a
-    return tuple(_entries(a[i]) for i in range(a.shape[0]))
+def _pair(v):
+    return v[..., 0], v[..., 1]
 
 
-def derive(scenario) -> Derived:
-    """Constants of a run from its (unbatched or vmapped) scenario."""
+def derive(scenario) -> Params:
+    """:class:`Params` of one (unbatched, or vmapped) scenario."""
     th = theta_from_plant(scenario.plant)
-    g = scenario.gains
-    gains = g.replace(**{k: _entries(jnp.asarray(getattr(g, k)))
-                         for k in ("Lambda", "K", "Gamma", "L", "Mm", "Bb", "Kk")})
-    pair = lambda v: (v[..., 0], v[..., 1])  # noqa: E731
-    return Derived(tuple(th[..., i] for i in range(7)), scenario.camera.kc,
-                   scenario.camera_model.kc, gains,
-                   scenario.path.replace(center=pair(scenario.path.center)),
-                   scenario.obstacle.replace(center=pair(scenario.obstacle.center)),
-                   pair(scenario.xi_d))
+    g, pl, path, obs = scenario.gains, scenario.plant, scenario.path, scenario.obstacle
+    gains = {k: components(jnp.asarray(getattr(g, k)), len(s)) for k, s in GAIN_SHAPES.items()}
+    return Params(theta=tuple(th[..., i] for i in range(7)), l1=pl.l1, l2=pl.l2,
+                  gravity=pl.gravity, kc=scenario.camera.kc, kc_hat=scenario.camera_model.kc,
+                  path_center=_pair(path.center), path_radius=path.radius,
+                  path_omega=path.omega, path_phase=path.phase,
+                  obstacle_center=_pair(obs.center), obstacle_radius=obs.radius,
+                  obstacle_r=obs.r, obstacle_stiffness=obs.stiffness,
+                  xi_d=_pair(scenario.xi_d), force_mode=scenario.force_mode, **gains)
+
+
+def object_position(params: Params, t):
+    """The object's position ``s_o(t)`` (pair, m) on the scenario's path."""
+    return position_terms(params.path_center, params.path_radius, params.path_omega,
+                          params.path_phase, t)
+
+
+def initial_state(params: Params, scenario, noise=(0.0, 0.0)) -> State:
+    """Initial state (docs/model.md §4, §8), component view: ``q0, dq0, theta_hat0``,
+    ``z' = 0``, ``xi_o = xi_o' = 0`` and ``z`` the object position reconstructed from the
+    first measured image (true camera, plus ``noise`` px) with the controller's camera model."""
+    q0, dq0 = _pair(scenario.q0), _pair(scenario.dq0)
+    zero = jnp.zeros_like(q0[0])
+    tr = trig(*q0)
+    p = end_effector_terms(params.l1, params.l2, tr)
+    xi = project_terms(params.kc, tr, p, object_position(params, zero))
+    z = reconstruct_terms(params.kc_hat, tr, p, (xi[0] + noise[0], xi[1] + noise[1]))
+    th = tuple(scenario.theta_hat0[..., i] for i in range(7))
+    return State(q=q0, dq=dq0, theta_hat=th, z=(z[0] + zero, z[1] + zero), dz=(zero, zero),
+                 xi_o=(zero, zero), dxi_o=(zero, zero))
 
 
 class Outputs(NamedTuple):
-    """Quantities observed at one state (all true, noise-free unless stated)."""
+    """Quantities observed at one state (all true, noise-free unless stated); pairs."""
 
     xi: tuple         # image of the object, px
     e: tuple          # image error xi_r - xi, px
@@ -117,66 +156,56 @@ class Outputs(NamedTuple):
     det_rel: object   # det J / (k_c² l1 l2): 1 at the image centre with q2 = ±90°, 0 singular
 
 
-def rhs(scenario, derived: Derived, x, t, noise=(0.0, 0.0)):
-    """Time derivative of the flat closed-loop state ``x`` at time ``t`` (s).
+def rhs(params: Params, x: State, t, noise=(0.0, 0.0)):
+    """Time derivative of the closed-loop state ``x`` (component view) at time ``t`` (s).
 
     ``noise`` (px) is added to the measured image, held over the step. Returns
-    ``(dx, Outputs)``.
+    ``(dx: State, Outputs)``.
     """
-    (q1, q2, dq1, dq2, *th_hat) = x[:11]
-    z1, z2, dz1, dz2, xo1, xo2, dxo1, dxo2 = x[11:]
-    sc, gains, pl = scenario, derived.gains, scenario.plant
-    l1, l2, grav = pl.l1, pl.l2, pl.gravity
-    s1, c1, s2, c2 = jnp.sin(q1), jnp.cos(q1), jnp.sin(q2), jnp.cos(q2)
-    s12, c12 = jnp.sin(q1 + q2), jnp.cos(q1 + q2)
-    s1, c1, s2, c2, s12, c12 = materialize((s1, c1, s2, c2, s12, c12), t)
+    P = params
+    (dq1, dq2), th_hat = x.dq, x.theta_hat
+    tr = materialize(trig(*x.q), t)
 
-    # Camera in hand (eq. 5): true image, then the measurement.
-    px, py = end_effector_terms(l1, l2, s1, c1, s12, c12)
-    ox, oy = position_terms(derived.path, t)
-    xt1, xt2 = rotate_t(c12, s12, derived.kc * (ox - px), derived.kc * (oy - py))
+    # Camera in hand (eq. 5): the true image, then the measurement.
+    p = end_effector_terms(P.l1, P.l2, tr)
+    s_o = object_position(P, t)
+    xt1, xt2 = project_terms(P.kc, tr, p, s_o)
     xi1, xi2 = xt1 + noise[0], xt2 + noise[1]
 
     # Object velocity estimate (eq. 13) from the reconstructed object position.
-    rx, ry = rotate(c12, s12, xi1 / derived.kc_hat, xi2 / derived.kc_hat)
-    ddz1 = velocity_filter_accel(gains.b0, gains.b1, px + rx, z1, dz1)
-    ddz2 = velocity_filter_accel(gains.b0, gains.b1, py + ry, z2, dz2)
+    rx, ry = reconstruct_terms(P.kc_hat, tr, p, (xi1, xi2))
+    ddz1 = velocity_filter_accel(P.b0, P.b1, rx, x.z[0], x.dz[0])
+    ddz2 = velocity_filter_accel(P.b0, P.b1, ry, x.z[1], x.dz[1])
 
     # Fictitious force (eq. 1) into the image plane, F_img = J_o F, and the impedance (eq. 10).
-    dist, ux, uy = obstacle_distance_terms(derived.obstacle, px, py)
-    fx, fy = fictitious_force_terms(sc.obstacle, sc.force_mode, dist, ux, uy)
-    fi1, fi2 = rotate_t(c12, s12, derived.kc_hat * fx, derived.kc_hat * fy)
-    ddxo1 = impedance_accel(gains.Mm[0], gains.Bb[0], gains.Kk[0], fi1, xo1, dxo1)
-    ddxo2 = impedance_accel(gains.Mm[1], gains.Bb[1], gains.Kk[1], fi2, xo2, dxo2)
+    dist, ux, uy = obstacle_distance_terms(P.obstacle_center, P.obstacle_radius, p)
+    fx, fy = fictitious_force_terms(P.force_mode, P.obstacle_r, P.obstacle_stiffness, dist,
+                                    ux, uy)
+    fi1, fi2 = rotate_t(tr.c12, tr.s12, P.kc_hat * fx, P.kc_hat * fy)
+    ddxo1 = impedance_accel(P.Mm[0], P.Bb[0], P.Kk[0], fi1, x.xi_o[0], x.dxi_o[0])
+    ddxo2 = impedance_accel(P.Mm[1], P.Bb[1], P.Kk[1], fi2, x.xi_o[1], x.dxi_o[1])
 
-    (px, py, xi1, xi2, ddz1, ddz2, ddxo1, ddxo2, dist, xt1, xt2) = materialize(
-            (px, py, xi1, xi2, ddz1, ddz2, ddxo1, ddxo2, dist, xt1, xt2), t)
+    (p, xi1, xi2, ddz1, ddz2, ddxo1, ddxo2, dist, xt1, xt2) = materialize(
+        (p, xi1, xi2, ddz1, ddz2, ddxo1, ddxo2, dist, xt1, xt2), t)
     # Control law (eq. 11–17) on the measured image: reference rates qr', qr'', then torque.
-    xd1, xd2 = derived.xi_d
-    e1, e2 = xd1 + xo1 - xi1, xd2 + xo2 - xi2
-    trig = (s1, c2, s2, s12, c12)
+    xd1, xd2 = P.xi_d
+    e1, e2 = xd1 + x.xi_o[0] - xi1, xd2 + x.xi_o[1] - xi2
     dqr, ddqr, det = materialize(reference_terms(
-        gains, derived.kc_hat, l1, l2, trig, (dq1, dq2), (xi1, xi2), (e1, e2), (dxo1, dxo2),
-        (ddxo1, ddxo2), (dz1, dz2), (ddz1, ddz2)), t)
-    tau, nu, rows = torque_terms(gains, l1, grav, trig, (dq1, dq2), dqr, ddqr, th_hat)
-
+        P.Lambda, P.kc_hat, P.l1, P.l2, tr, x.dq, (xi1, xi2), (e1, e2), x.dxi_o,
+        (ddxo1, ddxo2), x.dz, (ddz1, ddz2)), t)
+    tau, nu, rows = torque_terms(P.K, P.l1, P.gravity, tr, x.dq, dqr, ddqr, th_hat)
     tau, nu, rows = materialize((tau, nu, rows), t)
+
     # Adaptation (eq. 18).
-    dth = adaptation_terms(gains.Gamma, gains.L, rows, nu, th_hat)
+    dth = adaptation_terms(P.Gamma, P.L, rows, nu, th_hat)
 
     # Plant with the true parameters (eq. 2): q'' = H^-1 (tau - C q' - g).
-    th = derived.theta
-    h11, h12, h22 = inertia_terms(th, l1, c2)
-    h = coriolis_h(th, l1, s2)
-    g1, g2 = gravity_terms(th, l1, grav, s1, s12)
-    r1 = tau[0] + h * (dq2 * dq1 + (dq1 + dq2) * dq2) - g1
-    r2 = tau[1] - h * dq1 * dq1 - g2
-    i11, i12, _, i22, _ = inverse2(h11, h12, h12, h22)
-    ddq1, ddq2 = i11 * r1 + i12 * r2, i12 * r1 + i22 * r2
+    ddq = forward_dynamics_terms(P.theta, P.l1, P.gravity, tr, x.dq, tau)
 
-    dx = (dq1, dq2, ddq1, ddq2, *dth, dz1, dz2, ddz1, ddz2, dxo1, dxo2, ddxo1, ddxo2)
+    dx = State(q=(dq1, dq2), dq=ddq, theta_hat=tuple(dth), z=x.dz, dz=(ddz1, ddz2),
+               xi_o=x.dxi_o, dxi_o=(ddxo1, ddxo2))
     dx = materialize(dx, t)
-    out = Outputs(xi=(xt1, xt2), e=(xd1 + xo1 - xt1, xd2 + xo2 - xt2), tau=tau,
-                  ee=(px, py), target=(ox, oy), clearance=dist,
-                  det_rel=det / (derived.kc_hat ** 2 * l1 * l2))
+    out = Outputs(xi=(xt1, xt2), e=(xd1 + x.xi_o[0] - xt1, xd2 + x.xi_o[1] - xt2), tau=tau,
+                  ee=p, target=s_o, clearance=dist,
+                  det_rel=det / (P.kc_hat ** 2 * P.l1 * P.l2))
     return dx, out

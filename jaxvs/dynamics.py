@@ -1,4 +1,4 @@
-"""Rigid-body dynamics of the planar 2-link arm (paper eq. 2, Sec. 6, Table I; SPEC §2).
+"""Rigid-body dynamics of the planar 2-link arm (paper eq. 2, Sec. 6, Table I; docs/model.md §2).
 
 ``H(q) q'' + C(q, q') q' + g(q) = tau`` with ``q1`` measured from the downward vertical and
 ``q2`` relative to link 1. The dynamics are linear in the 7 parameters (Property 3.2)
@@ -15,6 +15,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from ._pytree import pytree_dataclass
+from .kinematics import trig
 
 
 @pytree_dataclass
@@ -113,6 +114,19 @@ def regressor_transpose_apply(row1, row2, v1, v2):
     return out
 
 
+def forward_dynamics_terms(th, l1, g, tr, dq, tau):
+    """``q'' = H^-1 (tau - C q' - g)`` (eq. 2) as a pair (rad/s²), from ``theta`` components
+    ``th``, the :class:`~jaxvs.kinematics.Trig` ``tr`` of ``q`` and pairs ``dq``, ``tau``."""
+    dq1, dq2 = dq
+    h11, h12, h22 = inertia_terms(th, l1, tr.c2)
+    h = coriolis_h(th, l1, tr.s2)
+    g1, g2 = gravity_terms(th, l1, g, tr.s1, tr.s12)
+    r1 = tau[0] + h * (dq2 * dq1 + (dq1 + dq2) * dq2) - g1
+    r2 = tau[1] - h * dq1 * dq1 - g2
+    i11, i12, _, i22, _ = inverse2(h11, h12, h12, h22)
+    return i11 * r1 + i12 * r2, i12 * r1 + i22 * r2
+
+
 def inverse2(a11, a12, a21, a22):
     """Inverse of a 2×2 matrix by the adjugate; returns ``(i11, i12, i21, i22, det)``."""
     det = a11 * a22 - a12 * a21
@@ -164,9 +178,11 @@ def regressor(plant: Plant, q, dq, qa, qb):
 
 def forward_dynamics(plant: Plant, q, dq, tau):
     """Joint accelerations ``q'' = H^-1 (tau - C q' - g)``, shape ``(..., 2)`` (rad/s²)."""
-    rhs = tau - jnp.einsum("...ij,...j->...i", coriolis(plant, q, dq), dq) - gravity(plant, q)
-    return jnp.linalg.solve(inertia(plant, q), rhs[..., None])[..., 0]
+    th = _unstack(theta_from_plant(plant))
+    ddq = forward_dynamics_terms(th, plant.l1, plant.gravity, trig(q[..., 0], q[..., 1]),
+                                 (dq[..., 0], dq[..., 1]), (tau[..., 0], tau[..., 1]))
+    return jnp.stack(jnp.broadcast_arrays(*ddq), -1)
 
 
 __all__ = ["Plant", "theta_components", "theta_from_plant", "effective_link2", "inertia", "coriolis", "gravity",
-           "regressor", "forward_dynamics"]
+           "regressor", "forward_dynamics", "forward_dynamics_terms"]

@@ -1,5 +1,5 @@
 """Fictitious force from the sensed obstacle distance (eq. 1) and the impedance filter
-(eq. 10–11; SPEC §5).
+(eq. 10–11; docs/model.md §5).
 
     refractory (obstacle avoidance):  F = k (|d| - r) d_hat  if |d| < r,  else 0
     attractive (contour tracking):    F = k (|d| - r) d_hat  always
@@ -14,7 +14,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._pytree import array_field, pytree_dataclass
-from .target import pair
 
 FORCE_MODES = ("refractory", "attractive", "off")
 
@@ -30,37 +29,50 @@ class Obstacle:
     stiffness: object = 300.0
 
 
-def obstacle_distance_terms(obstacle: Obstacle, px, py):
-    """``(|d|, d_hat_x, d_hat_y)``: distance from ``(px, py)`` to the obstacle surface and the
-    unit vector from the end effector towards the obstacle; ``obstacle.center`` may be a
-    2-tuple."""
-    cx, cy = pair(obstacle.center)
-    dx = cx - px
-    dy = cy - py
+# --- stages of the closed loop (scalar form) --------------------------------------------------
+
+def obstacle_distance_terms(center, radius, p):
+    """``(|d|, d_hat_x, d_hat_y)``: distance (m) from the end effector at ``p`` (pair) to the
+    surface of the obstacle (``center`` pair, ``radius``) and the unit vector towards it."""
+    dx = center[0] - p[0]
+    dy = center[1] - p[1]
     dc = jnp.sqrt(dx * dx + dy * dy)
     inv = 1.0 / dc
-    return dc - obstacle.radius, dx * inv, dy * inv
+    return dc - radius, dx * inv, dy * inv
 
 
-def fictitious_force_terms(obstacle: Obstacle, mode: str, dist, ux, uy):
-    """Workspace force ``F`` (eq. 1) given ``|d|`` and ``d_hat``; ``mode`` is static."""
+def fictitious_force_terms(mode: str, r, stiffness, dist, ux, uy):
+    """Workspace force ``F`` (eq. 1, N-like units of ``stiffness`` m) given ``|d|`` and
+    ``d_hat``; ``mode`` is static."""
     if mode == "off":
         return jnp.zeros_like(dist), jnp.zeros_like(dist)
-    mag = obstacle.stiffness * (dist - obstacle.r)
+    mag = stiffness * (dist - r)
     if mode == "refractory":
-        mag = jnp.where(dist < obstacle.r, mag, 0.0)
+        mag = jnp.where(dist < r, mag, 0.0)
     elif mode != "attractive":
         raise ValueError(f"force_mode must be one of {FORCE_MODES}, got {mode!r}")
     return mag * ux, mag * uy
 
 
 def impedance_accel(Mm, Bb, Kk, f_img, xo, dxo):
-    """``xi_o'' = (-F_img - B_b xi_o' - K_k xi_o) / M_m`` for one image axis."""
+    """``xi_o'' = (-F_img - B_b xi_o' - K_k xi_o) / M_m`` (eq. 10), elementwise per image axis."""
     return (-f_img - Bb * dxo - Kk * xo) / Mm
 
 
-def impedance_poles(Mm, Bb, Kk):
-    """Poles of ``M_m p² + B_b p + K_k`` per axis (complex, ``(..., 2, 2)``)."""
-    Mm, Bb, Kk = (np.asarray(a, dtype=float) for a in (Mm, Bb, Kk))
-    disc = np.sqrt((Bb * Bb - 4.0 * Mm * Kk).astype(complex))
-    return np.stack([(-Bb + disc) / (2 * Mm), (-Bb - disc) / (2 * Mm)], -1)
+# --- public vector functions ------------------------------------------------------------------
+
+def fictitious_force(obstacle: Obstacle, mode: str, p):
+    """Workspace force ``F`` (eq. 1) on an end effector at ``p`` (..., 2) m; ``(..., 2)``."""
+    c = jnp.asarray(obstacle.center)
+    dist, ux, uy = obstacle_distance_terms((c[..., 0], c[..., 1]), obstacle.radius,
+                                           (p[..., 0], p[..., 1]))
+    return jnp.stack(jnp.broadcast_arrays(*fictitious_force_terms(
+        mode, obstacle.r, obstacle.stiffness, dist, ux, uy)), -1)
+
+
+def impedance_poles(Mm, Bb, Kk, xp=np):
+    """Poles of ``M_m p² + B_b p + K_k`` per axis (complex, ``(..., 2, 2)``); ``xp`` as in
+    :func:`jaxvs.filters.velocity_filter_poles`."""
+    Mm, Bb, Kk = (xp.asarray(a, dtype=float) for a in (Mm, Bb, Kk))
+    disc = xp.sqrt((Bb * Bb - 4.0 * Mm * Kk).astype(complex))
+    return xp.stack([(-Bb + disc) / (2 * Mm), (-Bb - disc) / (2 * Mm)], -1)

@@ -1,14 +1,17 @@
-"""Fixed-step integrators over tuples of arrays (SPEC §8: classical RK4 by default).
+"""Fixed-step integrators over pytrees (docs/model.md §8: classical RK4 by default).
 
-Each takes ``f(x, t) -> (dx, aux)`` and returns ``(x_next, aux)`` where ``aux`` is the
-auxiliary output of the first stage (the observation at the start of the step).
+Each takes ``f(x, t) -> (dx, aux)`` with ``dx`` of the same tree structure as ``x`` and
+returns ``(x_next, aux)``, where ``aux`` is the auxiliary output of the first stage (the
+observation at the start of the step). As MJX's ``rungekutta4``, they map over the tree.
 """
 
 from __future__ import annotations
 
+import jax
+
 
 def _axpy(a, xs, ys):
-    return tuple(x + a * y for x, y in zip(xs, ys))
+    return jax.tree_util.tree_map(lambda x, y: x + a * y, xs, ys)
 
 
 def rk4(f, x, t, dt):
@@ -18,7 +21,8 @@ def rk4(f, x, t, dt):
     k3, _ = f(_axpy(0.5 * dt, x, k2), t + 0.5 * dt)
     k4, _ = f(_axpy(dt, x, k3), t + dt)
     w = dt / 6.0
-    return tuple(xi + w * (a + 2.0 * (b + c) + d) for xi, a, b, c, d in zip(x, k1, k2, k3, k4)), aux
+    return jax.tree_util.tree_map(lambda xi, a, b, c, d: xi + w * (a + 2.0 * (b + c) + d),
+                                  x, k1, k2, k3, k4), aux
 
 
 def euler(f, x, t, dt):

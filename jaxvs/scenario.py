@@ -1,4 +1,4 @@
-"""Everything one closed-loop run needs, as one pytree, and its validation (SPEC §1–§8).
+"""Everything one closed-loop run needs, as one pytree, and its validation (docs/model.md).
 
 Array leaves (vmappable, differentiable): the plant, the true camera and the controller's
 camera model, the object path, the obstacle, the gains, ``theta_hat0``, the initial joint
@@ -13,6 +13,7 @@ import dataclasses
 import math
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ._pytree import array_field, pytree_dataclass, static_field
@@ -99,10 +100,8 @@ def _field_values(sc):
     return out
 
 
-_SHAPES = {"path.center": (2,), "obstacle.center": (2,), "gains.Lambda": (2, 2),
-           "gains.K": (2, 2), "gains.Gamma": (7, 7), "gains.L": (7, 7), "gains.Mm": (2,),
-           "gains.Bb": (2,), "gains.Kk": (2,), "theta_hat0": (7,), "q0": (2,), "dq0": (2,),
-           "xi_d": (2,)}
+# The shape of every array leaf, read off the defaults (one table: gains, centres, q0, ...).
+FIELD_SHAPES = {name: np.shape(v) for name, v in _field_values(Scenario())}
 _POSITIVE = ("plant.m1", "plant.m2", "plant.lc1", "plant.lc2", "plant.I1", "plant.I2",
              "plant.l1", "plant.l2", "camera.focal", "camera.scale", "camera.depth",
              "camera_model.focal", "camera_model.scale", "camera_model.depth", "obstacle.r",
@@ -118,17 +117,25 @@ def is_concrete(tree) -> bool:
     return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
 
 
-def _rk4_stable(z):
-    return np.abs(1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24) <= 1.0
+def _rk4_stable(z, xp=np):
+    return xp.abs(1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24) <= 1.0
 
 
-def _euler_stable(z):
-    return np.abs(1 + z) <= 1.0
+def _euler_stable(z, xp=np):
+    return xp.abs(1 + z) <= 1.0
 
 
-def validate(sc: Scenario) -> Scenario:
-    """Check a concrete scenario (leaves may carry leading batch axes); raise
-    :class:`ScenarioError` naming the first bad field and its valid range. Returns ``sc``."""
+_STABLE = {"rk4": _rk4_stable, "euler": _euler_stable}
+
+
+def _real_number(v):
+    return (isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+            and math.isfinite(float(v)))
+
+
+def validate_static(sc: Scenario) -> Scenario:
+    """Check the static fields (always possible, also under ``jit``/``vmap``); raise
+    :class:`ScenarioError` naming the field. Returns ``sc``."""
     if sc.dtype not in DTYPES:
         raise ScenarioError(f"dtype must be one of {DTYPES}, got {sc.dtype!r}")
     if sc.force_mode not in FORCE_MODES:
@@ -138,19 +145,40 @@ def validate(sc: Scenario) -> Scenario:
                             f"got {sc.integrator!r}")
     for name in ("dt", "duration"):
         v = getattr(sc, name)
-        if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+        if not _real_number(v):
+            raise ScenarioError(f"{name} is static: it must be a finite Python number (s), "
+                                f"not {type(v).__name__} {v!r}")
+        if v <= 0:
             raise ScenarioError(f"{name} must be a positive finite number (s), got {v!r}")
     if sc.n_steps < 1 or abs(sc.n_steps * sc.dt - sc.duration) > 1e-9 * max(sc.duration, 1):
-        raise ScenarioError(f"duration must be a whole number of steps dt={sc.dt}, "
+        raise ScenarioError(f"duration must be a whole number of steps (>= 1) of dt={sc.dt}, "
                             f"got duration={sc.duration}")
+    return sc
 
+
+def check_unbatched(sc: Scenario) -> Scenario:
+    """Raise when a leaf carries a batch axis: one run takes unbatched leaves (use
+    ``jax.vmap`` or :mod:`jaxvs.studies` for a batch)."""
+    for name, v in _field_values(sc):
+        shape = FIELD_SHAPES[name]
+        if np.ndim(v) > len(shape):
+            raise ScenarioError(
+                f"{name} has shape {np.shape(v)}, but one run takes shape {shape}: a batch of "
+                f"scenarios runs under jax.vmap (or through jaxvs.studies)")
+    return sc
+
+
+def validate(sc: Scenario) -> Scenario:
+    """Check a concrete scenario (leaves may carry leading batch axes); raise
+    :class:`ScenarioError` naming the first bad field and its valid range. Returns ``sc``."""
+    validate_static(sc)
     vals = {}
     for name, v in _field_values(sc):
         try:
             a = np.asarray(v, dtype=np.float64)
         except (TypeError, ValueError) as exc:
             raise ScenarioError(f"{name} must be a real number or array, got {v!r}") from exc
-        shape = _SHAPES.get(name, ())
+        shape = FIELD_SHAPES[name]
         if a.ndim < len(shape) or a.shape[a.ndim - len(shape):] != shape:
             raise ScenarioError(f"{name} must have shape {shape} (plus leading batch axes), "
                                 f"got shape {a.shape}")
@@ -172,11 +200,8 @@ def validate(sc: Scenario) -> Scenario:
                                 f"{'>' if name in _POS_DEF else '>='} 0), got min eigenvalue {ev:g}")
 
     # The fixed step must be inside the integrator's stability region for the filter poles.
-    stable = _rk4_stable if sc.integrator == "rk4" else _euler_stable
-    for name, poles in (("gains.b0/gains.b1", velocity_filter_poles(vals["gains.b0"],
-                                                                    vals["gains.b1"])),
-                        ("gains.Mm/gains.Bb/gains.Kk",
-                         impedance_poles(vals["gains.Mm"], vals["gains.Bb"], vals["gains.Kk"]))):
+    stable = _STABLE[sc.integrator]
+    for name, poles in _filter_poles(vals, np):
         if not np.all(stable(sc.dt * poles)):
             fast = np.abs(poles).max()
             raise ScenarioError(
@@ -185,7 +210,7 @@ def validate(sc: Scenario) -> Scenario:
                 f"(for real poles dt < {2.785 if sc.integrator == 'rk4' else 2.0} / |pole|)")
 
     # The image Jacobian must be invertible at the start (Assumption 4.2).
-    det = _initial_det_rel(vals)
+    det = np.asarray(start_det_rel(sc))
     if np.any(np.abs(det) < max(1e-3, float(vals["min_det_rel"].max()))):
         raise ScenarioError(
             f"q0 starts at a singular image Jacobian: |det J| / (k_c^2 l1 l2) = "
@@ -194,23 +219,48 @@ def validate(sc: Scenario) -> Scenario:
     return sc
 
 
-def _initial_det_rel(v):
-    """``det J / (k_c² l1 l2)`` at the initial state, in NumPy float64."""
-    q1, q2 = v["q0"][..., 0], v["q0"][..., 1]
-    l1, l2 = v["plant.l1"], v["plant.l2"]
-    kc = v["camera.scale"] * v["camera.focal"] / v["camera.depth"]
-    kh = v["camera_model.scale"] * v["camera_model.focal"] / v["camera_model.depth"]
-    px = l1 * np.sin(q1) + l2 * np.sin(q1 + q2)
-    py = -l1 * np.cos(q1) - l2 * np.cos(q1 + q2)
-    a = v["path.phase"]
-    ox = v["path.center"][..., 0] + v["path.radius"] * np.cos(a)
-    oy = v["path.center"][..., 1] + v["path.radius"] * np.sin(a)
-    c, s = np.cos(q1 + q2), np.sin(q1 + q2)
-    xi1 = kc * (c * (ox - px) + s * (oy - py))
-    xi2 = kc * (-s * (ox - px) + c * (oy - py))
-    # det J = k l1 (xi1 c2 - xi2 s2 + k l2 s2) (closed form of camera.image_jacobian_terms)
-    det = kh * l1 * (xi1 * np.cos(q2) - xi2 * np.sin(q2) + kh * l2 * np.sin(q2))
-    return det / (kh**2 * l1 * l2)
+def _filter_poles(v, xp):
+    """``[(name, poles)]`` of the velocity filter and the impedance filter (complex)."""
+    return [("gains.b0/gains.b1", velocity_filter_poles(v["gains.b0"], v["gains.b1"], xp)),
+            ("gains.Mm/gains.Bb/gains.Kk",
+             impedance_poles(v["gains.Mm"], v["gains.Bb"], v["gains.Kk"], xp))]
+
+
+def start_det_rel(sc: Scenario):
+    """``det J / (k_c² l1 l2)`` at the initial state (the controller's camera model, the true
+    image; leaves may carry batch axes)."""
+    from .camera import image_jacobian_terms, project
+    from .target import position
+
+    q0 = jnp.asarray(sc.q0)
+    xi = project(sc.plant, sc.camera, q0, position(sc.path, 0.0))
+    kh, l1, l2 = sc.camera_model.kc, sc.plant.l1, sc.plant.l2
+    j11, j12, j21, j22 = image_jacobian_terms(kh, l1, l2, jnp.cos(q0[..., 1]),
+                                              jnp.sin(q0[..., 1]), xi[..., 0], xi[..., 1])
+    return (j11 * j22 - j12 * j21) / (kh**2 * l1 * l2)
+
+
+def traced_validity(sc: Scenario):
+    """The value checks of :func:`validate` as one traced boolean (True: valid), for use
+    under ``jit``/``vmap`` where values cannot raise; inputs are not differentiated."""
+    v = jax.tree_util.tree_map(jax.lax.stop_gradient, dict(_field_values(sc)))
+    ok = jnp.asarray(True)
+    for a in v.values():
+        ok &= jnp.all(jnp.isfinite(a))
+    for name in _POSITIVE:
+        ok &= jnp.all(v[name] > 0)
+    for name in _NONNEGATIVE:
+        ok &= jnp.all(v[name] >= 0)
+    for name in _POS_DEF + _POS_SEMIDEF:
+        a = v[name]
+        ev = jnp.linalg.eigvalsh(0.5 * (a + jnp.swapaxes(a, -1, -2)))
+        ok &= jnp.all(ev > 0) if name in _POS_DEF else jnp.all(ev >= 0)
+    stable = _STABLE[sc.integrator]
+    for _, poles in _filter_poles(v, jnp):
+        ok &= jnp.all(stable(sc.dt * poles, jnp))
+    det = jax.lax.stop_gradient(start_det_rel(sc))
+    ok &= jnp.abs(det) >= jnp.maximum(1e-3, v["min_det_rel"])
+    return ok
 
 
 def scenario_to_dict(sc: Scenario) -> dict:

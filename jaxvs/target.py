@@ -1,4 +1,4 @@
-"""The moving object's path in the work plane (paper Sec. 6; SPEC §4)."""
+"""The moving object's path in the work plane (paper Sec. 6; docs/model.md §4)."""
 
 from __future__ import annotations
 
@@ -20,18 +20,14 @@ class CirclePath:
     phase: object = 0.0
 
 
-def pair(v):
-    """``(v[..., 0], v[..., 1])`` of a (..., 2) array; a 2-tuple is returned as it is."""
-    return tuple(v) if isinstance(v, tuple) else (v[..., 0], v[..., 1])
-
-
-def position_terms(path: CirclePath, t):
-    """Object position ``(x, y)`` at time ``t`` (s); ``path.center`` may be a 2-tuple."""
-    a = path.omega * t + path.phase
-    cx, cy = pair(path.center)
-    return cx + path.radius * jnp.cos(a), cy + path.radius * jnp.sin(a)
+def position_terms(center, radius, omega, phase, t):
+    """Object position ``(x, y)`` (m) at time ``t`` (s); ``center`` a pair."""
+    a = omega * t + phase
+    return center[0] + radius * jnp.cos(a), center[1] + radius * jnp.sin(a)
 
 
 def position(path: CirclePath, t):
     """Object position ``s_o(t)``, shape ``(..., 2)`` (m)."""
-    return jnp.stack(jnp.broadcast_arrays(*position_terms(path, t)), -1)
+    c = jnp.asarray(path.center)
+    return jnp.stack(jnp.broadcast_arrays(*position_terms(
+        (c[..., 0], c[..., 1]), path.radius, path.omega, path.phase, t)), -1)

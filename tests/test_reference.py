@@ -44,3 +44,14 @@ def test_rk4_at_1ms_matches_adaptive_integration():
     sc = jaxvs.paper_scenario(dtype="float64", duration=2.0)
     q = np.asarray(jaxvs.simulate(sc, save_every=0).final.q)
     np.testing.assert_allclose(q, x_ivp[:2], atol=1e-8)
+
+
+def test_paper_run_matches_numpy_reference_over_20s():
+    """The whole paper run (docs/model.md §8, revision 2: centre (0.5, -0.45), filter started
+    from the first image), float64 RK4 1 ms, 20 s: final q within 1e-9 rad of the NumPy
+    reference (observed ~1e-15: the loop is asymptotically stable, rounding does not grow)."""
+    p = ref.paper_params()
+    x_ref = ref.simulate_rk4(p, ref.initial_state(p), 1e-3, 20000)[0]
+    r = jaxvs.simulate(jaxvs.paper_scenario(dtype="float64"), save_every=0)
+    np.testing.assert_allclose(np.asarray(r.final.q), x_ref[:2], rtol=0, atol=1e-9)
+    assert int(r.metrics.status) == 0

@@ -46,7 +46,7 @@ def test_float32_agrees_with_float64(paper64):
 
 def test_paper_qualitative_results(paper64):
     """Fig. 2–5: the image error settles into a small ball, the end effector bends around the
-    obstacle's r-zone (at most 1 cm inside it; 6 mm observed), the estimates stay bounded."""
+    obstacle's r-zone (at most 1 cm inside it; 7.1 mm observed), the estimates stay bounded."""
     sc, r = paper64
     m = r.metrics
     assert int(m.status) == 0
@@ -167,7 +167,7 @@ def test_noise_is_keyed():
     a = jaxvs.simulate(sc, key=k, save_every=0).metrics.ise
     b = jaxvs.simulate(sc, key=k, save_every=0).metrics.ise
     c = jaxvs.simulate(sc, key=jax.random.key(4), save_every=0).metrics.ise
-    clean = jaxvs.simulate(sc, save_every=0).metrics.ise
+    clean = jaxvs.simulate(sc.replace(pixel_noise=0.0), save_every=0).metrics.ise
     assert a == b and a != c and a != clean
     quiet = jaxvs.simulate(sc.replace(pixel_noise=0.0), key=k, save_every=0).metrics.ise
     np.testing.assert_allclose(quiet, clean, rtol=1e-12)

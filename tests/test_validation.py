@@ -1,6 +1,8 @@
 """Invalid scenarios are refused with a message naming the field and the valid range, before
 anything is traced or compiled."""
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -76,3 +78,50 @@ def test_simulate_arguments_are_checked():
         jaxvs.simulate(SC, save_every=-1)
     with pytest.raises(ValueError, match="checkpoint_every"):
         jaxvs.simulate(SC, checkpoint_every=1.5)
+
+
+def test_static_fields_are_checked_under_tracing():
+    """Static fields change the program, so they are checked even inside jit/vmap."""
+    with pytest.raises(ScenarioError, match="dt must be a positive finite number"):
+        jax.jit(lambda m: jaxvs.simulate(SC.replace(dt=-1e-3, plant=SC.plant.replace(m1=m)),
+                                         save_every=0).metrics.ise)(23.9)
+    with pytest.raises(ScenarioError, match="dt is static"):
+        jaxvs.simulate(SC.replace(dt=jnp.float32(1e-3)))
+
+
+def test_numpy_float_dt_is_accepted():
+    r = jaxvs.simulate(SC.replace(dt=np.float32(1e-3), duration=0.01), save_every=0)
+    assert int(r.metrics.status) == 0
+
+
+def test_batched_leaf_without_vmap_is_refused():
+    bad = SC.replace(plant=SC.plant.replace(m1=np.array([20.0, 25.0])))
+    with pytest.raises(ScenarioError, match=r"plant\.m1 has shape \(2,\).*jax\.vmap"):
+        jaxvs.simulate(bad)
+
+
+def test_noise_without_key_is_refused():
+    with pytest.raises(ScenarioError, match="pixel_noise > 0 needs a key"):
+        jaxvs.simulate(SC.replace(pixel_noise=0.5, duration=0.01))
+
+
+@pytest.mark.parametrize("change", [
+    lambda s: s.replace(plant=s.plant.replace(m1=-1.0)),
+    lambda s: s.replace(gains=s.gains.replace(K=np.diag([100.0, -5.0]))),
+    lambda s: s.replace(gains=s.gains.replace(b0=1e7, b1=6400.0)),
+    lambda s: s.replace(pixel_noise=0.5),     # noise but no key
+    lambda s: s.replace(q0=np.array([np.nan, 0.3])),
+])
+def test_invalid_values_under_vmap_give_a_status_code(change):
+    """Under vmap values cannot raise: an invalid run gets Status.INVALID_INPUT (time 0) and
+    NaN metrics, and does not disturb a valid run in the same batch."""
+    sc = SC.replace(duration=0.05)
+    bad = change(sc)
+    both = jax.tree_util.tree_map(lambda a, b: np.stack([np.asarray(a, np.float64),
+                                                         np.asarray(b, np.float64)]), sc, bad)
+    m = jax.vmap(lambda s: jaxvs.simulate(s, save_every=0).metrics)(both)
+    good = jaxvs.simulate(sc, save_every=0).metrics
+    assert int(m.status[0]) == 0 and int(m.status[1]) == int(jaxvs.Status.INVALID_INPUT)
+    assert float(m.t_fail[1]) == 0.0 and np.isnan(float(m.ise[1]))
+    assert jaxvs.describe_status(int(m.status[1])).startswith("invalid input")
+    np.testing.assert_allclose(m.ise[0], good.ise, rtol=1e-6)
