@@ -1,15 +1,21 @@
-"""Figures for batched studies (:mod:`jaxvs.studies`). Each function returns a matplotlib
-``Figure``; save it with :func:`jaxvs._io.savefig` (atomic)."""
+"""Figures for batched studies (:mod:`jaxvs.studies`). Each function returns a
+``matplotlib.figure.Figure`` made without pyplot (no backend choice, no global figure list, so
+nothing to close and importing this module changes nothing in matplotlib); save it with
+:func:`jaxvs._io.savefig` (atomic). Trajectories of diverged runs are NaN after their failure
+(docs/model.md §8.5); the plots draw what is finite."""
 
 from __future__ import annotations
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from .studies import zone_entered
 
-from .studies import zone_entered  # noqa: E402
+
+def _figure(**kwargs):
+    """A ``matplotlib.figure.Figure`` (imported here: no matplotlib work at import time)."""
+    from matplotlib.figure import Figure
+
+    return Figure(**kwargs)
 
 LABELS = {"ise": "ISE ∫|e|² dt (px² s)", "max_err": "max |e| after transient (px)",
           "min_clearance": "min obstacle clearance |d| (m)", "max_tau": "max |τ_i| (N m)",
@@ -18,22 +24,41 @@ LABELS = {"ise": "ISE ∫|e|² dt (px² s)", "max_err": "max |e| after transient
 ECDF_METRICS = ("ise", "max_err", "min_clearance", "max_tau", "param_error", "effort")
 
 
+def _finite(a):
+    """The finite entries of ``a`` as float64."""
+    a = np.asarray(a, np.float64)
+    return a[np.isfinite(a)]
+
+
+def _vline(ax, value, **kwargs):
+    """``ax.axvline(value)`` when ``value`` is a finite number (a diverged nominal run has
+    NaN or inf metrics)."""
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        return
+    if np.isfinite(value):
+        ax.axvline(value, **kwargs)
+
+
 def metric_ecdfs(metrics, nominal=None, *, names=ECDF_METRICS, zone_margin=0.01):
     """Empirical CDFs of the metrics of the non-diverged runs (``metrics``: ``{name: (n,)}``),
     with the nominal run's value (dashed) and, for the clearance, the zone limit
     ``r - margin`` (red)."""
     ok = np.asarray(metrics["status"]) == 0
-    fig, axes = plt.subplots(2, (len(names) + 1) // 2, figsize=(4 * ((len(names) + 1) // 2), 6.5),
-                             constrained_layout=True)
+    ncol = (len(names) + 1) // 2
+    fig = _figure(figsize=(4 * ncol, 6.5), layout="constrained")
+    axes = fig.subplots(2, ncol, squeeze=False)
     for ax, k in zip(axes.flat, names):
-        v = np.sort(np.asarray(metrics[k], np.float64)[ok])
+        v = np.sort(_finite(np.asarray(metrics[k], np.float64)[ok]))
         ax.step(v, np.arange(1, v.size + 1) / max(v.size, 1), where="post", color="C0")
         if nominal is not None:
-            ax.axvline(float(nominal[k]), color="k", ls="--", lw=1, label="nominal")
+            _vline(ax, nominal[k], color="k", ls="--", lw=1, label="nominal")
         if k == "min_clearance":
-            lim = float(np.median(metrics["obstacle_r"])) - zone_margin
-            ax.axvline(lim, color="C3", lw=1, label=f"r − {zone_margin:g} m")
-            ax.legend(fontsize=8)
+            _vline(ax, np.median(metrics["obstacle_r"]) - zone_margin, color="C3", lw=1,
+                   label=f"r − {zone_margin:g} m")
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(fontsize=8)
         if k in ("ise", "effort", "max_tau") and v.size and v.min() > 0:
             ax.set_xscale("log")
         ax.set_xlabel(LABELS.get(k, k))
@@ -43,20 +68,23 @@ def metric_ecdfs(metrics, nominal=None, *, names=ECDF_METRICS, zone_margin=0.01)
         ax.remove()
     n, nd = ok.size, int((~ok).sum())
     nz = int((zone_entered(metrics, zone_margin) & ok).sum())
-    fig.suptitle(f"Monte Carlo: {n} runs, {nd} diverged ({nd / n:.1%}), "
-                 f"{nz} entered the zone ({nz / n:.1%}); ECDFs over non-diverged runs")
+    frac = lambda k: f"{k / n:.1%}" if n else "n/a"  # noqa: E731
+    fig.suptitle(f"Monte Carlo: {n} runs, {nd} diverged ({frac(nd)}), "
+                 f"{nz} entered the zone ({frac(nz)}); ECDFs over non-diverged runs")
     return fig
 
 
 def metric_histograms(metrics, nominal=None, *, names=ECDF_METRICS, bins=40):
     """Histograms of the metrics of the non-diverged runs, nominal value dashed."""
     ok = np.asarray(metrics["status"]) == 0
-    fig, axes = plt.subplots(2, (len(names) + 1) // 2, figsize=(4 * ((len(names) + 1) // 2), 6.5),
-                             constrained_layout=True)
+    ncol = (len(names) + 1) // 2
+    fig = _figure(figsize=(4 * ncol, 6.5), layout="constrained")
+    axes = fig.subplots(2, ncol, squeeze=False)
     for ax, k in zip(axes.flat, names):
-        ax.hist(np.asarray(metrics[k], np.float64)[ok], bins=bins, color="C0", alpha=0.8)
+        ax.hist(_finite(np.asarray(metrics[k], np.float64)[ok]), bins=bins, color="C0",
+                alpha=0.8)
         if nominal is not None:
-            ax.axvline(float(nominal[k]), color="k", ls="--", lw=1)
+            _vline(ax, nominal[k], color="k", ls="--", lw=1)
         ax.set_xlabel(LABELS.get(k, k))
         ax.set_ylabel("runs")
     for ax in list(axes.flat)[len(names):]:
@@ -64,12 +92,17 @@ def metric_histograms(metrics, nominal=None, *, names=ECDF_METRICS, bins=40):
     return fig
 
 
-def worst_runs(nominal, worst, labels, obstacle=None):
+def worst_runs_figure(nominal, worst, labels, obstacle=None):
     """End-effector paths (left) and image-error norms (right) of the worst runs over the
     nominal run. ``nominal``/``worst``: :class:`~jaxvs.Rollout` with NumPy leaves, a leading
-    run axis (1 for the nominal); ``obstacle``: ``(center (2,), r)`` to draw the r-zone."""
-    fig, (ax_p, ax_e) = plt.subplots(1, 2, figsize=(12, 5), constrained_layout=True)
-    ax_p.plot(*nominal.target[0].T, color="0.6", lw=1, label="object path (nominal)")
+    run axis (1 for the nominal); ``obstacle``: ``(center (2,), r)`` to draw the r-zone.
+    (:func:`jaxvs.studies.worst_runs` picks the runs; this draws them.)"""
+    from matplotlib.patches import Circle
+
+    fig = _figure(figsize=(12, 5), layout="constrained")
+    ax_p, ax_e = fig.subplots(1, 2)
+    ax_p.plot(*nominal.target[0].T, color="0.35", ls=(0, (4, 3)), lw=1, zorder=3,
+              label="object path (nominal)")  # dashed, on top of the end-effector lines
     for j, lab in enumerate(labels):
         ax_p.plot(*worst.ee[j].T, lw=1, label=lab)
         ax_e.semilogy(worst.t[j], np.linalg.norm(worst.xi_err[j], axis=-1), lw=1, label=lab)
@@ -78,7 +111,7 @@ def worst_runs(nominal, worst, labels, obstacle=None):
                   label="nominal")
     if obstacle is not None:
         c, r = obstacle
-        ax_p.add_patch(plt.Circle(c, r, color="C3", alpha=0.15, label="obstacle r-zone"))
+        ax_p.add_patch(Circle(c, r, color="C3", alpha=0.15, label="obstacle r-zone"))
         ax_p.plot(*c, "x", color="C3")
     ax_p.set_aspect("equal")
     ax_p.set_xlabel("x (m)")
@@ -90,6 +123,9 @@ def worst_runs(nominal, worst, labels, obstacle=None):
     ax_e.set_title("image error")
     ax_e.grid(alpha=0.3, which="both")
     return fig
+
+
+worst_runs = worst_runs_figure  # old name, kept for now (it clashes with studies.worst_runs)
 
 
 def grid_heatmap(table, x, y, value="mean_ise", *, best=None, log=True):
@@ -105,7 +141,8 @@ def grid_heatmap(table, x, y, value="mean_ise", *, best=None, log=True):
         Z[i, j] = table[value][p]
         bad[i, j] = table["frac_diverged"][p] > 0
         zone[i, j] = table["frac_zone_entered"][p] > 0
-    fig, ax = plt.subplots(figsize=(7, 5.5), constrained_layout=True)
+    fig = _figure(figsize=(7, 5.5), layout="constrained")
+    ax = fig.subplots()
     data = np.log10(np.where(bad, np.nan, Z)) if log else np.where(bad, np.nan, Z)
     ax.set_facecolor("0.85")
     im = ax.imshow(data, origin="lower", aspect="auto", cmap="viridis",
@@ -132,13 +169,15 @@ def grid_lines(table, axes, values=("mean_ise", "mean_max_err", "worst_min_clear
     """Line plots of grid metrics against each 1-D axis (one row per axis; for
     product grids the other axes are held at their smallest value). Points where a run
     diverged are shaded red."""
-    fig, grid = plt.subplots(len(axes), len(values), figsize=(3.6 * len(values), 3 * len(axes)),
-                             squeeze=False, constrained_layout=True)
+    fig = _figure(figsize=(3.6 * len(values), 3 * len(axes)), layout="constrained")
+    grid = fig.subplots(len(axes), len(values), squeeze=False)
     for row, a in zip(grid, axes):
         sel = ~np.isnan(np.asarray(table[a], np.float64))
         for other in axes:  # the other axes held at one value (or NaN: one-at-a-time)
             if other != a:
-                sel &= np.isnan(table[other]) | (table[other] == np.nanmin(table[other]))
+                vals = np.asarray(table[other], np.float64)
+                low = _finite(vals).min() if _finite(vals).size else np.nan
+                sel &= np.isnan(vals) | (vals == low)
         xv = np.asarray(table[a])[sel]
         order = np.argsort(xv)
         xv = xv[order]
@@ -147,7 +186,8 @@ def grid_lines(table, axes, values=("mean_ise", "mean_max_err", "worst_min_clear
             ax.plot(xv, np.asarray(table[v])[sel][order], "o-", ms=3)
             for xd in xv[div]:
                 ax.axvline(xd, color="C3", alpha=0.4, lw=3)
-            ax.set_xscale("log" if np.all(xv > 0) and xv.max() / xv.min() > 20 else "linear")
+            ax.set_xscale("log" if xv.size and np.all(xv > 0) and xv.max() / xv.min() > 20
+                          else "linear")
             ax.set_xlabel(a)
             ax.set_ylabel(v)
             ax.grid(alpha=0.3)
