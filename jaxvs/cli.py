@@ -15,10 +15,6 @@ import tempfile
 import time
 from pathlib import Path
 
-METRIC_NAMES = ("ise", "effort", "zone_penalty", "max_err", "min_clearance", "max_tau",
-                "param_error", "t_fail")
-TRAJECTORY_FIELDS = ("t", "q", "dq", "theta_hat", "xi", "xi_err", "xi_o", "ee", "target",
-                     "tau", "clearance")
 
 
 class UsageError(Exception):
@@ -92,7 +88,7 @@ def _paper(args) -> int:
     from . import __version__
     from ._io import run_info, write_json, write_npz
     from .plots import paper_figures
-    from .rollout import simulate
+    from .rollout import METRIC_NAMES, TRAJECTORY_FIELDS, simulate
     from .scenario import scenario_to_dict
     from .status import describe_status
 
@@ -108,7 +104,7 @@ def _paper(args) -> int:
     status = int(m.status)
     t_fail = _float_or_none(m.t_fail)  # None when the run did not fail
     transient = float(sc.transient)
-    metrics = {k: _float_or_none(getattr(m, k)) for k in METRIC_NAMES}
+    metrics = {k: _float_or_none(getattr(m, k)) for k in METRIC_NAMES if k != "status"}
     # The max |e| window t >= transient is empty (or the final sample only) when the run
     # is not longer than the transient or failed before it: no honest value to report.
     window_ok = sc.duration > transient and (t_fail is None or t_fail > transient)
