@@ -20,7 +20,7 @@ from ._fusion import materialize
 from ._pytree import components, pytree_dataclass, static_field
 from .adaptation import adaptation_terms
 from .camera import project_terms, reconstruct_terms, rotate_t
-from .controller import GAIN_SHAPES, reference_terms, torque_terms
+from .controller import GAIN_SHAPES, ibvs_torque_terms, reference_terms, torque_terms
 from .dynamics import forward_dynamics_terms, theta_from_plant
 from .filters import velocity_filter_accel
 from .impedance import fictitious_force_terms, impedance_accel, obstacle_distance_terms
@@ -75,7 +75,7 @@ class Params:
     (``obstacle_center`` pair, ``obstacle_radius``, activation distance ``obstacle_r`` m,
     ``obstacle_stiffness``); ``xi_d`` pair (px); the gains with matrices as nested tuples of
     entries (``Lambda``, ``K`` 2×2, ``Gamma``, ``L`` 7×7), ``Mm``, ``Bb``, ``Kk`` pairs and
-    ``b0``, ``b1``. Static: ``force_mode``.
+    ``b0``, ``b1``. Static: ``force_mode``, ``controller``.
     """
 
     theta: tuple
@@ -103,6 +103,7 @@ class Params:
     b0: object
     b1: object
     force_mode: str = static_field(default="refractory")
+    controller: str = static_field(default="adaptive")
 
 
 def _pair(v):
@@ -120,7 +121,8 @@ def derive(scenario) -> Params:
                   path_omega=path.omega, path_phase=path.phase,
                   obstacle_center=_pair(obs.center), obstacle_radius=obs.radius,
                   obstacle_r=obs.r, obstacle_stiffness=obs.stiffness,
-                  xi_d=_pair(scenario.xi_d), force_mode=scenario.force_mode, **gains)
+                  xi_d=_pair(scenario.xi_d), force_mode=scenario.force_mode,
+                  controller=scenario.controller, **gains)
 
 
 def object_position(params: Params, t):
@@ -193,11 +195,14 @@ def rhs(params: Params, x: State, t, noise=(0.0, 0.0)):
     dqr, ddqr, det = materialize(reference_terms(
         P.Lambda, P.kc_hat, P.l1, P.l2, tr, x.dq, (xi1, xi2), (e1, e2), x.dxi_o,
         (ddxo1, ddxo2), x.dz, (ddz1, ddz2)), t)
-    tau, nu, rows = torque_terms(P.K, P.l1, P.gravity, tr, x.dq, dqr, ddqr, th_hat)
-    tau, nu, rows = materialize((tau, nu, rows), t)
-
-    # Adaptation (eq. 18).
-    dth = adaptation_terms(P.Gamma, P.L, rows, nu, th_hat)
+    if P.controller == "ibvs":  # kinematic baseline: no feed-forward, no adaptation (§12)
+        tau, _ = ibvs_torque_terms(P.K, P.l1, P.gravity, tr, x.dq, dqr, th_hat)
+        dth = [jnp.zeros_like(a) for a in th_hat]
+    else:
+        tau, nu, rows = torque_terms(P.K, P.l1, P.gravity, tr, x.dq, dqr, ddqr, th_hat)
+        tau, nu, rows = materialize((tau, nu, rows), t)
+        # Adaptation (eq. 18).
+        dth = adaptation_terms(P.Gamma, P.L, rows, nu, th_hat)
 
     # Plant with the true parameters (eq. 2): q'' = H^-1 (tau - C q' - g).
     ddq = forward_dynamics_terms(P.theta, P.l1, P.gravity, tr, x.dq, tau)

@@ -23,7 +23,7 @@ import numpy as np
 
 from ._pytree import array_field, components, pytree_dataclass
 from .camera import image_jacobian_rate_terms, image_jacobian_terms, rotate_t
-from .dynamics import regressor_apply, regressor_terms, inverse2, theta_from_plant  # noqa: F401
+from .dynamics import gravity_terms, inverse2, regressor_apply, regressor_terms
 from .kinematics import Trig, trig
 
 
@@ -48,6 +48,11 @@ class Gains:
     b0: object = 4.0e4
     b1: object = 400.0
 
+
+# Control laws (static: ``Scenario.controller``): the paper's adaptive law, and kinematic
+# image-based visual servoing with gravity compensation from the controller's model
+# (docs/model.md §12).
+CONTROLLERS = ("adaptive", "ibvs")
 
 # The one table of gain shapes, read off the dataclass defaults: {name: shape}.
 GAIN_SHAPES = {f.name: np.shape(f.default_factory() if f.default is dataclasses.MISSING
@@ -108,6 +113,16 @@ def torque_terms(K, l1, gravity, tr: Trig, dq, dqr, ddqr, theta_hat):
     return (k1 + y1, k2 + y2), (nu1, nu2), rows
 
 
+def ibvs_torque_terms(K, l1, gravity, tr: Trig, dq, dqr, theta_hat):
+    """Kinematic IBVS with a joint velocity loop (docs/model.md §12): ``tau = K (qr' - q') +
+    g(q; theta^)``, no ``qr''`` feed-forward (``theta^`` stays ``theta^(0)``: no adaptation).
+    Returns ``(tau, nu)``."""
+    nu1, nu2 = dqr[0] - dq[0], dqr[1] - dq[1]
+    g1, g2 = gravity_terms(theta_hat, l1, gravity, tr.s1, tr.s12)
+    k1, k2 = matvec2(K, nu1, nu2)
+    return (k1 + g1, k2 + g2), (nu1, nu2)
+
+
 # --- public vector functions (trailing axes as documented, any leading batch axes) -----------
 
 def _pair(v):
@@ -139,4 +154,12 @@ def torque(gains: Gains, plant, q, dq, dqr, ddqr, theta_hat):
     th = tuple(theta_hat[..., i] for i in range(7))
     tau, _, _ = torque_terms(components(jnp.asarray(gains.K), 2), plant.l1, plant.gravity,
                              trig(q[..., 0], q[..., 1]), _pair(dq), _pair(dqr), _pair(ddqr), th)
+    return _stack(*tau)
+
+
+def ibvs_torque(gains: Gains, plant, q, dq, dqr, theta_hat):
+    """IBVS torque ``K (qr' - q') + g(q; theta^)`` (docs/model.md §12), ``(..., 2)`` N m."""
+    th = tuple(theta_hat[..., i] for i in range(7))
+    tau, _ = ibvs_torque_terms(components(jnp.asarray(gains.K), 2), plant.l1, plant.gravity,
+                               trig(q[..., 0], q[..., 1]), _pair(dq), _pair(dqr), th)
     return _stack(*tau)

@@ -67,8 +67,10 @@ class Rollout:
     ``t = 0, k dt, 2k dt, …`` (``k = save_every``; length 0 when ``save_every=0``); samples
     after a failure are NaN. ``q``, ``dq`` (rad, rad/s), ``theta_hat`` (7), ``xi`` image (px),
     ``xi_err`` image error ``xi_r - xi`` (px), ``xi_o`` impedance output (px), ``ee`` end
-    effector and ``target`` object positions (m), ``tau`` (N m), ``clearance`` |d| (m);
-    ``final``: the last :class:`~jaxvs.State` (vector view)."""
+    effector and ``target`` object positions (m), ``tau`` (N m), ``clearance`` |d| (m),
+    ``z``, ``dz`` velocity-filter state (m, m/s) and ``dxi_o`` (px/s), so that the whole
+    state is saved (:meth:`states`); ``final``: the last :class:`~jaxvs.State` (vector
+    view)."""
 
     t: object
     q: object
@@ -81,8 +83,16 @@ class Rollout:
     target: object
     tau: object
     clearance: object
+    z: object
+    dz: object
+    dxi_o: object
     final: State
     metrics: Metrics
+
+    def states(self) -> State:
+        """The saved states as a :class:`~jaxvs.State` (vector view, leading time axis)."""
+        return State(q=self.q, dq=self.dq, theta_hat=self.theta_hat, z=self.z, dz=self.dz,
+                     xi_o=self.xi_o, dxi_o=self.dxi_o)
 
 
 TRAJECTORY_FIELDS = tuple(f.name for f in dataclasses.fields(Rollout)
@@ -179,7 +189,8 @@ def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Roll
         vec = lambda c: jnp.stack([m(a) for a in c], -1)  # noqa: E731
         return dict(t=t, q=vec(x.q), dq=vec(x.dq), theta_hat=vec(x.theta_hat), xi=vec(out.xi),
                     xi_err=vec(out.e), xi_o=vec(x.xi_o), ee=vec(out.ee),
-                    target=vec(out.target), tau=vec(out.tau), clearance=m(out.clearance))
+                    target=vec(out.target), tau=vec(out.tau), clearance=m(out.clearance),
+                    z=vec(x.z), dz=vec(x.dz), dxi_o=vec(x.dxi_o))
 
     def run(carry, i0, length):
         """``length`` steps from step index ``i0`` without outputs."""

@@ -4,6 +4,7 @@ Array leaves (vmappable, differentiable): the plant, the true camera and the con
 camera model, the object path, the obstacle, the gains, ``theta_hat0``, the initial joint
 state, the desired image point, the pixel-noise level and the metric settings. Static
 (part of the compiled program): ``dt``, ``duration``, ``force_mode``, ``integrator``,
+``controller``,
 ``dtype``.
 """
 
@@ -18,7 +19,7 @@ import numpy as np
 
 from ._pytree import array_field, pytree_dataclass, static_field
 from .camera import Camera
-from .controller import Gains
+from .controller import CONTROLLERS, Gains
 from .dynamics import Plant, theta_components
 from .errors import ScenarioError
 from .filters import velocity_filter_poles
@@ -67,6 +68,7 @@ class Scenario:
     force_mode: str = static_field(default="refractory")
     integrator: str = static_field(default="rk4")
     dtype: str = static_field(default="float32")
+    controller: str = static_field(default="adaptive")
 
     @property
     def n_steps(self) -> int:
@@ -108,8 +110,8 @@ _POSITIVE = ("plant.m1", "plant.m2", "plant.lc1", "plant.lc2", "plant.I1", "plan
              "gains.Mm", "gains.Bb", "gains.Kk", "gains.b0", "gains.b1", "max_joint_speed")
 _NONNEGATIVE = ("plant.gravity", "plant.payload", "path.radius", "obstacle.radius",
                 "obstacle.stiffness", "pixel_noise", "transient", "min_det_rel")
-_POS_DEF = ("gains.Lambda", "gains.K", "gains.Gamma")
-_POS_SEMIDEF = ("gains.L",)
+_POS_DEF = ("gains.Lambda", "gains.K")
+_POS_SEMIDEF = ("gains.Gamma", "gains.L")  # Gamma = 0: no adaptation (jaxvs.baselines)
 
 
 def is_concrete(tree) -> bool:
@@ -140,6 +142,8 @@ def validate_static(sc: Scenario) -> Scenario:
         raise ScenarioError(f"dtype must be one of {DTYPES}, got {sc.dtype!r}")
     if sc.force_mode not in FORCE_MODES:
         raise ScenarioError(f"force_mode must be one of {FORCE_MODES}, got {sc.force_mode!r}")
+    if sc.controller not in CONTROLLERS:
+        raise ScenarioError(f"controller must be one of {CONTROLLERS}, got {sc.controller!r}")
     if sc.integrator not in INTEGRATORS:
         raise ScenarioError(f"integrator must be one of {tuple(INTEGRATORS)}, "
                             f"got {sc.integrator!r}")
