@@ -24,11 +24,21 @@ Keyed sampling: the draw for run ``i`` and field ``name`` comes from
 the chunk, the device count, or which other fields are sampled. The standard draws
 (``U[-1, 1]``, ``N(0, 1)``) are float32 whatever ``jax_enable_x64`` says; the transform to
 field values is float64 NumPy.
+
+Starts outside the r-zone: with ``start_margin`` set, a run whose start end effector lies
+closer than ``obstacle.r + start_margin`` to the obstacle surface (computed from that run's
+sampled plant, obstacle and ``q0``, :func:`jaxvs.workspace.start_clearance`) draws ``q0``
+again, attempt ``a = 1, 2, …`` from ``fold_in(k, a)`` where ``k`` is the run's ``q0`` key
+(attempt 0), until it starts outside; the first accepted attempt is kept. So ``q0`` follows
+its distribution conditioned on the start lying outside the zone, the runs that started
+outside anyway keep their draw, and the result is still a pure function of the run index.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import math
 import zlib
 from typing import Mapping
 
@@ -36,8 +46,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .errors import ScenarioError, UncertaintyError
-from .scenario import Scenario, _field_values, validate
+from ._io import _jsonable
+from .batching import broadcast, validate_batch  # noqa: F401 (validate_batch re-exported)
+from .errors import UncertaintyError
+from .scenario import Scenario, _field_values
+from .workspace import start_clearance
 
 # The documented quantities; any other array leaf of Scenario may be sampled as well.
 COMMON_FIELDS = ("plant.m1", "plant.m2", "plant.lc1", "plant.lc2", "plant.I1", "plant.I2",
@@ -45,7 +58,8 @@ COMMON_FIELDS = ("plant.m1", "plant.m2", "plant.lc1", "plant.lc2", "plant.I1", "
                  "path.omega", "obstacle.center", "camera.depth", "camera.scale")
 
 
-_SAMPLERS = {}
+MAX_START_ATTEMPTS = 256  # q0 draws per run before a start outside the zone is given up
+_ATTEMPT_BLOCK = 32       # q0 redraws drawn at once for every run of a batch
 
 
 def _arr(x, what):
@@ -175,9 +189,15 @@ def _seed_key(key):
 @dataclasses.dataclass(frozen=True)
 class UncertaintyModel:
     """Distributions over scenario fields: ``{dotted name: Uniform | Normal | LogNormal |
-    Fixed}``. Checked on construction (unknown names, negative spreads, bad bounds)."""
+    Fixed}``. Checked on construction (unknown names, negative spreads, bad bounds).
+
+    ``start_margin`` (m, optional): keep every start outside the obstacle's r-zone by at
+    least this much, redrawing ``q0`` (module docstring); needs a random ``q0``
+    distribution.
+    """
 
     dists: Mapping[str, object]
+    start_margin: float | None = None
 
     def __post_init__(self):
         known = set(field_names(Scenario()))
@@ -190,6 +210,15 @@ class UncertaintyModel:
                 raise UncertaintyError(f"{name}: expected one of Uniform, Normal, LogNormal, "
                                        f"Fixed, got {d!r}")
             d.check(name)
+        m = self.start_margin
+        if m is not None:
+            if isinstance(m, bool) or not isinstance(m, (int, float)) or not (
+                    math.isfinite(m) and m >= 0):
+                raise UncertaintyError(f"start_margin must be a finite number >= 0 (m) or "
+                                       f"None, got {m!r}")
+            if not isinstance(self.dists.get("q0"), (Uniform, Normal, LogNormal)):
+                raise UncertaintyError("start_margin redraws q0: the model needs a random q0 "
+                                       "distribution (Uniform, Normal or LogNormal)")
 
     def check_shapes(self, base: Scenario):
         """Raise if a distribution's parameters do not broadcast to their field's shape."""
@@ -210,14 +239,14 @@ class UncertaintyModel:
         if indices.size and (indices.min() < 0 or indices.max() >= 2**31):
             raise UncertaintyError("run indices must lie in [0, 2**31)")
         n = indices.size
-        batch = jax.tree_util.tree_map(
-            lambda a: np.broadcast_to(np.asarray(a, np.float64), (n, *np.shape(a))).copy(), base)
+        batch = broadcast(base, n)
         if not self.dists or n == 0:
             return batch
+        key = _seed_key(key)
         names = sorted(k for k, d in self.dists.items() if not isinstance(d, Fixed))
         shapes = {k: np.shape(get_field(base, k)) for k in self.dists}
         std = (_sampler(tuple((k, self.dists[k].standard, shapes[k]) for k in names))(
-            _seed_key(key), indices.astype(np.uint32)) if names else {})
+            key, indices.astype(np.uint32)) if names else {})
         for k, d in self.dists.items():
             if isinstance(d, Fixed):
                 v = np.broadcast_to(np.asarray(d.value, np.float64), (n, *shapes[k])).copy()
@@ -225,50 +254,80 @@ class UncertaintyModel:
                 v = d.transform(np.asarray(std[k], np.float64),
                                 np.asarray(get_field(base, k), np.float64))
             batch = set_field(batch, k, v)
+        if self.start_margin is not None:
+            batch = self._start_outside_zone(batch, base, key, indices)
         return batch
+
+    def _start_outside_zone(self, batch, base, key, indices):
+        """Redraw ``q0`` of the runs that start too near the obstacle (module docstring)."""
+        d = self.dists["q0"]
+        limit = np.asarray(batch.obstacle.r, np.float64) + self.start_margin
+        bad = start_clearance(batch) < limit
+        q0 = np.array(batch.q0)
+        nominal = np.asarray(base.q0, np.float64)
+        redraw = _redraw_sampler(d.standard, np.shape(nominal), _ATTEMPT_BLOCK)
+        first = 1
+        while bad.any():
+            if first > MAX_START_ATTEMPTS:
+                run = int(indices[np.flatnonzero(bad)[0]])
+                raise UncertaintyError(
+                    f"run {run}: no q0 draw in {MAX_START_ATTEMPTS} attempts starts at least "
+                    f"{self.start_margin} m outside the obstacle's r-zone; lower the q0 or "
+                    f"obstacle spread or start_margin")
+            std = np.asarray(redraw(key, indices.astype(np.uint32), np.uint32(first)),
+                             np.float64)                              # (n, attempts, 2)
+            cand = d.transform(std, nominal)
+            trial = batch.replace(q0=cand.transpose(1, 0, 2))         # (attempts, n, 2)
+            ok = (start_clearance(trial) >= limit).T & bad[:, None]   # (n, attempts)
+            hit = ok.any(1)
+            j = np.argmax(ok, 1)
+            rows = np.flatnonzero(hit)
+            q0[rows] = cand[rows, j[rows]]
+            bad &= ~hit
+            first += _ATTEMPT_BLOCK
+        return batch.replace(q0=q0)
 
     def describe(self):
         """A JSON-able description (for configs and resume checks)."""
-        return {k: {"dist": type(d).__name__, **{f.name: _jsonable(getattr(d, f.name))
-                                                 for f in dataclasses.fields(d)}}
-                for k, d in sorted(self.dists.items())}
+        out = {k: {"dist": type(d).__name__, **{f.name: _jsonable(getattr(d, f.name))
+                                                for f in dataclasses.fields(d)}}
+               for k, d in sorted(self.dists.items())}
+        if self.start_margin is not None:
+            out["start_outside_zone"] = {"margin_m": float(self.start_margin), "redraws": "q0",
+                                         "max_attempts": MAX_START_ATTEMPTS}
+        return out
 
 
-def _jsonable(v):
-    return None if v is None else np.asarray(v, np.float64).tolist()
+def _crc(name):
+    return zlib.crc32(name.encode()) & 0x7FFFFFFF
 
 
+@functools.lru_cache(maxsize=None)
 def _sampler(spec):
     """``(key, indices (n,)) -> {name: (n, *shape)}`` standard float32 draws (``U[-1, 1]`` or
     ``N(0, 1)``) for ``spec = ((name, "uniform" | "normal", shape), ...)``: one jitted vmap
     over run indices, cached per spec. The draws do not depend on ``jax_enable_x64``; the
     transform to field values is done afterwards in float64 NumPy."""
-    if spec not in _SAMPLERS:
-        def one(key, i):
-            k_run = jax.random.fold_in(key, i)
-            out = {}
-            for name, kind, shape in spec:
-                k = jax.random.fold_in(k_run, zlib.crc32(name.encode()) & 0x7FFFFFFF)
-                out[name] = (jax.random.uniform(k, shape, jnp.float32, -1.0, 1.0)
-                             if kind == "uniform" else jax.random.normal(k, shape, jnp.float32))
-            return out
+    def one(key, i):
+        k_run = jax.random.fold_in(key, i)
+        return {name: _standard(jax.random.fold_in(k_run, _crc(name)), kind, shape)
+                for name, kind, shape in spec}
 
-        _SAMPLERS[spec] = jax.jit(jax.vmap(one, in_axes=(None, 0)))
-    return _SAMPLERS[spec]
+    return jax.jit(jax.vmap(one, in_axes=(None, 0)))
 
 
-def validate_batch(batch: Scenario, indices=None) -> Scenario:
-    """:func:`jaxvs.validate` on a batched scenario; on failure, the message also names the
-    first offending run (its index from ``indices``, default position)."""
-    try:
-        return validate(batch)
-    except ScenarioError as exc:
-        n = np.shape(batch.q0)[0]
-        ids = np.arange(n) if indices is None else np.asarray(indices)
-        for j in range(n):
-            one = jax.tree_util.tree_map(lambda a: np.asarray(a)[j], batch)
-            try:
-                validate(one)
-            except ScenarioError as exc1:
-                raise ScenarioError(f"run {int(ids[j])}: {exc1}") from exc
-        raise
+def _standard(key, kind, shape):
+    return (jax.random.uniform(key, shape, jnp.float32, -1.0, 1.0) if kind == "uniform"
+            else jax.random.normal(key, shape, jnp.float32))
+
+
+@functools.lru_cache(maxsize=None)
+def _redraw_sampler(kind, shape, n_attempts):
+    """``(key, indices (n,), first) -> (n, n_attempts, *shape)``: the ``q0`` redraws
+    ``a = first, …, first + n_attempts - 1`` of each run, from ``fold_in(k_q0, a)``."""
+    def one(key, i, first):
+        k = jax.random.fold_in(jax.random.fold_in(key, i), _crc("q0"))
+        return jax.vmap(lambda a: _standard(jax.random.fold_in(k, a), kind, shape))(
+            first + jnp.arange(n_attempts, dtype=jnp.uint32))
+
+    return jax.jit(jax.vmap(one, in_axes=(None, 0, None)))

@@ -1,0 +1,127 @@
+"""Gain addressing for studies and the tuner: the gain shapes, names such as ``"K[1]"``,
+setting gains on a batch, and value ranges such as ``"log:2:200:16"``.
+
+:data:`GAIN_SHAPES` is read off the :class:`~jaxvs.Gains` defaults, so a new gain is known
+here as soon as it is a field there. ``Lambda``, ``K``, ``Gamma``, ``L`` are matrices (SPEC
+§6–§7); ``Mm``, ``Bb``, ``Kk`` hold the diagonals of the impedance matrices (§5); ``b0``,
+``b1`` are the velocity-filter scalars (§4).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+
+import numpy as np
+
+from .controller import Gains
+from .errors import StudyError
+
+_DEFAULT = Gains()
+GAIN_SHAPES = {f.name: tuple(np.shape(getattr(_DEFAULT, f.name)))
+               for f in dataclasses.fields(Gains)}
+MATRIX_GAINS = tuple(k for k, s in GAIN_SHAPES.items() if len(s) == 2)
+DIAGONAL_GAINS = tuple(k for k, s in GAIN_SHAPES.items() if len(s) >= 1)
+
+
+def diagonal_size(name: str) -> int:
+    """Number of diagonal entries of gain ``name`` (0 for a scalar)."""
+    s = GAIN_SHAPES[name]
+    return s[0] if s else 0
+
+
+_GAIN_RE = re.compile(r"^(?:gains\.)?([A-Za-z]\w*)(?:\[(\d+)\])?$")
+
+
+def parse_gain_name(name: str):
+    """``"K"`` → ``("K", None)``, ``"Kk[1]"`` → ``("Kk", 1)``; raises :class:`StudyError`.
+
+    Matrices: the value times the identity, or ``X[i]`` one diagonal entry; vectors: every
+    entry, or ``X[i]`` one; scalars take no index.
+    """
+    m = _GAIN_RE.match(str(name).strip())
+    if not m or m.group(1) not in GAIN_SHAPES:
+        raise StudyError(f"unknown gain name {name!r}; valid: {', '.join(GAIN_SHAPES)} "
+                         f"(matrices/vectors also as e.g. 'K[0]', 'Kk[1]')")
+    g, i = m.group(1), m.group(2)
+    size = diagonal_size(g)
+    if i is not None:
+        i = int(i)
+        if size == 0:
+            raise StudyError(f"gain {g} is a scalar and takes no index, got {name!r}")
+        if i >= size:
+            raise StudyError(f"index {i} out of range for {g} (size {size}) in {name!r}")
+    return g, i
+
+
+def targets(name: str):
+    """The ``(gain, entry)`` pairs that ``name`` sets (entry ``None`` for a scalar)."""
+    g, i = parse_gain_name(name)
+    if i is not None:
+        return [(g, i)]
+    return [(g, j) for j in range(diagonal_size(g))] or [(g, None)]
+
+
+def set_gain(gains, name, values):
+    """``gains`` (NumPy leaves with a leading batch axis ``n``) with ``name`` set to
+    ``values`` (n,); see :func:`parse_gain_name` for the addressing."""
+    g, i = parse_gain_name(name)
+    v = np.asarray(values, np.float64)
+    a = np.array(getattr(gains, g), np.float64)
+    size = diagonal_size(g)
+    if size == 0:
+        a = v.copy()
+    elif i is not None:
+        if g in MATRIX_GAINS:
+            a[:, i, i] = v
+        else:
+            a[:, i] = v
+    elif g in MATRIX_GAINS:
+        a = v[:, None, None] * np.eye(size)
+    else:
+        a = np.repeat(v[:, None], size, 1)
+    return gains.replace(**{g: a})
+
+
+def diagonal(gains, name: str):
+    """The diagonal of gain ``name`` (matrices) or the gain itself (vectors), NumPy float64,
+    leading batch axes kept."""
+    g = np.asarray(getattr(gains, name), np.float64)
+    return np.diagonal(g, axis1=-2, axis2=-1) if name in MATRIX_GAINS else g
+
+
+def set_diagonal(gains, name: str, values):
+    """``gains`` (NumPy leaves, any leading batch axes) with the diagonal of ``name``
+    replaced by ``values`` (..., k); off-diagonal entries are kept."""
+    g = np.array(getattr(gains, name), np.float64)
+    v = np.broadcast_to(np.asarray(values, np.float64), g.shape[:g.ndim - (name in MATRIX_GAINS)])
+    if name in MATRIX_GAINS:
+        k = np.arange(g.shape[-1])
+        g[..., k, k] = v
+    else:
+        g = v.copy()
+    return gains.replace(**{name: g})
+
+
+def parse_range(text: str):
+    """Values from ``"a:b:n"`` (linspace), ``"log:a:b:n"`` (logspace, a, b > 0) or
+    ``"v1,v2,…"``; raises :class:`StudyError` on an empty or malformed range."""
+    s = text.strip()
+    try:
+        if s.startswith("log:"):
+            a, b, n = s[4:].split(":")
+            a, b, n = float(a), float(b), int(n)
+            if a <= 0 or b <= 0:
+                raise StudyError(f"log range needs positive ends, got {text!r}")
+            v = np.geomspace(a, b, n) if n > 0 else np.array([])
+        elif ":" in s:
+            a, b, n = s.split(":")
+            v = np.linspace(float(a), float(b), int(n)) if int(n) > 0 else np.array([])
+        else:
+            v = np.array([float(x) for x in s.split(",") if x.strip()])
+    except ValueError as exc:
+        raise StudyError(f"cannot parse range {text!r}: use a:b:n, log:a:b:n or v1,v2,...") \
+            from exc
+    if v.size == 0:
+        raise StudyError(f"empty range {text!r}")
+    return v

@@ -1,0 +1,78 @@
+"""Where a run's task lies in the arm's workspace (NumPy, batched scenarios or single ones).
+
+:func:`start_clearance` is the obstacle distance ``|d|`` of eq. (1) at ``t = 0``, from the
+forward kinematics ``p(q0) = (l1 sin q1 + l2 sin(q1+q2), -l1 cos q1 - l2 cos(q1+q2))`` (SPEC §1)
+of the true plant: a run starts inside the r-zone when it is below ``obstacle.r``.
+
+:func:`reach_margin` is how far inside the arm's reach ``l1 + l2`` the end effector must stay
+to do the task: the object path over the run's duration, with every point moved to the static
+equilibrium of the impedance filter (eq. 10–11) under the fictitious force of eq. (1). With
+the object at distance ``a`` from the obstacle surface (``a < r`` for the refractory force,
+any ``a`` for the attractive one), the filter holds the end effector on the same ray from the
+obstacle centre at ``a' = a + (r - a) k / (k + K_k)`` (``k`` the force stiffness, ``K_k`` the
+mean of the impedance stiffness diagonal): ``K_k (a' - a) = k (r - a')``. A negative margin
+means the task asks the end effector to leave the workspace.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+PATH_SAMPLES = 721  # points on the traversed arc (at most one full circle: 0.5 degree apart)
+
+
+def _f64(x):
+    return np.asarray(x, np.float64)
+
+
+def end_effector(plant, q):
+    """``p(q)`` (..., 2) in m for joint angles ``q`` (..., 2) and the plant's link lengths."""
+    q = _f64(q)
+    l1, l2 = _f64(plant.l1)[..., None], _f64(plant.l2)[..., None]
+    q1, q12 = q[..., :1], q[..., :1] + q[..., 1:]
+    return np.concatenate([l1 * np.sin(q1) + l2 * np.sin(q12),
+                           -l1 * np.cos(q1) - l2 * np.cos(q12)], -1)
+
+
+def start_clearance(sc):
+    """``|p(q0) - obstacle.center| - obstacle.radius`` (m), shape of the run axes."""
+    p = end_effector(sc.plant, sc.q0)
+    return (np.linalg.norm(p - _f64(sc.obstacle.center), axis=-1) - _f64(sc.obstacle.radius))
+
+
+def started_in_zone(sc):
+    """True where the run starts inside the obstacle's r-zone (``start_clearance < r``)."""
+    return start_clearance(sc) < _f64(sc.obstacle.r)
+
+
+def reach_margin(sc, block=4096):
+    """``l1 + l2 - max_t |p_eq(t)|`` (m) per run (see the module docstring); ``block`` runs
+    are evaluated at a time to bound memory."""
+    batched = np.ndim(sc.q0) == 2
+    n = np.shape(sc.q0)[0] if batched else 1
+    out = np.empty(n)
+    for start in range(0, n, block):
+        sl = slice(start, min(start + block, n))
+        pick = (lambda a: _f64(a)[sl]) if batched else (lambda a: _f64(a)[None])
+        out[sl] = _reach_margin(sc, pick)
+    return out if batched else out[0]
+
+
+def _reach_margin(sc, pick):
+    c = pick(sc.path.center)
+    radius, omega, phase = pick(sc.path.radius), pick(sc.path.omega), pick(sc.path.phase)
+    o, rho = pick(sc.obstacle.center), pick(sc.obstacle.radius)
+    r, k = pick(sc.obstacle.r), pick(sc.obstacle.stiffness)
+    kk = pick(sc.gains.Kk).mean(-1)
+    span = np.sign(omega) * np.minimum(np.abs(omega) * sc.duration, 2 * np.pi)
+    ang = phase[:, None] + span[:, None] * np.linspace(0.0, 1.0, PATH_SAMPLES)[None]
+    s = c[:, None, :] + radius[:, None, None] * np.stack([np.cos(ang), np.sin(ang)], -1)
+    if sc.force_mode != "off":
+        d = s - o[:, None, :]
+        dn = np.maximum(np.linalg.norm(d, axis=-1), 1e-12)
+        a = dn - rho[:, None]
+        eq = a + (r[:, None] - a) * (k / (k + kk))[:, None]
+        moved = np.where(a < r[:, None], eq, a) if sc.force_mode == "refractory" else eq
+        s = o[:, None, :] + ((rho[:, None] + moved) / dn)[..., None] * d
+    reach = pick(sc.plant.l1) + pick(sc.plant.l2)
+    return reach - np.linalg.norm(s, axis=-1).max(-1)
