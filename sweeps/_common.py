@@ -1,5 +1,5 @@
-"""Shared command-line pieces of the sweep scripts (argument groups, distributed start,
-the default uncertainty model, summary writing)."""
+"""Shared command-line pieces of the sweep scripts (argument groups, distributed start, the
+matplotlib backend, error handling)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,6 @@ import argparse
 import contextlib
 import os
 import sys
-
-import numpy as np
 
 
 def add_common_args(p: argparse.ArgumentParser, default_out: str, default_chunk: int):
@@ -25,8 +23,9 @@ def add_common_args(p: argparse.ArgumentParser, default_out: str, default_chunk:
                    help="a run entered the obstacle zone if min clearance < r - margin, m "
                         "(default: 0.01)")
     p.add_argument("--check-step", type=int, default=4, metavar="F",
-                   help="re-run the diverged runs (and a grid's best point) with dt/F to tell "
-                        "integrator-limited results from controller limits (0: skip) "
+                   help="re-run the failed runs (and a grid's best point) with dt/F to tell "
+                        "integrator-limited failures (step_limited) from controller limits "
+                        "(controller_divergence); 0: skip, failures are not_checked "
                         "(default: 4)")
     p.add_argument("--resume", action="store_true",
                    help="continue from the chunks saved in --out (config must match)")
@@ -51,7 +50,7 @@ def add_common_args(p: argparse.ArgumentParser, default_out: str, default_chunk:
 
 def start(args):
     """Before any JAX work: set the CPU host-device count, start jax.distributed if asked,
-    and enable x64 if asked."""
+    enable x64 if asked, and select matplotlib's file-only backend."""
     if args.host_devices < 1:
         fail("--host-devices must be >= 1")
     flags = os.environ.get("XLA_FLAGS", "")
@@ -69,36 +68,10 @@ def start(args):
         init_distributed(**kw)
     if args.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only, no screen; before any pyplot import
     return jax.process_index() == 0
-
-
-def default_model(spread: float = 1.0):
-    """The default uncertainty of the paper scenario (spreads times ``spread``).
-
-    True plant: each of m1, m2, lc1, lc2, I1, I2 uniform ±20 %, a tip payload uniform in
-    [0, 1] kg; the controller's theta_hat(0) uniform in [0.6, 1.4] theta (about 40 %
-    uncertainty, SPEC §7); initial joints normal, 3 deg; object path centre normal 1 cm,
-    radius ±10 %, speed ±20 %; obstacle centre normal 1 cm; true camera depth ±10 % and
-    scale log-normal 5 % (the controller keeps the nominal camera: calibration error).
-    """
-    from jaxvs import Plant, theta_from_plant
-    from jaxvs.uncertainty import LogNormal, Normal, Uniform, UncertaintyModel
-
-    s = float(spread)
-    theta = np.asarray(theta_from_plant(Plant()), np.float64)
-    d = {f"plant.{k}": Uniform(20 * s) for k in ("m1", "m2", "lc1", "lc2", "I1", "I2")}
-    d.update({
-        "plant.payload": Uniform(low=0.0, high=1.0 * s),
-        "theta_hat0": Uniform(low=(1 - 0.4 * s) * theta, high=(1 + 0.4 * s) * theta),
-        "q0": Normal(np.radians(3.0) * s),
-        "path.center": Normal(0.01 * s),
-        "path.radius": Uniform(10 * s),
-        "path.omega": Uniform(20 * s),
-        "obstacle.center": Normal(0.01 * s),
-        "camera.depth": Uniform(10 * s),
-        "camera.scale": LogNormal(0.05 * s),
-    })
-    return UncertaintyModel(d)
 
 
 @contextlib.contextmanager

@@ -4,9 +4,12 @@ Monte Carlo sample at every point.
 
 Axes are NAME=RANGE: NAME one of Lambda, K, Gamma, L (value times identity, or one diagonal
 entry as K[0]), Mm, Bb, Kk (both entries, or Kk[1]), b0, b1; RANGE a:b:n (linspace),
-log:a:b:n (logspace) or v1,v2,... Writes into --out: summary.json (best point under the
-stated criterion and headline figures; host/device facts and timings under "run_info"),
-points.csv (every grid point with its metrics), runs.csv (every run), gain_grid_heatmap.png
+log:a:b:n (logspace) or v1,v2,... Failed runs are re-run at dt/F and classed
+(controller_divergence, step_limited, started_in_zone, unreachable, not_checked;
+jaxvs.studies.failures). Writes into --out: summary.json (best point under the stated
+criterion, headline figures and failure classes; host/device facts and timings under
+"run_info"), points.csv (every grid point with its metrics and failure-class counts),
+runs.csv (every run, with its failure class), gain_grid_heatmap.png
 (2-D product grids) or gain_grid_lines.png (1-D grids, --mode one_at_a_time),
 study_config.json and chunks/ (resume data).
 
@@ -27,8 +30,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import (add_common_args, default_model, fail, require_complete,  # noqa: E402
-                     script_errors, start, study_options)
+from _common import (add_common_args, fail, require_complete, script_errors,  # noqa: E402
+                     start, study_options)
 
 DEFAULT_AXES = ["Lambda=log:2:200:16", "K=log:10:1000:16"]
 
@@ -76,7 +79,7 @@ def main(argv=None):
         if args.mc_runs < 0:
             fail("--mc-runs must be >= 0")
         base = jaxvs.paper_scenario(duration=args.duration, dt=args.dt, dtype=args.dtype)
-        model = default_model(args.spread) if args.mc_runs else None
+        model = studies.default_model(args.spread) if args.mc_runs else None
         grid, res = studies.gain_grid(base, axes, mode=args.mode, model=model,
                                       mc_runs=args.mc_runs, **study_options(args))
     require_complete(res)
@@ -84,12 +87,14 @@ def main(argv=None):
         return 0
 
     out = Path(args.out)
-    table = studies.grid_table(grid, res, zone_margin=args.zone_margin)
+    failures = studies.check_failures(grid, res, factor=args.check_step, chunk=args.chunk,
+                                      progress=not args.no_progress)
+    table = studies.grid_table(grid, res, zone_margin=args.zone_margin, failures=failures)
     best = studies.best_point(table, metric=args.metric)
     criterion = (f"lowest mean {args.metric} over the point's runs among points with no "
                  f"diverged run and no zone entry (min clearance >= r - {args.zone_margin} m)")
     write_text(out / "points.csv", studies.table_csv(table))
-    runs = studies.runs_table(res)
+    runs = studies.runs_table(res, failures=failures)
     p, j = np.divmod(runs["run"], grid.runs_per_point)
     runs = {"run": runs.pop("run"), "point": p, "sample": j,
             **{a: v[p] for a, v in grid.points.items()}, **runs}
@@ -109,17 +114,17 @@ def main(argv=None):
             files.append("gain_grid_lines.png")
 
     check = None
-    if args.check_step:  # the best point and every diverged point
-        check = _step_check(studies, grid, table, best, args)
+    if args.check_step:  # the failed runs (above) and the best point
+        check = _step_check(studies, grid, table, best, failures, args)
         if check["diverged_points"]:
-            print(f"step check: of {check['diverged_points']} points that diverged at dt="
-                  f"{args.dt:g} s, {check['diverged_points_ok_at_fine_step']} run without "
-                  f"divergence at dt/{args.check_step} (integrator-limited)")
+            print(f"step check: of {check['diverged_points']} points with a run that failed "
+                  f"at dt={args.dt:g} s, {check['diverged_points_ok_at_fine_step']} run "
+                  f"without failure at dt/{args.check_step} (integrator-limited)")
         if best is not None:
             print(f"step check: best point mean {args.metric} {check['best_metric_dt']:.4g} at "
                   f"dt, {check['best_metric_fine']:.4g} at dt/{args.check_step}")
 
-    all_runs = studies.summarize(res.metrics, zone_margin=args.zone_margin)
+    all_runs = studies.summarize(res.metrics, zone_margin=args.zone_margin, failures=failures)
     info = run_info()
     info["command"] = " ".join(["python", "sweeps/gain_grid.py", *sys.argv[1:]])
     info["timings"] = {**res.timings, "wall_s": time.perf_counter() - t0,
@@ -130,8 +135,12 @@ def main(argv=None):
         "n_runs": grid.n_runs, "criterion": criterion, "best_point": best,
         "n_points_with_divergence": int((table["frac_diverged"] > 0).sum()),
         "n_points_with_zone_entry": int((table["frac_zone_entered"] > 0).sum()),
+        "n_points_with_controller_divergence": int((table["n_controller_divergence"] > 0).sum()),
         "step_check": check,
-        "all_runs": {k: all_runs[k] for k in ("frac_diverged", "diverged_reasons",
+        "failure_classes": all_runs["failure_classes"],
+        "started_in_zone": all_runs["started_in_zone"],
+        "all_runs": {k: all_runs[k] for k in ("frac_diverged", "frac_controller_divergence",
+                                              "step_checked", "diverged_reasons",
                                               "frac_zone_entered")},
         "files": files, "run_info": info})
     if best is None:
@@ -144,26 +153,23 @@ def main(argv=None):
     return 0
 
 
-def _step_check(studies, grid, table, best, args):
-    """Re-run the best point and the diverged points at dt / --check-step."""
+def _step_check(studies, grid, table, best, failures, args):
+    """Points whose failed runs all run at dt / --check-step, and the best point's runs
+    re-run at dt / --check-step."""
     diverged = np.flatnonzero(table["frac_diverged"] > 0)
-    pts = diverged if best is None else np.concatenate([[best["point"]], diverged])
-    runs = (pts[:, None] * grid.runs_per_point + np.arange(grid.runs_per_point)).reshape(-1)
-    m = studies.step_check(grid, runs, factor=args.check_step, chunk=args.chunk,
-                           progress=not args.no_progress)
+    classes = failures.classes.reshape(grid.n_points, grid.runs_per_point)
+    limited = [p for p in diverged
+               if np.all((classes[p] == "ok") | (classes[p] == "step_limited"))]
     out = {"factor": args.check_step, "dt_fine": args.dt / args.check_step,
-           "diverged_points": int(diverged.size)}
-    if m is None:
-        out["diverged_points_ok_at_fine_step"] = 0
-        return out
-    point = runs // grid.runs_per_point
-    ok = np.asarray(m["status"]) == 0
-    out["diverged_points_ok_at_fine_step"] = int(sum(ok[point == p].all() for p in diverged))
+           "diverged_points": int(diverged.size),
+           "diverged_points_ok_at_fine_step": len(limited)}
     if best is not None:
-        sel = point == best["point"]
+        runs = best["point"] * grid.runs_per_point + np.arange(grid.runs_per_point)
+        m = studies.step_check(grid, runs, factor=args.check_step, chunk=args.chunk,
+                               progress=not args.no_progress)
         out["best_metric_dt"] = float(best[f"mean_{args.metric}"])
-        out["best_metric_fine"] = float(np.mean(np.asarray(m[args.metric])[sel]))
-        out["best_diverged_at_fine_step"] = bool(not ok[sel].all())
+        out["best_metric_fine"] = float(np.mean(np.asarray(m[args.metric])))
+        out["best_diverged_at_fine_step"] = bool(np.any(np.asarray(m["status"]) != 0))
     return out
 
 

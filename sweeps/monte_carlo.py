@@ -3,8 +3,11 @@
 
 Samples the true plant, payload, initial estimate, initial joints, object path, obstacle
 position and camera (see --help for the model), streams the runs in chunks over all devices,
-and writes into --out: summary.json (headline figures; host/device facts and timings under
-"run_info"), runs.csv (every run: sampled values, metrics, failure reason), percentiles.csv,
+re-runs the failed runs at dt/F and classes every failure (controller_divergence,
+step_limited, started_in_zone, unreachable, not_checked; jaxvs.studies.failures), and writes
+into --out: summary.json (headline figures, failure classes; host/device facts and timings
+under "run_info"), runs.csv (every run: sampled values, metrics, failure reason, start
+clearance and failure class), percentiles.csv,
 trajectories.npz (decimated trajectories of the nominal, the worst and --traj-runs runs),
 monte_carlo_ecdf.png, monte_carlo_hist.png, monte_carlo_worst.png, study_config.json and
 chunks/ (resume data).
@@ -24,13 +27,20 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import (add_common_args, default_model, fail, require_complete,  # noqa: E402
-                     script_errors, start, study_options)
+from _common import (add_common_args, fail, require_complete, script_errors,  # noqa: E402
+                     start, study_options)
+
+
+def model_text():
+    """The default uncertainty model as the help text and summary.json state it."""
+    from jaxvs.studies import default_model
+
+    return " ".join(default_model.__doc__.split("\n\n")[1].split())
 
 
 def parse(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                epilog=default_model.__doc__,
+                                epilog="Uncertainty model: " + model_text(),
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     add_common_args(p, default_out="results/monte_carlo", default_chunk=250)
     p.add_argument("--runs", type=int, default=1000, help="number of runs (default: 1000)")
@@ -62,7 +72,7 @@ def main(argv=None):
         if args.save_every < 1 or args.worst < 0:
             fail("--save-every must be >= 1 and --worst >= 0")
         base = jaxvs.paper_scenario(duration=args.duration, dt=args.dt, dtype=args.dtype)
-        model = default_model(args.spread)
+        model = studies.default_model(args.spread)
         t0 = time.perf_counter()
         mc, res = studies.monte_carlo(base, model, args.runs, **study_options(args))
     require_complete(res)
@@ -71,7 +81,9 @@ def main(argv=None):
 
     out = Path(args.out)
     m = res.metrics
-    summary = studies.summarize(m, zone_margin=args.zone_margin)
+    failures = studies.check_failures(mc, res, factor=args.check_step, chunk=args.chunk,
+                                      progress=not args.no_progress)
+    summary = studies.summarize(m, zone_margin=args.zone_margin, failures=failures)
     t1 = time.perf_counter()
     worst = studies.worst_runs(m, args.worst)
     replay = sorted(set(worst.tolist()) | set(traj_runs))
@@ -87,29 +99,21 @@ def main(argv=None):
     t_replay = time.perf_counter() - t1
 
     check = None
-    diverged = np.flatnonzero(np.asarray(m["status"]) != 0)
-    if args.check_step and diverged.size:
-        fine = studies.step_check(mc, diverged, factor=args.check_step, chunk=args.chunk,
-                                  progress=not args.no_progress)
-        ok = int((np.asarray(fine["status"]) == 0).sum())
+    if failures.factor and failures.checked.size:
+        ok = int((np.asarray(failures.fine["status"]) == 0).sum())
         check = {"factor": args.check_step, "dt_fine": args.dt / args.check_step,
-                 "diverged_runs": int(diverged.size), "ok_at_fine_step": ok,
-                 "frac_diverged_at_fine_step": (diverged.size - ok) / args.runs}
-        print(f"step check: of {diverged.size} runs that diverged at dt={args.dt:g} s, {ok} run "
-              f"without divergence at dt/{args.check_step} (integrator-limited)")
+                 "diverged_runs": int(failures.checked.size), "ok_at_fine_step": ok,
+                 "frac_diverged_at_fine_step": (failures.checked.size - ok) / args.runs}
+        print(f"step check: of {failures.checked.size} runs that failed at dt={args.dt:g} s, "
+              f"{ok} run without failure at dt/{args.check_step}")
 
-    table = studies.runs_table(res, sorted(model.dists), mc.build)
+    table = studies.runs_table(res, sorted(model.dists), mc.build, failures=failures)
     write_text(out / "runs.csv", studies.table_csv(table))
-    pct = {"metric": list(summary["metrics"])}
-    for key in next(v for v in summary["metrics"].values() if v):
-        pct[key] = [None if v is None else v[key] for v in summary["metrics"].values()]
-    write_text(out / "percentiles.csv", studies.table_csv(pct))
+    write_text(out / "percentiles.csv", studies.table_csv(studies.percentiles_table(summary)))
     if trajs is not None:
         write_npz(out / "trajectories.npz", runs=np.asarray(replay),
-                  nominal_t=nominal.t[0], nominal_ee=nominal.ee[0],
-                  nominal_xi_err=nominal.xi_err[0], nominal_target=nominal.target[0],
-                  **{f"{k}": getattr(trajs, k) for k in ("t", "q", "dq", "theta_hat", "xi_err",
-                                                          "ee", "target", "tau", "clearance")})
+                  **{f"nominal_{k}": getattr(nominal, k)[0] for k in studies.TRAJECTORY_FIELDS},
+                  **{k: getattr(trajs, k) for k in studies.TRAJECTORY_FIELDS})
     files = ["summary.json", "runs.csv", "percentiles.csv", "study_config.json"]
     if trajs is not None:
         files.append("trajectories.npz")
@@ -123,10 +127,11 @@ def main(argv=None):
             sel = [replay.index(i) for i in worst]
             sub = jax.tree_util.tree_map(lambda a: a[np.asarray(sel)], trajs)
             labels = [f"run {i}: ISE {m['ise'][i]:.3g}, "
-                      f"{jaxvs.describe_status(m['status'][i])}" for i in worst]
-            fig = study_plots.worst_runs(nominal, sub, labels,
-                                         obstacle=(np.asarray(base.obstacle.center),
-                                                   float(base.obstacle.r)))
+                      f"{jaxvs.describe_status(m['status'][i])} ({failures.classes[i]})"
+                      for i in worst]
+            fig = study_plots.worst_runs_figure(
+                nominal, sub, labels,
+                obstacle=(np.asarray(base.obstacle.center), float(base.obstacle.r)))
             savefig(fig, out / "monte_carlo_worst.png", dpi=110)
             files.append("monte_carlo_worst.png")
 
@@ -135,19 +140,35 @@ def main(argv=None):
     info["timings"] = {**res.timings, "replay_s": t_replay,
                        "wall_s": time.perf_counter() - t0,
                        "chunks_loaded": res.chunks_loaded, "chunks_run": res.chunks_run}
+    headline = _headline(summary, failures.factor)
     write_json(out / "summary.json", {
-        "study": "monte_carlo", "config": res.config, "uncertainty_model": default_model.__doc__.split("\n\n")[1]
-        .replace("\n   ", "").strip(),
-        "nominal": nominal_metrics, **summary, "step_check": check,
+        "study": "monte_carlo", "config": res.config, "uncertainty_model": model_text(),
+        "nominal": nominal_metrics, "headline": headline, **summary, "step_check": check,
         "worst_runs": [{"run": int(i), "reason": jaxvs.describe_status(m["status"][i]),
+                        "failure_class": str(failures.classes[i]),
                         **{k: m[k][i] for k in studies.METRIC_NAMES}} for i in worst],
         "files": files, "run_info": info})
     h = summary["metrics"]
-    print(f"{summary['n_runs']} runs: {summary['frac_diverged']:.2%} diverged, "
-          f"{summary['frac_zone_entered']:.2%} entered the zone; ISE p50 "
-          f"{h['ise']['p50']:.4g} p95 {h['ise']['p95']:.4g} px² s; max_err p95 "
-          f"{h['max_err']['p95']:.3g} px; wrote {out}")
+    cls = summary["failure_classes"]
+    print(f"{summary['n_runs']} runs: {headline['frac_divergence']:.2%} {headline['what']}; "
+          f"failures by class "
+          + ", ".join(f"{k} {v}" for k, v in cls.items())
+          + f"; {summary['started_in_zone']} started in the zone; "
+          f"{summary['frac_zone_entered']:.2%} entered the zone")
+    if h["ise"] is not None:
+        print(f"ISE p50 {h['ise']['p50']:.4g} p95 {h['ise']['p95']:.4g} px² s; max_err p95 "
+              f"{h['max_err']['p95']:.3g} px; wrote {out}")
     return 0
+
+
+def _headline(summary, factor):
+    """The divergence figure to quote: step-checked when a step check was made."""
+    if factor:
+        return {"frac_divergence": summary["frac_controller_divergence"],
+                "what": f"controller divergence (still fails at dt/{factor})",
+                "step_checked": True}
+    return {"frac_divergence": summary["frac_diverged"],
+            "what": "failed at dt (not step-checked)", "step_checked": False}
 
 
 if __name__ == "__main__":

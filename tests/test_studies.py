@@ -2,7 +2,7 @@
 divergence handling, sharding over 2 devices, and input errors before compilation.
 
 Every study here uses 0.5 s runs and chunks of 4 runs, so they share one compiled
-executable (the cache in jaxvs.studies is keyed by the batch structure and shapes).
+executable (the cache in jaxvs.studies.engine is keyed by the batch structure and shapes).
 """
 
 import json
@@ -12,11 +12,12 @@ import sys
 import textwrap
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
 import jaxvs
-from jaxvs import rollout, studies
+from jaxvs import rollout, studies, workspace
 from jaxvs.uncertainty import (Fixed, LogNormal, Normal, Uniform, UncertaintyError,
                                UncertaintyModel)
 
@@ -191,8 +192,7 @@ def test_bad_input_raises_before_compiling():
 
 def test_gain_addressing():
     g = jaxvs.Gains()
-    batched = studies.jax.tree_util.tree_map(lambda a: np.broadcast_to(a, (2, *np.shape(a))),
-                                             g)
+    batched = jax.tree_util.tree_map(lambda a: np.broadcast_to(a, (2, *np.shape(a))), g)
     out = studies.set_gain(batched, "K[1]", [7.0, 8.0])
     np.testing.assert_array_equal(out.K[:, 1, 1], [7.0, 8.0])
     np.testing.assert_array_equal(out.K[:, 0, 0], [100.0, 100.0])
@@ -242,3 +242,89 @@ def test_step_check_tells_integrator_limits_from_controller_limits():
     # ISE is a left-rectangle sum (first order in dt) of an error falling fast from 108 px in
     # these 50 ms: dt and dt/4 differ by 0.5 %.
     np.testing.assert_allclose(fine["ise"][0], res.metrics["ise"][0], rtol=1e-2)
+
+
+def _start_clearance(batch):
+    """|p(q0) - c| - rho (m) from the forward kinematics of SPEC §1, written out here."""
+    q1, q2 = batch.q0[:, 0], batch.q0[:, 1]
+    l1, l2 = batch.plant.l1, batch.plant.l2
+    p = np.stack([l1 * np.sin(q1) + l2 * np.sin(q1 + q2),
+                  -l1 * np.cos(q1) - l2 * np.cos(q1 + q2)], -1)
+    return np.linalg.norm(p - batch.obstacle.center, axis=-1) - batch.obstacle.radius
+
+
+def test_failure_classes_tell_step_limits_from_controller_limits():
+    """The 50 ms runs of the step-check test (same compiled programs): Lambda = 147 fails at
+    dt only (step_limited), Lambda = 3000 at dt / 4 too (controller_divergence)."""
+    base = jaxvs.paper_scenario(duration=0.05)
+    grid, res = studies.gain_grid(base, {"Lambda": np.array([15.0, 147.0, 3000.0])}, chunk=4,
+                                  progress=False)
+    f = studies.check_failures(grid, res, factor=4, chunk=4)
+    assert list(f.classes) == ["ok", "step_limited", "controller_divergence"]
+    assert f.counts() == {"controller_divergence": 1, "step_limited": 1, "started_in_zone": 0,
+                          "unreachable": 0, "not_checked": 0}
+    assert list(f.checked) == [1, 2] and list(f.fine_status() == 0) == [False, True, False]
+    rep = studies.summarize(res.metrics, failures=f)
+    assert rep["n_diverged"] == 2 and rep["n_controller_divergence"] == 1
+    assert rep["frac_controller_divergence"] == pytest.approx(1 / 3)
+    assert rep["started_in_zone"] == 0 and rep["failure_classes"] == f.counts()
+    table = studies.grid_table(grid, res, failures=f)
+    assert list(table["n_step_limited"]) == [0, 1, 0]
+    assert list(table["n_controller_divergence"]) == [0, 0, 1]
+    runs = studies.runs_table(res, failures=f)
+    assert list(runs["failure_class"]) == list(f.classes)
+    # Without a step check the failures are not told apart.
+    unchecked = studies.check_failures(grid, res, factor=0)
+    assert list(unchecked.classes) == ["ok", "not_checked", "not_checked"]
+    assert unchecked.fine is None
+
+
+def test_runs_started_in_the_zone_are_classed_apart():
+    """q0 with 3 deg noise and no redraw: runs 0, 2 and 7 of seed 2 start inside the r-zone.
+    With Lambda = 147 over 50 ms (as above) every run but one fails at dt; the ones that
+    started in the zone are started_in_zone whatever the step check says (runs 0 and 7 also
+    fail at dt / 4), the others step_limited."""
+    base = jaxvs.paper_scenario(duration=0.05, gains=jaxvs.Gains(Lambda=147.0 * np.eye(2)))
+    model = UncertaintyModel({"q0": Normal(np.radians(3.0))})
+    mc, res = studies.monte_carlo(base, model, 8, seed=2, chunk=4, progress=False)
+    f = studies.check_failures(mc, res, factor=4, chunk=4)
+    batch = mc.build(np.arange(8))
+    in_zone = _start_clearance(batch) < batch.obstacle.r
+    assert list(np.flatnonzero(in_zone)) == [0, 2, 7]
+    np.testing.assert_allclose(f.start_clearance, _start_clearance(batch), rtol=1e-12)
+    failed = res.metrics["status"] != 0
+    assert failed[in_zone].all() and failed.sum() == 7
+    assert list(f.classes[in_zone]) == ["started_in_zone"] * 3
+    assert set(f.classes[failed & ~in_zone]) == {"step_limited"}
+    assert np.any(f.fine_status()[in_zone] != 0)  # would be controller_divergence otherwise
+    rep = studies.summarize(res.metrics, failures=f)
+    assert rep["started_in_zone"] == 3 and rep["failure_classes"]["started_in_zone"] == 3
+    assert rep["n_controller_divergence"] == 0
+
+
+def test_default_model_starts_every_run_outside_the_zone():
+    """Sampling only (no simulation), 2000 draws, the revision-2 circle centre."""
+    base = jaxvs.paper_scenario(path=jaxvs.CirclePath(center=np.array([0.5, -0.45])))
+    model = studies.default_model()
+    batch = model.sample(base, 0, np.arange(2000))
+    clearance = _start_clearance(batch)
+    assert np.all(clearance >= batch.obstacle.r + studies.START_MARGIN)
+    assert not np.any(workspace.started_in_zone(batch))
+    # Without the redraw about 40 % of these starts lie in the zone; the others keep their q0.
+    free = UncertaintyModel(model.dists).sample(base, 0, np.arange(2000))
+    moved = _start_clearance(free) < free.obstacle.r + studies.START_MARGIN
+    assert 0.3 < moved.mean() < 0.5
+    np.testing.assert_array_equal(batch.q0[~moved], free.q0[~moved])
+    for name in ("plant.m1", "obstacle.center", "path.center"):  # only q0 is redrawn
+        from jaxvs.uncertainty import get_field
+        np.testing.assert_array_equal(get_field(batch, name), get_field(free, name))
+    # Keyed: a run's redraw does not depend on the batch it is drawn in.
+    part = model.sample(base, 0, np.arange(1500, 1600))
+    np.testing.assert_array_equal(part.q0, batch.q0[1500:1600])
+    # The path, moved out of the r-zone, stays in reach for all but a few runs (those are
+    # classed unreachable if they fail).
+    assert np.mean(workspace.reach_margin(batch) < 0) < 0.005
+    with pytest.raises(UncertaintyError, match="random q0"):
+        UncertaintyModel({"q0": Fixed([0.5, 0.8])}, start_margin=0.0)
+    with pytest.raises(UncertaintyError, match="start_margin"):
+        UncertaintyModel(model.dists, start_margin=-1.0)

@@ -1,0 +1,55 @@
+"""Batched studies: Monte Carlo robustness and gain grids, streamed in chunks over devices.
+
+``engine``: chunked, sharded streaming with resume and a compile cache (:func:`run_study`);
+``monte_carlo``: :class:`MonteCarlo`, :func:`monte_carlo` and the default uncertainty model;
+``grid``: :class:`GainGrid`, :func:`gain_grid`; ``failures``: the step check and the failure
+classes; ``reports``: headline figures and tables. Gain names and ranges are
+:mod:`jaxvs.gains`, batch helpers :mod:`jaxvs.batching`.
+"""
+
+from ..batching import concat as concat_batches
+from ..errors import StudyError as StudyError
+from ..gains import parse_gain_name as parse_gain_name
+from ..gains import parse_range as parse_range
+from ..gains import set_gain as set_gain
+from ..records import METRIC_NAMES as METRIC_NAMES
+from ..records import TRAJECTORY_FIELDS as TRAJECTORY_FIELDS
+from .engine import StudyResult as StudyResult
+from .engine import constant_build as constant_build
+from .engine import init_distributed as init_distributed
+from .engine import run_study as run_study
+from .engine import simulate_runs as simulate_runs
+from .failures import FAILURE_CLASSES as FAILURE_CLASSES
+from .failures import Failures as Failures
+from .failures import check_failures as check_failures
+from .failures import classify as classify
+from .failures import step_check as step_check
+from .grid import GainGrid as GainGrid
+from .grid import gain_grid as gain_grid
+from .grid import grid_points as grid_points
+from .monte_carlo import START_MARGIN as START_MARGIN
+from .monte_carlo import MonteCarlo as MonteCarlo
+from .monte_carlo import default_model as default_model
+from .monte_carlo import monte_carlo as monte_carlo
+from .monte_carlo import plant_batch as plant_batch
+from .reports import BEST_CRITERION as BEST_CRITERION
+from .reports import PERCENTILES as PERCENTILES
+from .reports import REPORT_METRICS as REPORT_METRICS
+from .reports import ZONE_MARGIN as ZONE_MARGIN
+from .reports import best_point as best_point
+from .reports import grid_table as grid_table
+from .reports import percentiles_table as percentiles_table
+from .reports import runs_table as runs_table
+from .reports import summarize as summarize
+from .reports import table_csv as table_csv
+from .reports import worst_runs as worst_runs
+from .reports import zone_entered as zone_entered
+
+__all__ = ["BEST_CRITERION", "FAILURE_CLASSES", "METRIC_NAMES", "PERCENTILES", "REPORT_METRICS",
+           "START_MARGIN", "TRAJECTORY_FIELDS", "ZONE_MARGIN", "Failures", "GainGrid",
+           "MonteCarlo", "StudyError", "StudyResult", "best_point", "check_failures",
+           "classify", "concat_batches", "constant_build", "default_model", "gain_grid",
+           "grid_points", "grid_table", "init_distributed", "monte_carlo", "parse_gain_name",
+           "parse_range", "percentiles_table", "plant_batch", "run_study", "runs_table",
+           "set_gain", "simulate_runs", "step_check", "summarize", "table_csv", "worst_runs",
+           "zone_entered"]

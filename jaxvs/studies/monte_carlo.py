@@ -1,0 +1,111 @@
+"""Monte Carlo robustness studies: a base scenario, an uncertainty model and a seed; the
+default uncertainty of the paper scenario; batches of Monte Carlo plants for tuning."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+
+from ..dynamics import Plant, theta_from_plant
+from ..scenario import Scenario, scenario_to_dict, validate
+from ..uncertainty import LogNormal, Normal, UncertaintyModel, Uniform
+from .engine import StudyResult, check_chunk, run_study
+
+START_MARGIN = 0.005  # m: default model, starts at least r + 5 mm from the obstacle surface
+
+
+@dataclasses.dataclass
+class MonteCarlo:
+    """A Monte Carlo study: base scenario, uncertainty model, seed. ``build(indices)`` gives
+    the scenarios of runs ``indices`` (run ``i`` sampled from ``fold_in(PRNGKey(seed), i)``)."""
+
+    base: Scenario
+    model: UncertaintyModel
+    seed: int = 0
+
+    def __post_init__(self):
+        if not isinstance(self.model, UncertaintyModel):
+            self.model = UncertaintyModel(dict(self.model))
+        self.model.check_shapes(self.base)
+        validate(self.base)
+
+    def build(self, indices):
+        return self.model.sample(self.base, jax.random.PRNGKey(self.seed), indices)
+
+    def config(self):
+        return {"study": "monte_carlo", "seed": int(self.seed),
+                "base": scenario_to_dict(self.base), "uncertainty": self.model.describe()}
+
+
+def monte_carlo(base: Scenario, model, n_runs, *, seed=0, chunk=256, out_dir=None,
+                resume=False, overwrite=False, max_chunks=None,
+                progress=True) -> tuple[MonteCarlo, StudyResult]:
+    """Run a Monte Carlo robustness study.
+
+    Args:
+      base: the nominal scenario (unbatched).
+      model: an :class:`~jaxvs.uncertainty.UncertaintyModel` or its ``{field: distribution}``.
+      n_runs: number of runs.
+      seed: run ``i`` is sampled from ``fold_in(PRNGKey(seed), i)``; pixel noise, when the
+        base has some, is keyed by run from ``seed + 1``.
+      chunk: runs per compiled call and per chunk file.
+      out_dir: folder for the config and chunk files (None: keep nothing).
+      resume: continue the study saved in ``out_dir``.
+      overwrite: discard an earlier study's chunks in ``out_dir``.
+      max_chunks: stop after this many new chunks.
+      progress: show a progress bar.
+
+    Returns:
+      ``(MonteCarlo, StudyResult)``: the study (``build`` replays its runs) and its metrics.
+    """
+    check_chunk(chunk)
+    mc = MonteCarlo(base, model, seed)
+    res = run_study(mc.build, n_runs, chunk=chunk, config=mc.config(), out_dir=out_dir,
+                    resume=resume, overwrite=overwrite, max_chunks=max_chunks,
+                    noise_seed=seed + 1, progress=progress, desc="monte carlo")
+    return mc, res
+
+
+def default_model(spread: float = 1.0, start_margin: float = START_MARGIN) -> UncertaintyModel:
+    """The default uncertainty of the paper scenario (spreads times ``spread``).
+
+    True plant: each of m1, m2, lc1, lc2, I1, I2 uniform ±20 %, a tip payload uniform in
+    [0, 1] kg; the controller's theta_hat(0) uniform in [0.6, 1.4] theta (about 40 %
+    uncertainty, SPEC §7); initial joints normal, 3 deg, conditioned on the start: a run
+    whose end effector would start closer than r + 5 mm to the obstacle surface draws its
+    joints again (keyed by run and attempt), so no run starts inside the r-zone (the nominal
+    start lies r + 9.8 mm away); object path centre normal 1 cm, radius ±10 %, speed ±20 %;
+    obstacle centre normal 1 cm; true camera depth ±10 % and scale log-normal 5 % (the
+    controller keeps the nominal camera: calibration error).
+
+    The obstacle and path draws are not conditioned: the few runs whose path, moved out of
+    the r-zone, leaves the arm's reach are told apart when they fail (``unreachable``,
+    :mod:`jaxvs.studies.failures`). ``start_margin`` (m) replaces the 5 mm.
+    """
+    s = float(spread)
+    theta = np.asarray(theta_from_plant(Plant()), np.float64)
+    d = {f"plant.{k}": Uniform(20 * s) for k in ("m1", "m2", "lc1", "lc2", "I1", "I2")}
+    d.update({
+        "plant.payload": Uniform(low=0.0, high=1.0 * s),
+        "theta_hat0": Uniform(low=(1 - 0.4 * s) * theta, high=(1 + 0.4 * s) * theta),
+        "q0": Normal(np.radians(3.0) * s),
+        "path.center": Normal(0.01 * s),
+        "path.radius": Uniform(10 * s),
+        "path.omega": Uniform(20 * s),
+        "obstacle.center": Normal(0.01 * s),
+        "camera.depth": Uniform(10 * s),
+        "camera.scale": LogNormal(0.05 * s),
+    })
+    return UncertaintyModel(d, start_margin=start_margin)
+
+
+def plant_batch(base: Scenario, seed: int, n: int, percent: float = 20.0) -> Scenario:
+    """``n`` Monte Carlo plants around ``base``: ``m1, m2, lc1, lc2, I1, I2`` each scaled by
+    ``1 + percent/100 · U[-1, 1]``, run ``i`` from ``fold_in(PRNGKey(seed), i)`` (via
+    :class:`~jaxvs.uncertainty.UncertaintyModel`); ``theta_hat0`` stays the controller's
+    nominal prior (SPEC §7)."""
+    model = UncertaintyModel({f"plant.{k}": Uniform(percent)
+                              for k in ("m1", "m2", "lc1", "lc2", "I1", "I2")})
+    return model.sample(base, int(seed), np.arange(n))
