@@ -83,8 +83,9 @@ def parse_args(argv=None):
 
 
 def _gains_json(gains):
-    return {k: np.asarray(getattr(gains, k), np.float64).tolist()
-            for k in ("Lambda", "K", "Gamma", "L", "Mm", "Bb", "Kk", "b0", "b1")}
+    from jaxvs.gains import GAIN_SHAPES
+
+    return {k: np.asarray(getattr(gains, k), np.float64).tolist() for k in GAIN_SHAPES}
 
 
 def _plot_loss(hist, grid, path_list, savefig):
@@ -153,6 +154,7 @@ def main(argv=None):
 
     from jaxvs import simulate
     from jaxvs._io import run_info, savefig, write_json, write_text
+    from jaxvs.records import METRIC_NAMES
     from jaxvs.scenario import paper_scenario
     from jaxvs.tuning import (Objective, evaluate, grid_search, parametrize, plant_batch,
                               tune)
@@ -161,10 +163,10 @@ def main(argv=None):
     base = paper_scenario()
     objective = Objective(w_ise=args.w_ise, w_effort=args.w_effort, w_zone=args.w_zone,
                           horizon=args.horizon, checkpoint_every=args.checkpoint_every).check()
-    pmap = parametrize(args.tune, base, transform=args.transform, shared=args.shared)
+    parametrization = parametrize(args.tune, base, transform=args.transform, shared=args.shared)
     train = plant_batch(base, args.seed, args.batch, args.spread)
     held = plant_batch(base, args.heldout_seed, args.heldout, args.spread)
-    print(f"tuning {pmap.size} scalars ({args.tune}{', shared' if args.shared else ''}) on "
+    print(f"tuning {parametrization.size} scalars ({args.tune}{', shared' if args.shared else ''}) on "
           f"{args.batch} plants (±{args.spread:g} %, seed {args.seed}), horizon "
           f"{args.horizon:g} s, {args.iters} iterations, mode {args.mode}", flush=True)
 
@@ -173,7 +175,7 @@ def main(argv=None):
     def log(i, val, info):
         tqdm.write(f"iter {i:3d}  J = {val:.5f}  masked = {int(info['n_masked'])}")
 
-    res = tune(train, pmap=pmap, objective=objective, iters=args.iters, lr=args.lr,
+    res = tune(train, parametrization=parametrization, objective=objective, iters=args.iters, lr=args.lr,
                schedule=args.schedule, clip=args.clip, mode=args.mode,
                progress=not args.no_progress, callback=log)
     h = res.history
@@ -186,19 +188,22 @@ def main(argv=None):
     if not args.no_grid:
         print(f"grid sweep: at most {args.iters} points x {args.batch} plants (at most the "
               f"{res.n_simulations} closed-loop simulations of the gradient run)", flush=True)
-        grid = grid_search(pmap, train, objective, budget=args.iters, span=args.grid_span,
-                           tied=not args.grid_per_entry)
+        grid = grid_search(parametrization, train, objective, budget=args.iters,
+                           span=args.grid_span, tied=not args.grid_per_entry,
+                           progress=not args.no_progress)
         kind = "per entry" if not grid["tied"] else "one factor per gain"
         print(f"grid counts {grid['counts']} ({kind}): {grid['n_points']} points, "
               f"{grid['n_simulations']} simulations; best training J = {grid['objective']:.4f}",
               flush=True)
 
     t_eval = time.perf_counter()
-    candidates = {"paper": pmap.init, "tuned": res.params}
+    candidates = {"paper": parametrization.init, "tuned": res.params}
     if grid is not None:
         candidates["grid_best"] = grid["params"]
-    heldout = {k: evaluate(p, held, objective, pmap) for k, p in candidates.items()}
-    training = {k: evaluate(p, train, objective, pmap) for k, p in candidates.items()}
+    heldout = {k: evaluate(p, held, objective, parametrization)
+               for k, p in candidates.items()}
+    training = {k: evaluate(p, train, objective, parametrization)
+                for k, p in candidates.items()}
     eval_s = time.perf_counter() - t_eval
 
     print(f"\nheld-out plants (seed {args.heldout_seed}, n = {args.heldout}), horizon "
@@ -212,15 +217,14 @@ def main(argv=None):
               f"{e['n_diverged']:8d}")
 
     # Nominal scenario (paper plant) over --plot-duration, before and after.
-    gains = {k: pmap.apply(p, base.gains) for k, p in candidates.items()}
+    gains = {k: parametrization.apply(p, base.gains) for k, p in candidates.items()}
     nominal = base.replace(duration=float(args.plot_duration))
     save_every = max(1, int(round(0.01 / base.dt)))
     labels = {"paper": "paper gains", "tuned": "gradient-tuned", "grid_best": "grid best"}
     runs = {labels[k]: simulate(nominal.replace(gains=g), save_every=save_every)
             for k, g in gains.items()}
-    nominal_metrics = {k: {f: float(getattr(r.metrics, f)) for f in
-                           ("ise", "effort", "zone_penalty", "max_err", "min_clearance",
-                            "max_tau", "param_error")} | {"status": int(r.metrics.status)}
+    nominal_metrics = {k: {f: float(getattr(r.metrics, f)) for f in METRIC_NAMES
+                           if f not in ("status", "t_fail")} | {"status": int(r.metrics.status)}
                        for k, r in zip(gains, runs.values())}
 
     outs = [args.out] + ([args.docs] if args.docs else [])
@@ -238,7 +242,7 @@ def main(argv=None):
         "objective": {"w_ise": objective.w_ise, "w_effort": objective.w_effort,
                       "w_zone": objective.w_zone, "horizon_s": objective.horizon,
                       "diverged_loss": objective.diverged_loss},
-        "tuned_scalars": pmap.size,
+        "tuned_scalars": parametrization.size,
         "heldout": {"seed": args.heldout_seed, "n": args.heldout,
                     "objective_before": heldout["paper"]["objective"],
                     "objective_after": heldout["tuned"]["objective"],
@@ -257,7 +261,7 @@ def main(argv=None):
         "grid": (None if grid is None else
                  {k: grid[k] for k in ("counts", "tied", "n_points", "n_simulations",
                                        "objective", "run_s")} | {"span": args.grid_span}),
-        "gains": {"paper": pmap.gains_dict(pmap.init), "tuned": res.gains,
+        "gains": {"paper": parametrization.gains_dict(parametrization.init), "tuned": res.gains,
                   "grid_best": None if grid is None else grid["gains"]},
         "nominal": {"duration_s": args.plot_duration, **nominal_metrics},
         "run_info": run_info() | {"eval_s": eval_s,

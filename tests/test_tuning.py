@@ -19,8 +19,8 @@ import pytest
 
 from jaxvs import rollout
 from jaxvs.scenario import paper_scenario
-from jaxvs.tuning import (BatchObjective, GainSpec, Objective, TuningError, grid_counts,
-                          parametrize, tune)
+from jaxvs.tuning import (BatchObjective, GainSpec, Objective, TuningError, evaluate,
+                          grid_counts, grid_search, parametrize, tune)
 
 HORIZON = 0.6  # s
 NEAR, FAR = (0.87, -0.43), (3.0, 3.0)  # obstacle centres, m
@@ -51,15 +51,15 @@ def _batch(center, force_mode="refractory"):
 
 
 @functools.lru_cache(maxsize=None)
-def _pmap():
+def _parametrization():
     return parametrize(SPECS, dtype=np.float64)
 
 
 @functools.lru_cache(maxsize=None)
 def _grad(center, force_mode="refractory", mode="reverse", checkpoint_every=100):
     obj = Objective(horizon=HORIZON, checkpoint_every=checkpoint_every)
-    f = BatchObjective(_pmap(), _batch(center, force_mode), obj, mode=mode)
-    val, g, info = f.value_and_grad(_pmap().init)
+    f = BatchObjective(_parametrization(), _batch(center, force_mode), obj, mode=mode)
+    val, g, info = f.value_and_grad(_parametrization().init)
     return f, float(val), jax.tree_util.tree_map(np.asarray, g), info
 
 
@@ -68,7 +68,7 @@ def _flat(g):
 
 
 def _fd(f):
-    p0 = _pmap().init
+    p0 = _parametrization().init
     out = []
     for s in SPECS:
         for k in range(np.size(p0[s.name])):
@@ -132,10 +132,11 @@ def test_diverging_run_is_masked():
     good, _ = _batch(NEAR)
     # The controller's camera model 60 % too deep: joint speed runs past 100 rad/s at once.
     bad = good.replace(camera_model=good.camera_model.replace(depth=0.8))
-    f_bad = BatchObjective(_pmap(), [good, bad], OBJ)
-    f_ref = BatchObjective(_pmap(), [good, good], OBJ)  # same mean as the batch [good] alone
-    v_bad, g_bad, info = f_bad.value_and_grad(_pmap().init)
-    v_ref, g_ref, _ = f_ref.value_and_grad(_pmap().init)
+    f_bad = BatchObjective(_parametrization(), [good, bad], OBJ)
+    # [good, good] has the same mean as the batch [good] alone.
+    f_ref = BatchObjective(_parametrization(), [good, good], OBJ)
+    v_bad, g_bad, info = f_bad.value_and_grad(_parametrization().init)
+    v_ref, g_ref, _ = f_ref.value_and_grad(_parametrization().init)
     assert int(info["n_masked"]) == 1 and not bool(info["valid"][1])
     assert int(info["metrics"].status[1]) != 0
     g_bad, g_ref = _flat(g_bad), _flat(g_ref)
@@ -146,7 +147,7 @@ def test_diverging_run_is_masked():
 
 
 def test_parametrization_round_trip_and_bounds():
-    pm = _pmap()
+    pm = _parametrization()
     vals = pm.values(pm.init)
     np.testing.assert_allclose(vals["Lambda"], [15, 15], rtol=1e-14)
     np.testing.assert_allclose(vals["Kk"], [30, 30], rtol=1e-14)
@@ -178,7 +179,7 @@ def test_bad_inputs_raise_before_compiling():
     with pytest.raises(TuningError, match="Kk"):  # start value outside its bounds
         parametrize([GainSpec("Kk", lower=40.0)])
     with pytest.raises(TuningError, match="duration"):  # 0.6005 s is not a whole number of steps
-        BatchObjective(_pmap(), sc, Objective(horizon=0.6005))
+        BatchObjective(_parametrization(), sc, Objective(horizon=0.6005))
     with pytest.raises(TuningError, match="w_zone"):
         tune(sc, "Lambda", Objective(w_zone=-1.0), iters=1, progress=False)
     with pytest.raises(TuningError, match="mode"):
@@ -188,7 +189,34 @@ def test_bad_inputs_raise_before_compiling():
 
 def test_tune_reduces_objective_and_reuses_compiled_gradient():
     # Same settings and batch shape as the gradient tests: tune() reuses their compiled program.
-    res = tune(_batch(NEAR), pmap=_pmap(), objective=OBJ, iters=3, lr=0.05, progress=False)
+    res = tune(_batch(NEAR), parametrization=_parametrization(), objective=OBJ, iters=3, lr=0.05,
+               progress=False)
     loss = res.history["loss"]
     assert len(loss) == 3 and np.all(np.isfinite(loss)) and loss[-1] < loss[0]
     assert res.n_simulations == 6 and set(res.gains) == {s.name for s in SPECS}
+
+
+def test_grid_search_runs_the_tuning_objective_through_the_study_engine():
+    # budget 1: the only grid point is the starting gains, so its objective is the batch
+    # objective there (computed from the runs' metrics instead of inside the jitted loss).
+    f = BatchObjective(_parametrization(), _batch(NEAR), OBJ)
+    grid = grid_search(_parametrization(), _batch(NEAR), OBJ, budget=1, progress=False)
+    assert grid["n_points"] == 1 and grid["n_simulations"] == 2
+    assert grid["objective"] == pytest.approx(float(f.value(_parametrization().init)[0]),
+                                              rel=1e-9)
+    assert grid["timings"]["runs_computed"] == 2
+    extra = Objective(horizon=HORIZON, extra=((1.0, _final_q1),))
+    with pytest.raises(TuningError, match="extra"):
+        grid_search(_parametrization(), _batch(NEAR), extra, budget=1)
+
+
+def _final_q1(rollout):
+    return rollout.final.q[0]
+
+
+def test_pmap_keyword_still_accepted_with_a_warning():
+    f = BatchObjective(_parametrization(), _batch(NEAR), OBJ)
+    with pytest.warns(DeprecationWarning, match="parametrization"):
+        out = evaluate(_parametrization().init, _batch(NEAR), OBJ, pmap=_parametrization())
+    assert out["objective"] == pytest.approx(float(f.value(_parametrization().init)[0]),
+                                             rel=1e-12)

@@ -1,0 +1,292 @@
+"""The tuning objective: a weighted sum of a run's streaming metrics (SPEC §8), averaged over
+a batch of runs with the diverged runs masked, and its gradient through the closed loop.
+
+.. math::
+
+    J = w_{ise} \\int |e|^2 dt + w_{effort} \\int |\\tau|^2 dt
+        + w_{zone} \\int \\max(0, r - |d|)^2 dt + \\sum_k w_k m_k(\\text{rollout})
+
+with ``e`` the image error of eq. (11) (px), ``tau`` the torque of eq. (15) (N m) and ``d`` the
+obstacle distance of eq. (1) (m). The zone term is the smooth (C¹) penalty for entering the
+obstacle's ``r``-zone; the ``m_k`` are optional user metrics of the :class:`~jaxvs.Rollout`.
+Default weights (:class:`Objective`) make each term of order 1 on the paper scenario over a
+5–6 s horizon that includes the first obstacle encounter (the figures behind them are in
+``benchmarks/README.md``).
+
+The batch objective over runs ``i = 1..n`` (the nominal scenario, or Monte Carlo plants for
+robust tuning) with ``V`` the runs that neither diverged nor gave a non-finite ``J_i``:
+
+.. math::
+
+    J_{batch} = \\frac{1}{|V|} \\sum_{i \\in V} J_i + P \\frac{n - |V|}{n}
+
+``P`` (``Objective.diverged_loss``) charges each diverged run without giving it a gradient, so
+the gradient is exactly that of the batch without the masked runs. (A diverged run stops
+accumulating its metrics, so its raw ``J_i`` would look *good*: it must not be averaged in.)
+Masking uses the double-``where`` trick: a forward pre-pass finds ``V``; in the differentiated
+pass a masked run is fed its own (stop-gradient) scenario gains instead of the tuned ones, and
+its value is replaced by 0 afterwards, so neither a NaN value nor a NaN cotangent/tangent
+reaches the parameters (``jnp.where``'s derivative is a select, which drops the other branch
+exactly). The pre-pass costs one extra forward simulation of the batch per gradient.
+
+Reverse vs forward mode
+-----------------------
+``mode="reverse"`` (``jax.value_and_grad``): cost a few forward simulations whatever the
+number ``p`` of tuned scalars; memory bounded by ``Objective.checkpoint_every = c``, which
+makes :func:`jaxvs.simulate` rematerialise chunks of ``c`` steps, so the stored state is
+~``batch × (n_steps / c + c)`` steps instead of ``batch × n_steps`` (``c`` near
+``sqrt(n_steps)``). ``mode="forward"`` (``jax.jacfwd``): ``p`` tangents travel with the
+forward pass; nothing is stored along time (memory flat in the horizon, no checkpointing
+needed), cost ~``1 + p`` forward passes, but the tangents fill otherwise idle SIMD lanes.
+``mode="auto"`` picks forward when ``batch × p <= AUTO_FORWARD_MAX`` (192), the crossover
+measured on CPU (``benchmarks/README.md``, *Tuning gradients*).
+
+Trajectory metrics: a user metric that needs the trajectory (``rollout.q``, …) needs
+``Objective.save_every = k > 0``; then the saved samples (``n_steps / k`` of every trajectory
+field per run) are kept for the backward pass, and the remat chunks are the save intervals
+(memory ~ ``batch × (n_steps / k × 24 + k × state)``). Metrics on ``rollout.metrics`` or
+``rollout.final`` need no trajectory. ``Objective`` is a static (hashed) argument of the
+compiled programs: define ``fn`` once, not as a fresh lambda per call, to avoid recompiling.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
+
+from ..batching import batch_scenarios, batch_size, broadcast
+from ..controller import Gains
+from ..errors import ScenarioError, TuningError
+from ..rollout import simulate
+from .parametrization import GainParametrization
+
+MODES = ("reverse", "forward", "auto")
+AUTO_FORWARD_MAX = 192  # mode="auto": forward mode while batch × tuned scalars <= this
+
+
+@dataclasses.dataclass(frozen=True)
+class Objective:
+    """Weights and horizon of the tuning objective (see the module docstring).
+
+    ``w_ise`` 1/(px² s), ``w_effort`` 1/(N² m² s), ``w_zone`` 1/(m² s): weights of
+    ``metrics.ise``, ``metrics.effort``, ``metrics.zone_penalty``. ``extra``: pairs
+    ``(weight, fn)`` with ``fn(rollout) -> scalar`` for one run (needs ``save_every > 0`` if it
+    reads the trajectory). ``horizon`` (s): simulated duration (default: the scenario's; must
+    be a whole number of steps). ``diverged_loss``: ``P``, the charge per diverged run.
+    ``checkpoint_every``: remat chunk in steps for reverse mode (0: none; memory note in the
+    module docstring). ``save_every``: trajectory decimation passed to :func:`jaxvs.simulate`.
+
+    Default weights: on the paper scenario over 5–6 s, ``ise`` is of order 1e3 px² s (mostly
+    the start-up transient), ``effort`` 1e3 N² m² s and a brief intrusion of a few mm into the
+    r-zone gives ``zone_penalty`` of order 1e-5 m² s; hence ``w_ise = w_effort = 1e-3`` and
+    ``w_zone = 1e5``.
+    """
+
+    w_ise: float = 1e-3
+    w_effort: float = 1e-3
+    w_zone: float = 1e5
+    extra: tuple = ()
+    horizon: float | None = None
+    diverged_loss: float = 100.0
+    checkpoint_every: int = 250
+    save_every: int = 0
+
+    def check(self):
+        for name in ("w_ise", "w_effort", "w_zone", "diverged_loss"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise TuningError(f"Objective.{name} must be a finite number >= 0, got {v!r}")
+        if self.horizon is not None and not (isinstance(self.horizon, (int, float))
+                                             and math.isfinite(self.horizon)
+                                             and self.horizon > 0):
+            raise TuningError(f"Objective.horizon must be a positive number of seconds, "
+                              f"got {self.horizon!r}")
+        for name in ("checkpoint_every", "save_every"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise TuningError(f"Objective.{name} must be an integer >= 0, got {v!r}")
+        for k, item in enumerate(self.extra):
+            if not (isinstance(item, tuple) and len(item) == 2 and callable(item[1])
+                    and isinstance(item[0], (int, float))):
+                raise TuningError(f"Objective.extra[{k}] must be a pair (weight, fn(rollout)),"
+                                  f" got {item!r}")
+        return self
+
+    def metric_terms(self, ise, effort, zone_penalty):
+        """``{"ise", "effort", "zone": weighted value}`` from the metrics (arrays or scalars,
+        NumPy or JAX)."""
+        return {"ise": self.w_ise * ise, "effort": self.w_effort * effort,
+                "zone": self.w_zone * zone_penalty}
+
+    def terms(self, rollout):
+        """``{term: weighted value}`` for one run (scalars)."""
+        m = rollout.metrics
+        out = self.metric_terms(m.ise, m.effort, m.zone_penalty)
+        for k, (w, fn) in enumerate(self.extra):
+            out[f"extra{k}"] = w * jnp.asarray(fn(rollout), m.ise.dtype)
+        return out
+
+    def run_loss(self, rollout):
+        """``J`` of one run (scalar)."""
+        return sum(self.terms(rollout).values())
+
+
+def tuning_batch(scenarios, horizon=None):
+    """:func:`jaxvs.batching.batch_scenarios`, its errors as :class:`TuningError`."""
+    try:
+        return batch_scenarios(scenarios, horizon)
+    except ScenarioError as exc:
+        raise TuningError(f"invalid scenario for tuning: {exc}") from exc
+
+
+def _run_losses(parametrization: GainParametrization, objective: Objective, params, batch,
+                valid=None):
+    """Per-run ``J_i`` (n,) and metrics for tuned ``params``; where ``valid`` (n,) bool is
+    given, masked runs use their own stop-gradient scenario gains (first ``where``)."""
+
+    def one(sc, ok):
+        tuned = parametrization.apply(params, sc.gains)
+        if ok is not None:
+            tuned = jax.tree_util.tree_map(
+                lambda a, b: jnp.where(ok, a, jax.lax.stop_gradient(b)), tuned, sc.gains)
+        r = simulate(sc.replace(gains=tuned), save_every=objective.save_every,
+                     checkpoint_every=objective.checkpoint_every)
+        return objective.run_loss(r), r.metrics
+
+    if valid is None:
+        return jax.vmap(lambda sc: one(sc, None))(batch)
+    return jax.vmap(one)(batch, valid)
+
+
+def batch_loss(objective, J, valid, xp=jnp):
+    """The batch objective from per-run ``J`` and ``valid`` along the last axis (second
+    ``where``); ``xp``: ``jax.numpy`` (traced) or ``numpy``."""
+    n = J.shape[-1]
+    n_valid = xp.sum(valid, -1)
+    total = xp.sum(xp.where(valid, J, 0.0), -1)
+    return total / xp.maximum(n_valid, 1) + objective.diverged_loss * (n - n_valid) / n
+
+
+def _validity(J, metrics):
+    return (metrics.status == 0) & jnp.isfinite(J)
+
+
+def _value_impl(parametrization, objective, params, batch):
+    J, metrics = _run_losses(parametrization, objective, params, batch)
+    valid = _validity(J, metrics)
+    info = {"J": J, "valid": valid, "n_masked": jnp.sum(~valid), "metrics": metrics}
+    return batch_loss(objective, J, valid), info
+
+
+def _grad_impl(parametrization, objective, mode, params, batch, valid):
+    """Gradient of the batch objective with the mask ``valid`` (n,) held fixed."""
+
+    def loss(p):
+        J, metrics = _run_losses(parametrization, objective, p, batch, valid)
+        return batch_loss(objective, J, valid), (J, metrics)
+
+    if mode == "reverse":
+        (val, (J, metrics)), g = jax.value_and_grad(loss, has_aux=True)(params)
+        return val, g
+    flat, unravel = ravel_pytree(params)
+    return None, unravel(jax.jacfwd(lambda f: loss(unravel(f))[0])(flat))
+
+
+# Module-level jits with the parametrisation, objective and mode static: every BatchObjective
+# (and tune, evaluate) with equal settings and batch shape shares one compiled program.
+_value_jit = jax.jit(_value_impl, static_argnums=(0, 1))
+_grad_jit = jax.jit(_grad_impl, static_argnums=(0, 1, 2))
+
+
+def _value_and_grad(parametrization, objective, mode, params, batch):
+    # Pre-pass (forward only, its own compiled program) decides which runs are masked at
+    # these parameters; the gradient program then holds that mask fixed.
+    val0, info = _value_jit(parametrization, objective, params, batch)
+    val, g = _grad_jit(parametrization, objective, mode, params, batch, info["valid"])
+    return (val0 if val is None else val), g, info
+
+
+class BatchObjective:
+    """The differentiable batch objective ``J_batch(params)`` for fixed scenarios.
+
+    ``value(params)`` returns ``(J_batch, info)``, ``value_and_grad(params)`` returns
+    ``(J_batch, grad, info)`` (``grad`` the same pytree as ``params``); ``info`` holds the
+    per-run ``J`` (n,), ``valid`` (n,) bool, ``n_masked`` and the per-run ``metrics``
+    (:class:`~jaxvs.Metrics` with (n,) leaves). Both are jitted with the settings static, so
+    nothing recompiles when only parameter values change.
+    """
+
+    def __init__(self, parametrization: GainParametrization, scenarios,
+                 objective: Objective | None = None, *, mode: str = "reverse"):
+        self.objective = (objective or Objective()).check()
+        if mode not in MODES:
+            raise TuningError(f"mode must be one of {MODES}, got {mode!r}")
+        self.parametrization = parametrization
+        self.batch = tuning_batch(scenarios, self.objective.horizon)
+        self.n = batch_size(self.batch)
+        if mode == "auto":
+            mode = "forward" if self.n * parametrization.size <= AUTO_FORWARD_MAX else "reverse"
+        self.mode = mode
+
+    def value(self, params):
+        """``(J_batch, info)`` at ``params`` (forward only)."""
+        return _value_jit(self.parametrization, self.objective, params, self.batch)
+
+    def value_and_grad(self, params):
+        """``(J_batch, grad, info)``; masked runs contribute no gradient."""
+        return _value_and_grad(self.parametrization, self.objective, self.mode, params,
+                               self.batch)
+
+
+def evaluate(gains_or_params, scenarios, objective: Objective | None = None,
+             parametrization: GainParametrization | None = None, *, pmap=None):
+    """Forward evaluation of the batch objective for given gains.
+
+    ``gains_or_params``: unconstrained parameters of ``parametrization``, or a
+    :class:`~jaxvs.Gains` applied to every run. Returns a dict with ``objective``
+    (J_batch), ``n_diverged``, the mean weighted ``terms`` over valid runs and the mean raw
+    metrics over valid runs. ``pmap``: deprecated name of ``parametrization``.
+    """
+    parametrization = _renamed(parametrization, pmap, "evaluate")
+    objective = (objective or Objective()).check()
+    batch = tuning_batch(scenarios, objective.horizon)
+    if isinstance(gains_or_params, Gains):
+        batch = batch.replace(gains=broadcast(gains_or_params, batch_size(batch)))
+        parametrization = GainParametrization((), {})
+        params = {}
+    else:
+        if parametrization is None:
+            raise TuningError("evaluate: a parametrization is needed when parameters are "
+                              "given")
+        params = gains_or_params
+    val, info = _value_jit(parametrization, objective, params, batch)
+    return _summarise(objective, val, info)
+
+
+def _renamed(parametrization, pmap, where):
+    """The ``parametrization`` argument, or the value of its deprecated name ``pmap``."""
+    if pmap is None:
+        return parametrization
+    if parametrization is not None:
+        raise TuningError(f"{where}: give parametrization, not both it and pmap")
+    warnings.warn(f"{where}(pmap=...) is deprecated; use parametrization=...",
+                  DeprecationWarning, stacklevel=3)
+    return pmap
+
+
+def _summarise(objective, val, info):
+    valid = np.asarray(info["valid"])
+    m = jax.tree_util.tree_map(np.asarray, info["metrics"])
+    mean = lambda a: float(np.mean(a[valid])) if valid.any() else float("nan")  # noqa: E731
+    metrics = {k: mean(getattr(m, k)) for k in ("ise", "effort", "zone_penalty", "max_err",
+                                                 "min_clearance", "max_tau")}
+    terms = objective.metric_terms(metrics["ise"], metrics["effort"], metrics["zone_penalty"])
+    return {"objective": float(val), "n_runs": int(valid.size),
+            "n_diverged": int((~valid).sum()), "terms": terms, "metrics": metrics,
+            "J_runs": np.asarray(info["J"], np.float64).tolist()}

@@ -1,0 +1,226 @@
+"""What the tuner varies: the tuned gains, each kept positive (and inside optional bounds) by
+a smooth map from an unconstrained parameter.
+
+Tunable gains (:data:`TUNABLE`, read off :data:`jaxvs.gains.GAIN_SHAPES`): the diagonals of
+the matrices ``Lambda``, ``K`` (2), ``Gamma``, ``L`` (7) and the impedance diagonals ``Mm``,
+``Bb``, ``Kk`` (2); off-diagonal entries stay as in the scenario. Each is switched on by
+naming it, kept positive by a ``log`` (default) or ``softplus`` map with optional positive
+bounds, and may be ``shared`` (one scalar for the whole diagonal). See :class:`GainSpec`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..batching import take
+from ..controller import Gains
+from ..errors import TuningError
+from ..gains import DIAGONAL_GAINS, MATRIX_GAINS, diagonal, diagonal_size
+from ..scenario import Scenario
+
+# name -> (kind, size): "matrix" gains are tuned on their diagonal, "vector" gains entirely.
+TUNABLE = {name: ("matrix" if name in MATRIX_GAINS else "vector", diagonal_size(name))
+           for name in DIAGONAL_GAINS}
+TRANSFORMS = ("log", "softplus")
+
+
+@dataclasses.dataclass(frozen=True)
+class GainSpec:
+    """How one gain is tuned.
+
+    ``name``: one of :data:`TUNABLE`. ``transform``: ``"log"`` (value = exp(u); natural for
+    gains spanning decades) or ``"softplus"`` (value = softplus(u)). ``lower``/``upper``:
+    optional positive bounds in the gain's units (``lower < upper``); the map then squeezes
+    ``u`` smoothly into them (slope 1 away from a one-sided bound, or at the centre of a
+    two-sided one, in log space for ``"log"``). ``shared``: one scalar for the whole diagonal
+    (the scenario's diagonal must then be uniform).
+    """
+
+    name: str
+    transform: str = "log"
+    lower: float | None = None
+    upper: float | None = None
+    shared: bool = False
+
+    def check(self):
+        if self.name not in TUNABLE:
+            raise TuningError(f"unknown gain name {self.name!r}; tunable gains are "
+                              f"{', '.join(TUNABLE)}")
+        if self.transform not in TRANSFORMS:
+            raise TuningError(f"{self.name}.transform must be one of {TRANSFORMS}, "
+                              f"got {self.transform!r}")
+        for side in ("lower", "upper"):
+            b = getattr(self, side)
+            if b is not None and not (isinstance(b, (int, float)) and math.isfinite(b) and b > 0):
+                raise TuningError(f"{self.name}.{side} bound must be a finite number > 0, "
+                                  f"got {b!r}")
+        if self.lower is not None and self.upper is not None and not self.lower < self.upper:
+            raise TuningError(f"{self.name} bounds must satisfy lower < upper, got "
+                              f"lower={self.lower}, upper={self.upper}")
+        return self
+
+    def _interval(self):
+        """The interval of the transformed variable ``w`` (log of the value for ``"log"``)."""
+        if self.transform == "log":
+            lo = -math.inf if self.lower is None else math.log(self.lower)
+            hi = math.inf if self.upper is None else math.log(self.upper)
+        else:
+            lo = 0.0 if self.lower is None else float(self.lower)
+            hi = math.inf if self.upper is None else float(self.upper)
+        return lo, hi
+
+    def forward(self, u):
+        """Unconstrained ``u`` -> gain value (strictly inside the bounds)."""
+        a, b = self._interval()
+        w = _squash(u, a, b)
+        return jnp.exp(w) if self.transform == "log" else w
+
+    def inverse(self, v):
+        """Gain value (NumPy) -> unconstrained ``u``; raises if ``v`` is not inside the bounds."""
+        v = np.asarray(v, np.float64)
+        lo = 0.0 if self.lower is None else self.lower
+        hi = math.inf if self.upper is None else self.upper
+        if np.any(v <= lo) or np.any(v >= hi):
+            raise TuningError(f"{self.name} = {v.tolist()} must lie strictly inside its "
+                              f"bounds ({lo}, {hi})")
+        a, b = self._interval()
+        return _unsquash(np.log(v) if self.transform == "log" else v, a, b)
+
+
+def _squash(u, a, b):
+    """Smooth bijection R -> (a, b) (``a``/``b`` may be infinite), slope 1 where possible."""
+    if math.isinf(a) and math.isinf(b):
+        return u
+    if math.isinf(b):
+        return a + jax.nn.softplus(u - a)
+    if math.isinf(a):
+        return b - jax.nn.softplus(b - u)
+    m, s = 0.5 * (a + b), 0.25 * (b - a)
+    return a + (b - a) * jax.nn.sigmoid((u - m) / s)
+
+
+def _softplus_inv(y):
+    return y + np.log(-np.expm1(-y))
+
+
+def _unsquash(w, a, b):
+    """Inverse of :func:`_squash` (NumPy)."""
+    if math.isinf(a) and math.isinf(b):
+        return w
+    if math.isinf(b):
+        return a + _softplus_inv(w - a)
+    if math.isinf(a):
+        return b - _softplus_inv(b - w)
+    m, s = 0.5 * (a + b), 0.25 * (b - a)
+    p = (w - a) / (b - a)
+    return m + s * np.log(p / (1.0 - p))
+
+
+@dataclasses.dataclass(frozen=True)
+class GainParametrization:
+    """Maps unconstrained parameters ``{name: u (k,)}`` (``k`` = 1 if shared, else the
+    diagonal size) to :class:`~jaxvs.Gains` and back. ``init`` holds the parameters of the
+    starting gains (those of the scenario(s) the parametrisation was built from)."""
+
+    specs: tuple
+    init: dict = dataclasses.field(compare=False)  # hash/eq by specs: a static jit argument
+
+    @property
+    def names(self):
+        return tuple(s.name for s in self.specs)
+
+    @property
+    def size(self):
+        """Number of tuned scalars."""
+        return int(sum(np.size(u) for u in self.init.values()))
+
+    def values(self, params):
+        """``{name: diagonal values (n,)}`` of the tuned gains (shared ones broadcast)."""
+        out = {}
+        for s in self.specs:
+            v = s.forward(params[s.name])
+            out[s.name] = jnp.broadcast_to(v, (TUNABLE[s.name][1],))
+        return out
+
+    def apply(self, params, gains: Gains) -> Gains:
+        """``gains`` (unbatched) with the tuned diagonals replaced; other entries kept."""
+        changes = {}
+        for name, v in self.values(params).items():
+            g = jnp.asarray(getattr(gains, name))
+            v = v.astype(g.dtype)
+            if TUNABLE[name][0] == "matrix":
+                g = g - jnp.diag(jnp.diag(g)) + jnp.diag(v)
+            else:
+                g = v
+            changes[name] = g
+        return gains.replace(**changes)
+
+    def params_from_values(self, values: Mapping[str, object], dtype=np.float64):
+        """Unconstrained parameters for ``{name: value (scalar or (n,))}`` (NumPy)."""
+        out = {}
+        for s in self.specs:
+            v = np.asarray(values[s.name], np.float64)
+            v = v.reshape(-1)[:1] if s.shared else np.broadcast_to(v, (TUNABLE[s.name][1],))
+            out[s.name] = jnp.asarray(s.inverse(v), dtype)
+        return out
+
+    def gains_dict(self, params):
+        """JSON-able ``{name: [diagonal values]}`` of ``params``."""
+        return {k: np.asarray(v, np.float64).tolist() for k, v in self.values(params).items()}
+
+
+def parametrize(tune, base: Gains | Scenario | None = None, *, transform: str = "log",
+                bounds: Mapping[str, tuple] | None = None, shared: bool = False,
+                dtype=np.float32) -> GainParametrization:
+    """Build the parametrisation of the gains to tune.
+
+    ``tune``: ``"Lambda,K"``, a sequence of names and/or :class:`GainSpec`, or a mapping
+    ``{name: GainSpec kwargs}``. ``base``: the starting gains (a :class:`~jaxvs.Gains`, or a
+    scenario, possibly batched, whose first run's gains are used; default the paper's).
+    ``transform``, ``bounds`` (``{name: (lower, upper)}``, either may be None) and ``shared``
+    apply to the names given as strings. Raises :class:`TuningError` naming the field.
+    """
+    if isinstance(tune, str):
+        tune = [t.strip() for t in tune.split(",") if t.strip()]
+    if isinstance(tune, Mapping):
+        tune = [GainSpec(name=k, **dict(v or {})) for k, v in tune.items()]
+    bounds = dict(bounds or {})
+    specs = []
+    for t in tune:
+        if isinstance(t, GainSpec):
+            spec = t
+        elif isinstance(t, str):
+            lo, hi = bounds.pop(t, (None, None)) if t in bounds else (None, None)
+            spec = GainSpec(t, transform=transform, lower=lo, upper=hi, shared=shared)
+        else:
+            raise TuningError(f"tune entries must be gain names or GainSpec, got {t!r}")
+        specs.append(spec.check())
+    if not specs:
+        raise TuningError(f"tune must name at least one gain of {', '.join(TUNABLE)}")
+    names = [s.name for s in specs]
+    if len(set(names)) != len(names):
+        raise TuningError(f"tune names a gain twice: {names}")
+    if bounds:
+        raise TuningError(f"bounds given for gains that are not tuned: {sorted(bounds)}")
+    if base is None:
+        base = Gains()
+    elif isinstance(base, Scenario):
+        base = base.gains
+        if np.ndim(base.Mm) == 2:  # batched scenario: start from the first run's gains
+            base = take(base, 0)
+    init = {}
+    for s in specs:
+        d = diagonal(base, s.name)
+        if s.shared:
+            if not np.allclose(d, d[0], rtol=1e-12, atol=0):
+                raise TuningError(f"{s.name}: shared=True needs a uniform diagonal, got "
+                                  f"{d.tolist()}")
+            d = d[:1]
+        init[s.name] = jnp.asarray(s.inverse(d), dtype)
+    return GainParametrization(tuple(specs), init)
