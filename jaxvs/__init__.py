@@ -3,13 +3,16 @@
 Mut, Nasisi, Carelli, Kuchen, "Tracking adaptive impedance robot control with visual
 feedback". The whole closed loop is one pure step under ``lax.scan``: jit-compiled,
 vmap-able over any array leaf of a :class:`Scenario`, and differentiable.
+
+Importing ``jaxvs`` has no side effects (no matplotlib, optax or tqdm): :mod:`jaxvs.studies`,
+:mod:`jaxvs.tuning`, :mod:`jaxvs.study_plots` and the names re-exported from them load on
+first use.
 """
+
+import importlib as _importlib
 
 from . import camera as camera
 from . import dynamics as dynamics
-from . import studies as studies
-from . import study_plots as study_plots
-from . import tuning as tuning
 from .camera import Camera as Camera
 from .closed_loop import State as State
 from .controller import Gains as Gains
@@ -24,27 +27,11 @@ from .rollout import simulate as simulate
 from .scenario import Scenario as Scenario
 from .errors import JaxvsError as JaxvsError
 from .errors import ScenarioError as ScenarioError
+from .errors import StudyError as StudyError
+from .errors import TuningError as TuningError
 from .scenario import paper_scenario as paper_scenario
 from .scenario import validate as validate
-from .studies import StudyError as StudyError
-from .studies import StudyResult as StudyResult
-from .studies import best_point as best_point
-from .studies import gain_grid as gain_grid
-from .studies import grid_table as grid_table
-from .studies import init_distributed as init_distributed
-from .studies import monte_carlo as monte_carlo
-from .studies import run_study as run_study
-from .studies import simulate_runs as simulate_runs
-from .studies import summarize as summarize
-from .studies import worst_runs as worst_runs
 from .target import CirclePath as CirclePath
-from .tuning import Objective as Objective
-from .tuning import TuneResult as TuneResult
-from .tuning import TuningError as TuningError
-from .tuning import evaluate as evaluate
-from .tuning import grid_search as grid_search
-from .tuning import plant_batch as plant_batch
-from .tuning import tune as tune
 from .uncertainty import Fixed as Fixed
 from .uncertainty import LogNormal as LogNormal
 from .uncertainty import Normal as Normal
@@ -53,3 +40,35 @@ from .uncertainty import UncertaintyModel as UncertaintyModel
 from .uncertainty import Uniform as Uniform
 
 __version__ = "0.1.0"
+
+_LAZY_MODULES = ("studies", "study_plots", "tuning")
+_LAZY_NAMES = {
+    "Objective": "tuning",
+    "StudyResult": "studies",
+    "TuneResult": "tuning",
+    "best_point": "studies",
+    "evaluate": "tuning",
+    "gain_grid": "studies",
+    "grid_search": "tuning",
+    "grid_table": "studies",
+    "init_distributed": "studies",
+    "monte_carlo": "studies",
+    "plant_batch": "studies",
+    "run_study": "studies",
+    "simulate_runs": "studies",
+    "summarize": "studies",
+    "tune": "tuning",
+    "worst_runs": "studies",
+}
+
+
+def __getattr__(name):
+    if name in _LAZY_MODULES:
+        return _importlib.import_module(f".{name}", __name__)
+    if name in _LAZY_NAMES:
+        return getattr(_importlib.import_module(f".{_LAZY_NAMES[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY_MODULES) | set(_LAZY_NAMES))
