@@ -57,7 +57,7 @@ def _check_factor(factor, allow_zero=False):
                          f"got {factor!r}")
 
 
-def classify(status, started_in_zone, reach, fine_status):
+def classify(status, in_zone, reach, fine_status):
     """The class of every run (str (n,)) from its status at ``dt``, whether it started in the
     zone, its reach margin (m) and its status at ``dt / F`` (:data:`NOT_RUN` if not re-run);
     rules in the module docstring."""
@@ -65,7 +65,7 @@ def classify(status, started_in_zone, reach, fine_status):
     fine_status = np.asarray(fine_status)
     out = np.full(status.shape, OK, dtype=object)
     failed = status != 0
-    rules = (("started_in_zone", np.asarray(started_in_zone, bool)),
+    rules = (("started_in_zone", np.asarray(in_zone, bool)),
              ("unreachable", np.asarray(reach) < 0),
              ("not_checked", fine_status == NOT_RUN),
              ("step_limited", fine_status == 0),
