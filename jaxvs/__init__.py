@@ -30,6 +30,10 @@ from .errors import ScenarioError as ScenarioError
 from .errors import StudyError as StudyError
 from .errors import TuningError as TuningError
 from .scenario import paper_scenario as paper_scenario
+from .scenario import realistic_scenario as realistic_scenario
+from .sensor import Sensor as Sensor
+from .actuator import Actuator as Actuator
+from . import baselines as baselines
 from .scenario import validate as validate
 from .target import CirclePath as CirclePath
 from .uncertainty import Fixed as Fixed

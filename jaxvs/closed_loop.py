@@ -21,10 +21,12 @@ from ._pytree import components, pytree_dataclass, static_field
 from .adaptation import adaptation_terms
 from .camera import project_terms, reconstruct_terms, rotate_t
 from .controller import GAIN_SHAPES, ibvs_torque_terms, reference_terms, torque_terms
-from .dynamics import forward_dynamics_terms, theta_from_plant
+from .actuator import saturate_terms
+from .dynamics import forward_dynamics_terms, friction_terms, theta_after_step, theta_from_plant
 from .filters import velocity_filter_accel
 from .impedance import fictitious_force_terms, impedance_accel, obstacle_distance_terms
-from .kinematics import end_effector_terms, trig
+from .kinematics import Trig, end_effector_terms, trig
+from .sensor import quantize_terms
 from .target import position_terms
 
 STATE_SIZES = {"q": 2, "dq": 2, "theta_hat": 7, "z": 2, "dz": 2, "xi_o": 2, "dxi_o": 2}
@@ -75,7 +77,11 @@ class Params:
     (``obstacle_center`` pair, ``obstacle_radius``, activation distance ``obstacle_r`` m,
     ``obstacle_stiffness``); ``xi_d`` pair (px); the gains with matrices as nested tuples of
     entries (``Lambda``, ``K`` 2×2, ``Gamma``, ``L`` 7×7), ``Mm``, ``Bb``, ``Kk`` pairs and
-    ``b0``, ``b1``. Static: ``force_mode``, ``controller``.
+    ``b0``, ``b1``. Real hardware (docs/model.md §11): ``theta_step`` (7) the true parameters
+    after the payload step at ``payload_time`` (s), friction pairs, ``tau_max`` pair (N m),
+    ``quantize``, ``half_view`` (W/2, H/2) px, ``pixel_noise`` (px); with a digital
+    controller, ``frame_ticks`` (control ticks per camera frame) and ``latency_ticks`` (int).
+    Static: ``force_mode``, ``controller``, ``hardware`` (the real-hardware effects on).
     """
 
     theta: tuple
@@ -102,8 +108,19 @@ class Params:
     Kk: tuple
     b0: object
     b1: object
+    theta_step: tuple
+    payload_time: object
+    friction_viscous: tuple
+    friction_coulomb: tuple
+    tau_max: tuple
+    quantize: object
+    half_view: tuple
+    pixel_noise: object
+    frame_ticks: object
+    latency_ticks: object
     force_mode: str = static_field(default="refractory")
     controller: str = static_field(default="adaptive")
+    hardware: bool = static_field(default=False)
 
 
 def _pair(v):
@@ -115,6 +132,14 @@ def derive(scenario) -> Params:
     th = theta_from_plant(scenario.plant)
     g, pl, path, obs = scenario.gains, scenario.plant, scenario.path, scenario.obstacle
     gains = {k: components(jnp.asarray(getattr(g, k)), len(s)) for k, s in GAIN_SHAPES.items()}
+    sn, tc = scenario.sensor, scenario.control_period
+    if tc > 0:  # frame period and latency in whole ticks (validated multiples of tc)
+        f = jnp.asarray(sn.frame_rate)
+        frame_ticks = jnp.where(f > 0, jnp.round(1.0 / (jnp.where(f > 0, f, 1.0) * tc)), 1.0)
+        frame_ticks = frame_ticks.astype(jnp.int32)
+        latency_ticks = jnp.round(jnp.asarray(sn.latency) / tc).astype(jnp.int32)
+    else:
+        frame_ticks = latency_ticks = jnp.zeros((), jnp.int32)
     return Params(theta=tuple(th[..., i] for i in range(7)), l1=pl.l1, l2=pl.l2,
                   gravity=pl.gravity, kc=scenario.camera.kc, kc_hat=scenario.camera_model.kc,
                   path_center=_pair(path.center), path_radius=path.radius,
@@ -122,7 +147,13 @@ def derive(scenario) -> Params:
                   obstacle_center=_pair(obs.center), obstacle_radius=obs.radius,
                   obstacle_r=obs.r, obstacle_stiffness=obs.stiffness,
                   xi_d=_pair(scenario.xi_d), force_mode=scenario.force_mode,
-                  controller=scenario.controller, **gains)
+                  controller=scenario.controller, hardware=scenario.hardware,
+                  theta_step=tuple(theta_after_step(pl)), payload_time=pl.payload_time,
+                  friction_viscous=_pair(pl.friction_viscous),
+                  friction_coulomb=_pair(pl.friction_coulomb),
+                  tau_max=_pair(scenario.actuator.tau_max), quantize=sn.quantize,
+                  half_view=_pair(0.5 * sn.image_size), pixel_noise=sn.pixel_noise,
+                  frame_ticks=frame_ticks, latency_ticks=latency_ticks, **gains)
 
 
 def object_position(params: Params, t):
@@ -151,66 +182,102 @@ class Outputs(NamedTuple):
 
     xi: tuple         # image of the object, px
     e: tuple          # image error xi_r - xi, px
-    tau: tuple        # joint torques, N m
+    tau: tuple        # applied joint torques (after saturation), N m
     ee: tuple         # end-effector position, m
     target: tuple     # object position, m
     clearance: object  # distance end effector → obstacle surface |d|, m
     det_rel: object   # det J / (k_c² l1 l2): 1 at the image centre with q2 = ±90°, 0 singular
+    xi_meas: tuple    # the image the controller sees (noise, quantisation), px
+
+
+# --- stages shared by the continuous loop (rhs) and the digital controller (jaxvs.digital) ---
+
+def sense_obstacle(P: Params, tr: Trig, p):
+    """Fictitious force (eq. 1) into the image plane, ``F_img = J_o F`` with the controller's
+    camera gain; returns ``(|d|, F_img pair)``."""
+    dist, ux, uy = obstacle_distance_terms(P.obstacle_center, P.obstacle_radius, p)
+    fx, fy = fictitious_force_terms(P.force_mode, P.obstacle_r, P.obstacle_stiffness, dist,
+                                    ux, uy)
+    return dist, rotate_t(tr.c12, tr.s12, P.kc_hat * fx, P.kc_hat * fy)
+
+
+def filter_accels(P: Params, x: State, s_meas, f_img):
+    """Velocity filter (eq. 13) fed ``s_meas`` and impedance filter (eq. 10) driven by
+    ``f_img``: ``(z'', xi_o'')`` pairs."""
+    ddz = tuple(velocity_filter_accel(P.b0, P.b1, s_meas[i], x.z[i], x.dz[i]) for i in range(2))
+    ddxo = tuple(impedance_accel(P.Mm[i], P.Bb[i], P.Kk[i], f_img[i], x.xi_o[i], x.dxi_o[i])
+                 for i in range(2))
+    return ddz, ddxo
+
+
+def control_law(P: Params, tr: Trig, x: State, xi, ddxo, ddz, t):
+    """Control law (eq. 11–17) on the measured image ``xi`` and adaptation (eq. 18); the IBVS
+    baseline when ``P.controller == "ibvs"`` (§12). Returns ``(tau, theta^', det J)``."""
+    th_hat = x.theta_hat
+    xd1, xd2 = P.xi_d
+    e1, e2 = xd1 + x.xi_o[0] - xi[0], xd2 + x.xi_o[1] - xi[1]
+    dqr, ddqr, det = materialize(reference_terms(
+        P.Lambda, P.kc_hat, P.l1, P.l2, tr, x.dq, xi, (e1, e2), x.dxi_o, ddxo, x.dz, ddz), t)
+    if P.controller == "ibvs":  # kinematic baseline: no feed-forward, no adaptation (§12)
+        tau, _ = ibvs_torque_terms(P.K, P.l1, P.gravity, tr, x.dq, dqr, th_hat)
+        return tau, [jnp.zeros_like(a) for a in th_hat], det
+    tau, nu, rows = torque_terms(P.K, P.l1, P.gravity, tr, x.dq, dqr, ddqr, th_hat)
+    tau, nu, rows = materialize((tau, nu, rows), t)
+    return tau, adaptation_terms(P.Gamma, P.L, rows, nu, th_hat), det
+
+
+def plant_accel(P: Params, tr: Trig, dq, tau, t):
+    """The true plant (eq. 2) under the applied torque: saturation (§11), joint friction and
+    the payload step act here only. Returns ``(applied tau, q'')``."""
+    if not P.hardware:  # the paper's ideal plant
+        return tau, forward_dynamics_terms(P.theta, P.l1, P.gravity, tr, dq, tau)
+    tau = saturate_terms(P.tau_max, tau)
+    tau_f = friction_terms(P.friction_viscous, P.friction_coulomb, dq)
+    after = t >= P.payload_time
+    theta = tuple(jnp.where(after, b, a) for a, b in zip(P.theta, P.theta_step))
+    return tau, forward_dynamics_terms(theta, P.l1, P.gravity, tr, dq,
+                                       (tau[0] - tau_f[0], tau[1] - tau_f[1]))
+
+
+def measure(P: Params, xi):
+    """The image the controller receives: quantised where asked (hardware only)."""
+    return quantize_terms(P.quantize, xi) if P.hardware else xi
 
 
 def rhs(params: Params, x: State, t, noise=(0.0, 0.0)):
-    """Time derivative of the closed-loop state ``x`` (component view) at time ``t`` (s).
+    """Time derivative of the closed-loop state ``x`` (component view) at time ``t`` (s), the
+    paper's continuous loop.
 
     ``noise`` (px) is added to the measured image, held over the step. Returns
     ``(dx: State, Outputs)``.
     """
     P = params
-    (dq1, dq2), th_hat = x.dq, x.theta_hat
     tr = materialize(trig(*x.q), t)
 
-    # Camera in hand (eq. 5): the true image, then the measurement.
+    # Camera in hand (eq. 5): the true image, then the measurement (noise, quantisation).
     p = end_effector_terms(P.l1, P.l2, tr)
     s_o = object_position(P, t)
     xt1, xt2 = project_terms(P.kc, tr, p, s_o)
-    xi1, xi2 = xt1 + noise[0], xt2 + noise[1]
+    xi = measure(P, (xt1 + noise[0], xt2 + noise[1]))
 
-    # Object velocity estimate (eq. 13) from the reconstructed object position.
-    rx, ry = reconstruct_terms(P.kc_hat, tr, p, (xi1, xi2))
-    ddz1 = velocity_filter_accel(P.b0, P.b1, rx, x.z[0], x.dz[0])
-    ddz2 = velocity_filter_accel(P.b0, P.b1, ry, x.z[1], x.dz[1])
+    # Object velocity estimate (eq. 13) from the reconstructed object position; fictitious
+    # force (eq. 1) and impedance filter (eq. 10).
+    s_meas = reconstruct_terms(P.kc_hat, tr, p, xi)
+    dist, f_img = sense_obstacle(P, tr, p)
+    ddz, ddxo = filter_accels(P, x, s_meas, f_img)
 
-    # Fictitious force (eq. 1) into the image plane, F_img = J_o F, and the impedance (eq. 10).
-    dist, ux, uy = obstacle_distance_terms(P.obstacle_center, P.obstacle_radius, p)
-    fx, fy = fictitious_force_terms(P.force_mode, P.obstacle_r, P.obstacle_stiffness, dist,
-                                    ux, uy)
-    fi1, fi2 = rotate_t(tr.c12, tr.s12, P.kc_hat * fx, P.kc_hat * fy)
-    ddxo1 = impedance_accel(P.Mm[0], P.Bb[0], P.Kk[0], fi1, x.xi_o[0], x.dxi_o[0])
-    ddxo2 = impedance_accel(P.Mm[1], P.Bb[1], P.Kk[1], fi2, x.xi_o[1], x.dxi_o[1])
-
-    (p, xi1, xi2, ddz1, ddz2, ddxo1, ddxo2, dist, xt1, xt2) = materialize(
-        (p, xi1, xi2, ddz1, ddz2, ddxo1, ddxo2, dist, xt1, xt2), t)
-    # Control law (eq. 11–17) on the measured image: reference rates qr', qr'', then torque.
-    xd1, xd2 = P.xi_d
-    e1, e2 = xd1 + x.xi_o[0] - xi1, xd2 + x.xi_o[1] - xi2
-    dqr, ddqr, det = materialize(reference_terms(
-        P.Lambda, P.kc_hat, P.l1, P.l2, tr, x.dq, (xi1, xi2), (e1, e2), x.dxi_o,
-        (ddxo1, ddxo2), x.dz, (ddz1, ddz2)), t)
-    if P.controller == "ibvs":  # kinematic baseline: no feed-forward, no adaptation (§12)
-        tau, _ = ibvs_torque_terms(P.K, P.l1, P.gravity, tr, x.dq, dqr, th_hat)
-        dth = [jnp.zeros_like(a) for a in th_hat]
-    else:
-        tau, nu, rows = torque_terms(P.K, P.l1, P.gravity, tr, x.dq, dqr, ddqr, th_hat)
-        tau, nu, rows = materialize((tau, nu, rows), t)
-        # Adaptation (eq. 18).
-        dth = adaptation_terms(P.Gamma, P.L, rows, nu, th_hat)
+    (p, xi, ddz, ddxo, dist, xt1, xt2) = materialize((p, xi, ddz, ddxo, dist, xt1, xt2), t)
+    # Control law (eq. 11–17) on the measured image, adaptation (eq. 18).
+    tau, dth, det = control_law(P, tr, x, xi, ddxo, ddz, t)
 
     # Plant with the true parameters (eq. 2): q'' = H^-1 (tau - C q' - g).
-    ddq = forward_dynamics_terms(P.theta, P.l1, P.gravity, tr, x.dq, tau)
+    tau, ddq = plant_accel(P, tr, x.dq, tau, t)
 
-    dx = State(q=(dq1, dq2), dq=ddq, theta_hat=tuple(dth), z=x.dz, dz=(ddz1, ddz2),
-               xi_o=x.dxi_o, dxi_o=(ddxo1, ddxo2))
+    dx = State(q=x.dq, dq=ddq, theta_hat=tuple(dth), z=x.dz, dz=ddz, xi_o=x.dxi_o,
+               dxi_o=ddxo)
     dx = materialize(dx, t)
+    xd1, xd2 = P.xi_d
     out = Outputs(xi=(xt1, xt2), e=(xd1 + x.xi_o[0] - xt1, xd2 + x.xi_o[1] - xt2), tau=tau,
                   ee=p, target=s_o, clearance=dist,
-                  det_rel=det / (P.kc_hat ** 2 * P.l1 * P.l2))
+                  det_rel=det / (P.kc_hat ** 2 * P.l1 * P.l2), xi_meas=xi)
     return dx, out

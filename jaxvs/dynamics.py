@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ._pytree import pytree_dataclass
+from ._pytree import array_field, pytree_dataclass
 from .kinematics import trig
 
 
@@ -24,6 +24,10 @@ class Plant:
 
     ``payload`` is a point mass (kg) at the tip of link 2 (distance ``l2`` from joint 2); it is
     folded into the link-2 mass, centre of gravity and inertia by :func:`effective_link2`.
+    ``payload_step`` (kg) is added to it at ``payload_time`` (s). Joint friction
+    ``F_v q' + F_c tanh(q' / 0.01)`` with ``friction_viscous`` (2,) N m s/rad and
+    ``friction_coulomb`` (2,) N m (docs/model.md §11). Payload step and friction act on the
+    true plant only: the controller's model is ``theta_hat``.
     """
 
     m1: object = 23.9
@@ -36,6 +40,10 @@ class Plant:
     l2: object = 0.55
     gravity: object = 9.81
     payload: object = 0.0
+    payload_step: object = 0.0
+    payload_time: object = 0.0
+    friction_viscous: object = array_field((0.0, 0.0))
+    friction_coulomb: object = array_field((0.0, 0.0))
 
 
 def effective_link2(plant: Plant):
@@ -53,6 +61,27 @@ def theta_components(plant: Plant):
     m2, lc2, I2 = effective_link2(plant)
     m1, lc1 = plant.m1, plant.lc1
     return m1 * lc1**2, m1 * lc1, m2 * lc2**2, m2 * lc2, m2, plant.I1, I2
+
+
+def theta_after_step(plant: Plant):
+    """The 7 components of ``theta`` once ``payload_step`` has been added (t >= payload_time)."""
+    return theta_components(plant.replace(payload=plant.payload + plant.payload_step))
+
+
+FRICTION_SCALE = 0.01  # rad/s: width of the tanh that smooths Coulomb friction
+
+
+def friction_terms(Fv, Fc, dq):
+    """Joint friction torques ``F_v q' + F_c tanh(q' / 0.01)`` (N m), pairs ``Fv``, ``Fc``,
+    ``dq`` (docs/model.md §11)."""
+    return tuple(Fv[i] * dq[i] + Fc[i] * jnp.tanh(dq[i] / FRICTION_SCALE) for i in range(2))
+
+
+def friction(plant: Plant, dq):
+    """Joint friction torques of the true plant, ``(..., 2)`` N m."""
+    fv, fc = jnp.asarray(plant.friction_viscous), jnp.asarray(plant.friction_coulomb)
+    f = friction_terms((fv[..., 0], fv[..., 1]), (fc[..., 0], fc[..., 1]), (dq[..., 0], dq[..., 1]))
+    return jnp.stack(jnp.broadcast_arrays(*f), -1)
 
 
 def theta_from_plant(plant: Plant):
@@ -185,4 +214,5 @@ def forward_dynamics(plant: Plant, q, dq, tau):
 
 
 __all__ = ["Plant", "theta_components", "theta_from_plant", "effective_link2", "inertia", "coriolis", "gravity",
-           "regressor", "forward_dynamics", "forward_dynamics_terms"]
+           "regressor", "forward_dynamics", "forward_dynamics_terms", "friction",
+           "friction_terms", "theta_after_step"]

@@ -9,17 +9,13 @@ here as soon as it is a field there. ``Lambda``, ``K``, ``Gamma``, ``L`` are mat
 
 from __future__ import annotations
 
-import dataclasses
 import re
 
 import numpy as np
 
-from .controller import Gains
+from .controller import GAIN_SHAPES, Gains  # noqa: F401 (GAIN_SHAPES: the one table)
 from .errors import StudyError
 
-_DEFAULT = Gains()
-GAIN_SHAPES = {f.name: tuple(np.shape(getattr(_DEFAULT, f.name)))
-               for f in dataclasses.fields(Gains)}
 MATRIX_GAINS = tuple(k for k, s in GAIN_SHAPES.items() if len(s) == 2)
 DIAGONAL_GAINS = tuple(k for k, s in GAIN_SHAPES.items() if len(s) >= 1)
 

@@ -22,10 +22,11 @@ class Trig(NamedTuple):
     c12: object
 
 
-def trig(q1, q2) -> Trig:
-    """:class:`Trig` of the joint angles (scalars or equally shaped arrays, rad)."""
-    return Trig(jnp.sin(q1), jnp.cos(q1), jnp.sin(q2), jnp.cos(q2), jnp.sin(q1 + q2),
-                jnp.cos(q1 + q2))
+def trig(q1, q2, xp=jnp) -> Trig:
+    """:class:`Trig` of the joint angles (scalars or equally shaped arrays, rad); ``xp`` is
+    ``jax.numpy`` or, for float64 host-side checks, ``numpy``."""
+    return Trig(xp.sin(q1), xp.cos(q1), xp.sin(q2), xp.cos(q2), xp.sin(q1 + q2),
+                xp.cos(q1 + q2))
 
 
 def end_effector_terms(l1, l2, tr: Trig):

@@ -17,7 +17,11 @@ from jax import lax
 
 from ._fusion import materialize
 from ._pytree import pytree_dataclass
-from .closed_loop import State, derive, initial_state, rhs
+from .actuator import saturate_terms
+from .closed_loop import State, derive, initial_state, rhs, sense_obstacle
+from .digital import PlantState, controller_rhs, initial_buffer, observe_plant, tick
+from .kinematics import end_effector_terms, trig
+from .sensor import in_view_terms
 from .errors import ScenarioError
 from .integrators import INTEGRATORS
 from .scenario import Scenario, check_unbatched, is_concrete, traced_validity, validate, \
@@ -26,7 +30,7 @@ from .status import Status, describe_status  # noqa: F401 (re-exported)
 
 # Failure reasons (bit flags of ``Metrics.status``), kept under their old names.
 NONFINITE, OVERSPEED, SINGULAR = int(Status.NONFINITE), int(Status.OVERSPEED), int(Status.SINGULAR)
-INVALID_INPUT = int(Status.INVALID_INPUT)
+INVALID_INPUT, OUT_OF_VIEW = int(Status.INVALID_INPUT), int(Status.OUT_OF_VIEW)
 
 
 @pytree_dataclass
@@ -110,12 +114,13 @@ def simulate(scenario: Scenario, *, save_every: int = 1, key=None, checkpoint_ev
     Args:
       scenario: the run (:class:`~jaxvs.Scenario`, unbatched: use ``jax.vmap`` or
         :mod:`jaxvs.studies` for batches).
-      save_every: keep every k-th sample of the trajectory (0: none).
-      key: a PRNG key for the image noise, needed when ``pixel_noise > 0``; the noise of step
-        ``i`` is drawn from ``fold_in(key, i)``.
+      save_every: keep every k-th sample of the trajectory (0: none); k counts plant steps in
+        the continuous loop and control ticks with a digital controller.
+      key: a PRNG key for the image noise, needed when ``sensor.pixel_noise > 0``; the noise
+        of step (continuous) or frame (digital) ``i`` is drawn from ``fold_in(key, i)``.
       checkpoint_every: when > 0 and no trajectory is saved, the scan is split into chunks of
-        this many steps that are rematerialised under reverse mode (memory ~ ``n_steps / c +
-        c`` states instead of ``n_steps``); when saving, chunks are the save intervals.
+        this many steps (ticks) that are rematerialised under reverse mode (memory ~
+        ``n / c + c`` states instead of ``n``); when saving, chunks are the save intervals.
 
     Works under ``jax.vmap`` over any array leaf, under ``jax.grad``/``jax.jvp``, and inside
     ``jax.jit``. Static fields are always checked; concrete array values are validated
@@ -130,9 +135,10 @@ def simulate(scenario: Scenario, *, save_every: int = 1, key=None, checkpoint_ev
     if is_concrete(scenario):
         check_unbatched(scenario)
         validate(scenario)
-        if key is None and float(scenario.pixel_noise) > 0:
-            raise ScenarioError("pixel_noise > 0 needs a key: simulate(sc, key=jax.random.key(0))"
-                                " (without one the run would be noise-free)")
+        if key is None and float(scenario.sensor.pixel_noise) > 0:
+            raise ScenarioError("sensor.pixel_noise > 0 needs a key: simulate(sc, "
+                                "key=jax.random.key(0)) (without one the run would be "
+                                "noise-free)")
     if scenario.dtype == "float64" and not jax.config.jax_enable_x64:
         raise ScenarioError("dtype='float64' needs jax_enable_x64: call "
                             "jax.config.update('jax_enable_x64', True) first")
@@ -142,51 +148,122 @@ def simulate(scenario: Scenario, *, save_every: int = 1, key=None, checkpoint_ev
 TRACE_COUNT = [0]  # number of times the closed loop was traced (for recompilation checks)
 
 
-@functools.partial(jax.jit, static_argnums=(2, 3))
-def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Rollout:
-    TRACE_COUNT[0] += 1
-    dtype = jnp.dtype(sc.dtype)
-    n, dt = sc.n_steps, sc.dt
-    params = derive(sc)
+def _continuous(sc, params, key, dtype, x0):
+    """The paper's continuous loop: one RK4 step of :func:`rhs` per index ``i``."""
     integrate = INTEGRATORS[sc.integrator]
-    inf = jnp.asarray(jnp.inf, dtype)
-    # Array values cannot be checked under tracing: a run with an invalid value (or noise
-    # without a key) starts failed with INVALID_INPUT instead of producing numbers.
-    valid = traced_validity(sc) & ((sc.pixel_noise <= 0) if key is None else True)
+    dt = sc.dt
 
     def noise_at(i):
         if key is None:
             return (0.0, 0.0)
-        w = jax.random.normal(jax.random.fold_in(key, i), (2,), dtype) * sc.pixel_noise
+        w = jax.random.normal(jax.random.fold_in(key, i), (2,), dtype) * params.pixel_noise
         return (w[0], w[1])
 
-    x0 = initial_state(params, sc, noise_at(0))
+    def advance(x, i, acc, alive):
+        t = i.astype(dtype) * dt
+        xn, out = integrate(lambda y, s: rhs(params, y, s, noise_at(i)), x, t, dt)
+        acc = _accumulate(acc, out, t, dt, alive, sc)
+        view = (in_view_terms(params.half_view[0], params.half_view[1], out.xi_meas)
+                if params.hardware else True)
+        return xn, acc, out.det_rel, view, t, t
+
+    def observe(x, i):
+        t = i.astype(dtype) * dt
+        return rhs(params, x, t, noise_at(i))[1], t
+
+    return dict(x0=x0, n=sc.n_steps, advance=advance, observe=observe, state=lambda x: x)
+
+
+def _digital(sc, params, key, dtype, x0):
+    """A digital controller: one control tick (``substeps`` plant steps) per index ``k``."""
+    integrate = INTEGRATORS[sc.integrator]
+    tc, dt, m = sc.control_period, sc.dt, sc.substeps
+
+    def noise_of(j):
+        if key is None:
+            return (0.0, 0.0)
+        w = jax.random.normal(jax.random.fold_in(key, j), (2,), dtype) * params.pixel_noise
+        return (w[0], w[1])
+
+    buf0 = initial_buffer(params, x0.q, sc.frame_buffer, noise_of(jnp.int32(0)))
+
+    def advance(xb, k, acc, alive):
+        x, buf = xb
+        fold = lambda a, out, t: _accumulate(a, out, t, dt, alive, sc)  # noqa: E731
+        xn, buf, acc, det_rel, view, t_cap = tick(params, integrate, tc, dt, m, x, buf, k,
+                                                   noise_of, fold, acc)
+        t = k.astype(dtype) * tc
+        return (xn, buf), acc, det_rel, view, t, t_cap
+
+    def observe(xb, k):
+        x, buf = xb
+        t = k.astype(dtype) * tc
+        tr_tau = _tick_torque(params, x, buf, k, tc, integrate)
+        y = PlantState(x.q, x.dq)
+        return observe_plant(params, y, x.xi_o, tr_tau, t), t
+
+    return dict(x0=(x0, buf0), n=sc.n_steps // m, advance=advance, observe=observe,
+                state=lambda xb: xb[0])
+
+
+def _tick_torque(P, x, buf, k, tc, integrate):
+    """The applied torque of tick ``k`` (for trajectory samples): one evaluation of the
+    controller on the frame it would hold (no noise of a new capture)."""
+    from .digital import _read
+    j_del = jnp.maximum(k - P.latency_ticks, 0) // P.frame_ticks
+    frame = _read(buf, j_del % len(buf))
+    tr = trig(*x.q)
+    _, f_img = sense_obstacle(P, tr, end_effector_terms(P.l1, P.l2, tr))
+    t = k.astype(x.q[0].dtype) * tc
+    _, tau, _ = controller_rhs(P, tr, x.dq, x, frame, f_img, t)
+    return saturate_terms(P.tau_max, tau) if P.hardware else tau
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3))
+def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Rollout:
+    TRACE_COUNT[0] += 1
+    dtype = jnp.dtype(sc.dtype)
+    params = derive(sc)
+    inf = jnp.asarray(jnp.inf, dtype)
+    # Array values cannot be checked under tracing: a run with an invalid value (or noise
+    # without a key) starts failed with INVALID_INPUT instead of producing numbers.
+    valid = traced_validity(sc) & ((sc.sensor.pixel_noise <= 0) if key is None else True)
+    # The filter starts from the first measured image: noise of step / frame 0.
+    noise0 = (0.0, 0.0)
+    if key is not None:
+        w = jax.random.normal(jax.random.fold_in(key, 0), (2,), dtype) * params.pixel_noise
+        noise0 = (w[0], w[1])
+    x_init = initial_state(params, sc, noise0)
+    prog = (_continuous if sc.control_period == 0 else _digital)(sc, params, key, dtype, x_init)
+    x0, n, advance, observe, state_of = (prog[k] for k in ("x0", "n", "advance", "observe",
+                                                             "state"))
 
     def step(carry, i):
         x, acc = carry
-        t = i.astype(dtype) * dt
-        noise = noise_at(i)
         alive = acc["status"] == 0
         x_in = jax.tree_util.tree_map(lambda a, b: jnp.where(alive, a, b), x, x0)
-        xn, out = integrate(lambda y, s: rhs(params, y, s, noise), x_in, t, dt)
+        xn, acc, det_rel, in_view, t, t_code = advance(x_in, i, acc, alive)
+        st = state_of(xn)
         finite = functools.reduce(jnp.logical_and,
-                                  [jnp.isfinite(a) for a in jax.tree_util.tree_leaves(xn)])
+                                  [jnp.isfinite(a) for a in jax.tree_util.tree_leaves(st)])
         code = (jnp.where(finite, 0, NONFINITE)
-                | jnp.where(jnp.maximum(jnp.abs(xn.dq[0]), jnp.abs(xn.dq[1]))
+                | jnp.where(jnp.maximum(jnp.abs(st.dq[0]), jnp.abs(st.dq[1]))
                             > sc.max_joint_speed, OVERSPEED, 0)
-                | jnp.where(jnp.abs(out.det_rel) < sc.min_det_rel, SINGULAR, 0))
-        code = materialize(code, t)  # computed once, not in each of the 19 selects below
+                | jnp.where(jnp.abs(det_rel) < sc.min_det_rel, SINGULAR, 0)
+                | jnp.where(in_view, 0, OUT_OF_VIEW))
+        code = materialize(code, t)  # computed once, not in each of the selects below
         ok = alive & (code == 0)
         x = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), xn, x)
-        acc = _accumulate(acc, out, t, dt, alive, sc)
         acc["status"] = jnp.where(alive, code, acc["status"]).astype(jnp.int32)
-        acc["t_fail"] = jnp.where(alive & (code != 0), t, acc["t_fail"])
+        t_fail = jnp.where(code & OUT_OF_VIEW, t_code, t)
+        acc["t_fail"] = jnp.where(alive & (code != 0), t_fail, acc["t_fail"])
         return (x, acc), None
 
     def sample(x, out, alive, t):
         nan = jnp.asarray(jnp.nan, dtype)
         m = lambda v: jnp.where(alive, v, nan)  # noqa: E731
         vec = lambda c: jnp.stack([m(a) for a in c], -1)  # noqa: E731
+        x = state_of(x)
         return dict(t=t, q=vec(x.q), dq=vec(x.dq), theta_hat=vec(x.theta_hat), xi=vec(out.xi),
                     xi_err=vec(out.e), xi_o=vec(x.xi_o), ee=vec(out.ee),
                     target=vec(out.target), tau=vec(out.tau), clearance=m(out.clearance),
@@ -196,10 +273,10 @@ def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Roll
         """``length`` steps from step index ``i0`` without outputs."""
         return lax.scan(step, carry, i0 + jnp.arange(length, dtype=jnp.int32))[0]
 
-    def observe(carry, i):
-        """Outputs at the state of ``carry`` (step index ``i``) and whether it is alive."""
-        t = i.astype(dtype) * dt
-        return rhs(params, carry[0], t, noise_at(i))[1], carry[1]["status"] == 0, t
+    def look(carry, i):
+        """Outputs at the state of ``carry`` (index ``i``), whether it is alive, the time."""
+        out, t = observe(carry[0], i)
+        return out, carry[1]["status"] == 0, t
 
     acc0 = dict(ise=jnp.zeros((), dtype), effort=jnp.zeros((), dtype),
                 zone_penalty=jnp.zeros((), dtype), max_err2=jnp.full((), -1.0, dtype),
@@ -211,7 +288,7 @@ def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Roll
     n_chunks, tail = divmod(n, chunk)
 
     def chunk_fn(carry, c):
-        s = sample(carry[0], *observe(carry, c * chunk)) if save_every else None
+        s = sample(carry[0], *look(carry, c * chunk)) if save_every else None
         return run(carry, c * chunk, chunk), s
 
     if checkpoint_every:
@@ -220,15 +297,16 @@ def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Roll
         carry = run(carry, jnp.int32(0), chunk)
     else:
         carry, samples = lax.scan(chunk_fn, carry, jnp.arange(n_chunks, dtype=jnp.int32))
-    if save_every:  # the sample at step n_chunks * chunk closes the trajectory
-        last = sample(carry[0], *observe(carry, jnp.int32(n_chunks * chunk)))
+    if save_every:  # the sample at the last index closes the trajectory
+        last = sample(carry[0], *look(carry, jnp.int32(n_chunks * chunk)))
         traj = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]]), samples, last)
     else:
-        shapes = jax.eval_shape(lambda c: sample(c[0], *observe(c, jnp.int32(0))), carry)
+        shapes = jax.eval_shape(lambda c: sample(c[0], *look(c, jnp.int32(0))), carry)
         traj = jax.tree_util.tree_map(lambda s: jnp.zeros((0, *s.shape), s.dtype), shapes)
     carry = run(carry, jnp.int32(n_chunks * chunk), tail)
-    out_end, alive_end, t_end = observe(carry, jnp.int32(n))
+    out_end, alive_end, t_end = look(carry, jnp.int32(n))
     x, acc = carry
+    x = state_of(x)
     acc = _accumulate(acc, out_end, t_end, 0.0, alive_end, sc)
 
     theta = jnp.stack(params.theta)

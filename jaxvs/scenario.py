@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._pytree import array_field, pytree_dataclass, static_field
+from .actuator import Actuator
 from .camera import Camera
 from .controller import CONTROLLERS, Gains
 from .dynamics import Plant, theta_components
@@ -25,6 +26,7 @@ from .errors import ScenarioError
 from .filters import velocity_filter_poles
 from .impedance import FORCE_MODES, Obstacle, impedance_poles
 from .integrators import INTEGRATORS
+from .sensor import Sensor
 from .target import CirclePath
 
 DTYPES = ("float32", "float64")
@@ -42,8 +44,15 @@ class Scenario:
     ``theta_hat0`` (7,) is the controller's initial estimate; it is stored here, not derived
     from ``plant``, so replacing the true plant (a Monte Carlo) keeps the controller's prior.
     ``camera`` is the true camera, ``camera_model`` the one the controller assumes
-    (calibration error when they differ). ``pixel_noise`` is the standard deviation (px) of
-    white image noise, sampled per step when :func:`jaxvs.simulate` is given a key.
+    (calibration error when they differ). ``sensor`` (:class:`~jaxvs.sensor.Sensor`): frame
+    rate, latency, pixel noise (px std; per step in the continuous loop, per frame in sampled
+    mode, drawn when :func:`jaxvs.simulate` is given a key), quantisation, field of view;
+    ``actuator`` (:class:`~jaxvs.actuator.Actuator`): torque limits. ``control_period``
+    (static, s; 0 = the paper's continuous loop): a digital controller ticking every
+    ``control_period`` with a zero-order hold (docs/model.md §11); ``frame_buffer`` (static):
+    frames the latency buffer holds. ``hardware`` (static): model image quantisation and field
+    of view, torque limits, friction and the payload step (off: the paper's ideal loop, and
+    those fields must keep their defaults). ``controller`` (static): ``"adaptive"`` or ``"ibvs"``.
     ``transient`` (s) starts the window of the ``max_err`` metric. A run is flagged diverged
     when ``|q'|`` exceeds ``max_joint_speed`` (rad/s), ``|det J| / (k_c² l1 l2)`` falls below
     ``min_det_rel``, or the state stops being finite.
@@ -59,7 +68,8 @@ class Scenario:
     q0: object = array_field(np.radians([30.0, 45.0]))
     dq0: object = array_field((0.0, 0.0))
     xi_d: object = array_field((0.0, 0.0))
-    pixel_noise: object = 0.0
+    sensor: Sensor = dataclasses.field(default_factory=Sensor)
+    actuator: Actuator = dataclasses.field(default_factory=Actuator)
     transient: object = 2.0
     max_joint_speed: object = 100.0
     min_det_rel: object = 1e-3
@@ -69,11 +79,19 @@ class Scenario:
     integrator: str = static_field(default="rk4")
     dtype: str = static_field(default="float32")
     controller: str = static_field(default="adaptive")
+    control_period: float = static_field(default=0.0)
+    frame_buffer: int = static_field(default=4)
+    hardware: bool = static_field(default=False)
 
     @property
     def n_steps(self) -> int:
         """Number of integration steps, ``duration / dt``."""
         return int(round(self.duration / self.dt))
+
+    @property
+    def substeps(self) -> int:
+        """Plant steps per control tick (``control_period / dt``; 1 when continuous)."""
+        return int(round(self.control_period / self.dt)) if self.control_period else 1
 
 
 def paper_scenario(**changes) -> Scenario:
@@ -84,6 +102,25 @@ def paper_scenario(**changes) -> Scenario:
     ``theta_hat0 = 0.6 theta``, ``dt = 1 ms`` RK4, 20 s.
     """
     sc = Scenario(**changes)
+    validate(sc)
+    return sc
+
+
+def realistic_scenario(**changes) -> Scenario:
+    """The paper scenario on real hardware, the **[chosen]** preset of docs/model.md §11: a
+    1 kHz digital controller (``control_period = 1 ms``), a 50 Hz camera with 20 ms latency,
+    0.5 px noise, quantised to whole pixels, 640 × 480 px, torque limits (250, 100) N m,
+    joint friction ``F_v = (0.5, 0.2)`` N m s/rad, ``F_c = (1.0, 0.5)`` N m; every other value
+    as :func:`paper_scenario`. ``changes`` replace top-level fields afterwards."""
+    base = Scenario()
+    sc = base.replace(
+        control_period=1e-3, hardware=True,
+        sensor=Sensor(frame_rate=50.0, latency=0.02, pixel_noise=0.5, quantize=1.0,
+                      image_size=np.array([640.0, 480.0])),
+        actuator=Actuator(tau_max=np.array([250.0, 100.0])),
+        plant=base.plant.replace(friction_viscous=np.array([0.5, 0.2]),
+                                 friction_coulomb=np.array([1.0, 0.5])))
+    sc = sc.replace(**changes)
     validate(sc)
     return sc
 
@@ -103,13 +140,21 @@ def _field_values(sc):
 
 
 # The shape of every array leaf, read off the defaults (one table: gains, centres, q0, ...).
-FIELD_SHAPES = {name: np.shape(v) for name, v in _field_values(Scenario())}
+FIELD_DEFAULTS = {name: np.asarray(v, np.float64) for name, v in _field_values(Scenario())}
+FIELD_SHAPES = {name: v.shape for name, v in FIELD_DEFAULTS.items()}
+# Effects of real hardware (docs/model.md §11), modelled only when Scenario.hardware is on.
+_HARDWARE = ("sensor.quantize", "sensor.image_size", "actuator.tau_max",
+             "plant.friction_viscous", "plant.friction_coulomb", "plant.payload_step")
 _POSITIVE = ("plant.m1", "plant.m2", "plant.lc1", "plant.lc2", "plant.I1", "plant.I2",
              "plant.l1", "plant.l2", "camera.focal", "camera.scale", "camera.depth",
              "camera_model.focal", "camera_model.scale", "camera_model.depth", "obstacle.r",
-             "gains.Mm", "gains.Bb", "gains.Kk", "gains.b0", "gains.b1", "max_joint_speed")
-_NONNEGATIVE = ("plant.gravity", "plant.payload", "path.radius", "obstacle.radius",
-                "obstacle.stiffness", "pixel_noise", "transient", "min_det_rel")
+             "gains.Mm", "gains.Bb", "gains.Kk", "gains.b0", "gains.b1", "max_joint_speed",
+             "sensor.image_size", "actuator.tau_max")
+_NONNEGATIVE = ("plant.gravity", "plant.payload", "plant.payload_step", "plant.payload_time",
+                "plant.friction_viscous", "plant.friction_coulomb", "path.radius",
+                "obstacle.radius", "obstacle.stiffness", "sensor.frame_rate", "sensor.latency",
+                "sensor.pixel_noise", "transient", "min_det_rel")
+_MAY_BE_INF = ("sensor.image_size", "actuator.tau_max")  # +inf: unbounded
 _POS_DEF = ("gains.Lambda", "gains.K")
 _POS_SEMIDEF = ("gains.Gamma", "gains.L")  # Gamma = 0: no adaptation (jaxvs.baselines)
 
@@ -157,7 +202,65 @@ def validate_static(sc: Scenario) -> Scenario:
     if sc.n_steps < 1 or abs(sc.n_steps * sc.dt - sc.duration) > 1e-9 * max(sc.duration, 1):
         raise ScenarioError(f"duration must be a whole number of steps (>= 1) of dt={sc.dt}, "
                             f"got duration={sc.duration}")
+    tc = sc.control_period
+    if not _real_number(tc) or tc < 0:
+        raise ScenarioError(f"control_period is static: a finite Python number >= 0 (s; 0 = "
+                            f"continuous), got {tc!r}")
+    if tc > 0 and not (_whole(tc, sc.dt) and _whole(sc.duration, tc)):
+        raise ScenarioError(f"control_period={tc} s must be a whole multiple of dt={sc.dt} s "
+                            f"and divide duration={sc.duration} s")
+    if not isinstance(sc.hardware, bool):
+        raise ScenarioError(f"hardware is static: True or False, got {sc.hardware!r}")
+    fb = sc.frame_buffer
+    if isinstance(fb, bool) or not isinstance(fb, (int, np.integer)) or fb < 1:
+        raise ScenarioError(f"frame_buffer is static: an integer >= 1 (frames), got {fb!r}")
     return sc
+
+
+def _whole(a, b, tol=1e-9):
+    """True when ``a`` is a whole multiple (>= 1) of ``b`` (relative tolerance)."""
+    k = round(a / b)
+    return k >= 1 and abs(k * b - a) <= tol * max(abs(a), abs(b))
+
+
+def _frames(sc, v, xp):
+    """``(ticks per frame, latency in ticks, frames buffered)`` as floats (unrounded)."""
+    tc = sc.control_period
+    f, lat = v["sensor.frame_rate"], v["sensor.latency"]
+    per = xp.where(f > 0, 1.0 / (xp.where(f > 0, f, 1.0) * tc), 1.0)
+    lag = lat / tc
+    return per, lag, xp.ceil(lag / per - 1e-9) + 1
+
+
+def _check_timing(sc, v):
+    """Frame timing needs a digital controller and whole multiples of its period."""
+    f, lat = v["sensor.frame_rate"], v["sensor.latency"]
+    if sc.control_period == 0:
+        if np.any(f > 0) or np.any(lat > 0):
+            raise ScenarioError("sensor.frame_rate and sensor.latency need a digital controller:"
+                                " set control_period > 0 (s), a multiple of dt")
+        return
+    per, lag, need = _frames(sc, v, np)
+    if np.any(np.abs(per - np.round(per)) > 1e-6 * per) or np.any(np.round(per) < 1):
+        raise ScenarioError(f"1 / sensor.frame_rate must be a whole multiple of control_period="
+                            f"{sc.control_period} s, got frame_rate {np.unique(f)} Hz")
+    if np.any(np.abs(lag - np.round(lag)) > 1e-6 * np.maximum(lag, 1)):
+        raise ScenarioError(f"sensor.latency must be a whole multiple of control_period="
+                            f"{sc.control_period} s, got {np.unique(lat)} s")
+    if np.any(need > sc.frame_buffer):
+        raise ScenarioError(f"sensor.latency {np.max(lat):g} s spans {int(np.max(need))} frames at "
+                            f"the frame rate, more than frame_buffer={sc.frame_buffer}: raise "
+                            f"Scenario.frame_buffer (static) or lower the latency")
+
+
+def _timing_ok(sc, v):
+    f, lat = v["sensor.frame_rate"], v["sensor.latency"]
+    if sc.control_period == 0:
+        return jnp.all(f <= 0) & jnp.all(lat <= 0)
+    per, lag, need = _frames(sc, v, jnp)
+    return (jnp.all(jnp.abs(per - jnp.round(per)) <= 1e-4 * per) & jnp.all(jnp.round(per) >= 1)
+            & jnp.all(jnp.abs(lag - jnp.round(lag)) <= 1e-4 * jnp.maximum(lag, 1))
+            & jnp.all(need <= sc.frame_buffer))
 
 
 def check_unbatched(sc: Scenario) -> Scenario:
@@ -186,9 +289,19 @@ def validate(sc: Scenario) -> Scenario:
         if a.ndim < len(shape) or a.shape[a.ndim - len(shape):] != shape:
             raise ScenarioError(f"{name} must have shape {shape} (plus leading batch axes), "
                                 f"got shape {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise ScenarioError(f"{name} must be finite, got {a}")
+        if not np.all(np.isfinite(a) | ((a == np.inf) & (name in _MAY_BE_INF))):
+            raise ScenarioError(f"{name} must be finite{' or +inf' if name in _MAY_BE_INF else ''}"
+                                f", got {a}")
         vals[name] = a
+    if np.any((vals["sensor.quantize"] != 0) & (vals["sensor.quantize"] != 1)):
+        raise ScenarioError(f"sensor.quantize must be 0 or 1, got {vals['sensor.quantize']}")
+    _check_timing(sc, vals)
+    if not sc.hardware:
+        for name in _HARDWARE:
+            if np.any(vals[name] != FIELD_DEFAULTS[name]):
+                raise ScenarioError(f"{name} needs Scenario.hardware=True (static; the ideal "
+                                    f"loop keeps {FIELD_DEFAULTS[name].tolist()}), got "
+                                    f"{np.unique(vals[name]).tolist()}")
     for name in _POSITIVE:
         if np.any(vals[name] <= 0):
             raise ScenarioError(f"{name} must be > 0, got min {vals[name].min():g}")
@@ -249,8 +362,14 @@ def traced_validity(sc: Scenario):
     under ``jit``/``vmap`` where values cannot raise; inputs are not differentiated."""
     v = jax.tree_util.tree_map(jax.lax.stop_gradient, dict(_field_values(sc)))
     ok = jnp.asarray(True)
-    for a in v.values():
-        ok &= jnp.all(jnp.isfinite(a))
+    for name, a in v.items():
+        ok &= jnp.all(jnp.isfinite(a) | ((a == jnp.inf) & (name in _MAY_BE_INF)))
+    q = v["sensor.quantize"]
+    ok &= jnp.all((q == 0) | (q == 1))
+    ok &= _timing_ok(sc, v)
+    if not sc.hardware:
+        for name in _HARDWARE:
+            ok &= jnp.all(v[name] == FIELD_DEFAULTS[name])
     for name in _POSITIVE:
         ok &= jnp.all(v[name] > 0)
     for name in _NONNEGATIVE:

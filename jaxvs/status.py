@@ -14,6 +14,7 @@ class Status(enum.IntFlag):
     OVERSPEED = 2
     SINGULAR = 4
     INVALID_INPUT = 8
+    OUT_OF_VIEW = 16
 
     @property
     def message(self) -> str:
@@ -25,6 +26,7 @@ _MESSAGES = {
     Status.OVERSPEED: "joint speed above max_joint_speed",
     Status.SINGULAR: "image Jacobian near singular",
     Status.INVALID_INPUT: "invalid input (a traced scenario value outside its valid range)",
+    Status.OUT_OF_VIEW: "object out of the camera's view",
 }
 
 

@@ -1,7 +1,7 @@
 """Where a run's task lies in the arm's workspace (NumPy, batched scenarios or single ones).
 
 :func:`start_clearance` is the obstacle distance ``|d|`` of eq. (1) at ``t = 0``, from the
-forward kinematics ``p(q0) = (l1 sin q1 + l2 sin(q1+q2), -l1 cos q1 - l2 cos(q1+q2))`` (SPEC §1)
+forward kinematics ``p(q0) = (l1 sin q1 + l2 sin(q1+q2), -l1 cos q1 - l2 cos(q1+q2))`` (docs/model.md §1)
 of the true plant: a run starts inside the r-zone when it is below ``obstacle.r``.
 
 :func:`reach_margin` is how far inside the arm's reach ``l1 + l2`` the end effector must stay
@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .kinematics import end_effector_terms, trig
+
 PATH_SAMPLES = 721  # points on the traversed arc (at most one full circle: 0.5 degree apart)
 
 
@@ -26,12 +28,10 @@ def _f64(x):
 
 
 def end_effector(plant, q):
-    """``p(q)`` (..., 2) in m for joint angles ``q`` (..., 2) and the plant's link lengths."""
+    """``p(q)`` (..., 2) in m, float64 NumPy (:func:`jaxvs.kinematics.end_effector_terms`)."""
     q = _f64(q)
-    l1, l2 = _f64(plant.l1)[..., None], _f64(plant.l2)[..., None]
-    q1, q12 = q[..., :1], q[..., :1] + q[..., 1:]
-    return np.concatenate([l1 * np.sin(q1) + l2 * np.sin(q12),
-                           -l1 * np.cos(q1) - l2 * np.cos(q12)], -1)
+    tr = trig(q[..., 0], q[..., 1], np)
+    return np.stack(end_effector_terms(_f64(plant.l1), _f64(plant.l2), tr), -1)
 
 
 def start_clearance(sc):

@@ -154,7 +154,7 @@ def main(argv=None):
 
     from jaxvs import simulate
     from jaxvs._io import run_info, savefig, write_json, write_text
-    from jaxvs.records import METRIC_NAMES
+    from jaxvs.rollout import METRIC_NAMES
     from jaxvs.scenario import paper_scenario
     from jaxvs.tuning import (Objective, evaluate, grid_search, parametrize, plant_batch,
                               tune)

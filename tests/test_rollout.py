@@ -162,12 +162,12 @@ def test_diverging_run_is_flagged_and_frozen():
 
 
 def test_noise_is_keyed():
-    sc = _short(pixel_noise=0.5)
+    sc = _short(sensor=jaxvs.Sensor(pixel_noise=0.5))
     k = jax.random.key(3)
     a = jaxvs.simulate(sc, key=k, save_every=0).metrics.ise
     b = jaxvs.simulate(sc, key=k, save_every=0).metrics.ise
     c = jaxvs.simulate(sc, key=jax.random.key(4), save_every=0).metrics.ise
-    clean = jaxvs.simulate(sc.replace(pixel_noise=0.0), save_every=0).metrics.ise
+    clean = jaxvs.simulate(sc.replace(sensor=jaxvs.Sensor()), save_every=0).metrics.ise
     assert a == b and a != c and a != clean
-    quiet = jaxvs.simulate(sc.replace(pixel_noise=0.0), key=k, save_every=0).metrics.ise
+    quiet = jaxvs.simulate(sc.replace(sensor=jaxvs.Sensor()), key=k, save_every=0).metrics.ise
     np.testing.assert_allclose(quiet, clean, rtol=1e-12)

@@ -36,7 +36,7 @@ CASES = [
     (SC.replace(dt=-1e-3), r"dt must be a positive finite number"),
     (SC.replace(force_mode="repulsive"), r"force_mode must be one of"),
     (SC.replace(dtype="float16"), r"dtype must be one of"),
-    (SC.replace(pixel_noise=-1.0), r"pixel_noise must be >= 0"),
+    (SC.replace(sensor=SC.sensor.replace(pixel_noise=-1.0)), r"sensor\.pixel_noise must be >= 0"),
 ]
 
 
@@ -102,14 +102,14 @@ def test_batched_leaf_without_vmap_is_refused():
 
 def test_noise_without_key_is_refused():
     with pytest.raises(ScenarioError, match="pixel_noise > 0 needs a key"):
-        jaxvs.simulate(SC.replace(pixel_noise=0.5, duration=0.01))
+        jaxvs.simulate(SC.replace(sensor=SC.sensor.replace(pixel_noise=0.5), duration=0.01))
 
 
 @pytest.mark.parametrize("change", [
     lambda s: s.replace(plant=s.plant.replace(m1=-1.0)),
     lambda s: s.replace(gains=s.gains.replace(K=np.diag([100.0, -5.0]))),
     lambda s: s.replace(gains=s.gains.replace(b0=1e7, b1=6400.0)),
-    lambda s: s.replace(pixel_noise=0.5),     # noise but no key
+    lambda s: s.replace(sensor=s.sensor.replace(pixel_noise=0.5)),     # noise but no key
     lambda s: s.replace(q0=np.array([np.nan, 0.3])),
 ])
 def test_invalid_values_under_vmap_give_a_status_code(change):

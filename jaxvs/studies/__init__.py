@@ -12,8 +12,8 @@ from ..errors import StudyError as StudyError
 from ..gains import parse_gain_name as parse_gain_name
 from ..gains import parse_range as parse_range
 from ..gains import set_gain as set_gain
-from ..records import METRIC_NAMES as METRIC_NAMES
-from ..records import TRAJECTORY_FIELDS as TRAJECTORY_FIELDS
+from ..rollout import METRIC_NAMES as METRIC_NAMES
+from ..rollout import TRAJECTORY_FIELDS as TRAJECTORY_FIELDS
 from .engine import StudyResult as StudyResult
 from .engine import constant_build as constant_build
 from .engine import init_distributed as init_distributed

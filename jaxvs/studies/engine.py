@@ -38,7 +38,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from .._io import _jsonable, write_json, write_npz
 from ..batching import broadcast, pad, validate_batch
 from ..errors import StudyError
-from ..records import METRIC_NAMES
+from ..rollout import METRIC_NAMES
 from ..rollout import simulate
 from ..scenario import Scenario
 
@@ -181,7 +181,7 @@ def run_study(build, n_runs, *, chunk=256, config=None, out_dir=None, resume=Fal
       overwrite: discard chunk files of an earlier study in ``out_dir``.
       max_chunks: stop after running this many new chunks (an interruption, for tests).
       noise_seed: run ``i`` draws pixel noise from ``fold_in(PRNGKey(noise_seed), i)``;
-        needed only when a run has ``pixel_noise > 0``.
+        needed only when a run has ``sensor.pixel_noise > 0``.
       progress: show a progress bar (process 0 only).
       desc: label of the progress bar.
 
@@ -206,7 +206,7 @@ def run_study(build, n_runs, *, chunk=256, config=None, out_dir=None, resume=Fal
     noisy = False
     for idx in ranges:
         b = validate_batch(build(idx), idx)
-        noisy |= bool(np.any(np.asarray(b.pixel_noise) > 0))
+        noisy |= bool(np.any(np.asarray(b.sensor.pixel_noise) > 0))
     if noisy and noise_seed is None:
         raise StudyError("pixel_noise > 0 needs a noise_seed")
     t_validate = time.perf_counter() - t_start
@@ -303,7 +303,7 @@ def simulate_runs(build, indices, *, save_every=20, noise_seed=None):
     n = idx.size
     if n == 1:  # as in run_study: no size-1 batch axis (same rounding as in the study)
         batch, idx = pad(batch, 2), np.repeat(idx, 2)
-    if np.any(np.asarray(batch.pixel_noise) > 0):
+    if np.any(np.asarray(batch.sensor.pixel_noise) > 0):
         if noise_seed is None:
             raise StudyError("pixel_noise > 0 needs a noise_seed")
         base = jax.random.PRNGKey(int(noise_seed))

@@ -12,7 +12,7 @@ import warnings
 
 import numpy as np
 
-from ..records import METRIC_NAMES
+from ..rollout import METRIC_NAMES
 from ..status import describe_status
 from .failures import FAILURE_CLASSES
 

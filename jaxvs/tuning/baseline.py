@@ -107,7 +107,8 @@ def grid_search(parametrization: GainParametrization, scenarios,
         gains = sc.gains
         for name, v in values.items():
             gains = set_diagonal(gains, name, v[p])
-        return sc.replace(gains=gains, pixel_noise=np.zeros_like(sc.pixel_noise))
+        return sc.replace(gains=gains, sensor=sc.sensor.replace(
+            pixel_noise=np.zeros_like(sc.sensor.pixel_noise)))
 
     t0 = time.perf_counter()
     res = run_study(build, n_points * n, chunk=chunk, progress=progress, desc="grid search")

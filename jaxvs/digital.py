@@ -1,0 +1,157 @@
+"""A digital controller with a real camera (docs/model.md §11): one control tick.
+
+At each tick ``t_k = k Tc`` the controller reads the joints and the newest camera frame that
+has arrived, computes ``tau_k`` (§6) and holds it (zero-order hold) until the next tick; its
+own states ``z, z', xi_o, xi_o', theta^`` advance over ``[t_k, t_k + Tc]`` by one step of
+the scenario's integrator with the tick's inputs held. The plant integrates at ``dt`` under
+the held, saturated torque (``Tc / dt`` substeps).
+
+Camera: a frame is captured every ``frame_ticks`` ticks (frame ``j`` at tick ``j
+frame_ticks``): the true image plus noise from ``fold_in(key, j)``, quantised if asked, with
+the joint angles at capture. It arrives ``latency_ticks`` ticks later; a ring buffer of
+``Scenario.frame_buffer`` frames holds those in flight. At start the frame of ``t = 0`` is
+held whatever the latency. The velocity filter is fed the object reconstructed with the
+frame's own joints; the control law uses the frame's image with the current joints.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from .actuator import saturate_terms
+from .camera import project_terms, reconstruct_terms
+from .closed_loop import (Outputs, Params, State, control_law, filter_accels, measure,
+                          object_position, plant_accel, sense_obstacle)
+from .kinematics import end_effector_terms, trig
+from .sensor import in_view_terms
+
+
+class Frame(NamedTuple):
+    """A camera frame: the measured image ``xi`` (pair, px) and the joints ``q`` (pair, rad)
+    at its capture time."""
+
+    xi: tuple
+    q: tuple
+
+
+def capture(P: Params, q, t, noise) -> Frame:
+    """The frame taken at time ``t`` with the arm at ``q`` (true camera, ``noise`` px)."""
+    tr = trig(*q)
+    p = end_effector_terms(P.l1, P.l2, tr)
+    xt = project_terms(P.kc, tr, p, object_position(P, t))
+    return Frame(measure(P, (xt[0] + noise[0], xt[1] + noise[1])), tuple(q))
+
+
+def _select(mask, a, b):
+    return jax.tree_util.tree_map(lambda u, v: jnp.where(mask, u, v), a, b)
+
+
+def _read(buf, slot):
+    """The frame in ring-buffer slot ``slot`` (int)."""
+    out = buf[0]
+    for s in range(1, len(buf)):
+        out = _select(slot == s, buf[s], out)
+    return out
+
+
+def _write(buf, slot, frame, on):
+    """``buf`` with ``frame`` written into slot ``slot`` where ``on``."""
+    return tuple(_select(on & (slot == s), frame, b) for s, b in enumerate(buf))
+
+
+def initial_buffer(P: Params, q0, n_slots, noise0) -> tuple:
+    """The buffer at start: the frame of ``t = 0`` in every slot."""
+    f = capture(P, q0, jnp.zeros_like(q0[0]), noise0)
+    return (f,) * n_slots
+
+
+def controller_rhs(P: Params, tr, dq, c: State, frame: Frame, f_img, t):
+    """Derivative of the controller's own states (``z, z', xi_o, xi_o', theta^``, in a
+    :class:`State` whose ``q, dq`` are the held joint readings) with the tick's inputs held.
+    Returns ``(dc, tau, det J)``."""
+    ftr = trig(*frame.q)
+    s_meas = reconstruct_terms(P.kc_hat, ftr, end_effector_terms(P.l1, P.l2, ftr), frame.xi)
+    ddz, ddxo = filter_accels(P, c, s_meas, f_img)
+    tau, dth, det = control_law(P, tr, c, frame.xi, ddxo, ddz, t)
+    zero = (jnp.zeros_like(dq[0]), jnp.zeros_like(dq[1]))
+    dc = State(q=zero, dq=zero, theta_hat=tuple(dth), z=c.dz, dz=ddz, xi_o=c.dxi_o, dxi_o=ddxo)
+    return dc, tau, det
+
+
+class PlantState(NamedTuple):
+    """The plant's part of the state during the substeps (pairs)."""
+
+    q: tuple
+    dq: tuple
+
+
+def observe_plant(P: Params, y: PlantState, xi_o, tau_a, t) -> Outputs:
+    """What a plant step shows: the true image and error (with the tick's ``xi_o``), the
+    applied torque ``tau_a``, end effector, object and clearance (``det_rel``, ``xi_meas``:
+    NaN, they belong to the tick)."""
+    tr = trig(*y.q)
+    p = end_effector_terms(P.l1, P.l2, tr)
+    s_o = object_position(P, t)
+    xt = project_terms(P.kc, tr, p, s_o)
+    dist, _ = sense_obstacle(P, tr, p)
+    xd1, xd2 = P.xi_d
+    e = (xd1 + xi_o[0] - xt[0], xd2 + xi_o[1] - xt[1])
+    nan = jnp.full_like(dist, jnp.nan)
+    return Outputs(xi=xt, e=e, tau=tau_a, ee=p, target=s_o, clearance=dist, det_rel=nan,
+                   xi_meas=(nan, nan))
+
+
+def tick(P: Params, integrate, tc, dt, substeps, x: State, buf, k, noise_of, fold, acc):
+    """One control tick from state ``x`` (component view) and frame buffer ``buf`` at tick
+    index ``k`` (int32). ``noise_of(j)`` is the noise pair of frame ``j``; ``fold(acc, out,
+    t)`` folds a plant step's observation into the metrics ``acc``.
+
+    Returns ``(x_next, buf_next, acc, det_rel, in_view, t_capture)``: the singularity measure
+    of the tick's Jacobian, whether the delivered frame shows the object, and its capture
+    time (s).
+    """
+    t = k.astype(jnp.result_type(tc, x.q[0])) * tc
+    n_slots = len(buf)
+    # Camera: capture every frame_ticks ticks, deliver the newest frame that has arrived.
+    j_now, phase = jnp.divmod(k, P.frame_ticks)
+    buf = _write(buf, j_now % n_slots, capture(P, x.q, t, noise_of(j_now)), phase == 0)
+    j_del = jnp.maximum(k - P.latency_ticks, 0) // P.frame_ticks
+    frame = _read(buf, j_del % n_slots)
+    t_cap = (j_del * P.frame_ticks).astype(t.dtype) * tc
+    in_view = in_view_terms(P.half_view[0], P.half_view[1], frame.xi) if P.hardware else True
+
+    # Controller: tau_k from the tick's readings; its states advance one step of size tc.
+    tr = trig(*x.q)
+    _, f_img = sense_obstacle(P, tr, end_effector_terms(P.l1, P.l2, tr))
+
+    def f(c, s):
+        dc, tau, det = controller_rhs(P, tr, x.dq, c, frame, f_img, s)
+        return dc, (tau, det)
+
+    c_next, (tau, det) = integrate(f, x, t, tc)
+    tau_a = saturate_terms(P.tau_max, tau) if P.hardware else tau
+
+    # Plant: substeps at dt under the held torque, each step observed for the metrics.
+    def plant_f(y, s):
+        _, ddq = plant_accel(P, trig(*y.q), y.dq, tau_a, s)
+        return PlantState(y.dq, ddq), None
+
+    def sub(carry, i):
+        y, acc = carry
+        s = t + i.astype(t.dtype) * dt
+        acc = fold(acc, observe_plant(P, y, x.xi_o, tau_a, s), s)
+        y, _ = integrate(plant_f, y, s, dt)
+        return (y, acc), None
+
+    carry = (PlantState(x.q, x.dq), acc)
+    if substeps == 1:
+        carry, _ = sub(carry, jnp.int32(0))
+    else:
+        carry, _ = lax.scan(sub, carry, jnp.arange(substeps, dtype=jnp.int32))
+    y, acc = carry
+    x_next = c_next.replace(q=y.q, dq=y.dq)
+    return x_next, buf, acc, det / (P.kc_hat ** 2 * P.l1 * P.l2), in_view, t_cap

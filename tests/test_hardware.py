@@ -1,0 +1,170 @@
+"""A digital controller, a real camera and real motors (docs/model.md §11)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxvs
+from jaxvs import closed_loop, dynamics, rollout, sensor
+
+
+def _sc(**kw):
+    return jaxvs.paper_scenario(**{"dtype": "float64", "duration": 0.5, **kw})
+
+
+def test_realistic_preset():
+    sc = jaxvs.realistic_scenario()
+    assert sc.control_period == 1e-3 and sc.hardware
+    assert float(sc.sensor.frame_rate) == 50.0 and float(sc.sensor.latency) == 0.02
+    np.testing.assert_array_equal(sc.actuator.tau_max, [250.0, 100.0])
+    np.testing.assert_array_equal(sc.plant.friction_coulomb, [1.0, 0.5])
+
+
+def test_tick_every_step_converges_to_the_continuous_loop_at_first_order():
+    """Tc = dt with a frame every tick: the zero-order hold of tau and of the controller's
+    inputs is a first-order error. Final q over 2 s against the continuous loop at the same
+    dt: observed 0.0215, 0.0093, 0.0046 rad at dt = 2, 1, 0.5 ms (order 1.2, 1.0)."""
+    err = []
+    for dt in (2e-3, 1e-3, 5e-4):
+        base = _sc(duration=2.0, dt=dt)
+        d = jaxvs.simulate(base.replace(control_period=dt), save_every=0)
+        c = jaxvs.simulate(base, save_every=0)
+        assert int(d.metrics.status) == 0
+        err.append(np.abs(np.asarray(d.final.q) - np.asarray(c.final.q)).max())
+    orders = np.log2(np.array(err[:-1]) / np.array(err[1:]))
+    assert np.all((orders > 0.8) & (orders < 1.4)), (err, orders)
+
+
+def test_frame_rate_of_the_tick_rate_is_no_hold():
+    sc = _sc(control_period=5e-3)
+    a = jaxvs.simulate(sc, save_every=10)
+    b = jaxvs.simulate(sc.replace(sensor=jaxvs.Sensor(frame_rate=200.0)), save_every=10)
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(x, y)
+    # A slower camera does change the run.
+    c = jaxvs.simulate(sc.replace(sensor=jaxvs.Sensor(frame_rate=50.0)), save_every=0)
+    assert float(c.metrics.ise) != float(a.metrics.ise)
+
+
+@pytest.mark.parametrize("period", [0.0, 1e-3])
+def test_zero_noise_equals_no_noise(period):
+    sc = _sc(control_period=period)
+    a = jaxvs.simulate(sc, save_every=0)
+    b = jaxvs.simulate(sc, save_every=0, key=jax.random.key(5))
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_same_key_same_noisy_run_in_batches_of_1_and_1000():
+    """Noise is drawn per frame from fold_in(key, frame): a run does not depend on its batch
+    (float64; the batched program may round differently: 1e-12 relative)."""
+    sc = jaxvs.realistic_scenario(dtype="float64", duration=0.2)
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(0), i))(jnp.arange(1000))
+    batch = jax.tree_util.tree_map(lambda a: np.broadcast_to(np.asarray(a, np.float64),
+                                                             (1000, *np.shape(a))), sc)
+    m = jax.jit(jax.vmap(lambda s, k: jaxvs.simulate(s, save_every=0, key=k).metrics))(
+        batch, keys)
+    assert np.unique(np.asarray(m.ise)).size > 900   # different noise per run
+    for i in (0, 17, 999):
+        one = jaxvs.simulate(sc, save_every=0, key=keys[i]).metrics
+        np.testing.assert_allclose(m.ise[i], one.ise, rtol=1e-12)
+        np.testing.assert_allclose(m.max_tau[i], one.max_tau, rtol=1e-12)
+
+
+def test_applied_torque_never_exceeds_the_limit():
+    lim = np.array([120.0, 40.0])  # the paper's start-up peak is 670 N m
+    sc = _sc(hardware=True, actuator=jaxvs.Actuator(tau_max=lim))
+    r = jaxvs.simulate(sc, save_every=1)
+    tau = np.abs(np.asarray(r.tau))
+    assert np.all(tau <= lim + 1e-12) and np.any(tau[:, 0] >= lim[0] - 1e-9)
+    assert float(r.metrics.max_tau) <= lim.max()
+    d = jaxvs.simulate(sc.replace(control_period=1e-3), save_every=1)
+    assert np.all(np.abs(np.asarray(d.tau)) <= lim + 1e-12)
+
+
+def test_object_out_of_view_is_flagged_with_its_capture_time():
+    """With the paper's gains under the realistic preset the 50 Hz, 20 ms camera loses the
+    object: status OUT_OF_VIEW at a frame capture time (a multiple of 20 ms)."""
+    sc = jaxvs.realistic_scenario(dtype="float64", duration=3.0)
+    m = jaxvs.simulate(sc, save_every=0, key=jax.random.key(0)).metrics
+    assert int(m.status) & int(jaxvs.Status.OUT_OF_VIEW)
+    t = float(m.t_fail)
+    assert 0 < t < 3.0 and abs(t / 0.02 - round(t / 0.02)) < 1e-9
+    # Unbounded image: no such failure at that time.
+    wide = sc.replace(sensor=sc.sensor.replace(image_size=np.array([np.inf, np.inf])))
+    m2 = jaxvs.simulate(wide, save_every=0, key=jax.random.key(0)).metrics
+    assert not int(m2.status) & int(jaxvs.Status.OUT_OF_VIEW)
+    # In the continuous loop a 100 px wide image loses the 116 px start at once.
+    small = _sc(hardware=True, sensor=jaxvs.Sensor(image_size=np.array([100.0, 100.0])))
+    m3 = jaxvs.simulate(small, save_every=0).metrics
+    assert int(m3.status) == int(jaxvs.Status.OUT_OF_VIEW) and float(m3.t_fail) == 0.0
+
+
+def test_latency_beyond_the_buffer_is_refused_before_compiling():
+    before = rollout.TRACE_COUNT[0]
+    sc = jaxvs.realistic_scenario()
+    with pytest.raises(jaxvs.ScenarioError, match="frame_buffer"):
+        jaxvs.simulate(sc.replace(sensor=sc.sensor.replace(latency=0.1)))
+    with pytest.raises(jaxvs.ScenarioError, match="whole multiple of control_period"):
+        jaxvs.simulate(sc.replace(sensor=sc.sensor.replace(latency=0.0205)))
+    with pytest.raises(jaxvs.ScenarioError, match="need a digital controller"):
+        jaxvs.simulate(jaxvs.paper_scenario().replace(sensor=jaxvs.Sensor(frame_rate=50.0)))
+    with pytest.raises(jaxvs.ScenarioError, match="needs Scenario.hardware=True"):
+        jaxvs.simulate(jaxvs.paper_scenario().replace(
+            actuator=jaxvs.Actuator(tau_max=np.array([10.0, 10.0]))))
+    with pytest.raises(jaxvs.ScenarioError, match="control_period=0.0015 s must be a whole"):
+        jaxvs.simulate(jaxvs.paper_scenario(control_period=1.5e-3))
+    # A longer buffer admits the latency.
+    jaxvs.validate(sc.replace(frame_buffer=8, sensor=sc.sensor.replace(latency=0.1)))
+    assert rollout.TRACE_COUNT[0] == before
+
+
+def test_rounding_passes_the_gradient_straight_through():
+    x = jnp.array([0.3, 2.5, -2.5, -0.7, 10.49])
+    np.testing.assert_array_equal(sensor.round_half_away(x), [0.0, 3.0, -3.0, -1.0, 10.0])
+    f = lambda v, on: jnp.sum(jnp.stack(sensor.quantize_terms(on, (v, 2 * v))) ** 2)  # noqa
+    g_round = jax.grad(f)(x, 1.0)
+    # d/dx [r(x)² + r(2x)²] with d r(x) / dx := 1 (straight through): 2 r(x) + 4 r(2x).
+    r = sensor.round_half_away
+    np.testing.assert_allclose(g_round, 2 * r(x) + 4 * r(2 * x))
+    np.testing.assert_allclose(jax.grad(f)(x, 0.0), 2 * x + 8 * x)  # unquantised: 10 x
+    # Through a whole quantised run the gradient is finite and near the unquantised one; the
+    # runs themselves differ (up to 0.5 px per frame), so do their gradients: 8 % observed.
+    def ise(k, q):
+        s = jaxvs.realistic_scenario(dtype="float64", duration=0.1)
+        s = s.replace(gains=s.gains.replace(K=jnp.diag(k)), sensor=s.sensor.replace(
+            quantize=q, pixel_noise=0.0))
+        return jaxvs.simulate(s, save_every=0).metrics.ise
+    k = jnp.array([100.0, 100.0])
+    gq, g0 = jax.grad(ise)(k, 1.0), jax.grad(ise)(k, 0.0)
+    assert np.all(np.isfinite(gq))
+    np.testing.assert_allclose(gq, g0, rtol=0.2)
+
+
+def test_friction_and_payload_step_act_on_the_true_plant_only():
+    """At a state: the controller's torque and adaptation are unchanged; q'' is the plant's
+    forward dynamics with tau - tau_f and, after payload_time, the heavier link 2."""
+    plant = jaxvs.Plant(friction_viscous=np.array([0.5, 0.2]),
+                        friction_coulomb=np.array([1.0, 0.5]), payload_step=0.8,
+                        payload_time=1.0)
+    ideal = _sc()
+    real = _sc(hardware=True, plant=plant)
+    rng = np.random.default_rng(4)
+    q, dq = np.radians([32.0, 47.0]), rng.normal(0, 0.4, 2)
+    x = closed_loop.State(q=q, dq=dq, theta_hat=np.asarray(ideal.theta_hat0),
+                          z=np.array([0.6, -0.4]), dz=np.array([0.1, 0.05]),
+                          xi_o=np.zeros(2), dxi_o=np.zeros(2)).unstacked()
+    for t in (0.5, 1.5):
+        dxi, oi = closed_loop.rhs(closed_loop.derive(ideal), x, t)
+        dxr, orl = closed_loop.rhs(closed_loop.derive(real), x, t)
+        np.testing.assert_array_equal(np.stack(orl.tau), np.stack(oi.tau))
+        np.testing.assert_array_equal(np.stack(dxr.theta_hat), np.stack(dxi.theta_hat))
+        tau = np.stack(oi.tau)
+        tf = np.asarray(dynamics.friction(plant, dq))
+        np.testing.assert_allclose(tf, [0.5, 0.2] * dq + [1.0, 0.5] * np.tanh(dq / 0.01))
+        true = plant.replace(payload=plant.payload_step if t >= 1.0 else 0.0)
+        want = dynamics.forward_dynamics(true, q, dq, tau - tf)
+        np.testing.assert_allclose(np.stack(dxr.dq), want, rtol=1e-12)
+    # The controller's prior stays the scenario's (not the plant's).
+    np.testing.assert_array_equal(real.theta_hat0, ideal.theta_hat0)
