@@ -31,6 +31,9 @@ from .errors import StudyError as StudyError
 from .errors import TuningError as TuningError
 from .scenario import paper_scenario as paper_scenario
 from .scenario import realistic_scenario as realistic_scenario
+from .scenario import contour_scenario as contour_scenario
+from .features import Pattern as Pattern
+from .features import square_pattern as square_pattern
 from .sensor import Sensor as Sensor
 from .actuator import Actuator as Actuator
 from . import baselines as baselines

@@ -45,7 +45,8 @@ def _check_out_dir(out) -> Path:
 def _scenario(args):
     """The validated paper scenario of the options (raises ``UsageError``)."""
     from .errors import JaxvsError
-    from .scenario import paper_scenario
+    from .features import square_pattern
+    from .scenario import contour_scenario, paper_scenario
 
     if args.save_every < 1:
         raise UsageError(f"--save-every must be an integer >= 1, got {args.save_every}")
@@ -54,8 +55,15 @@ def _scenario(args):
         if not math.isfinite(v) or v <= 0:
             raise UsageError(f"--{name} must be a positive finite number of seconds, got {v:g}")
     try:
-        sc = paper_scenario(duration=args.duration, dt=args.dt, dtype=args.dtype,
-                            force_mode=args.force_mode)
+        kw = dict(duration=args.duration, dt=args.dt, dtype=args.dtype)
+        if args.scenario == "contour":
+            sc = contour_scenario(**kw, **({"force_mode": args.force_mode}
+                                           if args.force_mode else {}))
+        else:
+            sc = paper_scenario(**kw, force_mode=args.force_mode or "refractory")
+            if args.scenario == "pattern":
+                sc = paper_scenario(**kw, force_mode=sc.force_mode,
+                                    pattern=square_pattern(sc))
     except JaxvsError as exc:
         raise UsageError(str(exc)) from exc
     if args.save_every > sc.n_steps:
@@ -194,9 +202,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--save-every", type=_integer, default=10,
                    help="keep every k-th step for the figures and trajectory.npz, "
                         "1 <= k <= number of steps (default 10); the metrics use every step")
-    p.add_argument("--force-mode", default="refractory",
+    p.add_argument("--force-mode", default=None,
                    choices=("refractory", "attractive", "off"),
-                   help="fictitious force of eq. 1 (docs/model.md §5; default refractory)")
+                   help="fictitious force of eq. 1 (docs/model.md §5; default refractory, "
+                        "attractive for --scenario contour)")
+    p.add_argument("--scenario", default="paper", choices=("paper", "pattern", "contour"),
+                   help="paper: the Section 6 run; pattern: four feature points in a 4 cm "
+                        "square and the least-squares law (docs/model.md §10); contour: "
+                        "contour tracking with the attractive force around a 0.1 m obstacle "
+                        "(docs/model.md §5) (default paper)")
     p.set_defaults(func=_paper)
     return parser
 

@@ -12,6 +12,7 @@ a set of contiguous vectors.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax.numpy as jnp
@@ -23,6 +24,7 @@ from .camera import project_terms, reconstruct_terms, rotate_t
 from .controller import GAIN_SHAPES, ibvs_torque_terms, reference_terms, torque_terms
 from .actuator import saturate_terms
 from .dynamics import forward_dynamics_terms, friction_terms, theta_after_step, theta_from_plant
+from .features import mean_pair, project_points, reconstruct_mean, reference_points_terms, rms_pair
 from .filters import velocity_filter_accel
 from .impedance import fictitious_force_terms, impedance_accel, obstacle_distance_terms
 from .kinematics import Trig, end_effector_terms, trig
@@ -81,7 +83,9 @@ class Params:
     after the payload step at ``payload_time`` (s), friction pairs, ``tau_max`` pair (N m),
     ``quantize``, ``half_view`` (W/2, H/2) px, ``pixel_noise`` (px); with a digital
     controller, ``frame_ticks`` (control ticks per camera frame) and ``latency_ticks`` (int).
-    Static: ``force_mode``, ``controller``, ``hardware`` (the real-hardware effects on).
+    Feature points (§10): ``points`` (m pairs, m) and ``points_xi_d`` (m pairs, px).
+    Static: ``force_mode``, ``controller``, ``hardware`` (the real-hardware effects on),
+    ``n_points`` (0: the paper's single point).
     """
 
     theta: tuple
@@ -121,6 +125,9 @@ class Params:
     force_mode: str = static_field(default="refractory")
     controller: str = static_field(default="adaptive")
     hardware: bool = static_field(default=False)
+    points: tuple = ()
+    points_xi_d: tuple = ()
+    n_points: int = static_field(default=0)
 
 
 def _pair(v):
@@ -132,6 +139,12 @@ def derive(scenario) -> Params:
     th = theta_from_plant(scenario.plant)
     g, pl, path, obs = scenario.gains, scenario.plant, scenario.path, scenario.obstacle
     gains = {k: components(jnp.asarray(getattr(g, k)), len(s)) for k, s in GAIN_SHAPES.items()}
+    pts = {}
+    if scenario.pattern is not None:
+        pat = scenario.pattern
+        pts = dict(points=tuple(_pair(pat.offsets[..., j, :]) for j in range(pat.m)),
+                   points_xi_d=tuple(_pair(pat.xi_d[..., j, :]) for j in range(pat.m)),
+                   n_points=pat.m)
     sn, tc = scenario.sensor, scenario.control_period
     if tc > 0:  # frame period and latency in whole ticks (validated multiples of tc)
         f = jnp.asarray(sn.frame_rate)
@@ -153,7 +166,7 @@ def derive(scenario) -> Params:
                   friction_coulomb=_pair(pl.friction_coulomb),
                   tau_max=_pair(scenario.actuator.tau_max), quantize=sn.quantize,
                   half_view=_pair(0.5 * sn.image_size), pixel_noise=sn.pixel_noise,
-                  frame_ticks=frame_ticks, latency_ticks=latency_ticks, **gains)
+                  frame_ticks=frame_ticks, latency_ticks=latency_ticks, **pts, **gains)
 
 
 def object_position(params: Params, t):
@@ -170,8 +183,14 @@ def initial_state(params: Params, scenario, noise=(0.0, 0.0)) -> State:
     zero = jnp.zeros_like(q0[0])
     tr = trig(*q0)
     p = end_effector_terms(params.l1, params.l2, tr)
-    xi = project_terms(params.kc, tr, p, object_position(params, zero))
-    z = reconstruct_terms(params.kc_hat, tr, p, (xi[0] + noise[0], xi[1] + noise[1]))
+    s_o = object_position(params, zero)
+    if params.n_points:  # the filter's input for a pattern (§10)
+        xis = project_points(params.kc, tr, p, s_o, params.points)
+        xis = tuple((a + noise[0], b + noise[1]) for a, b in xis)
+        z = reconstruct_mean(params.kc_hat, tr, p, xis, params.points)
+    else:
+        xi = project_terms(params.kc, tr, p, s_o)
+        z = reconstruct_terms(params.kc_hat, tr, p, (xi[0] + noise[0], xi[1] + noise[1]))
     th = tuple(scenario.theta_hat0[..., i] for i in range(7))
     return State(q=q0, dq=dq0, theta_hat=th, z=(z[0] + zero, z[1] + zero), dz=(zero, zero),
                  xi_o=(zero, zero), dxi_o=(zero, zero))
@@ -214,10 +233,18 @@ def control_law(P: Params, tr: Trig, x: State, xi, ddxo, ddz, t):
     """Control law (eq. 11–17) on the measured image ``xi`` and adaptation (eq. 18); the IBVS
     baseline when ``P.controller == "ibvs"`` (§12). Returns ``(tau, theta^', det J)``."""
     th_hat = x.theta_hat
-    xd1, xd2 = P.xi_d
-    e1, e2 = xd1 + x.xi_o[0] - xi[0], xd2 + x.xi_o[1] - xi[1]
-    dqr, ddqr, det = materialize(reference_terms(
-        P.Lambda, P.kc_hat, P.l1, P.l2, tr, x.dq, xi, (e1, e2), x.dxi_o, ddxo, x.dz, ddz), t)
+    if P.n_points:  # m feature points: the least-squares law (§10); xi a tuple of pairs
+        e = tuple((d[0] + x.xi_o[0] - xj[0], d[1] + x.xi_o[1] - xj[1])
+                  for d, xj in zip(P.points_xi_d, xi))
+        dqr, ddqr, det = reference_points_terms(P.Lambda, P.kc_hat, P.l1, P.l2, x.q, x.dq, xi,
+                                                e, x.dxi_o, ddxo, x.dz, ddz)
+        det = jnp.sqrt(jnp.abs(det)) / P.n_points  # |det J| when m = 1
+    else:
+        xd1, xd2 = P.xi_d
+        e1, e2 = xd1 + x.xi_o[0] - xi[0], xd2 + x.xi_o[1] - xi[1]
+        dqr, ddqr, det = materialize(reference_terms(
+            P.Lambda, P.kc_hat, P.l1, P.l2, tr, x.dq, xi, (e1, e2), x.dxi_o, ddxo, x.dz, ddz),
+            t)
     if P.controller == "ibvs":  # kinematic baseline: no feed-forward, no adaptation (§12)
         tau, _ = ibvs_torque_terms(P.K, P.l1, P.gravity, tr, x.dq, dqr, th_hat)
         return tau, [jnp.zeros_like(a) for a in th_hat], det
@@ -244,6 +271,29 @@ def measure(P: Params, xi):
     return quantize_terms(P.quantize, xi) if P.hardware else xi
 
 
+def rhs_points(P: Params, x: State, t, noise=(0.0, 0.0)):
+    """:func:`rhs` for a pattern of feature points (docs/model.md §10); ``noise`` is added
+    to every point's image. Outputs: ``xi`` the mean image, ``e`` the RMS error pair."""
+    tr = trig(*x.q)
+    p = end_effector_terms(P.l1, P.l2, tr)
+    s_o = object_position(P, t)
+    xts = project_points(P.kc, tr, p, s_o, P.points)
+    xis = tuple(measure(P, (a + noise[0], b + noise[1])) for a, b in xts)
+    s_meas = reconstruct_mean(P.kc_hat, tr, p, xis, P.points)
+    dist, f_img = sense_obstacle(P, tr, p)
+    ddz, ddxo = filter_accels(P, x, s_meas, f_img)
+    tau, dth, det = control_law(P, tr, x, xis, ddxo, ddz, t)
+    tau, ddq = plant_accel(P, tr, x.dq, tau, t)
+    dx = State(q=x.dq, dq=ddq, theta_hat=tuple(dth), z=x.dz, dz=ddz, xi_o=x.dxi_o,
+               dxi_o=ddxo)
+    e = tuple((d[0] + x.xi_o[0] - a, d[1] + x.xi_o[1] - b)
+              for d, (a, b) in zip(P.points_xi_d, xts))
+    far = tuple(functools.reduce(jnp.maximum, [jnp.abs(xi[i]) for xi in xis]) for i in range(2))
+    out = Outputs(xi=mean_pair(xts), e=rms_pair(e), tau=tau, ee=p, target=s_o, clearance=dist,
+                  det_rel=det / (P.kc_hat ** 2 * P.l1 * P.l2), xi_meas=far)
+    return dx, out
+
+
 def rhs(params: Params, x: State, t, noise=(0.0, 0.0)):
     """Time derivative of the closed-loop state ``x`` (component view) at time ``t`` (s), the
     paper's continuous loop.
@@ -252,6 +302,8 @@ def rhs(params: Params, x: State, t, noise=(0.0, 0.0)):
     ``(dx: State, Outputs)``.
     """
     P = params
+    if P.n_points:
+        return rhs_points(P, x, t, noise)
     tr = materialize(trig(*x.q), t)
 
     # Camera in hand (eq. 5): the true image, then the measurement (noise, quantisation).

@@ -26,6 +26,7 @@ from .errors import ScenarioError
 from .filters import velocity_filter_poles
 from .impedance import FORCE_MODES, Obstacle, impedance_poles
 from .integrators import INTEGRATORS
+from .features import Pattern
 from .sensor import Sensor
 from .target import CirclePath
 
@@ -50,7 +51,9 @@ class Scenario:
     ``actuator`` (:class:`~jaxvs.actuator.Actuator`): torque limits. ``control_period``
     (static, s; 0 = the paper's continuous loop): a digital controller ticking every
     ``control_period`` with a zero-order hold (docs/model.md §11); ``frame_buffer`` (static):
-    frames the latency buffer holds. ``hardware`` (static): model image quantisation and field
+    frames the latency buffer holds. ``pattern`` (:class:`~jaxvs.features.Pattern`, default
+    None: the paper's single point): ``m`` feature points and the least-squares law of
+    docs/model.md §10. ``hardware`` (static): model image quantisation and field
     of view, torque limits, friction and the payload step (off: the paper's ideal loop, and
     those fields must keep their defaults). ``controller`` (static): ``"adaptive"`` or ``"ibvs"``.
     ``transient`` (s) starts the window of the ``max_err`` metric. A run is flagged diverged
@@ -68,6 +71,7 @@ class Scenario:
     q0: object = array_field(np.radians([30.0, 45.0]))
     dq0: object = array_field((0.0, 0.0))
     xi_d: object = array_field((0.0, 0.0))
+    pattern: Pattern | None = None
     sensor: Sensor = dataclasses.field(default_factory=Sensor)
     actuator: Actuator = dataclasses.field(default_factory=Actuator)
     transient: object = 2.0
@@ -106,6 +110,35 @@ def paper_scenario(**changes) -> Scenario:
     return sc
 
 
+def contour_scenario(**changes) -> Scenario:
+    """Contour tracking with the attractive force (the paper's second use case, docs/model.md
+    §5): a circular obstacle of radius 0.12 m at the centre of the object's circle (radius
+    0.2 m), so the object moves 8 cm from the surface while the attractive force pulls the end
+    effector to the activation distance r = 0.1 m everywhere: the impedance filter then holds
+    it near the contour, not on the object (equilibrium a' = a + (r - a) k / (k + K_k) = 9.8 cm
+    from the surface). The arm starts on the contour (distance r from the surface, where the
+    force is zero) next to the object's start point, elbow up. Every other value as
+    :func:`paper_scenario`."""
+    base = Scenario()
+    start = np.asarray(base.path.center) + [0.12 + float(base.obstacle.r), 0.0]
+    sc = base.replace(force_mode="attractive", q0=_inverse_kinematics(base.plant, start),
+                      obstacle=base.obstacle.replace(center=np.asarray(base.path.center,
+                                                                       np.float64).copy(),
+                                                     radius=0.12))
+    sc = sc.replace(**changes)
+    validate(sc)
+    return sc
+
+
+def _inverse_kinematics(plant, p):
+    """Joint angles (rad, q2 > 0) that put the end effector at ``p`` (m), float64."""
+    l1, l2 = float(plant.l1), float(plant.l2)
+    r2 = float(p[0] ** 2 + p[1] ** 2)
+    q2 = math.acos((r2 - l1 * l1 - l2 * l2) / (2 * l1 * l2))
+    q1 = math.atan2(p[0], -p[1]) - math.atan2(l2 * math.sin(q2), l1 + l2 * math.cos(q2))
+    return np.array([q1, q2])
+
+
 def realistic_scenario(**changes) -> Scenario:
     """The paper scenario on real hardware, the **[chosen]** preset of docs/model.md §11: a
     1 kHz digital controller (``control_period = 1 ms``), a 50 Hz camera with 20 ms latency,
@@ -132,8 +165,11 @@ def _field_values(sc):
         if f.metadata.get("static"):
             continue
         v = getattr(sc, f.name)
+        if v is None:  # an optional group that is absent (pattern)
+            continue
         if dataclasses.is_dataclass(v):
-            out.extend((f"{f.name}.{g.name}", getattr(v, g.name)) for g in dataclasses.fields(v))
+            out.extend((f"{f.name}.{g.name}", getattr(v, g.name)) for g in dataclasses.fields(v)
+                       if not g.metadata.get("static"))
         else:
             out.append((f.name, v))
     return out
@@ -211,6 +247,15 @@ def validate_static(sc: Scenario) -> Scenario:
                             f"and divide duration={sc.duration} s")
     if not isinstance(sc.hardware, bool):
         raise ScenarioError(f"hardware is static: True or False, got {sc.hardware!r}")
+    if sc.pattern is not None:
+        m = sc.pattern.m
+        if isinstance(m, bool) or not isinstance(m, (int, np.integer)) or m < 1:
+            raise ScenarioError(f"pattern.m is static: an integer >= 1 (points), got {m!r}")
+        if tc > 0:
+            raise ScenarioError("a pattern of feature points runs in the continuous loop only "
+                                "(control_period = 0)")
+        if sc.controller != "adaptive":
+            raise ScenarioError("a pattern of feature points needs controller='adaptive'")
     fb = sc.frame_buffer
     if isinstance(fb, bool) or not isinstance(fb, (int, np.integer)) or fb < 1:
         raise ScenarioError(f"frame_buffer is static: an integer >= 1 (frames), got {fb!r}")
@@ -263,11 +308,18 @@ def _timing_ok(sc, v):
             & jnp.all(need <= sc.frame_buffer))
 
 
+def _shape(sc, name):
+    """The shape of one run's leaf ``name`` (the pattern's (m, 2) from its static ``m``)."""
+    if name.startswith("pattern."):
+        return (sc.pattern.m, 2)
+    return FIELD_SHAPES[name]
+
+
 def check_unbatched(sc: Scenario) -> Scenario:
     """Raise when a leaf carries a batch axis: one run takes unbatched leaves (use
     ``jax.vmap`` or :mod:`jaxvs.studies` for a batch)."""
     for name, v in _field_values(sc):
-        shape = FIELD_SHAPES[name]
+        shape = _shape(sc, name)
         if np.ndim(v) > len(shape):
             raise ScenarioError(
                 f"{name} has shape {np.shape(v)}, but one run takes shape {shape}: a batch of "
@@ -285,7 +337,7 @@ def validate(sc: Scenario) -> Scenario:
             a = np.asarray(v, dtype=np.float64)
         except (TypeError, ValueError) as exc:
             raise ScenarioError(f"{name} must be a real number or array, got {v!r}") from exc
-        shape = FIELD_SHAPES[name]
+        shape = _shape(sc, name)
         if a.ndim < len(shape) or a.shape[a.ndim - len(shape):] != shape:
             raise ScenarioError(f"{name} must have shape {shape} (plus leading batch axes), "
                                 f"got shape {a.shape}")

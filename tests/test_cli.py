@@ -119,3 +119,12 @@ def test_help_cites_the_model_page(capsys):
     assert exc.value.code == 0
     out = capsys.readouterr().out
     assert "docs/model.md" in out and "SPEC" not in out
+
+
+def test_paper_command_runs_the_pattern_and_contour_scenarios(tmp_path):
+    for name in ("pattern", "contour"):
+        out = tmp_path / name
+        assert main(["paper", "--scenario", name, "--out", str(out), "--duration", "1",
+                     "--save-every", "50"]) == 0
+        m = json.loads((out / "metrics.json").read_text())
+        assert m["metrics"]["status"] == 0 and (out / "fig2_path.png").exists()
