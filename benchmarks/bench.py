@@ -4,7 +4,7 @@
     python benchmarks/bench.py --quick    # small run (< 1 min), used by tests/test_benchmarks.py
 
 Prints tables and writes JSON (``--out``, default ``benchmarks/results.json``, written
-atomically). A *run-step* is one RK4 step of one closed loop (SPEC §8), so throughput is
+atomically). A *run-step* is one RK4 step of one closed loop (docs/model.md §8), so throughput is
 ``batch * n_steps / seconds``. Compile time is measured apart from run time (``lower`` +
 ``compile``); run times are the best of ``--reps`` calls after one warm-up call, because the
 machine may be shared.
@@ -110,8 +110,8 @@ def best_time(f, *args, reps=3):
 
 
 def final_np(flat):
-    """(B, 19) NumPy array from the 19 batched components."""
-    return np.stack([np.asarray(a, dtype=np.float64) for a in flat], -1)
+    """(B, 19) NumPy float64 array of the final states (``State.flat()``)."""
+    return np.asarray(flat, np.float64)
 
 
 def rel_err(a, b):
@@ -141,7 +141,7 @@ def jaxvs_final(dtype, n_steps):
             _JAXVS_FINAL[key] = x[0]
     if key not in _JAXVS_FINAL:
         r = jaxvs.simulate(scenario(dtype, n_steps), save_every=0)
-        _JAXVS_FINAL[key] = np.asarray(jnp.stack(r.final.flat()), np.float64)
+        _JAXVS_FINAL[key] = np.asarray(r.final.flat(), np.float64)
     return _JAXVS_FINAL[key]
 
 
@@ -178,14 +178,19 @@ def check_correctness(quick):
     n_ivp = 100 if quick else 500
     x_ivp = ref.simulate_scipy(p, ref.initial_state(p)[0], n_ivp * DT, rtol=1e-10, atol=1e-10)
     e_ivp = float(np.max(np.abs(jaxvs_final("float64", n_ivp)[:2] - x_ivp[:2])))
+    # RK4's own truncation error at 1 ms: largest in the stiff start-up (670 N m at t = 0),
+    # then it decays with the contracting loop: measured 1.85e-6 rad at 0.1 s (5.6e-9 at
+    # dt = 0.25 ms: fourth order) and 5.7e-8 rad at 0.5 s.
+    tol_ivp = 1e-5 if quick else 1e-6
     res = {"numpy_float64": {"t_end_s": n * DT, "max_rel_err": e_np, "tol": 1e-8,
                              "agree": e_np <= 1e-8},
            "scipy_rk45_rtol1e-10": {"t_end_s": n_ivp * DT, "max_abs_err_q_rad": e_ivp,
-                                    "tol": 1e-6, "agree": e_ivp <= 1e-6}}
+                                    "tol": tol_ivp, "agree": e_ivp <= tol_ivp}}
     table("Correctness before timing (jaxvs float64 final state)", ["against", "t_end s",
           "error", "tol", "agree"],
           [["NumPy float64, same RK4 steps", n * DT, g(e_np), 1e-8, e_np <= 1e-8],
-           ["solve_ivp RK45 rtol=1e-10 (q, rad)", n_ivp * DT, g(e_ivp), 1e-6, e_ivp <= 1e-6]])
+           ["solve_ivp RK45 rtol=1e-10 (q, rad)", n_ivp * DT, g(e_ivp), tol_ivp,
+            e_ivp <= tol_ivp]])
     return res
 
 
@@ -370,6 +375,77 @@ def gradient_cost(quick, reps):
                 gradient={k: v.tolist() for k, v in results.items()})
 
 
+def realistic_rows(quick, reps, host_devices):
+    """``realistic_scenario()`` (docs/model.md §11: 1 kHz digital controller, 50 Hz camera
+    with 20 ms latency, noise, quantisation, field of view, torque limits, friction) against
+    the ideal loop at the same batch and horizon, float32; run-steps counted per plant step.
+    Also its gradient cost (forward-mode jacfwd of the ISE over 2 gains vs the forward pass)."""
+    b = 64 if quick else 4096
+    n = 100 if quick else 2000
+    sc = jaxvs.realistic_scenario(duration=round(n * DT, 9), dtype="float32")
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(0), i))(jnp.arange(b))
+
+    def fn(devices):
+        def run(s, k):
+            r = jaxvs.simulate(s, save_every=0, key=k)
+            return r.final.flat(), r.metrics
+        f = jax.vmap(run)
+        if devices:
+            from jax.sharding import Mesh
+            from jax.sharding import PartitionSpec as P
+            f = jax.shard_map(f, mesh=Mesh(np.array(devices), ("batch",)),
+                              in_specs=(P("batch"), P("batch")), out_specs=P("batch"),
+                              check_vma=False)
+        return jax.jit(f)
+
+    forms = [("1 device", None)]
+    if host_devices and len(host_devices) > 1 and b % len(host_devices) == 0:
+        forms.append((f"sharded x{len(host_devices)}", host_devices))
+    out, rows = [], []
+    batch = batched(sc, b)
+    for form, devs in forms:
+        c, tc = compile_timed(fn(devs), batch, keys)
+        tr, (flat, m) = best_time(c, batch, keys, reps=reps)
+        ci, tci = compiled_forward("float32", b, n, devs)
+        tri, _ = best_time(ci, batched(scenario("float32", n), b), reps=reps)
+        rec = dict(batch=b, n_steps=n, form=form, compile_s=tc, run_s=tr,
+                   run_steps_per_s=b * n / tr, ideal_run_steps_per_s=b * n / tri,
+                   realistic_over_ideal_time=tr / tri,
+                   n_failed=int(np.sum(np.asarray(m.status) != 0)))
+        out.append(rec)
+        rows.append([form, b, n, g(tc), g(tr), f"{b * n / tr:.3e}", f"{b * n / tri:.3e}",
+                     g(tr / tri)])
+        print(f"  ... realistic batch {b} {form}: {b * n / tr:.3e} run-steps/s", flush=True)
+    table("realistic_scenario() against the ideal loop (float32, per plant step)",
+          ["form", "batch", "steps", "compile s", "run s", "run-steps/s", "ideal run-steps/s",
+           "time / ideal"], rows)
+
+    gb, gn = (4, 50) if quick else (64, 1000)
+    sg = jaxvs.realistic_scenario(duration=round(gn * DT, 9), dtype="float32")
+    gk = keys[:gb]
+
+    def ise(logk):
+        s = sg.replace(gains=sg.gains.replace(K=jnp.diag(jnp.exp(logk))))
+        return jnp.mean(jax.vmap(lambda k: jaxvs.simulate(s, save_every=0, key=k).metrics.ise)(
+            gk))
+
+    x = jnp.log(jnp.array([100.0, 100.0], jnp.float32))
+    grad_rows = []
+    for name, f in (("forward (value)", jax.jit(ise)), ("jacfwd, 2 tangents", jax.jit(
+            jax.jacfwd(ise)))):
+        comp, tc = compile_timed(f, x)
+        tr, val = best_time(comp, x, reps=reps)
+        grad_rows.append(dict(mode=name, batch=gb, n_steps=gn, compile_s=tc, run_s=tr,
+                              finite=bool(np.all(np.isfinite(np.asarray(val))))))
+    for r in grad_rows:
+        r["over_forward"] = r["run_s"] / grad_rows[0]["run_s"]
+    table(f"Gradient under realistic_scenario() (float32, batch {gb}, {gn * DT:g} s)",
+          ["mode", "compile s", "run s", "x forward", "finite"],
+          [[r["mode"], g(r["compile_s"]), g(r["run_s"]), g(r["over_forward"]), r["finite"]]
+           for r in grad_rows])
+    return dict(forward=out, gradient=grad_rows)
+
+
 def scaling(quick, reps):
     """Time and temporary memory against the horizon (batch 1024, float32, no trajectory)."""
     b = 256 if quick else 1024
@@ -411,11 +487,13 @@ def main():
     res["scipy"] = scipy_baseline(args.quick, res["forward"])
     res["gradient"] = gradient_cost(args.quick, reps)
     res["scaling"] = scaling(args.quick, reps)
+    res["realistic"] = realistic_rows(args.quick, reps, host)
     res["all_agree"] = bool(
         all(v["agree"] for v in res["correctness"].values())
         and all(r["batch_agrees_with_single_run"] for r in res["forward"])
         and all(r["agree"] for r in res["numpy"]) and all(r["agree"] for r in res["scipy"])
-        and res["gradient"]["gradients_agree"])
+        and res["gradient"]["gradients_agree"]
+        and all(r["finite"] for r in res["realistic"]["gradient"]))
     res["total_s"] = time.perf_counter() - t_start
     write_json(args.out, res)
     print(f"\nall implementations agree: {res['all_agree']}; total {res['total_s']:.0f} s; "

@@ -24,7 +24,8 @@ from .kinematics import end_effector_terms, trig
 from .sensor import in_view_terms
 from .errors import ScenarioError
 from .integrators import INTEGRATORS
-from .scenario import Scenario, check_unbatched, is_concrete, traced_validity, validate, \
+from .scenario import Scenario
+from .validation import check_unbatched, is_concrete, traced_validity, validate, \
     validate_static
 from .status import Status, describe_status  # noqa: F401 (re-exported)
 
