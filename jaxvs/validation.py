@@ -6,6 +6,7 @@ checked (:func:`validate_static`)."""
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -250,6 +251,29 @@ def start_det_rel(sc: Scenario):
     return (j11 * j22 - j12 * j21) / (kh**2 * l1 * l2)
 
 
+def _definite(a, strict):
+    """Whether the symmetric part of ``a`` (..., n, n) is positive definite (``strict``) or
+    semidefinite, by an LDL^T factorisation written out in elementwise operations. (A LAPACK
+    eigenvalue call here deadlocked XLA's CPU thread pool when a batch was split over several
+    host devices.) Tolerances are relative to the largest entry."""
+    n = a.shape[-1]
+    S = [[0.5 * (a[..., i, j] + a[..., j, i]) for j in range(n)] for i in range(n)]
+    tol = 1e-10 * functools.reduce(jnp.maximum, [jnp.abs(S[i][j]) for i in range(n)
+                                                 for j in range(n)])
+    ok = jnp.asarray(True)
+    L, D = [[None] * n for _ in range(n)], [None] * n
+    for k in range(n):
+        d = S[k][k] - sum((L[k][p] * L[k][p] * D[p] for p in range(k)), 0.0)
+        ok &= (d > tol) if strict else (d >= -tol)
+        D[k] = d
+        zero = d <= tol
+        for i in range(k + 1, n):
+            r = S[i][k] - sum((L[i][p] * L[k][p] * D[p] for p in range(k)), 0.0)
+            ok &= ~zero | (jnp.abs(r) <= tol)  # a zero pivot needs a zero column
+            L[i][k] = jnp.where(zero, 0.0, r / jnp.where(zero, 1.0, d))
+    return ok
+
+
 def traced_validity(sc: Scenario):
     """The value checks of :func:`validate` as one traced boolean (True: valid), for use
     under ``jit``/``vmap`` where values cannot raise; inputs are not differentiated."""
@@ -268,9 +292,7 @@ def traced_validity(sc: Scenario):
     for name in _NONNEGATIVE:
         ok &= jnp.all(v[name] >= 0)
     for name in _POS_DEF + _POS_SEMIDEF:
-        a = v[name]
-        ev = jnp.linalg.eigvalsh(0.5 * (a + jnp.swapaxes(a, -1, -2)))
-        ok &= jnp.all(ev > 0) if name in _POS_DEF else jnp.all(ev >= 0)
+        ok &= jnp.all(_definite(v[name], strict=name in _POS_DEF))
     stable = _STABLE[sc.integrator]
     for _, poles in _filter_poles(v, jnp):
         ok &= jnp.all(stable(sc.dt * poles, jnp))
