@@ -400,9 +400,17 @@ def _point(P, mats, xv: State, t):
 def trace(rollout, scenario: Scenario) -> Trace:
     """:class:`Trace` of one run: ``rollout`` from ``simulate(scenario, save_every=k)`` with
     ``k >= 1`` (vmappable over both)."""
+    _check(rollout, scenario)
+    return _trace_jit(rollout, scenario)
+
+
+def _check(rollout, scenario):
     check_scenario(scenario)
     if np.shape(rollout.t)[-1:] == (0,):
         raise TheoryError("the rollout holds no trajectory: simulate with save_every >= 1")
+
+
+def _trace(rollout, scenario: Scenario) -> Trace:
     sc = _cast(scenario)
     P = derive(sc)
     g = sc.gains
@@ -418,6 +426,9 @@ def trace(rollout, scenario: Scenario) -> Trace:
     for v in d.values():
         valid = valid & jnp.all(jnp.isfinite(v.reshape(v.shape[0], -1)), -1)
     return Trace(t=t, valid=valid, **d)
+
+
+_trace_jit = jax.jit(_trace)
 
 
 def fd_derivative(y, h):
@@ -517,8 +528,13 @@ def analyze(rollout, scenario: Scenario, *, late_start=None, t_restart=None,
     ``t_restart`` (s; default ``scenario.transient``) restarts the second envelope, with its
     own ``delta, eta`` and ``sup |eps|`` over ``[t_restart, t]`` (the start-up transient of
     the velocity filter dominates the SPEC ``sup |eps|``); ``rtol`` as in
-    :func:`violations`."""
-    tr = trace(rollout, scenario)
+    :func:`violations`. Jitted (one compilation per trajectory length and options)."""
+    _check(rollout, scenario)
+    return _analyze_jit(rollout, scenario, late_start, t_restart, rtol)
+
+
+def _analyze(rollout, scenario, late_start, t_restart, rtol) -> Analysis:
+    tr = _trace(rollout, scenario)
     c = constants(scenario)
     t, valid = tr.t, tr.valid
     late_start = 0.75 * t[-1] if late_start is None else late_start
@@ -559,17 +575,18 @@ def analyze(rollout, scenario: Scenario, *, late_start=None, t_restart=None,
     return Analysis(trace=tr, constants=c, bound=b, bound_restart=br, summary=s)
 
 
+_analyze_jit = jax.jit(_analyze)
+
+
 def analyze_batch(rollouts, scenarios: Scenario, *, late_start=None, t_restart=None,
                   rtol=None) -> Analysis:
     """:func:`analyze` over a batch (a leading axis on every leaf of both; one compiled
     ``jit(vmap)``), after checking the concrete scenarios (:func:`check_scenario`)."""
-    check_scenario(scenarios)
-    if np.shape(rollouts.t)[-1:] == (0,):
-        raise TheoryError("the rollouts hold no trajectory: simulate with save_every >= 1")
+    _check(rollouts, scenarios)
     return _analyze_batch(rollouts, scenarios, late_start, t_restart, rtol)
 
 
 @jax.jit
 def _analyze_batch(rollouts, scenarios, late_start, t_restart, rtol):
-    return jax.vmap(lambda r, s: analyze(r, s, late_start=late_start, t_restart=t_restart,
-                                         rtol=rtol))(rollouts, scenarios)
+    return jax.vmap(lambda r, s: _analyze(r, s, late_start, t_restart, rtol))(rollouts,
+                                                                             scenarios)
