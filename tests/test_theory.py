@@ -66,10 +66,11 @@ def test_identity_eq21_along_the_saved_run(runs):
 
     The residual is then H (nu''_fd - nu''): the differencing error (h⁴/30 nu'^(5), h = dt)
     plus the derivative of RK4's global error (O(dt⁴), smooth in t), so it must fall like
-    dt⁴. Measured on t in [0.2, 3.3] s (after the fast start-up modes, filter poles at -200,
-    K/lambda_min(H) ~ 500 1/s): 4.0e-4 N m at dt = 2 ms, 2.2e-5 at 1 ms, 1.3e-6 at 0.5 ms
-    (ratios 18 and 17, against 16 for dt⁴). Tolerance: 1e-4 N m at 1 ms (C dt⁴ with
-    C = 1e8 N m/s⁴, 4.5 times the measured constant) and a ratio > 10 between 2 and 1 ms.
+    dt⁴. Measured max |residual| on t in [0.2, 3.3] s (after the fast start-up modes, filter
+    poles at -200, K/lambda_min(H) ~ 500 1/s): 4.9e-4 N m at dt = 2 ms, 2.6e-5 at 1 ms,
+    1.5e-6 at 0.5 ms (ratios 18.8 and 17.4, against 16 for dt⁴; sweeps/theory_check.py
+    repeats this). Tolerance: 1e-4 N m at 1 ms (C dt⁴ with C = 1e8 N m/s⁴, 3.8 times the
+    measured constant) and a ratio > 10 between 2 and 1 ms.
     """
     res = {}
     for dt, (_, _, tr) in runs.items():
@@ -83,7 +84,7 @@ def test_eps_against_finite_difference(runs):
     """eps = H (qr'' - d/dt qr') with d/dt qr' from jvp, against the 5-point central difference
     of qr' along the saved trajectory. Same error budget as the identity: measured max
     |eps_fd - eps| on t in [0.05, 3.3] s: 1.4e-3 N m at 2 ms, 7.7e-5 at 1 ms, 4.5e-6 at
-    0.5 ms (dt⁴: ratios 18, 17). Tolerance 4e-4 N m at 1 ms (against eps up to 5.9 N m) and
+    0.5 ms (dt⁴: ratios 18, 17); tolerance 5 times the measured value. Tolerance 4e-4 N m at 1 ms (against eps up to 5.9 N m) and
     a ratio > 10. With the exact camera the gap to the paper's eps is the rotation term."""
     err = {}
     for dt, (_, _, tr) in runs.items():
