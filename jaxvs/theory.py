@@ -129,7 +129,13 @@ class Constants:
     L)``, ``beta_1 = ½ sup_q sigma_max(H)`` (kg m²), ``beta_2 = ½ sigma_max(Gamma^-1)``,
     ``theta_sq = |theta|²`` (true parameters); for the image-error bound ``lam_H = inf_q
     lambda_min(H)`` and ``lam_Lambda = lambda_min(sym Lambda)``; ``ok``: ``Gamma`` symmetric
-    positive definite."""
+    positive definite.
+
+    The steps ``nu'^T K nu' >= mu_K |nu'|²`` and ``theta~^T Gamma^-1 L theta~ >= mu
+    |theta~|²`` of eq. (26) need ``K`` and ``Gamma^-1 L`` symmetric (diagonal gains, or
+    ``Gamma`` and ``L`` commuting); otherwise the smallest eigenvalue of the symmetric part,
+    which may be below the smallest singular value, is the valid constant. The SPEC's
+    singular values are kept; :attr:`Summary.frac_eq30_violated` checks eq. (30) pointwise."""
 
     mu_K: object
     mu: object
@@ -401,7 +407,7 @@ def trace(rollout, scenario: Scenario) -> Trace:
     """:class:`Trace` of one run: ``rollout`` from ``simulate(scenario, save_every=k)`` with
     ``k >= 1`` (vmappable over both)."""
     _check(rollout, scenario)
-    return _trace_jit(rollout, scenario)
+    return _trace_jit(rollout, _cast(scenario))  # cast first: one compilation per dtype
 
 
 def _check(rollout, scenario):
@@ -530,7 +536,7 @@ def analyze(rollout, scenario: Scenario, *, late_start=None, t_restart=None,
     the velocity filter dominates the SPEC ``sup |eps|``); ``rtol`` as in
     :func:`violations`. Jitted (one compilation per trajectory length and options)."""
     _check(rollout, scenario)
-    return _analyze_jit(rollout, scenario, late_start, t_restart, rtol)
+    return _analyze_jit(rollout, _cast(scenario), late_start, t_restart, rtol)
 
 
 def _analyze(rollout, scenario, late_start, t_restart, rtol) -> Analysis:
@@ -583,7 +589,7 @@ def analyze_batch(rollouts, scenarios: Scenario, *, late_start=None, t_restart=N
     """:func:`analyze` over a batch (a leading axis on every leaf of both; one compiled
     ``jit(vmap)``), after checking the concrete scenarios (:func:`check_scenario`)."""
     _check(rollouts, scenarios)
-    return _analyze_batch(rollouts, scenarios, late_start, t_restart, rtol)
+    return _analyze_batch(rollouts, _cast(scenarios), late_start, t_restart, rtol)
 
 
 @jax.jit
