@@ -7,14 +7,18 @@ every time derivative below is exact (``jax.jvp`` along the true state derivativ
 finite difference:
 
     nu'      = qr' - q'                                           (eq. 16)
-    V        = ½ nu'^T H(q) nu' + ½ theta~^T Gamma^-1 theta~      (eq. 22), theta~ = theta - theta^
+    V        = ½ nu'^T H(q) nu' + ½ theta~^T Gamma^-1 theta~      (eq. 22)
+                                        (theta~ = theta - theta^)
     D qr'    = d/dt qr'(x(t), t)       (jvp along (x', 1): the true object velocity enters
                                         through the image, the estimate v_o^ through z')
     eps      = H (qr'' - D qr')        (exact gap between the controller's qr'' and D qr')
     eps_p    = H J^-1 Lambda J_o (v_o - v_o^)                     (the paper's approximation)
     residual = H nu'' + (K + C) nu' - Y(q, q', qr'', qr') theta~ + eps        (eq. 21)
 
-With an exact camera model the two ``eps`` differ by one term the paper drops:
+``qr'`` depends on the object through the image only (``xi``, hence ``J``, ``e``), so
+``D qr'`` holds the true object velocity (the time derivative of the circle path) and no
+acceleration; ``eps_p`` takes ``v_o`` from the same path. With an exact camera model the two
+``eps`` differ by one term the paper drops:
 ``eps - eps_p = H J^-1 (qr1' + qr2') (w2, -w1)``, ``w = J_o (v_o - v_o^)`` (:attr:`Trace.
 eps_rotation`): the controller's ``J'`` is taken along the *estimated* image velocity, and
 ``J`` depends on the image point through its rotation column. The residual of eq. (21) is an
@@ -470,7 +474,8 @@ class Summary:
     ``e_late`` = max |e| (px) and ``e_bound = (sup sigma_J nu_bound + kc^ sup |eps_o|) /
     lam_Lambda``, sups over the late window (from ``nu = e' + Lambda e = J nu' - J_o eps_o``
     (eq. 31): ``|e|`` is ultimately below ``sup |nu| / lambda_min(Lambda)``; ``J`` and
-    ``eps_o`` are taken from the run, a posteriori). ``eps_sup`` = sup |eps| over the run, ``eps_late``, ``eps_paper_late`` = max
+    ``eps_o`` are taken from the run, a posteriori).
+    ``eps_sup`` = sup |eps| over the run, ``eps_late``, ``eps_paper_late`` = max
     over the late window, ``eps_gap_late`` = max |eps - eps_paper| / max |eps| there.
     ``residual_rel`` = max |eq. 21 residual| / max of the largest term; ``dV_rel`` = max
     |V' - eq. 24| / max |V'|. ``delta, eta, gamma`` of the SPEC envelope; ``failed``."""

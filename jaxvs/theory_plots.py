@@ -43,9 +43,10 @@ def measured_vs_predicted(points):
     """Log–log measured against predicted, one marker per run, the diagonal drawn (dotted:
     one, two, three orders below). ``points``: ``{label: {name: (n,) array}}`` with the
     :class:`jaxvs.theory.Summary` fields ``V_late``, ``ultimate``, ``ultimate_restart``,
-    ``envelope_late``, ``e_late``, ``e_bound``, ``e_bound_restart``. Left: late-time max
-    V against the envelope of eq. (30) in the late window (filled: from t = 0, SPEC; open:
-    restarted after the transient) and the ultimate bound rho/gamma (crosses). Right: late
+    ``envelope_late``, ``envelope_late_restart``, ``e_late``, ``e_bound``,
+    ``e_bound_restart``. Left: late-time max V against the envelope of eq. (30) in the late
+    window (filled: from t = 0, SPEC; open: restarted after the transient) and the ultimate
+    bound rho/gamma (×: SPEC, +: restarted). Right: late
     max |e| against its bound (filled: SPEC envelope; open: restarted)."""
     fig = _figure(figsize=(12, 5.2), layout="constrained")
     axV, axE = fig.subplots(1, 2)
@@ -55,7 +56,8 @@ def measured_vs_predicted(points):
         y = np.asarray(d["V_late"], np.float64)
         for key, style in (("envelope_late", dict(marker="o")),
                            ("envelope_late_restart", dict(marker="o", facecolors="none")),
-                           ("ultimate", dict(marker="x"))):
+                           ("ultimate", dict(marker="x")),
+                           ("ultimate_restart", dict(marker="+"))):
             x = np.asarray(d[key], np.float64)
             m = _ok(x, y)
             kw = dict(style)
@@ -79,14 +81,14 @@ def measured_vs_predicted(points):
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.grid(True, which="both", alpha=0.3)
-    axV.set_xlabel("predicted: envelope in the late window (● from t=0, ○ restarted), "
-                   "ρ/γ (×)")
+    axV.set_xlabel("predicted: late envelope (● from t = 0, ○ restarted); "
+                   "ρ/γ (× from t = 0, + restarted)")
     axV.set_ylabel("measured: max V over the late window")
     axV.set_title("Lyapunov function V (eq. 22) against eq. (30)")
     axE.set_xlabel("predicted |e| bound (● SPEC envelope, ○ restarted)")
     axE.set_ylabel("measured: max |e| over the late window (px)")
     axE.set_title("image error against the bound from V (Prop. 5.1 c)")
-    axV.legend(fontsize=7, loc="lower right")
+    axV.legend(fontsize=7, loc="upper left")
     return fig
 
 

@@ -84,8 +84,9 @@ def test_eps_against_finite_difference(runs):
     """eps = H (qr'' - d/dt qr') with d/dt qr' from jvp, against the 5-point central difference
     of qr' along the saved trajectory. Same error budget as the identity: measured max
     |eps_fd - eps| on t in [0.05, 3.3] s: 1.4e-3 N m at 2 ms, 7.7e-5 at 1 ms, 4.5e-6 at
-    0.5 ms (dt⁴: ratios 18, 17); tolerance 5 times the measured value. Tolerance 4e-4 N m at 1 ms (against eps up to 5.9 N m) and
-    a ratio > 10. With the exact camera the gap to the paper's eps is the rotation term."""
+    0.5 ms (dt⁴: ratios 18, 17). Tolerance 4e-4 N m at 1 ms (5 times the measured value,
+    against eps up to 5.9 N m) and a ratio > 10. With the exact camera the gap to the paper's
+    eps is the rotation term."""
     err = {}
     for dt, (_, _, tr) in runs.items():
         m = _window(tr, 0.05) & (np.asarray(tr.t) <= HORIZON - 0.2)
@@ -189,9 +190,8 @@ def test_envelope_known_answer_and_violation():
     assert np.all(np.isinf(np.asarray(br.envelope)[:i]))
     rho_r = gl * d ** 2 / 2 * th2 + e ** 2 / 2 * 0.25
     s = np.asarray(t)[i:] - 5.0
-    np.testing.assert_allclose(np.asarray(br.envelope)[i:],
-                               float(V[i]) * np.exp(-gam * s) + rho_r / gam * (1 - np.exp(-gam * s)),
-                               rtol=1e-12)
+    want = float(V[i]) * np.exp(-gam * s) + rho_r / gam * (1 - np.exp(-gam * s))
+    np.testing.assert_allclose(np.asarray(br.envelope)[i:], want, rtol=1e-12)
     # no sigma-modification: outside the argument
     c0 = theory.constants(_diag_scenario().replace(
         gains=_diag_scenario().gains.replace(L=np.zeros((7, 7)))))
