@@ -48,7 +48,7 @@ from .uncertainty import Uniform as Uniform
 
 __version__ = "0.1.0"
 
-_LAZY_MODULES = ("studies", "study_plots", "tuning")
+_LAZY_MODULES = ("studies", "study_plots", "theory", "tuning")
 _LAZY_NAMES = {
     "Objective": "tuning",
     "StudyResult": "studies",

@@ -23,3 +23,8 @@ class StudyError(JaxvsError):
 
 class TuningError(JaxvsError):
     """A badly stated tuning problem; the message names the field and what is allowed."""
+
+
+class TheoryError(JaxvsError):
+    """A scenario outside the Section 5 argument (not the adaptive controller, ``Gamma`` not
+    symmetric positive definite, image noise), or bad arguments to the theory checks."""

@@ -64,19 +64,15 @@ from jax import lax
 
 from ._pytree import pytree_dataclass
 from .camera import image_jacobian_terms, project_terms, reconstruct_terms, rotate_t
-from .closed_loop import State, derive, object_position, rhs
+from .closed_loop import State, derive, filter_accels, object_position, rhs, sense_obstacle
 from .controller import reference_terms
 from .dynamics import coriolis_h, inertia_terms, inverse2, regressor_apply, regressor_terms
-from .errors import JaxvsError
-from .filters import velocity_filter_accel
-from .impedance import fictitious_force_terms, impedance_accel, obstacle_distance_terms
+from .errors import TheoryError
 from .kinematics import end_effector_terms, trig
-from .scenario import Scenario, is_concrete, validate_static
+from .scenario import Scenario
+from .validation import _definite, is_concrete, validate_static
 
 
-class TheoryError(JaxvsError):
-    """A scenario outside the Section 5 argument (not the adaptive controller, ``Gamma`` not
-    symmetric positive definite, image noise), or bad arguments to the theory checks."""
 
 
 # --- checks -----------------------------------------------------------------------------------
@@ -89,6 +85,9 @@ def check_scenario(scenario: Scenario) -> Scenario:
     if scenario.controller != "adaptive":
         raise TheoryError(f"the Section 5 checks cover the adaptive controller only, got "
                           f"controller={scenario.controller!r}")
+    if scenario.control_period or scenario.hardware or scenario.pattern is not None:
+        raise TheoryError("the Section 5 checks cover the paper's continuous, ideal, "
+                          "single-point loop (control_period=0, hardware=False, pattern=None)")
     if not is_concrete(scenario):
         return scenario
     G = np.asarray(scenario.gains.Gamma, np.float64)
@@ -105,9 +104,9 @@ def check_scenario(scenario: Scenario) -> Scenario:
         raise TheoryError(f"gains.Gamma must be positive definite (V holds Gamma^-1, eq. 22), "
                           f"got min eigenvalue {ev:g}; Gamma = 0 (no adaptation) is outside "
                           f"Section 5")
-    if np.any(np.asarray(scenario.pixel_noise, np.float64) > 0):
-        raise TheoryError("pixel_noise must be 0: the saved states do not carry the image "
-                          "noise, and Section 5 is the noise-free loop")
+    if np.any(np.asarray(scenario.sensor.pixel_noise, np.float64) > 0):
+        raise TheoryError("sensor.pixel_noise must be 0: the saved states do not carry the "
+                          "image noise, and Section 5 is the noise-free loop")
     return scenario
 
 
@@ -115,7 +114,7 @@ def _gamma_ok(Gamma):
     """Traced check: ``Gamma`` symmetric positive definite (NaN results otherwise)."""
     G = jnp.asarray(Gamma)
     sym = jnp.all(jnp.abs(G - G.T) <= 1e-12 * jnp.maximum(jnp.abs(G).max(), 1e-300))
-    return sym & (jnp.linalg.eigvalsh(0.5 * (G + G.T)).min() > 0)
+    return sym & _definite(G, strict=True)
 
 
 def _cast(sc: Scenario) -> Scenario:
@@ -328,14 +327,8 @@ def reference_at(P, x: State, t):
     tr = trig(*x.q)
     p = end_effector_terms(P.l1, P.l2, tr)
     xi = project_terms(P.kc, tr, p, object_position(P, t))
-    r = reconstruct_terms(P.kc_hat, tr, p, xi)
-    ddz = tuple(velocity_filter_accel(P.b0, P.b1, r[i], x.z[i], x.dz[i]) for i in range(2))
-    dist, ux, uy = obstacle_distance_terms(P.obstacle_center, P.obstacle_radius, p)
-    fx, fy = fictitious_force_terms(P.force_mode, P.obstacle_r, P.obstacle_stiffness, dist,
-                                    ux, uy)
-    fi = rotate_t(tr.c12, tr.s12, P.kc_hat * fx, P.kc_hat * fy)
-    ddxo = tuple(impedance_accel(P.Mm[i], P.Bb[i], P.Kk[i], fi[i], x.xi_o[i], x.dxi_o[i])
-                 for i in range(2))
+    _, f_img = sense_obstacle(P, tr, p)
+    ddz, ddxo = filter_accels(P, x, reconstruct_terms(P.kc_hat, tr, p, xi), f_img)
     e = tuple(P.xi_d[i] + x.xi_o[i] - xi[i] for i in range(2))
     dqr, ddqr, _ = reference_terms(P.Lambda, P.kc_hat, P.l1, P.l2, tr, x.dq, xi, e, x.dxi_o,
                                    ddxo, x.dz, ddz)

@@ -38,9 +38,8 @@ NOMINAL = dict(K=100.0, Lambda=15.0, w=200.0)
 N_ENVELOPE_RUNS = 3
 SCALING_DTS = (2e-3, 1e-3, 5e-4)
 SCALING_HORIZON = 3.5
-# Runs per jit(vmap) call. On this 2-core CPU host a vmapped simulate of 127 or more runs
-# hangs inside XLA (all threads idle, waiting on each other; 112 runs finish), so batches of
-# --runs are split into chunks of at most CHUNK runs (the same compiled program for all).
+# Runs per jit(vmap) call: batches of --runs are split into chunks of at most CHUNK runs (the
+# same compiled program for all; memory bounded by the saved trajectories of one chunk).
 CHUNK = 64
 
 

@@ -212,7 +212,7 @@ def test_refused_scenarios(runs):
     with pytest.raises(theory.TheoryError, match="symmetric"):
         theory.analyze(r, sc.replace(gains=sc.gains.replace(Gamma=A)))
     with pytest.raises(theory.TheoryError, match="pixel_noise"):
-        theory.analyze_batch(r, sc.replace(pixel_noise=0.5))
+        theory.analyze_batch(r, sc.replace(sensor=jaxvs.Sensor(pixel_noise=0.5)))
     with pytest.raises(theory.TheoryError, match="save_every"):
         theory.trace(r.replace(t=r.t[:0]), sc)
     assert issubclass(theory.TheoryError, jaxvs.JaxvsError)
