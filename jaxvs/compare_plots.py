@@ -43,6 +43,7 @@ def comparison_figure(controllers: dict, speeds, settings, title=None):
     for col, setting in enumerate(settings):
         for row, (key, label, log) in enumerate(ROWS):
             ax = axes[row, col]
+            drawn = []
             for name, per in controllers.items():
                 if setting not in per:
                     continue
@@ -56,9 +57,14 @@ def comparison_figure(controllers: dict, speeds, settings, title=None):
                 p95 = [_value(e, key, "p95") for e in entries]
                 ax.plot(speeds, med, label=name, ms=5, **style)
                 ax.plot(speeds, p95, color=style["color"], ls=":", lw=1, alpha=0.6)
+                drawn += med + p95
             ax.set_xscale("log")
-            if log:
+            positive = np.asarray(drawn, np.float64)
+            if log and np.any(np.isfinite(positive) & (positive > 0)):
                 ax.set_yscale("log")
+            elif log:  # nothing to draw (every run failed, or none outlasted the transient)
+                ax.text(0.5, 0.5, "no value", transform=ax.transAxes, ha="center",
+                        color="0.5")
             else:
                 ax.set_ylim(-0.03, 1.03)
             ax.xaxis.set_minor_locator(NullLocator())

@@ -56,7 +56,8 @@ PLANT_FIELDS = ("plant.m1", "plant.m2", "plant.lc1", "plant.lc2", "plant.I1", "p
 PLANT_MODEL_TEXT = ("true plant only: m1, m2, lc1, lc2, I1, I2 each uniform +-20 % of the "
                     "nominal value, tip payload uniform in [0, 1] kg; plant j (run index) is "
                     "the same sample for every controller, speed and setting")
-STATIC_SETTABLE = {"frame_buffer": int, "force_mode": str, "integrator": str}
+STATIC_SETTABLE = {"frame_buffer": int, "force_mode": str, "integrator": str,
+                   "control_period": float}
 # Statistics reported per metric (over the runs that did not fail): (name, percentile).
 STATS = {"ise": (("median", 50), ("p95", 95)), "max_err": (("median", 50), ("p95", 95)),
          "min_clearance": (("min", 0), ("median", 50)), "max_tau": (("median", 50), ("p95", 95)),
