@@ -12,6 +12,10 @@ scenario, so the controller's prior theta_hat(0) = 0.6 theta of the nominal plan
 plant's theta for known_dynamics). Pixel noise (realistic) is keyed by the run's index in its
 study (noise seed --seed + 1).
 
+Runs last 30 s by default (--duration): the object enters the obstacle's r-zone at
+5.1 rad of its circle, i.e. after 20 s at 0.25 rad/s, so shorter runs would leave the
+slowest speed without an obstacle pass.
+
 One study (jaxvs.studies.run_study) per static structure, each resumable in its own
 subfolder of --out: ideal-adaptive-family (the four parameter presets in one compiled
 program), ideal-ibvs, realistic-adaptive-family, realistic-ibvs. Failed runs are re-run at
@@ -62,7 +66,7 @@ STATIC_SETTABLE = {"frame_buffer": int, "force_mode": str, "integrator": str,
 STATS = {"ise": (("median", 50), ("p95", 95)), "max_err": (("median", 50), ("p95", 95)),
          "min_clearance": (("min", 0), ("median", 50)), "max_tau": (("median", 50), ("p95", 95)),
          "param_error": (("median", 50), ("p95", 95))}
-DEFAULT_DURATION = 20.0
+DEFAULT_DURATION = 30.0  # s: the slowest default speed (0.25 rad/s) meets the obstacle at 20-24 s
 
 
 def plant_model():
@@ -138,6 +142,11 @@ def parse(argv=None):
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     add_common_args(p, default_out="results/compare_controllers", default_chunk=200)
     p.set_defaults(duration=DEFAULT_DURATION)
+    for a in p._actions:
+        if a.dest == "duration":
+            a.help = (f"simulated time per run, s (default: {DEFAULT_DURATION:g} s, so that "
+                      f"the slowest default speed, 0.25 rad/s, also passes the obstacle's "
+                      f"r-zone, at 20-24 s; the paper's runs are 20 s)")
     p.add_argument("--runs", type=int, default=16,
                    help="plants of the Monte Carlo sample (runs per controller, speed and "
                         "setting) (default: %(default)s)")
@@ -151,8 +160,9 @@ def parse(argv=None):
     p.add_argument("--set", action="append", default=[], metavar="[SETTING:]FIELD=VALUE",
                    dest="overrides",
                    help="replace a field of the base scenario of both settings (or of SETTING "
-                        "only), e.g. realistic:sensor.latency=0 or gains.K=200,0,0,200 (one "
-                        "value, broadcast, or one per component); repeatable; to check an "
+                        "only), e.g. realistic:sensor.latency=0, gains.K=200,0,0,200 or "
+                        "gains.L=diag:0.5 (one value, broadcast, or one per component; diag: "
+                        "sets a square matrix's diagonal); repeatable; to check an "
                         "explanation by switching its cause off")
     return p.parse_args(argv)
 
@@ -198,14 +208,20 @@ def _override(text, settings):
             fail(f"--set {field} takes a {STATIC_SETTABLE[field].__name__}, got {value!r}")
     elif field in FIELD_SHAPES:
         shape = FIELD_SHAPES[field]
+        diag = value.startswith("diag:")
+        if diag and (len(shape) != 2 or shape[0] != shape[1]):
+            fail(f"--set {field}=diag:...: {field} is not a square matrix (shape {shape})")
         try:
-            vals = np.array([float(x) for x in value.split(",")], np.float64)
+            vals = np.array([float(x) for x in value.removeprefix("diag:").split(",")],
+                            np.float64)
         except ValueError:
             fail(f"--set {field} takes comma-separated numbers, got {value!r}")
-        size = int(np.prod(shape))
+        size = shape[0] if diag else int(np.prod(shape))
         if vals.size not in (1, size):
-            fail(f"--set {field} takes 1 or {size} values (shape {shape}), got {vals.size}")
-        v = np.broadcast_to(vals if vals.size > 1 else vals[0], (size,)).reshape(shape).copy()
+            fail(f"--set {field} takes 1 or {size} values{' (diagonal)' if diag else ''} "
+                 f"(shape {shape}), got {vals.size}")
+        v = np.broadcast_to(vals if vals.size > 1 else vals[0], (size,)).copy()
+        v = np.diag(v) if diag else v.reshape(shape)
     else:
         fail(f"--set: unknown field {field!r}; a dotted array field of Scenario (e.g. "
              f"sensor.latency, gains.b0, actuator.tau_max) or one of "
@@ -423,6 +439,12 @@ def entry(metrics, failures, sel, zone_margin):
     return out
 
 
+def _description(name):
+    from jaxvs import baselines
+
+    return " ".join(baselines.CONTROLLER_PRESETS[name].__doc__.split())
+
+
 def table_text(controllers, speeds, settings):
     """The printed table: per setting, median ISE and the failure rate per speed."""
     lines = []
@@ -480,7 +502,7 @@ def main(argv=None):
         return 0
 
     t1 = time.perf_counter()
-    controllers = {c: {} for c in args.controller_list}
+    controllers = {c: {"description": _description(c)} for c in args.controller_list}
     table = {}
     studies_info = {}
     for name, st in plan:

@@ -50,8 +50,8 @@ def test_tiny_comparison_writes_every_controller_and_run(tiny):
     s = json.loads((tiny / "summary.json").read_text())
     assert list(s["controllers"]) == list(cc.CONTROLLERS)
     for name, per in s["controllers"].items():
-        assert set(per) == {"ideal", "realistic"}
-        for setting in per.values():
+        assert set(per) == {"description", "ideal", "realistic"}
+        for setting in (per["ideal"], per["realistic"]):
             assert set(setting) == {"0.5", "2"}
             for e in setting.values():
                 assert e["n_runs"] == 2 and 0.0 <= e["failure_rate"] <= 1.0
@@ -132,6 +132,7 @@ BAD = [
     ["--speeds", "1,1.0"], ["--controllers", "pid"], ["--controllers", "ibvs,ibvs"],
     ["--settings", "lab"], ["--check-step", "1"], ["--duration", "-1"], ["--chunk", "0"],
     ["--set", "foo.bar=1"], ["--set", "path.omega=2"], ["--set", "gains.K=1,2,3"],
+    ["--set", "gains.b0=diag:1"], ["--set", "gains.K=diag:1,2,3"],
     ["--set", "lab:sensor.latency=0"], ["--set", "gains.b0"],
     ["--set", "realistic:sensor.latency=0.5"],  # longer than the frame buffer
     ["--set", "ideal:sensor.latency=0.02"],     # needs a digital controller
