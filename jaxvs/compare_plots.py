@@ -9,7 +9,7 @@ import numpy as np
 
 ROWS = (("ise", "median ISE ∫|e|² dt (px² s)", True),
         ("max_err", "median max |e| after the transient (px)", True),
-        ("failure_rate", "runs failed (fraction)", False))
+        ("failure_rate", "runs failed at dt (fraction)", False))
 STYLE = {"adaptive": dict(color="C0", marker="o"),
          "known_dynamics": dict(color="C2", marker="s"),
          "fixed_model": dict(color="C1", marker="^"),
