@@ -1,5 +1,9 @@
-"""Gain grids: a product (or one-at-a-time sweep) of gain values, each point run on the
-nominal scenario or on the same Monte Carlo sample (common random numbers)."""
+"""Grids over gains and other scenario fields: a product (or one-at-a-time sweep, or a list
+of points) of values of gains (``K``, ``Lambda[1]``, ``b0``, ...) and of any other array leaf
+of the scenario (``sensor.frame_rate``, ``sensor.latency``, ``actuator.tau_max[0]``, ...),
+each point run on the nominal scenario or on the same Monte Carlo sample (common random
+numbers). The axes are array leaves, so every point of a grid runs in the one compiled
+program of the base scenario's static fields."""
 
 from __future__ import annotations
 
@@ -10,36 +14,45 @@ import numpy as np
 
 from ..batching import broadcast, take
 from ..errors import ScenarioError, StudyError
-from ..gains import set_gain
-from ..gains import targets as gain_targets
+from ..gains import axis_targets, set_axis
 from ..scenario import Scenario, scenario_to_dict, validate
 from ..uncertainty import UncertaintyModel
 from .engine import StudyResult, check_chunk, constant_build, run_study
 
 
+MODES = ("product", "one_at_a_time", "zip")
+
+
 def grid_points(axes: dict, mode="product"):
     """Grid points as ``{axis name: (n_points,)}``. ``mode="product"``: the cartesian
     product of all axes (C order, last axis fastest); ``"one_at_a_time"``: each axis swept
-    alone, the others at their base value (NaN in the table)."""
+    alone, the others at their base value (NaN in the table); ``"zip"``: the axes are
+    already the points (equal lengths; NaN: the base value). Axis names as in
+    :func:`jaxvs.gains.parse_axis_name`."""
     if not axes:
-        raise StudyError("a gain grid needs at least one axis")
-    if mode not in ("product", "one_at_a_time"):
-        raise StudyError(f"mode must be 'product' or 'one_at_a_time', got {mode!r}")
+        raise StudyError("a grid needs at least one axis")
+    if mode not in MODES:
+        raise StudyError(f"mode must be one of {MODES}, got {mode!r}")
     owner = {}
     for name, vals in axes.items():
-        for t in gain_targets(name):
+        for t in axis_targets(name):
             if t in owner:
-                raise StudyError(f"gain axes {owner[t]!r} and {name!r} set the same entry")
+                raise StudyError(f"grid axes {owner[t]!r} and {name!r} set the same entry")
             owner[t] = name
         v = np.asarray(vals, np.float64).reshape(-1)
         if v.size == 0:
-            raise StudyError(f"gain axis {name!r} has an empty range")
-        if not np.all(np.isfinite(v)):
-            raise StudyError(f"gain axis {name!r} has non-finite values: {v}")
+            raise StudyError(f"grid axis {name!r} has an empty range")
+        if not np.all(np.isfinite(v) | ((mode == "zip") & np.isnan(v))):
+            raise StudyError(f"grid axis {name!r} has non-finite values: {v}")
     vals = {k: np.asarray(v, np.float64).reshape(-1) for k, v in axes.items()}
     if mode == "product":
         mesh = np.meshgrid(*vals.values(), indexing="ij")
         return {k: m.reshape(-1) for k, m in zip(vals, mesh)}
+    if mode == "zip":
+        sizes = {k: v.size for k, v in vals.items()}
+        if len(set(sizes.values())) > 1:
+            raise StudyError(f"mode 'zip' needs axes of equal length, got {sizes}")
+        return vals
     n = sum(v.size for v in vals.values())
     out = {k: np.full(n, np.nan) for k in vals}
     start = 0
@@ -51,9 +64,14 @@ def grid_points(axes: dict, mode="product"):
 
 @dataclasses.dataclass
 class GainGrid:
-    """A gain grid, optionally crossed with a Monte Carlo sample of ``mc_runs`` scenarios at
-    every point (the same samples at every point: common random numbers). Run
-    ``r = p * runs_per_point + j`` is grid point ``p`` with sample ``j``."""
+    """A grid over gains and scenario fields, optionally crossed with a Monte Carlo sample of
+    ``mc_runs`` scenarios at every point (the same samples at every point: common random
+    numbers). Run ``r = p * runs_per_point + j`` is grid point ``p`` with sample ``j``.
+
+    Every point (the base with the point's values) is validated on construction, so an
+    invalid point (a frame rate whose period is not a whole number of control periods, an
+    unstable filter, ...) is named before anything is compiled. An axis may not set a field
+    the uncertainty model samples."""
 
     base: Scenario
     axes: dict
@@ -71,14 +89,29 @@ class GainGrid:
             self.model = UncertaintyModel(dict(self.model))
         if self.model is not None:
             self.model.check_shapes(self.base)
+            for name in self.axes:
+                field = axis_targets(name)[0][0]
+                if field in self.model.dists:
+                    raise StudyError(f"grid axis {name!r} sets {field}, which the uncertainty "
+                                     f"model samples: drop one of them")
         validate(self.base)
-        # Every grid point (with the base's other fields) must be a valid scenario.
-        for p in range(self.n_points):
-            try:
-                validate(self.base.replace(gains=self._gains(np.array([p]), one=True)))
-            except ScenarioError as exc:
-                point = {k: float(v[p]) for k, v in self.points.items()}
-                raise ScenarioError(f"grid point {p} {point}: {exc}") from exc
+        self._validate_points()
+
+    def _validate_points(self):
+        """Every grid point (with the base's other fields) must be a valid scenario: one
+        batched check, then, on failure, the first bad point by name."""
+        p = np.arange(self.n_points)
+        batch = self._apply(broadcast(self.base, self.n_points), p)
+        try:
+            validate(batch)
+        except ScenarioError:
+            for k in p:
+                try:
+                    validate(take(batch, k))
+                except ScenarioError as exc:
+                    point = {a: float(v[k]) for a, v in self.points.items()}
+                    raise ScenarioError(f"grid point {k} {point}: {exc}") from exc
+            raise
 
     @property
     def runs_per_point(self):
@@ -88,18 +121,20 @@ class GainGrid:
     def n_runs(self):
         return self.n_points * self.runs_per_point
 
-    def _gains(self, p, one=False):
-        gains = broadcast(self.base.gains, p.size)
+    def _apply(self, batch, p):
+        """``batch`` (runs of points ``p``) with every axis set to its point's value
+        (NaN: the run keeps its value, as in one_at_a_time)."""
         for name, v in self.points.items():
             vals = v[p]
-            keep = np.isnan(vals)  # one_at_a_time: other axes stay at the base value
+            keep = np.isnan(vals)
             if keep.all():
                 continue
-            new = set_gain(gains, name, np.where(keep, 0.0, vals))
-            gains = jax.tree_util.tree_map(
-                lambda a, b: np.where(keep.reshape((-1,) + (1,) * (a.ndim - 1)), a, b),
-                gains, new)
-        return take(gains, 0) if one else gains
+            batch = set_axis(batch, name, vals, keep)
+        return batch
+
+    def point_scenario(self, p: int) -> Scenario:
+        """The base scenario with the values of grid point ``p`` (unbatched)."""
+        return take(self._apply(broadcast(self.base, 1), np.array([int(p)])), 0)
 
     def build(self, indices):
         r = np.asarray(indices, np.int64).reshape(-1)
@@ -108,7 +143,7 @@ class GainGrid:
             batch = constant_build(self.base)(r)
         else:
             batch = self.model.sample(self.base, jax.random.PRNGKey(self.seed), j)
-        return batch.replace(gains=self._gains(p))
+        return self._apply(batch, p)
 
     def config(self):
         return {"study": "gain_grid", "seed": int(self.seed), "mode": self.mode,
@@ -120,14 +155,20 @@ class GainGrid:
 def gain_grid(base: Scenario, axes: dict, *, mode="product", model=None, mc_runs=0, seed=0,
               chunk=256, out_dir=None, resume=False, overwrite=False, max_chunks=None,
               progress=True) -> tuple[GainGrid, StudyResult]:
-    """Run a gain grid, optionally crossed with a Monte Carlo sample at every point.
+    """Run a grid over gains and scenario fields, optionally crossed with a Monte Carlo
+    sample at every point.
 
-    All points are validated before anything is compiled.
+    All points are validated before anything is compiled. The axes are array leaves, so the
+    whole grid runs in one compiled program per chunk shape (the static fields, such as
+    ``control_period`` and ``frame_buffer``, are the base's).
 
     Args:
-      base: the nominal scenario (unbatched); gains not on an axis keep its values.
-      axes: ``{gain name: values}`` (names as in :func:`jaxvs.gains.parse_gain_name`).
-      mode: ``"product"`` (every combination) or ``"one_at_a_time"`` (each axis alone).
+      base: the nominal scenario (unbatched); fields not on an axis keep its values.
+      axes: ``{name: values}``: gains (``"K"``, ``"Lambda[1]"``, ``"b0"``) or dotted scenario
+        fields (``"sensor.frame_rate"``, ``"sensor.latency"``, ``"actuator.tau_max[0]"``);
+        see :func:`jaxvs.gains.parse_axis_name`.
+      mode: ``"product"`` (every combination), ``"one_at_a_time"`` (each axis alone) or
+        ``"zip"`` (the axes, of equal length, are the points).
       model: uncertainty model of the per-point sample (None: the nominal scenario).
       mc_runs: Monte Carlo samples per point (0 with ``model=None``).
       seed: sample ``j`` draws from ``fold_in(PRNGKey(seed), j)`` at every point; pixel noise
