@@ -81,6 +81,11 @@ class Objective:
     be a whole number of steps). ``diverged_loss``: ``P``, the charge per diverged run.
     ``checkpoint_every``: remat chunk in steps for reverse mode (0: none; memory note in the
     module docstring). ``save_every``: trajectory decimation passed to :func:`jaxvs.simulate`.
+    ``noise_seed``: pixel noise for a batch with ``sensor.pixel_noise > 0`` (a real camera,
+    :func:`jaxvs.realistic_scenario`): run ``i`` of the batch draws its noise from
+    ``fold_in(PRNGKey(noise_seed), i)``, the same at every evaluation (a fixed sample, so the
+    objective stays a deterministic function of the gains); ``None``: the batch must be
+    noise-free (a noisy batch is refused rather than run without noise).
 
     Default weights: on the paper scenario over 5–6 s, ``ise`` is of order 1e3 px² s (mostly
     the start-up transient), ``effort`` 1e3 N² m² s and a brief intrusion of a few mm into the
@@ -96,6 +101,7 @@ class Objective:
     diverged_loss: float = 100.0
     checkpoint_every: int = 250
     save_every: int = 0
+    noise_seed: int | None = None
 
     def check(self):
         for name in ("w_ise", "w_effort", "w_zone", "diverged_loss"):
@@ -111,6 +117,9 @@ class Objective:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise TuningError(f"Objective.{name} must be an integer >= 0, got {v!r}")
+        ns = self.noise_seed
+        if ns is not None and (isinstance(ns, bool) or not isinstance(ns, int) or ns < 0):
+            raise TuningError(f"Objective.noise_seed must be None or an integer >= 0, got {ns!r}")
         for k, item in enumerate(self.extra):
             if not (isinstance(item, tuple) and len(item) == 2 and callable(item[1])
                     and isinstance(item[0], (int, float))):
@@ -145,23 +154,42 @@ def tuning_batch(scenarios, horizon=None):
         raise TuningError(f"invalid scenario for tuning: {exc}") from exc
 
 
+def _check_noise(objective, batch):
+    """A batch with pixel noise needs ``Objective.noise_seed`` (without a key a noisy run
+    would start failed with INVALID_INPUT and be masked)."""
+    if objective.noise_seed is None and np.any(np.asarray(batch.sensor.pixel_noise) > 0):
+        raise TuningError("the batch has sensor.pixel_noise > 0: give Objective(noise_seed=...) "
+                          "for its noise, or set the noise to 0")
+    return batch
+
+
+def _noise_keys(objective, batch):
+    """Per-run PRNG keys ``fold_in(PRNGKey(noise_seed), i)`` (None without a noise seed)."""
+    if objective.noise_seed is None:
+        return None
+    base = jax.random.PRNGKey(objective.noise_seed)
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(batch_size(batch)))
+
+
 def _run_losses(parametrization: GainParametrization, objective: Objective, params, batch,
                 valid=None):
     """Per-run ``J_i`` (n,) and metrics for tuned ``params``; where ``valid`` (n,) bool is
     given, masked runs use their own stop-gradient scenario gains (first ``where``)."""
 
-    def one(sc, ok):
+    def one(sc, ok, key):
         tuned = parametrization.apply(params, sc.gains)
         if ok is not None:
             tuned = jax.tree_util.tree_map(
                 lambda a, b: jnp.where(ok, a, jax.lax.stop_gradient(b)), tuned, sc.gains)
         r = simulate(sc.replace(gains=tuned), save_every=objective.save_every,
-                     checkpoint_every=objective.checkpoint_every)
+                     checkpoint_every=objective.checkpoint_every, key=key)
         return objective.run_loss(r), r.metrics
 
+    keys = _noise_keys(objective, batch)
+    k_axis = None if keys is None else 0
     if valid is None:
-        return jax.vmap(lambda sc: one(sc, None))(batch)
-    return jax.vmap(one)(batch, valid)
+        return jax.vmap(lambda sc, k: one(sc, None, k), in_axes=(0, k_axis))(batch, keys)
+    return jax.vmap(one, in_axes=(0, 0, k_axis))(batch, valid, keys)
 
 
 def batch_loss(objective, J, valid, xp=jnp):
@@ -228,7 +256,7 @@ class BatchObjective:
         if mode not in MODES:
             raise TuningError(f"mode must be one of {MODES}, got {mode!r}")
         self.parametrization = parametrization
-        self.batch = tuning_batch(scenarios, self.objective.horizon)
+        self.batch = _check_noise(self.objective, tuning_batch(scenarios, self.objective.horizon))
         self.n = batch_size(self.batch)
         if mode == "auto":
             mode = "forward" if self.n * parametrization.size <= AUTO_FORWARD_MAX else "reverse"
@@ -255,7 +283,7 @@ def evaluate(gains_or_params, scenarios, objective: Objective | None = None,
     """
     parametrization = _renamed(parametrization, pmap, "evaluate")
     objective = (objective or Objective()).check()
-    batch = tuning_batch(scenarios, objective.horizon)
+    batch = _check_noise(objective, tuning_batch(scenarios, objective.horizon))
     if isinstance(gains_or_params, Gains):
         batch = batch.replace(gains=broadcast(gains_or_params, batch_size(batch)))
         parametrization = GainParametrization((), {})

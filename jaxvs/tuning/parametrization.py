@@ -2,10 +2,17 @@
 a smooth map from an unconstrained parameter.
 
 Tunable gains (:data:`TUNABLE`, read off :data:`jaxvs.gains.GAIN_SHAPES`): the diagonals of
-the matrices ``Lambda``, ``K`` (2), ``Gamma``, ``L`` (7) and the impedance diagonals ``Mm``,
-``Bb``, ``Kk`` (2); off-diagonal entries stay as in the scenario. Each is switched on by
-naming it, kept positive by a ``log`` (default) or ``softplus`` map with optional positive
-bounds, and may be ``shared`` (one scalar for the whole diagonal). See :class:`GainSpec`.
+the matrices ``Lambda``, ``K`` (2), ``Gamma``, ``L`` (7), the impedance diagonals ``Mm``,
+``Bb``, ``Kk`` (2) and the velocity-filter scalars ``b0``, ``b1`` (size 1); off-diagonal
+entries stay as in the scenario. Each is switched on by naming it, kept positive by a ``log``
+(default) or ``softplus`` map with optional positive bounds, and may be ``shared`` (one scalar
+for the whole diagonal). See :class:`GainSpec`.
+
+The velocity filter ``z'' = b0 (s - z) - b1 z'`` must stay inside the fixed-step
+integrator's stability region (docs/model.md §8.3). Built from a scenario with the RK4
+integrator, ``b0`` and ``b1`` get default upper bounds (:func:`filter_bounds`) that keep both
+poles inside it whatever the other one does; the tuner then never leaves the valid region
+through them.
 """
 
 from __future__ import annotations
@@ -21,13 +28,33 @@ import numpy as np
 from ..batching import take
 from ..controller import Gains
 from ..errors import TuningError
-from ..gains import DIAGONAL_GAINS, MATRIX_GAINS, diagonal, diagonal_size
+from ..gains import DIAGONAL_GAINS, GAIN_SHAPES, MATRIX_GAINS, diagonal, diagonal_size
 from ..scenario import Scenario
 
-# name -> (kind, size): "matrix" gains are tuned on their diagonal, "vector" gains entirely.
-TUNABLE = {name: ("matrix" if name in MATRIX_GAINS else "vector", diagonal_size(name))
-           for name in DIAGONAL_GAINS}
+# name -> (kind, size): "matrix" gains are tuned on their diagonal, "vector" gains entirely,
+# "scalar" gains (the velocity filter's b0, b1) as one value (size 1).
+TUNABLE = {name: ("matrix" if name in MATRIX_GAINS else
+                  "vector" if name in DIAGONAL_GAINS else "scalar", max(diagonal_size(name), 1))
+           for name in GAIN_SHAPES}
 TRANSFORMS = ("log", "softplus")
+# The radius of the largest half-disc {|z| <= R, Re z <= 0} inside the classical RK4
+# stability region |1 + z + z²/2 + z³/6 + z⁴/24| <= 1 (2.6156, reached at arg z = 0.68 pi;
+# on the real axis the region reaches 2.785, on the imaginary axis 2.828).
+RK4_HALF_DISC = 2.61
+
+
+def filter_bounds(step: float, integrator: str = "rk4"):
+    """Default ``{"b0": (None, hi0), "b1": (None, hi1)}`` upper bounds that keep the
+    velocity filter's poles (roots of ``s² + b1 s + b0``) inside the stability region of a
+    fixed ``step`` (s) of ``integrator``: ``b0 < (R / step)²`` and ``b1 < R / step`` with
+    ``R`` = :data:`RK4_HALF_DISC`. Complex poles have modulus ``sqrt(b0)``, the faster real
+    pole is at most ``b1``, so both lie in the half-disc of radius ``R / step``. ``{}`` for
+    other integrators (explicit Euler's region holds no half-disc about the origin; there
+    an unstable filter is flagged and masked by the objective)."""
+    if integrator != "rk4":
+        return {}
+    r = RK4_HALF_DISC / float(step)
+    return {"b0": (None, r * r), "b1": (None, r)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -154,8 +181,11 @@ class GainParametrization:
         for name, v in self.values(params).items():
             g = jnp.asarray(getattr(gains, name))
             v = v.astype(g.dtype)
-            if TUNABLE[name][0] == "matrix":
+            kind = TUNABLE[name][0]
+            if kind == "matrix":
                 g = g - jnp.diag(jnp.diag(g)) + jnp.diag(v)
+            elif kind == "scalar":
+                g = v[0]
             else:
                 g = v
             changes[name] = g
@@ -180,23 +210,33 @@ def parametrize(tune, base: Gains | Scenario | None = None, *, transform: str = 
                 dtype=np.float32) -> GainParametrization:
     """Build the parametrisation of the gains to tune.
 
-    ``tune``: ``"Lambda,K"``, a sequence of names and/or :class:`GainSpec`, or a mapping
-    ``{name: GainSpec kwargs}``. ``base``: the starting gains (a :class:`~jaxvs.Gains`, or a
-    scenario, possibly batched, whose first run's gains are used; default the paper's).
-    ``transform``, ``bounds`` (``{name: (lower, upper)}``, either may be None) and ``shared``
-    apply to the names given as strings. Raises :class:`TuningError` naming the field.
+    ``tune``: ``"Lambda,K"``, ``"b0,b1,Lambda,K,Mm,Bb,Kk"``, a sequence of names and/or
+    :class:`GainSpec`, or a mapping ``{name: GainSpec kwargs}``. ``base``: the starting gains
+    (a :class:`~jaxvs.Gains`, or a scenario, possibly batched, whose first run's gains are
+    used; default the paper's). ``transform``, ``bounds`` (``{name: (lower, upper)}``,
+    either may be None) and ``shared`` apply to the names given as strings. ``b0``/``b1``
+    given as strings get :func:`filter_bounds` on each side their ``bounds`` leave open,
+    for the scenario's step
+    (``max(dt, control_period)``, the paper's 1 ms for a :class:`~jaxvs.Gains` base) when
+    the integrator is RK4. Raises :class:`TuningError` naming the field.
     """
     if isinstance(tune, str):
         tune = [t.strip() for t in tune.split(",") if t.strip()]
     if isinstance(tune, Mapping):
         tune = [GainSpec(name=k, **dict(v or {})) for k, v in tune.items()]
     bounds = dict(bounds or {})
+    step, integrator = 1e-3, "rk4"
+    if isinstance(base, Scenario):
+        step, integrator = max(base.dt, base.control_period), base.integrator
+    stable = filter_bounds(step, integrator)
     specs = []
     for t in tune:
         if isinstance(t, GainSpec):
             spec = t
         elif isinstance(t, str):
-            lo, hi = bounds.pop(t, (None, None)) if t in bounds else (None, None)
+            lo, hi = bounds.pop(t, (None, None))
+            dlo, dhi = stable.get(t, (None, None))  # a side left open keeps the stable bound
+            lo, hi = (dlo if lo is None else lo), (dhi if hi is None else hi)
             spec = GainSpec(t, transform=transform, lower=lo, upper=hi, shared=shared)
         else:
             raise TuningError(f"tune entries must be gain names or GainSpec, got {t!r}")
@@ -216,7 +256,7 @@ def parametrize(tune, base: Gains | Scenario | None = None, *, transform: str = 
             base = take(base, 0)
     init = {}
     for s in specs:
-        d = diagonal(base, s.name)
+        d = np.atleast_1d(diagonal(base, s.name))
         if s.shared:
             if not np.allclose(d, d[0], rtol=1e-12, atol=0):
                 raise TuningError(f"{s.name}: shared=True needs a uniform diagonal, got "
