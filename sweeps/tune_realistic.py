@@ -410,7 +410,7 @@ def main(argv=None):
         print("\ndiagnosis (nominal plant, paper gains unless stated):")
         for d in diagnosis:
             fmt = lambda v, f: "n/a" if v is None else format(v, f)  # noqa: E731
-            print(f"  {d["run"]:54s} {d['status'][:32]:32s} "
+            print(f"  {d['run']:54s} {d['status'][:32]:32s} "
                   + (f"t_fail {d['t_fail']:.2f} s" if d["t_fail"] is not None else
                      f"ISE {fmt(d['ise'], '.4g')}, max_err {fmt(d['max_err'], '.3g')}"))
     print(f"tuned gains: {table['tuned']['gains']}")
