@@ -94,12 +94,20 @@ def parse_args(argv=None):
                    help="seconds of the held-out and nominal runs (default: the paper's 20)")
     p.add_argument("--save-every", type=int, default=10,
                    help="trajectory decimation of the nominal runs, ticks (default: 10)")
+    p.add_argument("--slow-filter", default="2500,100", metavar="B0,B1",
+                   help="also evaluate the paper's gains with only the velocity filter changed "
+                        "to these b0, b1 (default: a double pole at -50 rad/s; 'none': skip)")
     p.add_argument("--dtype", choices=("float32", "float64"), default="float32")
     p.add_argument("--no-diagnose", action="store_true",
                    help="skip the runs that switch one hardware effect off at a time")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     args.horizon_list = _floats(args.horizons, "horizons", p)
+    args.slow = None
+    if args.slow_filter.strip().lower() != "none":
+        args.slow = _floats(args.slow_filter, "slow-filter", p)
+        if len(args.slow) != 2:
+            p.error(f"--slow-filter must be B0,B1 or none, got {args.slow_filter!r}")
     for name in ("iters", "batch", "heldout", "save_every"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
@@ -170,7 +178,7 @@ def _plot_before_after(runs, tau_max, title, path, savefig):
 
     fig = _figure(figsize=(8.0, 7.5), layout="constrained")
     axes = fig.subplots(3, 1, sharex=True)
-    for (label, r), color in zip(runs.items(), ("C3", "C0")):
+    for (label, r), color in zip(runs.items(), ("C3", "C0", "C2")):
         t = np.asarray(r["t"])
         e = np.linalg.norm(np.asarray(r["xi_err"]), axis=-1)
         axes[0].semilogy(t, e + 1e-2, color=color, label=f"{label}: {r['status']}")
@@ -286,6 +294,9 @@ def main(argv=None):
         for h in args.horizon_list + [args.eval_duration]:
             jaxvs.validate(base.replace(duration=float(h)))
         evalb = base.replace(duration=float(args.eval_duration))
+        if args.slow is not None:
+            jaxvs.validate(base.replace(gains=base.gains.replace(b0=args.slow[0],
+                                                                 b1=args.slow[1])))
         parametrization = parametrize(args.tune, base, dtype=np.float64 if args.dtype ==
                                       "float64" else np.float32)
         objectives = [Objective(w_ise=args.w_ise, w_effort=args.w_effort, w_zone=args.w_zone,
@@ -330,6 +341,9 @@ def main(argv=None):
     tuned = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64),
                                    parametrization.apply(res.params, base.gains))
     sets = {"paper": paper, "tuned": tuned}
+    if args.slow is not None:  # what slowing the filter alone does
+        sets["paper_slow_filter"] = paper.replace(b0=np.float64(args.slow[0]),
+                                                  b1=np.float64(args.slow[1]))
 
     # Held-out plants and the nominal plant, both gain sets on the same plants and noise:
     # run 0 is the nominal plant, run i >= 1 held-out plant i - 1 (noise keyed by the run).
@@ -355,13 +369,16 @@ def main(argv=None):
         diag_timings = {**diag_timings, "wall_s": time.perf_counter() - t_d}
 
     nominal_runs = {}
+    labels = {"paper": "paper gains", "tuned": "tuned gains",
+              "paper_slow_filter": (f"paper gains, filter b0 {args.slow[0]:g}, b1 "
+                                    f"{args.slow[1]:g}" if args.slow else "")}
     for name, r in rollouts.items():
-        nominal_runs[f"{name} gains"] = {
+        nominal_runs[labels[name]] = {
             "t": np.asarray(r.t)[0], "xi_err": np.asarray(r.xi_err)[0],
             "tau": np.asarray(r.tau)[0], "status": table[name]["nominal"]["status"],
             "t_fail": table[name]["nominal"]["t_fail"]}
     title = (f"realistic_scenario(), nominal plant, {args.eval_duration:g} s: the paper's gains "
-             f"and gains tuned over {args.horizons} s")
+             f"and gains tuned over horizons {args.horizons} s")
     _plot_before_after(nominal_runs, np.asarray(base.actuator.tau_max), title,
                        args.out / "tune_realistic_before_after.png", savefig)
     _plot_loss(stages, args.out / "tune_realistic_loss.png", savefig)
@@ -397,14 +414,14 @@ def main(argv=None):
 
     print(f"\nheld-out plants (seed {args.heldout_seed}, n = {args.heldout}) and the nominal "
           f"plant, {args.eval_duration:g} s:")
-    print(f"{'gains':>6} {'objective':>10} {'med ISE':>10} {'med maxe':>9} {'failed':>7} "
+    print(f"{'gains':>17} {'objective':>10} {'med ISE':>10} {'med maxe':>9} {'failed':>7} "
           f"{'nominal':>32}")
     for name, row in table.items():
         ise = row["ise"]["median"] if row["ise"] else float("nan")
         me = row["max_err"]["median"] if row["max_err"] else float("nan")
         nom = row["nominal"]
         nom_txt = nom["status"] + (f" at {nom['t_fail']:.2f} s" if nom["t_fail"] else "")
-        print(f"{name:>6} {row['objective']:10.4g} {ise:10.4g} {me:9.3g} "
+        print(f"{name:>17} {row['objective']:10.4g} {ise:10.4g} {me:9.3g} "
               f"{row['n_failed']:3d}/{row['n_heldout']:<3d} {nom_txt:>32}")
     if diagnosis:
         print("\ndiagnosis (nominal plant, paper gains unless stated):")

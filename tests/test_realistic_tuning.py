@@ -95,7 +95,7 @@ def test_tune_realistic_main_writes_its_outputs(tmp_path):
               "tune_realistic_before_after.png", "tune_realistic_loss.png"):
         assert (out / f).stat().st_size > 0, f
     s = json.loads((out / "summary.json").read_text())
-    assert set(s["table"]) == {"paper", "tuned"}
+    assert set(s["table"]) == {"paper", "tuned", "paper_slow_filter"}
     for row in s["table"].values():
         assert row["n_heldout"] == 2 and row["n_failed"] >= 0
         assert np.isfinite(row["objective"])
