@@ -67,7 +67,7 @@ def parse_args(argv=None):
                         "1000)")
     p.add_argument("--horizons", default="1.5,6",
                    help="tuning stages: simulated seconds per run in each (default: %(default)s)")
-    p.add_argument("--iters", type=int, default=20,
+    p.add_argument("--iters", type=int, default=40,
                    help="gradient steps per stage (default: %(default)s)")
     p.add_argument("--batch", type=int, default=4,
                    help="training plants per gradient step (default: %(default)s)")
