@@ -27,7 +27,7 @@ and chunks/ (resume data).
     python sweeps/camera_study.py --out results/camera                  # 9 points x 64 runs
     python sweeps/camera_study.py --out results/camera_ideal --hardware ideal
     python sweeps/camera_study.py --out results/camera_grid --grid product --runs 32
-    python sweeps/camera_study.py --out results/camera_tuned --gains runs/tune_realistic/tuned_gains.json
+    python sweeps/camera_study.py --out results/camera_tuned --gains results/tune_realistic/tuned_gains.json
 """
 
 from __future__ import annotations

@@ -23,8 +23,8 @@ host facts under run_info), tuned_gains.json ({gain: value}, readable by
 sweeps/camera_study.py --gains), loss_history.csv, tune_realistic_before_after.png (image error
 and torques over time for the nominal plant) and tune_realistic_loss.png.
 
-    python sweeps/tune_realistic.py --out runs/tune_realistic
-    python sweeps/tune_realistic.py --out runs/tr_long --horizons 1.5,6,12 --iters 30 --batch 8
+    python sweeps/tune_realistic.py --out results/tune_realistic
+    python sweeps/tune_realistic.py --out results/tr_long --horizons 1.5,6,12 --iters 30 --batch 8
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 epilog=__doc__.split("\n\n", 1)[1],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", type=Path, default=Path("runs/tune_realistic"),
+    p.add_argument("--out", type=Path, default=Path("results/tune_realistic"),
                    help="output folder (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0,
                    help="seed of the training plants; their noise uses seed + 1 (default: 0)")
