@@ -276,26 +276,27 @@ def figure(rows, latency_rate, title):
 
     fr, lat = sweeps_of(rows, latency_rate)
     fig = _figure(figsize=(10, 8.5), layout="constrained")
-    axes = fig.subplots(3, 2, squeeze=False)
+    axes = fig.subplots(3, 2, squeeze=False, sharex="col")
     cols = [(fr, "frame_rate_hz", "camera frame rate (Hz), latency 0 ms", True),
             (lat, "latency_ms", f"camera latency (ms), {latency_rate:g} Hz", False)]
     nan = float("nan")
     for c, (idx, key, label, logx) in enumerate(cols):
         x = np.array([rows[i][key] for i in idx])
         get = lambda k: np.array([nan if rows[i][k] is None else rows[i][k] for i in idx])  # noqa: E731
-        nom = lambda k: np.array([nan if rows[i]["nominal"][k] is None  # noqa: E731
-                                  else rows[i]["nominal"][k] for i in idx])
         nom_failed = np.array([rows[i]["nominal"]["status"] != "ok" for i in idx], bool)
+        # A failed run's metrics stop at its failure: the nominal is drawn where it ran through.
+        nom = lambda k: np.array([nan if rows[i]["nominal"][k] is None or f  # noqa: E731
+                                  else rows[i]["nominal"][k] for i, f in zip(idx, nom_failed)])
         ax = axes[0, c]
         ax.plot(x, get("median_ise"), "o-", label="median (runs that did not fail)")
         ax.plot(x, get("p95_ise"), "s--", label="95th percentile")
-        ax.plot(x, nom("ise"), "kx", label="nominal plant")
+        ax.plot(x, nom("ise"), "kx", label="nominal plant (where it did not fail)")
         _log_if_positive(ax, get("median_ise"), get("p95_ise"), nom("ise"))
         ax.set_ylabel("ISE (px² s)")
         ax = axes[1, c]
         ax.plot(x, get("median_max_err"), "o-", label="median")
         ax.plot(x, get("max_max_err"), "s--", label="worst")
-        ax.plot(x, nom("max_err"), "kx", label="nominal plant")
+        ax.plot(x, nom("max_err"), "kx", label="nominal plant (where it did not fail)")
         _log_if_positive(ax, get("median_max_err"), get("max_max_err"), nom("max_err"))
         ax.set_ylabel("max |e| after 2 s (px)")
         ax = axes[2, c]
@@ -306,6 +307,11 @@ def figure(rows, latency_rate, title):
         ax.set_ylim(-4, 104)
         ax.set_ylabel("failed runs (%)")
         ax.set_xlabel(label)
+        for ax, what in zip(axes[:2, c], ("ise", "max_err")):
+            if not np.isfinite(get(f"median_{what}")).any():
+                ax.text(0.5, 0.5, "no run without failure" if what == "ise" else
+                        "no run without failure past 2 s", transform=ax.transAxes,
+                        ha="center", va="center", color="C3")
         for ax in axes[:, c]:
             if logx and x.size and np.all(x > 0):
                 ax.set_xscale("log")
