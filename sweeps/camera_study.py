@@ -27,7 +27,8 @@ and chunks/ (resume data).
     python sweeps/camera_study.py --out results/camera                  # 9 points x 64 runs
     python sweeps/camera_study.py --out results/camera_ideal --hardware ideal
     python sweeps/camera_study.py --out results/camera_grid --grid product --runs 32
-    python sweeps/camera_study.py --out results/camera_tuned --gains results/tune_realistic/tuned_gains.json
+    python sweeps/camera_study.py --out results/camera_tuned \\
+        --gains results/tune_realistic/tuned_gains.json
 """
 
 from __future__ import annotations
@@ -282,7 +283,8 @@ def figure(rows, latency_rate, title):
     nan = float("nan")
     for c, (idx, key, label, logx) in enumerate(cols):
         x = np.array([rows[i][key] for i in idx])
-        get = lambda k: np.array([nan if rows[i][k] is None else rows[i][k] for i in idx])  # noqa: E731
+        get = lambda k: np.array([nan if rows[i][k] is None  # noqa: E731
+                                  else rows[i][k] for i in idx])
         nom_failed = np.array([rows[i]["nominal"]["status"] != "ok" for i in idx], bool)
         # A failed run's metrics stop at its failure: the nominal is drawn where it ran through.
         nom = lambda k: np.array([nan if rows[i]["nominal"][k] is None or f  # noqa: E731
@@ -376,7 +378,6 @@ def main(argv=None):
     check_timing(frame_rates + [args.latency_rate], latencies_ms, args.control_period)
     is_main = start(args)
 
-    import jaxvs
     from jaxvs import studies
     from jaxvs._io import run_info, savefig, write_json, write_text
 
