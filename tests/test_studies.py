@@ -42,12 +42,14 @@ def base():
 
 
 def model():
+    # Starts conditioned outside the r-zone (as the default model): a start inside it is
+    # another task, which fails at the 1 ms step (run 0 of seed 3 would start 5 cm inside).
     return UncertaintyModel({
         "plant.m1": Uniform(20), "plant.payload": Uniform(low=0.0, high=1.0),
         "theta_hat0": Uniform(30), "q0": Normal(np.radians(2.0)),
         "path.center": Normal(0.01), "path.radius": Uniform(10), "path.omega": Fixed(1.2),
         "obstacle.center": Normal(0.01), "camera.depth": LogNormal(0.05),
-        "camera.scale": Uniform(5)})
+        "camera.scale": Uniform(5)}, start_margin=0.005)
 
 
 @pytest.fixture(scope="module")
@@ -114,7 +116,8 @@ def test_diverging_run_is_flagged_and_isolated(full):
     # The stable point's runs are the Monte Carlo runs 0 and 1 (same samples), bit for bit.
     for k in studies.METRIC_NAMES:
         np.testing.assert_array_equal(m[k][:2], full.metrics[k][:2], err_msg=k)
-        assert k == "t_fail" or np.all(np.isfinite(m[k][:2]))
+        # max_err is NaN: these 0.5 s runs end before the 2 s transient (no window).
+        assert k in ("t_fail", "max_err") or np.all(np.isfinite(m[k][:2]))
     rep = studies.summarize(m)
     assert rep["frac_diverged"] == 0.5
     assert rep["diverged_reasons"] == {"joint speed above max_joint_speed": 2}
@@ -231,17 +234,17 @@ def test_script_help(script):
 
 
 def test_step_check_tells_integrator_limits_from_controller_limits():
-    """Lambda = 147 with K = 100 diverges within 5 ms at dt = 1 ms (the start-up adaptation is
+    """Lambda = 100 with K = 100 diverges within 5 ms at dt = 1 ms (the start-up adaptation is
     too stiff for the fixed step) but runs at dt / 4; the paper's gains are unaffected."""
     base = jaxvs.paper_scenario(duration=0.05)
-    grid, res = studies.gain_grid(base, {"Lambda": np.array([15.0, 147.0])}, chunk=4,
+    grid, res = studies.gain_grid(base, {"Lambda": np.array([15.0, 100.0])}, chunk=4,
                                   progress=False)
     np.testing.assert_array_equal(res.metrics["status"] != 0, [False, True])
     fine = studies.step_check(grid, [0, 1], factor=4, chunk=4)
     np.testing.assert_array_equal(fine["status"], [0, 0])
-    # ISE is a left-rectangle sum (first order in dt) of an error falling fast from 108 px in
-    # these 50 ms: dt and dt/4 differ by 0.5 %.
-    np.testing.assert_allclose(fine["ise"][0], res.metrics["ise"][0], rtol=1e-2)
+    # ISE is a left-rectangle sum (first order in dt) of an error falling fast from 116 px in
+    # these 50 ms: dt and dt/4 differ by 1.1 %.
+    np.testing.assert_allclose(fine["ise"][0], res.metrics["ise"][0], rtol=2e-2)
 
 
 def _start_clearance(batch):
@@ -254,10 +257,10 @@ def _start_clearance(batch):
 
 
 def test_failure_classes_tell_step_limits_from_controller_limits():
-    """The 50 ms runs of the step-check test (same compiled programs): Lambda = 147 fails at
+    """The 50 ms runs of the step-check test (same compiled programs): Lambda = 100 fails at
     dt only (step_limited), Lambda = 3000 at dt / 4 too (controller_divergence)."""
     base = jaxvs.paper_scenario(duration=0.05)
-    grid, res = studies.gain_grid(base, {"Lambda": np.array([15.0, 147.0, 3000.0])}, chunk=4,
+    grid, res = studies.gain_grid(base, {"Lambda": np.array([15.0, 100.0, 3000.0])}, chunk=4,
                                   progress=False)
     f = studies.check_failures(grid, res, factor=4, chunk=4)
     assert list(f.classes) == ["ok", "step_limited", "controller_divergence"]
@@ -281,10 +284,10 @@ def test_failure_classes_tell_step_limits_from_controller_limits():
 
 def test_runs_started_in_the_zone_are_classed_apart():
     """q0 with 3 deg noise and no redraw: runs 0, 2 and 7 of seed 2 start inside the r-zone.
-    With Lambda = 147 over 50 ms (as above) every run but one fails at dt; the ones that
-    started in the zone are started_in_zone whatever the step check says (runs 0 and 7 also
-    fail at dt / 4), the others step_limited."""
-    base = jaxvs.paper_scenario(duration=0.05, gains=jaxvs.Gains(Lambda=147.0 * np.eye(2)))
+    With Lambda = 100 over 50 ms (as above) every run fails at dt; the ones that started in
+    the zone are started_in_zone whatever the step check says, the others step_limited or
+    controller_divergence as their re-run at dt / 4 says."""
+    base = jaxvs.paper_scenario(duration=0.05, gains=jaxvs.Gains(Lambda=100.0 * np.eye(2)))
     model = UncertaintyModel({"q0": Normal(np.radians(3.0))})
     mc, res = studies.monte_carlo(base, model, 8, seed=2, chunk=4, progress=False)
     f = studies.check_failures(mc, res, factor=4, chunk=4)
@@ -293,13 +296,18 @@ def test_runs_started_in_the_zone_are_classed_apart():
     assert list(np.flatnonzero(in_zone)) == [0, 2, 7]
     np.testing.assert_allclose(f.start_clearance, _start_clearance(batch), rtol=1e-12)
     failed = res.metrics["status"] != 0
-    assert failed[in_zone].all() and failed.sum() == 7
+    assert failed[in_zone].all() and failed.sum() == 8
     assert list(f.classes[in_zone]) == ["started_in_zone"] * 3
-    assert set(f.classes[failed & ~in_zone]) == {"step_limited"}
+    rest = failed & ~in_zone
+    fine_ok = f.fine_status() == 0
+    assert list(f.classes[rest & fine_ok]) == ["step_limited"] * int((rest & fine_ok).sum())
+    assert list(f.classes[rest & ~fine_ok]) == (["controller_divergence"]
+                                                * int((rest & ~fine_ok).sum()))
+    assert (rest & fine_ok).any()
     assert np.any(f.fine_status()[in_zone] != 0)  # would be controller_divergence otherwise
     rep = studies.summarize(res.metrics, failures=f)
     assert rep["started_in_zone"] == 3 and rep["failure_classes"]["started_in_zone"] == 3
-    assert rep["n_controller_divergence"] == 0
+    assert rep["n_controller_divergence"] == int((rest & ~fine_ok).sum())
 
 
 def test_default_model_starts_every_run_outside_the_zone():

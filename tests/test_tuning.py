@@ -23,7 +23,7 @@ from jaxvs.tuning import (BatchObjective, GainSpec, Objective, TuningError, eval
                           grid_counts, grid_search, parametrize, tune)
 
 HORIZON = 0.6  # s
-NEAR, FAR = (0.87, -0.43), (3.0, 3.0)  # obstacle centres, m
+NEAR, FAR = (0.76, -0.38), (3.0, 3.0)  # obstacle centres, m (NEAR: entered by 0.6 s)
 SPECS = (GainSpec("Lambda"), GainSpec("K"), GainSpec("Gamma", shared=True),
          GainSpec("L", shared=True), GainSpec("Mm", lower=1e-3),
          GainSpec("Bb", transform="softplus"), GainSpec("Kk", lower=5.0, upper=100.0))
@@ -130,8 +130,8 @@ def test_checkpointed_equals_plain_gradient():
 
 def test_diverging_run_is_masked():
     good, _ = _batch(NEAR)
-    # The controller's camera model 60 % too deep: joint speed runs past 100 rad/s at once.
-    bad = good.replace(camera_model=good.camera_model.replace(depth=0.8))
+    # A joint-speed limit of 1 rad/s: the start-up motion flags the run OVERSPEED at once.
+    bad = good.replace(max_joint_speed=1.0)
     f_bad = BatchObjective(_parametrization(), [good, bad], OBJ)
     # [good, good] has the same mean as the batch [good] alone.
     f_ref = BatchObjective(_parametrization(), [good, good], OBJ)

@@ -50,6 +50,7 @@ def summarize(metrics, *, zone_margin=ZONE_MARGIN, percentiles=PERCENTILES,
     stats = {}
     for k in REPORT_METRICS:
         v = np.asarray(metrics[k], np.float64)[ok]
+        v = v[np.isfinite(v)]  # max_err is NaN for a run that ends before its transient
         pct = zip(percentiles, np.percentile(v, percentiles)) if v.size else ()
         stats[k] = ({f"p{p:g}": float(x) for p, x in pct} | {"mean": float(v.mean())}
                     if v.size else None)
