@@ -32,6 +32,22 @@ again, attempt ``a = 1, 2, …`` from ``fold_in(k, a)`` where ``k`` is the run's
 (attempt 0), until it starts outside; the first accepted attempt is kept. So ``q0`` follows
 its distribution conditioned on the start lying outside the zone, the runs that started
 outside anyway keep their draw, and the result is still a pure function of the run index.
+
+Space-filling designs: ``UncertaintyModel(dists, design="lhs" | "sobol", n_design=N)``
+replaces the independent draws by a Latin hypercube (``scipy.stats.qmc.LatinHypercube``) or a
+scrambled Sobol' sequence (``scipy.stats.qmc.Sobol(scramble=True)``) of ``N`` points in the
+unit hypercube, one dimension per scalar component of every sampled (non-``Fixed``) field, in
+the order of :meth:`UncertaintyModel.dimensions` (fields sorted by name, components in C
+order). The design of the whole study is generated once from the key (its key data seed a
+``numpy.random.SeedSequence``; an integer seed ``s`` is ``PRNGKey(s)``) and run ``i`` takes row
+``i``, so a run's sample again does not depend on the batch, the chunk or the device count
+(but, unlike random sampling, on ``N`` and on which fields are sampled). A row's uniforms ``u``
+are mapped through each distribution by :meth:`UncertaintyModel.from_unit`: uniform
+distributions take ``2u - 1``, normal and log-normal ones the inverse normal CDF
+``scipy.special.ndtri(u)`` (``u`` clipped to ``[2**-53, 1 - 2**-53]``), then the transforms
+above, in float64. Starts inside the zone redraw ``q0`` by the keyed random redraws above, so
+the few redrawn runs leave the design. The default ``design="random"`` is the keyed sampling
+above, unchanged.
 """
 
 from __future__ import annotations
@@ -49,7 +65,7 @@ import numpy as np
 from ._io import _jsonable
 from .batching import broadcast, validate_batch  # noqa: F401 (validate_batch re-exported)
 from .errors import UncertaintyError
-from .scenario import Scenario, _field_values
+from .scenario import FIELD_SHAPES, Scenario, _field_values
 from .workspace import start_clearance
 
 # The documented quantities; any other array leaf of Scenario may be sampled as well.
@@ -57,6 +73,8 @@ COMMON_FIELDS = ("plant.m1", "plant.m2", "plant.lc1", "plant.lc2", "plant.I1", "
                  "plant.payload", "theta_hat0", "q0", "path.center", "path.radius",
                  "path.omega", "obstacle.center", "camera.depth", "camera.scale")
 
+
+DESIGNS = ("random", "lhs", "sobol")
 
 MAX_START_ATTEMPTS = 256  # q0 draws per run before a start outside the zone is given up
 _ATTEMPT_BLOCK = 32       # q0 redraws drawn at once for every run of a batch
@@ -194,10 +212,16 @@ class UncertaintyModel:
     ``start_margin`` (m, optional): keep every start outside the obstacle's r-zone by at
     least this much, redrawing ``q0`` (module docstring); needs a random ``q0``
     distribution.
+
+    ``design``: ``"random"`` (independent keyed draws, the default), ``"lhs"`` (Latin
+    hypercube) or ``"sobol"`` (scrambled Sobol'); the last two need ``n_design``, the number
+    of runs of the study (run indices must lie below it; module docstring).
     """
 
     dists: Mapping[str, object]
     start_margin: float | None = None
+    design: str = "random"
+    n_design: int | None = None
 
     def __post_init__(self):
         known = set(field_names(Scenario()))
@@ -219,6 +243,70 @@ class UncertaintyModel:
             if not isinstance(self.dists.get("q0"), (Uniform, Normal, LogNormal)):
                 raise UncertaintyError("start_margin redraws q0: the model needs a random q0 "
                                        "distribution (Uniform, Normal or LogNormal)")
+        if self.design not in DESIGNS:
+            raise UncertaintyError(f"design must be one of {DESIGNS}, got {self.design!r}")
+        nd = self.n_design
+        if self.design == "random":
+            if nd is not None:
+                raise UncertaintyError("n_design is for design='lhs' or 'sobol' (random "
+                                       "sampling needs no study size)")
+        elif isinstance(nd, bool) or not isinstance(nd, (int, np.integer)) or not (
+                1 <= nd < 2**31):
+            raise UncertaintyError(f"design={self.design!r} needs n_design, the number of runs "
+                                   f"of the study (an integer in [1, 2**31)), got {nd!r}")
+
+    def dimensions(self):
+        """``[(name, component index)]``, one entry per dimension of a design: every scalar
+        component of every sampled (non-``Fixed``) field, fields sorted by name, components
+        in C order (``index`` is a tuple, ``()`` for a scalar field)."""
+        out = []
+        for name in sorted(k for k, d in self.dists.items() if not isinstance(d, Fixed)):
+            out.extend((name, ix) for ix in np.ndindex(*FIELD_SHAPES[name]))
+        return out
+
+    def dimension_labels(self):
+        """Names of the dimensions: ``"plant.m1"``, ``"q0[0]"``, ``"gains.K[0,1]"``."""
+        return [name + (f"[{','.join(map(str, ix))}]" if ix else "")
+                for name, ix in self.dimensions()]
+
+    def from_unit(self, base: Scenario, u) -> Scenario:
+        """Scenarios from points ``u`` (n, D) of the unit hypercube (columns in the order of
+        :meth:`dimensions`): each column is mapped through its distribution (uniform: ``2u -
+        1``; normal, log-normal: ``ndtri(u)``; then the transform). ``Fixed`` fields are set,
+        unsampled leaves are copies of ``base``; no start conditioning. NumPy leaves with a
+        leading axis ``n``."""
+        self.check_shapes(base)
+        u = np.asarray(u, np.float64)
+        dims = self.dimensions()
+        if u.ndim != 2 or u.shape[1] != len(dims):
+            raise UncertaintyError(f"unit-hypercube points must have shape (n, {len(dims)}) "
+                                   f"(one column per dimension), got {u.shape}")
+        if not np.all((u >= 0) & (u <= 1)):
+            raise UncertaintyError("unit-hypercube points must lie in [0, 1]")
+        n = u.shape[0]
+        batch = broadcast(base, n)
+        col = 0
+        for k in sorted(self.dists):
+            d, shape = self.dists[k], np.shape(get_field(base, k))
+            if isinstance(d, Fixed):
+                v = np.broadcast_to(np.asarray(d.value, np.float64), (n, *shape)).copy()
+            else:
+                size = int(np.prod(shape, dtype=np.int64))
+                std = _unit_to_standard(u[:, col:col + size].reshape(n, *shape), d.standard)
+                col += size
+                v = d.transform(std, np.asarray(get_field(base, k), np.float64))
+            batch = set_field(batch, k, v)
+        return batch
+
+    def design_points(self, key, indices=None):
+        """Rows ``indices`` (default: all) of the design (``(n_design, D)`` points of the
+        unit hypercube) generated from ``key`` (a PRNG key or an integer seed); ``"lhs"`` or
+        ``"sobol"`` only."""
+        if self.design == "random":
+            raise UncertaintyError("design='random' has no design matrix (keyed draws)")
+        pts = _design(self.design, int(self.n_design), len(self.dimensions()),
+                      _key_entropy(_seed_key(key)))
+        return pts if indices is None else pts[np.asarray(indices, np.int64)]
 
     def check_shapes(self, base: Scenario):
         """Raise if a distribution's parameters do not broadcast to their field's shape."""
@@ -239,10 +327,18 @@ class UncertaintyModel:
         if indices.size and (indices.min() < 0 or indices.max() >= 2**31):
             raise UncertaintyError("run indices must lie in [0, 2**31)")
         n = indices.size
+        if self.design != "random" and indices.size and indices.max() >= self.n_design:
+            raise UncertaintyError(f"run index {int(indices.max())} is outside the design of "
+                                   f"n_design={self.n_design} runs")
         batch = broadcast(base, n)
         if not self.dists or n == 0:
             return batch
         key = _seed_key(key)
+        if self.design != "random":
+            batch = self.from_unit(base, self.design_points(key, indices))
+            if self.start_margin is not None:
+                batch = self._start_outside_zone(batch, base, key, indices)
+            return batch
         names = sorted(k for k, d in self.dists.items() if not isinstance(d, Fixed))
         shapes = {k: np.shape(get_field(base, k)) for k in self.dists}
         std = (_sampler(tuple((k, self.dists[k].standard, shapes[k]) for k in names))(
@@ -295,7 +391,59 @@ class UncertaintyModel:
         if self.start_margin is not None:
             out["start_outside_zone"] = {"margin_m": float(self.start_margin), "redraws": "q0",
                                          "max_attempts": MAX_START_ATTEMPTS}
+        if self.design != "random":
+            out["design"] = {"kind": self.design, "n_design": int(self.n_design),
+                             "dimensions": self.dimension_labels(),
+                             "generator": ("scipy.stats.qmc.LatinHypercube" if self.design ==
+                                           "lhs" else "scipy.stats.qmc.Sobol(scramble=True)")}
         return out
+
+
+_U_EPS = 2.0**-53  # normal quantiles of design points are taken on [eps, 1 - eps]
+
+
+def _unit_to_standard(u, kind):
+    """Uniforms on [0, 1] to the standard draws of :meth:`UncertaintyModel.sample`."""
+    if kind == "uniform":
+        return 2.0 * u - 1.0
+    from scipy.special import ndtri
+
+    return ndtri(np.clip(u, _U_EPS, 1.0 - _U_EPS))
+
+
+def _key_entropy(key):
+    """The key data of a PRNG key as a tuple of ints (the entropy of a design's generator)."""
+    if jax.dtypes.issubdtype(getattr(key, "dtype", None), jax.dtypes.prng_key):
+        key = jax.random.key_data(key)
+    return tuple(int(v) for v in np.asarray(key, np.uint32).ravel())
+
+
+def qmc_rng_kwarg(rng):
+    """``{"rng": rng}`` or, for SciPy < 1.15, ``{"seed": rng}`` (the keyword of the qmc
+    engines and of ``scipy.stats.sobol_indices`` was renamed)."""
+    import inspect
+
+    from scipy.stats import qmc
+
+    return {"rng" if "rng" in inspect.signature(qmc.Sobol).parameters else "seed": rng}
+
+
+@functools.lru_cache(maxsize=8)
+def _design(kind, n, d, entropy):
+    """The ``(n, d)`` design of a study (cached: built once, whatever the chunking)."""
+    from scipy.stats import qmc
+
+    rng = np.random.default_rng(np.random.SeedSequence(entropy))
+    if d == 0:
+        pts = np.zeros((n, 0))
+    elif kind == "lhs":
+        pts = qmc.LatinHypercube(d=d, scramble=True, **qmc_rng_kwarg(rng)).random(n)
+    else:  # a prefix of the 2**m points: balanced when n is a power of two
+        m = max(0, int(math.ceil(math.log2(n))))
+        pts = qmc.Sobol(d=d, scramble=True, **qmc_rng_kwarg(rng)).random_base2(m)[:n]
+    pts = np.ascontiguousarray(pts, np.float64)
+    pts.setflags(write=False)
+    return pts
 
 
 def _crc(name):
