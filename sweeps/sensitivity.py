@@ -1,0 +1,373 @@
+#!/usr/bin/env python
+"""Which uncertainty matters: global Sobol' indices and exact local sensitivities of the
+study metrics (jaxvs.studies.sensitivity), on the paper scenario and on the realistic preset.
+
+For each preset: the Sobol' first-order and total indices (scipy.stats.sobol_indices,
+Saltelli 2010, with BCa bootstrap intervals) of ise, effort, zone_penalty, max_err,
+min_clearance, max_tau, param_error and failed (status != 0) with respect to every scalar
+uncertain quantity, from --runs base samples (a power of two; --runs x (d + 2) closed-loop
+runs); per-run exact gradients of the metrics (jax.jacfwd through simulate, vmapped) on a
+Monte Carlo sample of --runs runs (--design), ranked by mean |d metric/dx| x std(x) and
+compared with the Sobol' ranking (Spearman); and the quantities that separate failed from
+healthy runs (two-sample KS statistic). A failed run's continuous metric counts as the worst
+healthy value (see jaxvs/studies/sensitivity.py).
+
+Presets: "paper" is jaxvs.paper_scenario() under jaxvs.studies.default_model(); "realistic"
+is jaxvs.realistic_scenario() (1 kHz digital control, 50 Hz camera, 20 ms latency, 0.5 px
+noise, quantisation, field of view, torque limits, friction) under the default model plus
+joint friction +-50 % (the sensor timing stays fixed: latency and frame period must remain
+multiples of the control period), with the velocity filter retuned to the camera
+(--realistic-filter; the preset's own b0 = 4e4, b1 = 400 lose the object in every run at
+about 2 s).
+
+Writes into --out: summary.json ("sobol", "gradient_ranking", "rank_agreement",
+"failure_drivers" per preset; config, seed, version, timings and host facts under
+"run_info"), sensitivity_<preset>.png (Sobol' indices with intervals) and
+gradient_<preset>.png (gradient ranking beside the total indices).
+
+    python sweeps/sensitivity.py --out results/sensitivity           # 128 samples x 8 s
+    python sweeps/sensitivity.py --out results/sens256 --runs 256 --seed 0
+    python sweeps/sensitivity.py --out results/sens_paper --preset paper --duration 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import fail, script_errors, start  # noqa: E402
+
+PRESETS = ("paper", "realistic")
+PLOT_METRICS = ("ise", "max_err", "min_clearance", "effort", "param_error", "failed")
+FRICTION_PERCENT = 50.0
+
+
+def parse(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                epilog=__doc__.split("\n\n", 1)[1],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="results/sensitivity",
+                   help="output directory (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the Sobol' design, the bootstrap, the Monte Carlo sample and "
+                        "the pixel noise (default: 0)")
+    p.add_argument("--runs", type=int, default=128,
+                   help="Sobol' base samples n, a power of two: n (d + 2) runs per preset; "
+                        "also the size of the gradient sample (default: %(default)s)")
+    p.add_argument("--duration", type=float, default=8.0,
+                   help="simulated time per run, s (default: 8 s, the first obstacle pass "
+                        "and the start of the second lap; the paper runs 20 s)")
+    p.add_argument("--dt", type=float, default=1e-3, help="RK4 step, s (default: 1e-3)")
+    p.add_argument("--dtype", choices=("float32", "float64"), default="float32",
+                   help="simulation precision (default: float32)")
+    p.add_argument("--design", choices=("random", "lhs", "sobol"), default="sobol",
+                   help="sampling design of the gradient sample: keyed random draws, Latin "
+                        "hypercube or scrambled Sobol' (default: sobol)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--preset", choices=(*PRESETS, "both"), default="both",
+                   help="which scenario(s) to analyse (default: both)")
+    g.add_argument("--realistic", action="store_const", const="realistic", dest="preset",
+                   help="the realistic preset only (same as --preset realistic)")
+    p.add_argument("--realistic-filter", default="2500,100", metavar="B0,B1",
+                   help="velocity-filter gains b0 (1/s^2), b1 (1/s) of the realistic preset "
+                        "(default: 2500,100, a double pole at -50 rad/s; 40000,400 keeps the "
+                        "preset's own)")
+    p.add_argument("--spread", type=float, default=1.0,
+                   help="scale every spread of the uncertainty models (default: 1)")
+    p.add_argument("--confidence", type=float, default=0.95,
+                   help="confidence level of the bootstrap intervals (default: 0.95)")
+    p.add_argument("--resamples", type=int, default=999,
+                   help="bootstrap resamples (default: 999)")
+    p.add_argument("--chunk", type=int, default=128,
+                   help="runs per compiled call of the Sobol' runs (default: %(default)s)")
+    p.add_argument("--jac-chunk", type=int, default=64,
+                   help="runs per compiled call of the gradient runs (default: %(default)s)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    p.add_argument("--host-devices", type=int, default=os.cpu_count() or 1, metavar="N",
+                   help="on a CPU, split the batch over N host devices (ignored on "
+                        "accelerators and when XLA_FLAGS sets the count) (default: the number "
+                        "of cores, %(default)s)")
+    p.set_defaults(distributed=False)
+    args = p.parse_args(argv)
+    args.presets = PRESETS if args.preset == "both" else (args.preset,)
+    return args
+
+
+def check_args(args):
+    """Every option and the output folder, before anything is simulated (exit 2)."""
+    n = args.runs
+    if n < 2 or n & (n - 1):
+        fail(f"--runs must be a power of two >= 2 (Sobol' balance), got {n}")
+    for name in ("duration", "dt"):
+        v = getattr(args, name)
+        if not np.isfinite(v) or v <= 0:
+            fail(f"--{name} must be a positive number of seconds, got {v}")
+    if not 0 < args.confidence < 1:
+        fail(f"--confidence must lie in (0, 1), got {args.confidence}")
+    if args.resamples < 2:
+        fail(f"--resamples must be >= 2, got {args.resamples}")
+    if args.chunk < 1 or args.jac_chunk < 1:
+        fail("--chunk and --jac-chunk must be >= 1")
+    if not np.isfinite(args.spread) or args.spread < 0:
+        fail(f"--spread must be a finite number >= 0, got {args.spread}")
+    try:
+        b0, b1 = (float(v) for v in args.realistic_filter.split(","))
+    except ValueError:
+        fail(f"--realistic-filter must be B0,B1 (two numbers), got {args.realistic_filter!r}")
+    if not (np.isfinite(b0) and np.isfinite(b1) and b0 > 0 and b1 > 0):
+        fail(f"--realistic-filter gains must be positive, got {args.realistic_filter!r}")
+    args.filter = (b0, b1)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        fail(f"--out {out} exists and is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".write_test_{os.getpid()}"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as exc:
+        fail(f"--out {out} is not a writable directory: {exc}")
+
+
+def setups(args):
+    """``{preset: (base scenario, uncertainty model, description)}``."""
+    import jaxvs
+    from jaxvs import studies
+    from jaxvs.uncertainty import Uniform, UncertaintyModel
+
+    common = dict(duration=args.duration, dt=args.dt, dtype=args.dtype)
+    out = {}
+    for name in args.presets:
+        model = studies.default_model(args.spread)
+        if name == "paper":
+            base = jaxvs.paper_scenario(**common)
+            text = "jaxvs.paper_scenario() under jaxvs.studies.default_model()"
+        else:
+            sc = jaxvs.realistic_scenario()
+            b0, b1 = args.filter
+            base = jaxvs.realistic_scenario(
+                **common, gains=sc.gains.replace(b0=np.float64(b0), b1=np.float64(b1)))
+            s = FRICTION_PERCENT * args.spread
+            model = UncertaintyModel({**model.dists,
+                                      "plant.friction_viscous": Uniform(s),
+                                      "plant.friction_coulomb": Uniform(s)},
+                                     start_margin=model.start_margin)
+            text = (f"jaxvs.realistic_scenario() with b0={b0:g}, b1={b1:g}, under the default "
+                    f"model plus joint friction (viscous and Coulomb) +-{s:g} %")
+        out[name] = (base, model, text)
+    return out
+
+
+def with_design(model, design, n):
+    import dataclasses
+
+    return (model if design == "random"
+            else dataclasses.replace(model, design=design, n_design=int(n)))
+
+
+def analyse(name, base, model, args):
+    """Both analyses of one preset; returns the summary block and the result objects."""
+    from jaxvs.studies import sensitivity as sens
+
+    progress = not args.no_progress
+    t0 = time.perf_counter()
+    sob = sens.sobol_study(base, model, args.runs, seed=args.seed, chunk=args.chunk,
+                           confidence=args.confidence, n_resamples=args.resamples,
+                           progress=progress)
+    t1 = time.perf_counter()
+    loc = sens.local_sensitivities(base, with_design(model, args.design, args.runs),
+                                   args.runs, seed=args.seed, chunk=args.jac_chunk,
+                                   progress=progress)
+    t2 = time.perf_counter()
+    labels = sob.indices.inputs
+    u, met = sob.samples
+    x_ab = model.from_unit(base, u)
+    from jaxvs.studies.sensitivity import quantity_values
+
+    drivers = {
+        "sobol_A_B": {"sample": f"the {u.shape[0]} independent points of the Sobol' A and B "
+                                f"matrices (no start conditioning)",
+                      **sens.failure_drivers(quantity_values(model, x_ab),
+                                             np.asarray(met["status"]) != 0, labels)},
+        "monte_carlo": {"sample": f"the {args.runs}-run gradient sample ({args.design} design, "
+                                  f"starts outside the zone)",
+                        **sens.failure_drivers(loc.x, ~loc.healthy, labels)},
+    }
+    idx = sob.indices
+    block_sobol = {
+        "estimator": "scipy.stats.sobol_indices (Saltelli 2010), BCa bootstrap "
+                     "(SobolResult.bootstrap)",
+        "n": idx.n, "dimensions": len(labels), "evaluations": idx.n_evaluations,
+        "confidence": idx.confidence, "n_resamples": idx.n_resamples,
+        "calls": sob.calls, "failed_run_value": sob.caps, "dropped_metrics": sob.dropped,
+        "noise_share": sob.noise_share,
+        "indices": idx.table(),
+        "top_total": {m: [{"quantity": q, **idx.table()[m][q]} for q in idx.ranking(m)[:5]]
+                      for m in idx.outputs},
+    }
+    block_grad = {"design": args.design, "runs": args.runs,
+                  "healthy_runs": int(loc.healthy.sum()),
+                  "importance": "mean over healthy runs of |d metric / d x| * std(x), "
+                                "metric units",
+                  "metrics": loc.ranking()}
+    agree = sens.compare_rankings(idx, loc)
+    t3 = time.perf_counter()
+    timings = {"sobol_s": t1 - t0, "gradient_s": t2 - t1, "post_s": t3 - t2,
+               "sobol_runs": idx.n_evaluations + (idx.n if sob.noise_share is not None else 0),
+               "gradient_runs": args.runs}
+    return dict(sobol=block_sobol, gradient_ranking=block_grad, rank_agreement=agree,
+                failure_drivers=drivers, timings=timings), sob, loc
+
+
+def sobol_figure(idx, title, metrics=PLOT_METRICS):
+    """Bars of S1 and ST per quantity with their intervals, one panel per metric."""
+    from matplotlib.figure import Figure
+
+    metrics = [m for m in metrics if m in idx.outputs]
+    d = len(idx.inputs)
+    ncol = min(3, len(metrics))
+    nrow = -(-len(metrics) // ncol)
+    fig = Figure(figsize=(5.2 * ncol, 0.22 * d * nrow + 1.2 * nrow), layout="constrained")
+    axes = fig.subplots(nrow, ncol, squeeze=False, sharey=True)
+    y = np.arange(d)
+    for k, m in enumerate(metrics):
+        ax = axes[k // ncol][k % ncol]
+        i = idx.outputs.index(m)
+        for off, val, lo, hi, lab, col in (
+                (-0.2, idx.first_order[i], idx.first_low[i], idx.first_high[i], "S1 (first order)",
+                 "tab:blue"),
+                (0.2, idx.total_order[i], idx.total_low[i], idx.total_high[i], "ST (total)",
+                 "tab:orange")):
+            err = np.abs(np.stack([val - lo, hi - val]))  # NaN (no interval): no bar
+            ax.barh(y + off, val, height=0.4, color=col, label=lab,
+                    xerr=np.nan_to_num(err), error_kw=dict(lw=0.8, capsize=1.5))
+        ax.axvline(0, color="k", lw=0.5)
+        ax.set_title(m)
+        ax.set_xlabel("Sobol' index")
+        ax.grid(axis="x", alpha=0.3)
+    for ax in axes[:, 0]:
+        ax.set_yticks(y, idx.inputs, fontsize=7)
+        ax.invert_yaxis()
+    for k in range(len(metrics), nrow * ncol):
+        axes[k // ncol][k % ncol].set_visible(False)
+    axes[0][0].legend(fontsize=7, loc="lower right")
+    fig.suptitle(f"{title}: Sobol' indices, {idx.confidence:.0%} bootstrap intervals "
+                 f"(n = {idx.n}, {idx.n_evaluations} runs)")
+    return fig
+
+
+def gradient_figure(loc, idx, title, metrics=PLOT_METRICS):
+    """Share of the gradient importance beside the share of the total Sobol' index."""
+    from matplotlib.figure import Figure
+
+    metrics = [m for m in metrics if m in loc.metrics and m in idx.outputs]
+    d = len(loc.inputs)
+    imp = loc.importance()
+    ncol = min(3, max(1, len(metrics)))
+    nrow = max(1, -(-len(metrics) // ncol))
+    fig = Figure(figsize=(5.2 * ncol, 0.22 * d * nrow + 1.2 * nrow), layout="constrained")
+    axes = fig.subplots(nrow, ncol, squeeze=False, sharey=True)
+    y = np.arange(d)
+    for k, m in enumerate(metrics):
+        ax = axes[k // ncol][k % ncol]
+        g = imp[loc.metrics.index(m)]
+        st = np.clip(idx.total_order[idx.outputs.index(m)], 0, None)
+        for off, v, lab, col in ((-0.2, g, "gradient  mean|dm/dx| std(x)", "tab:green"),
+                                 (0.2, st, "Sobol' ST", "tab:orange")):
+            tot = np.nansum(v)
+            ax.barh(y + off, np.nan_to_num(v / tot) if tot > 0 else 0 * y, height=0.4,
+                    color=col, label=lab)
+        ax.set_title(m)
+        ax.set_xlabel("share of the metric's total")
+        ax.grid(axis="x", alpha=0.3)
+    for ax in axes[:, 0]:
+        ax.set_yticks(y, loc.inputs, fontsize=7)
+        ax.invert_yaxis()
+    for k in range(len(metrics), nrow * ncol):
+        axes[k // ncol][k % ncol].set_visible(False)
+    axes[0][0].legend(fontsize=7, loc="lower right")
+    fig.suptitle(f"{title}: local (exact gradients, {int(loc.healthy.sum())} healthy of "
+                 f"{loc.x.shape[0]} runs) against global ranking")
+    return fig
+
+
+def main(argv=None):
+    args = parse(argv)
+    check_args(args)
+    if args.host_devices < 1:
+        fail("--host-devices must be >= 1")
+    start(args)
+
+    import jaxvs
+    from jaxvs._io import run_info, savefig, write_json
+
+    t0 = time.perf_counter()
+    with script_errors(args):
+        presets = setups(args)  # builds and validates every scenario and model
+        for name, (base, model, _) in presets.items():
+            with_design(model, args.design, args.runs).sample(base, args.seed,
+                                                              np.arange(min(args.runs, 2)))
+        out = Path(args.out)
+        blocks, files = {}, ["summary.json"]
+        try:
+            for name, (base, model, text) in presets.items():
+                block, sob, loc = analyse(name, base, model, args)
+                blocks[name] = {"setup": text, **block}
+                if not args.no_plots:
+                    f1, f2 = f"sensitivity_{name}.png", f"gradient_{name}.png"
+                    savefig(sobol_figure(sob.indices, name), out / f1, dpi=110)
+                    savefig(gradient_figure(loc, sob.indices, name), out / f2, dpi=110)
+                    files += [f1, f2]
+                _report(name, block)
+        except KeyboardInterrupt:
+            print("\ninterrupted: nothing written", file=sys.stderr)
+            raise SystemExit(130)
+
+    info = run_info()
+    info["command"] = " ".join(["python", "sweeps/sensitivity.py", *sys.argv[1:]])
+    info["timings"] = {**{k: v["timings"] for k, v in blocks.items()},
+                       "wall_s": time.perf_counter() - t0}
+    config = {k: v for k, v in vars(args).items() if k not in ("distributed", "presets")}
+    config["presets"] = list(args.presets)
+    config["models"] = {k: presets[k][1].describe() for k in presets}
+    write_json(out / "summary.json", {
+        "study": "sensitivity", "version": jaxvs.__version__, "seed": args.seed,
+        "config": config,
+        "sobol": {k: v["sobol"] for k, v in blocks.items()},
+        "gradient_ranking": {k: v["gradient_ranking"] for k, v in blocks.items()},
+        "rank_agreement": {k: v["rank_agreement"] for k, v in blocks.items()},
+        "failure_drivers": {k: v["failure_drivers"] for k, v in blocks.items()},
+        "setup": {k: v["setup"] for k, v in blocks.items()},
+        "files": files, "run_info": info})
+    print(f"wrote {out / 'summary.json'}")
+    return 0
+
+
+def _report(name, block):
+    s = block["sobol"]
+    fails = ", ".join(f"{c['call']} {c['failed']}/{c['runs']}" for c in s["calls"])
+    print(f"[{name}] {s['evaluations']} Sobol' runs (failed: {fails}); "
+          f"{block['gradient_ranking']['healthy_runs']}/{block['gradient_ranking']['runs']} "
+          f"healthy gradient runs")
+    for m in ("ise", "max_err", "failed"):
+        if m in s["top_total"]:
+            top = ", ".join(f"{r['quantity']} {r['ST']:.2f} {_ci(r['ST_ci'])}"
+                            for r in s["top_total"][m][:3])
+            rho = block["rank_agreement"].get(m, {}).get("rho")
+            print(f"  {m}: ST {top}" + (f"; Spearman(ST, gradient) {rho:.2f}" if rho is not None
+                                        else ""))
+
+
+def _ci(ci):
+    return "[no interval]" if ci is None else f"[{ci[0]:.2f}, {ci[1]:.2f}]"
+
+
+if __name__ == "__main__":
+    sys.exit(main())
