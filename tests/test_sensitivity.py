@@ -1,0 +1,242 @@
+"""Sensitivity analyses (jaxvs.studies.sensitivity) and space-filling designs
+(jaxvs.uncertainty): Sobol' indices of a function with known indices, designs independent of
+the chunking, exact per-run derivatives against central differences, the script.
+
+The gradient check and the script share one compiled forward program and one compiled
+Jacobian program (float64, 0.3 s runs, the default model, chunks of 4), so the file runs in
+well under a minute.
+"""
+
+import dataclasses
+import importlib.util
+import json
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import jaxvs
+from jaxvs import studies
+from jaxvs.batching import concat, take
+from jaxvs.studies import sensitivity as sens
+from jaxvs.uncertainty import (Fixed, LogNormal, Normal, UncertaintyError, UncertaintyModel,
+                               Uniform, get_field, set_field)
+
+ROOT = Path(__file__).resolve().parents[1]
+DURATION = 0.3   # s: short runs (float64) for the derivative check and the script
+TRANSIENT = 0.1  # s: so that max_err has a window
+CHUNK = 4
+
+
+def ishigami(u):
+    """Ishigami (a = 7, b = 0.1) on [-pi, pi]^3, from points of the unit cube (3, n)."""
+    x = -np.pi + 2 * np.pi * np.asarray(u)
+    return np.sin(x[0]) + 7 * np.sin(x[1]) ** 2 + 0.1 * x[2] ** 4 * np.sin(x[0])
+
+
+def test_ishigami_indices_match_the_analytic_values_within_the_intervals():
+    r = sens.sobol_indices(ishigami, 3, 2**12, seed=0, outputs=["f"], inputs=["x1", "x2", "x3"])
+    s1 = np.array([0.314, 0.442, 0.0])
+    st = np.array([0.558, 0.442, 0.244])
+    assert np.all((r.first_low[0] <= s1) & (s1 <= r.first_high[0])), (r.first_low, r.first_high)
+    assert np.all((r.total_low[0] <= st) & (st <= r.total_high[0])), (r.total_low, r.total_high)
+    np.testing.assert_allclose(r.first_order[0], s1, atol=0.02)
+    np.testing.assert_allclose(r.total_order[0], st, atol=0.02)
+    assert r.n_evaluations == 2**12 * 5 and r.ranking("f") == ["x1", "x2", "x3"]
+    # Reproducible by seed (design and bootstrap), without touching NumPy's global state.
+    state = np.random.get_state()[1].copy()
+    again = sens.sobol_indices(ishigami, 3, 2**12, seed=0)
+    np.testing.assert_array_equal(again.first_low, r.first_low)
+    np.testing.assert_array_equal(np.random.get_state()[1], state)
+    with pytest.raises(jaxvs.StudyError, match="power of two"):
+        sens.sobol_indices(ishigami, 3, 1000)
+
+
+def design_model(design, n, **kw):
+    return UncertaintyModel({"plant.m1": Uniform(20), "plant.payload": Uniform(low=0, high=1),
+                             "q0": Normal(np.radians(3.0)), "camera.scale": LogNormal(0.05),
+                             "path.omega": Fixed(1.2)}, design=design, n_design=n, **kw)
+
+
+FIELDS = ("plant.m1", "plant.payload", "q0", "camera.scale", "path.omega")
+
+
+@pytest.mark.parametrize("design", ["lhs", "sobol"])
+def test_designs_do_not_depend_on_the_chunking(design):
+    base, n = jaxvs.paper_scenario(duration=DURATION), 40
+    m = design_model(design, n)
+    whole = m.sample(base, 5, np.arange(n))
+    for chunk in (1, 7, 16):
+        parts = [m.sample(base, jax.random.PRNGKey(5), np.arange(i, min(i + chunk, n)))
+                 for i in range(0, n, chunk)]
+        for name in FIELDS:
+            np.testing.assert_array_equal(np.concatenate([get_field(p, name) for p in parts]),
+                                          get_field(whole, name), err_msg=f"{name}, {chunk}")
+    # Run i is row i of the design, mapped through each distribution.
+    u = m.design_points(5)
+    assert u.shape == (n, 5) and m.dimension_labels() == [
+        "camera.scale", "plant.m1", "plant.payload", "q0[0]", "q0[1]"]
+    from scipy.special import ndtri
+    np.testing.assert_allclose(whole.plant.m1, 23.9 * (1 + 0.2 * (2 * u[:, 1] - 1)))
+    np.testing.assert_allclose(whole.q0, np.radians([30.0, 45.0])
+                               + np.radians(3.0) * ndtri(u[:, 3:5]))
+    np.testing.assert_allclose(whole.camera.scale, 72727 * np.exp(0.05 * ndtri(u[:, 0])),
+                               rtol=1e-12)
+    assert np.all(whole.path.omega == 1.2)
+    if design == "lhs":  # one point in each of the n strata of every dimension
+        for j in range(5):
+            assert sorted(np.floor(u[:, j] * n).astype(int)) == list(range(n))
+    assert not np.array_equal(m.design_points(6), u)
+    # Starts outside the zone: redrawn runs still do not depend on the chunking.
+    dm = dataclasses.replace(studies.default_model(), design=design, n_design=n)
+    a = dm.sample(base, 1, np.arange(n))
+    b = concat(*(dm.sample(base, 1, np.arange(i, min(i + 9, n))) for i in range(0, n, 9)))
+    np.testing.assert_array_equal(a.q0, b.q0)
+    from jaxvs.workspace import start_clearance
+    assert np.all(start_clearance(a) >= 0.1 + studies.START_MARGIN - 1e-12)
+
+
+def test_design_options_are_checked_and_random_is_unchanged():
+    with pytest.raises(UncertaintyError, match="n_design"):
+        design_model("sobol", None)
+    with pytest.raises(UncertaintyError, match="design must be one of"):
+        design_model("halton", 8)
+    with pytest.raises(UncertaintyError, match="n_design is for"):
+        design_model("random", 8)
+    with pytest.raises(UncertaintyError, match="outside the design"):
+        design_model("lhs", 8).sample(jaxvs.paper_scenario(), 0, np.arange(9))
+    base = jaxvs.paper_scenario()
+    r = design_model("random", None)
+    plain = UncertaintyModel(r.dists)
+    assert r.describe() == plain.describe() and "design" not in plain.describe()
+    np.testing.assert_array_equal(r.sample(base, 3, np.arange(5)).q0,
+                                  plain.sample(base, 3, np.arange(5)).q0)
+    assert design_model("sobol", 8).describe()["design"]["kind"] == "sobol"
+
+
+def test_importance_masks_failed_runs_and_nan_derivatives():
+    jac = np.ones((4, 1, 2))
+    jac[1] = 1e9     # a failed run: huge derivatives, masked by its status
+    jac[2, 0, 0] = np.nan  # a non-finite derivative: this run is dropped for the metric
+    loc = sens.LocalSensitivities(inputs=["a", "b"], metrics=["ise"],
+                                  x=np.array([[0.0, 0.0], [1, 2], [2, 4], [3, 6.0]]),
+                                  values=np.ones((4, 1)), jac=jac,
+                                  status=np.array([0, 2, 0, 0]), design="random", seed=0,
+                                  timings={})
+    np.testing.assert_allclose(loc.importance(), [np.std(loc.x, 0)])
+    r = loc.ranking()["ise"]
+    assert r["runs_used"] == 2 and [q["quantity"] for q in r["ranking"]] == ["b", "a"]
+
+
+def fd_base():
+    return jaxvs.paper_scenario(duration=DURATION, dtype="float64", transient=TRANSIENT)
+
+
+@pytest.fixture(scope="module")
+def local():
+    return sens.local_sensitivities(fd_base(), studies.default_model(), 3, seed=0, chunk=CHUNK,
+                                    progress=False)
+
+
+def test_gradients_match_central_differences(local):
+    """jacfwd through simulate against central differences of the same float64 runs.
+
+    Step h_j = 1e-5 max(|x_j|, 0.1) (relative; the floor keeps offsets near zero from
+    getting a vanishing step). Errors of the central difference: truncation O((h/x)^2)
+    relative ~ 1e-10, and the rounding noise of a metric over a 300-step run (about 1e-13
+    |f| observed, from cancellations in the loop) divided by h, ~ 1e-8 |f| / |x| (at
+    h = 1e-6 this noise was already 1e-5 relative on max_tau). The max-type metrics
+    (max_err, max_tau, min_clearance) are piecewise smooth; the step does not move their
+    arg-max step on these runs. Observed: at most 5e-6 relative and 9e-8 |f| / |x|.
+    Tolerance: |J - FD| <= 1e-4 |FD| + 1e-6 |f| / max(|x_j|, 0.1), ten times the worst
+    observed error and far below a real mismatch (a missing term is O(1)). zone_penalty is 0
+    on these runs (no zone entry in 0.3 s), so only its zero derivative is checked.
+    """
+    base, model = fd_base(), studies.default_model()
+    assert np.all(local.healthy)
+    x, n, d = local.x, *local.x.shape
+    h = 1e-5 * np.maximum(np.abs(x), 0.1)
+    spec = sens._spec(model)
+    batch = studies.MonteCarlo(base, model, 0).build(np.arange(n))
+    runs = []
+    for sign in (1, -1):
+        for j in range(d):
+            xp = x.copy()
+            xp[:, j] += sign * h[:, j]
+            b = batch
+            for name, shape in spec:  # the quantities as jacfwd sees them
+                cols = [k for k, lab in enumerate(model.dimensions()) if lab[0] == name]
+                b = set_field(b, name, xp[:, cols].reshape(n, *shape))
+            runs.append(b)
+    pert = concat(*runs)
+    res = studies.run_study(lambda idx: take(pert, np.asarray(idx)), 2 * d * n, chunk=CHUNK,
+                            progress=False)
+    assert np.all(res.metrics["status"] == 0)
+    for i, name in enumerate(local.metrics):
+        f = np.asarray(res.metrics[name]).reshape(2, d, n)
+        fd = (f[0] - f[1]).T / (2 * h)                      # (n, d)
+        jac = local.jac[:, i, :]
+        tol = 1e-4 * np.abs(fd) + 1e-6 * np.abs(local.values[:, i:i + 1]) / np.maximum(
+            np.abs(x), 0.1)
+        bad = np.abs(jac - fd) > tol
+        assert not bad.any(), (name, np.argwhere(bad)[:5], jac[bad][:5], fd[bad][:5])
+    # The metric values of the Jacobian runs are the study's values of the same runs.
+    ref = studies.run_study(lambda idx: take(batch, np.asarray(idx)), n, chunk=CHUNK,
+                            progress=False).metrics
+    for i, name in enumerate(local.metrics):
+        np.testing.assert_allclose(local.values[:, i], ref[name], rtol=1e-12, err_msg=name)
+
+
+def load_script():
+    spec = importlib.util.spec_from_file_location("sensitivity_script",
+                                                  ROOT / "sweeps" / "sensitivity.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_script_writes_summary_with_sobol_and_gradient_ranking(tmp_path, local, capsys):
+    script = load_script()
+    out = tmp_path / "sens"
+    # In-process and with the gradient check's settings: the compiled programs are shared.
+    rc = script.main(["--out", str(out), "--runs", "2", "--duration", str(DURATION),
+                      "--dtype", "float64", "--seed", "0", "--preset", "paper",
+                      "--chunk", str(CHUNK), "--jac-chunk", str(CHUNK), "--no-progress",
+                      "--host-devices", "1", "--resamples", "50", "--design", "lhs"])
+    assert rc == 0
+    s = json.loads((out / "summary.json").read_text())
+    labels = studies.default_model().dimension_labels()
+    sob = s["sobol"]["paper"]
+    assert sob["n"] == 2 and sob["evaluations"] == 2 * (len(labels) + 2)
+    assert set(sob["indices"]) >= {"ise", "min_clearance", "failed"}
+    assert "max_err" in sob["dropped_metrics"]  # 0.3 s runs end before the 2 s transient
+    assert set(sob["indices"]["ise"]) == set(labels)
+    assert {"S1", "S1_ci", "ST", "ST_ci"} == set(sob["indices"]["ise"]["q0[0]"])
+    g = s["gradient_ranking"]["paper"]["metrics"]["ise"]["ranking"]
+    assert sorted(r["quantity"] for r in g) == sorted(labels)
+    assert s["seed"] == 0 and s["version"] == jaxvs.__version__ and "run_info" in s
+    assert s["config"]["runs"] == 2 and "rank_agreement" in s and "failure_drivers" in s
+    assert (out / "sensitivity_paper.png").stat().st_size > 0
+    assert (out / "gradient_paper.png").stat().st_size > 0
+
+
+@pytest.mark.parametrize("argv, msg", [
+    (["--runs", "3"], "power of two"),
+    (["--duration", "-1"], "--duration"),
+    (["--realistic-filter", "1"], "B0,B1"),
+    (["--confidence", "1.5"], "--confidence"),
+])
+def test_script_checks_options_before_simulating(tmp_path, capsys, argv, msg):
+    script = load_script()
+    with pytest.raises(SystemExit) as e:
+        script.main(["--out", str(tmp_path / "o"), *argv])
+    assert e.value.code == 2 and msg in capsys.readouterr().err
+
+
+def test_script_refuses_a_file_as_output_folder(tmp_path, capsys):
+    f = tmp_path / "file"
+    f.write_text("")
+    with pytest.raises(SystemExit) as e:
+        load_script().main(["--out", str(f)])
+    assert e.value.code == 2 and "not a directory" in capsys.readouterr().err
