@@ -269,12 +269,17 @@ class UncertaintyModel:
         return [name + (f"[{','.join(map(str, ix))}]" if ix else "")
                 for name, ix in self.dimensions()]
 
-    def from_unit(self, base: Scenario, u) -> Scenario:
+    def from_unit(self, base: Scenario, u, key=None) -> Scenario:
         """Scenarios from points ``u`` (n, D) of the unit hypercube (columns in the order of
         :meth:`dimensions`): each column is mapped through its distribution (uniform: ``2u -
         1``; normal, log-normal: ``ndtri(u)``; then the transform). ``Fixed`` fields are set,
-        unsampled leaves are copies of ``base``; no start conditioning. NumPy leaves with a
-        leading axis ``n``."""
+        unsampled leaves are copies of ``base``. NumPy leaves with a leading axis ``n``.
+
+        Start conditioning only with ``key`` (and the model's ``start_margin``): a point whose
+        start lies too near the obstacle redraws ``q0`` as :meth:`sample` does, the redraws
+        keyed by ``key`` and a 31-bit hash of the point's own ``q0`` uniforms (instead of a
+        run index), so the scenario is a deterministic function of the point: points with the
+        same ``q0`` uniforms and the same other values give the same run."""
         self.check_shapes(base)
         u = np.asarray(u, np.float64)
         dims = self.dimensions()
@@ -296,6 +301,11 @@ class UncertaintyModel:
                 col += size
                 v = d.transform(std, np.asarray(get_field(base, k), np.float64))
             batch = set_field(batch, k, v)
+        if key is not None and self.start_margin is not None:
+            cols = [j for j, (name, _) in enumerate(dims) if name == "q0"]
+            ids = np.array([zlib.crc32(np.ascontiguousarray(r).tobytes()) & 0x7FFFFFFF
+                            for r in u[:, cols]], np.int64)
+            batch = self._start_outside_zone(batch, base, _seed_key(key), ids)
         return batch
 
     def design_points(self, key, indices=None):

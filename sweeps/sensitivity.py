@@ -9,8 +9,10 @@ uncertain quantity, from --runs base samples (a power of two; --runs x (d + 2) c
 runs); per-run exact gradients of the metrics (jax.jacfwd through simulate, vmapped) on a
 Monte Carlo sample of --runs runs (--design), ranked by mean |d metric/dx| x std(x) and
 compared with the Sobol' ranking (Spearman); and the quantities that separate failed from
-healthy runs (two-sample KS statistic). A failed run's continuous metric counts as the worst
-healthy value (see jaxvs/studies/sensitivity.py).
+healthy runs (two-sample KS statistic, with the start clearance as a derived quantity).
+Metric values are censored to the range of the first Sobol' matrix's healthy runs, a failed
+run taking the worst end; starts are kept outside the obstacle's zone as in the Monte Carlo
+studies (--free-starts: as drawn); see jaxvs/studies/sensitivity.py.
 
 Presets: "paper" is jaxvs.paper_scenario() under jaxvs.studies.default_model(); "realistic"
 is jaxvs.realistic_scenario() (1 kHz digital control, 50 Hz camera, 20 ms latency, 0.5 px
@@ -78,6 +80,9 @@ def parse(argv=None):
                    help="velocity-filter gains b0 (1/s^2), b1 (1/s) of the realistic preset "
                         "(default: 2500,100, a double pole at -50 rad/s; 40000,400 keeps the "
                         "preset's own)")
+    p.add_argument("--free-starts", action="store_true",
+                   help="Sobol' runs start as drawn, also inside the obstacle's r-zone (default: "
+                        "starts kept outside it, as in the Monte Carlo studies)")
     p.add_argument("--spread", type=float, default=1.0,
                    help="scale every spread of the uncertainty models (default: 1)")
     p.add_argument("--confidence", type=float, default=0.95,
@@ -179,26 +184,29 @@ def analyse(name, base, model, args):
     progress = not args.no_progress
     t0 = time.perf_counter()
     sob = sens.sobol_study(base, model, args.runs, seed=args.seed, chunk=args.chunk,
-                           confidence=args.confidence, n_resamples=args.resamples,
-                           progress=progress)
+                           condition_starts=not args.free_starts, confidence=args.confidence,
+                           n_resamples=args.resamples, progress=progress)
     t1 = time.perf_counter()
-    loc = sens.local_sensitivities(base, with_design(model, args.design, args.runs),
-                                   args.runs, seed=args.seed, chunk=args.jac_chunk,
-                                   progress=progress)
+    mc_model = with_design(model, args.design, args.runs)
+    loc = sens.local_sensitivities(base, mc_model, args.runs, seed=args.seed,
+                                   chunk=args.jac_chunk, progress=progress)
     t2 = time.perf_counter()
-    labels = sob.indices.inputs
-    u, met = sob.samples
-    x_ab = model.from_unit(base, u)
-    from jaxvs.studies.sensitivity import quantity_values
+    from jaxvs.studies import MonteCarlo
+    from jaxvs.workspace import start_clearance
 
+    labels = sob.indices.inputs + ["start_clearance (derived, m)"]
+    x_ab, clr_ab, met = sob.samples
+    clr_mc = start_clearance(MonteCarlo(base, mc_model, args.seed).build(np.arange(args.runs)))
+    starts = "starts kept outside the zone" if sob.conditioned else "starts as drawn"
     drivers = {
-        "sobol_A_B": {"sample": f"the {u.shape[0]} independent points of the Sobol' A and B "
-                                f"matrices (no start conditioning)",
-                      **sens.failure_drivers(quantity_values(model, x_ab),
+        "sobol_A_B": {"sample": f"the {x_ab.shape[0]} independent points of the Sobol' A and "
+                                f"B matrices ({starts})",
+                      **sens.failure_drivers(np.column_stack([x_ab, clr_ab]),
                                              np.asarray(met["status"]) != 0, labels)},
         "monte_carlo": {"sample": f"the {args.runs}-run gradient sample ({args.design} design, "
                                   f"starts outside the zone)",
-                        **sens.failure_drivers(loc.x, ~loc.healthy, labels)},
+                        **sens.failure_drivers(np.column_stack([loc.x, clr_mc]), ~loc.healthy,
+                                               labels)},
     }
     idx = sob.indices
     block_sobol = {
@@ -206,8 +214,9 @@ def analyse(name, base, model, args):
                      "(SobolResult.bootstrap)",
         "n": idx.n, "dimensions": len(labels), "evaluations": idx.n_evaluations,
         "confidence": idx.confidence, "n_resamples": idx.n_resamples,
-        "calls": sob.calls, "failed_run_value": sob.caps, "dropped_metrics": sob.dropped,
-        "noise_share": sob.noise_share,
+        "starts_conditioned": sob.conditioned,
+        "calls": sob.calls, "censored_to": sob.bounds, "censored_healthy_values": sob.censored,
+        "dropped_metrics": sob.dropped, "noise_share": sob.noise_share,
         "indices": idx.table(),
         "top_total": {m: [{"quantity": q, **idx.table()[m][q]} for q in idx.ranking(m)[:5]]
                       for m in idx.outputs},

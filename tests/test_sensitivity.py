@@ -97,6 +97,23 @@ def test_designs_do_not_depend_on_the_chunking(design):
     assert np.all(start_clearance(a) >= 0.1 + studies.START_MARGIN - 1e-12)
 
 
+def test_unit_points_with_a_key_keep_starts_outside_the_zone_deterministically():
+    """The Sobol' study's start conditioning: a function of each point, not of its place."""
+    from jaxvs.workspace import start_clearance
+
+    base, dm = jaxvs.paper_scenario(), studies.default_model()
+    u = np.random.default_rng(0).random((200, len(dm.dimensions())))
+    free = dm.from_unit(base, u)
+    a = dm.from_unit(base, u, key=3)
+    b = dm.from_unit(base, u[::-1], key=3)
+    np.testing.assert_array_equal(a.q0, b.q0[::-1])
+    limit = 0.1 + studies.START_MARGIN
+    near = start_clearance(free) < limit
+    assert near.any() and np.all(start_clearance(a) >= limit - 1e-12)
+    np.testing.assert_array_equal(a.q0[~near], free.q0[~near])  # the others run as drawn
+    np.testing.assert_array_equal(a.plant.m1, free.plant.m1)
+
+
 def test_design_options_are_checked_and_random_is_unchanged():
     with pytest.raises(UncertaintyError, match="n_design"):
         design_model("sobol", None)
@@ -211,6 +228,7 @@ def test_script_writes_summary_with_sobol_and_gradient_ranking(tmp_path, local, 
     assert sob["n"] == 2 and sob["evaluations"] == 2 * (len(labels) + 2)
     assert set(sob["indices"]) >= {"ise", "min_clearance", "failed"}
     assert "max_err" in sob["dropped_metrics"]  # 0.3 s runs end before the 2 s transient
+    assert sob["starts_conditioned"] and set(sob["censored_to"]) >= {"ise", "min_clearance"}
     assert set(sob["indices"]["ise"]) == set(labels)
     assert {"S1", "S1_ci", "ST", "ST_ci"} == set(sob["indices"]["ise"]["q0[0]"])
     g = s["gradient_ranking"]["paper"]["metrics"]["ise"]["ranking"]

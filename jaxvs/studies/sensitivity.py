@@ -12,11 +12,13 @@ scalar component of every sampled field (``"plant.m1"``, ``"q0[0]"``, …,
   that maps the points through the model's distributions
   (:meth:`~jaxvs.uncertainty.UncertaintyModel.from_unit`) and runs the whole sample matrix of
   each call through the study engine (:func:`~jaxvs.studies.run_study`: chunked, sharded,
-  vmapped). The estimator needs independent inputs, so the model's start conditioning
-  (``start_margin``) is not applied there. Diverged runs have no meaningful metrics (they
-  stop accumulating at the failure): a continuous metric of a failed run is replaced by the
-  worst value of the healthy runs of the first call (matrix A) — a failure counts as the worst
-  outcome seen — and ``failed`` (0/1) is a metric of its own. Pixel noise is drawn afresh for
+  vmapped). The estimator needs a deterministic function of independent inputs: the model's
+  start conditioning (``start_margin``) is kept by redrawing ``q0`` from the point's own
+  ``q0`` uniforms (:func:`sobol_study`). Diverged runs have no meaningful metrics (they stop
+  accumulating at the failure), and one extreme run can carry most of a metric's variance:
+  every value is censored to the range of the healthy runs of the first call (matrix A), a
+  failed run taking its worst end (a failure counts as the worst outcome seen), and
+  ``failed`` (0/1) is a metric of its own. Pixel noise is drawn afresh for
   every evaluation (independent seeds for A, B and AB), so ``S1`` stays unbiased and ``ST``
   is too high by at most the noise share of the variance, which is measured (A re-run with
   other noise) and reported.
@@ -50,6 +52,7 @@ from ..errors import StudyError
 from ..rollout import simulate
 from ..scenario import Scenario, validate
 from ..uncertainty import UncertaintyModel, get_field, set_field
+from ..workspace import start_clearance
 from .engine import check_chunk, run_study
 from .monte_carlo import MonteCarlo
 
@@ -165,17 +168,22 @@ def sobol_indices(func, d, n, *, seed=0, confidence=CONFIDENCE, n_resamples=N_RE
 
 @dataclasses.dataclass
 class SobolStudy:
-    """A Sobol' study of the simulator: the indices, and per call (A, B, AB) the number of
-    runs and of failed runs; ``caps``: the value a failed run's metric was replaced by;
-    ``noise_share``: fraction of each metric's variance from pixel noise (None without
-    noise); ``samples``: ``(u (m, d), metrics {name: (m,)})`` of A and B, independent
-    draws from the model (for :func:`failure_drivers`)."""
+    """A Sobol' study of the simulator: the indices; per call (A, B, AB) the number of runs
+    and of failed runs; ``bounds``: ``{metric: [low, high]}``, the range of the healthy runs
+    of matrix A that every value was censored to (a failed run takes the worst end);
+    ``censored``: ``{metric: healthy values outside that range}``; ``dropped``: metrics left
+    out (not finite on healthy runs); ``noise_share``: fraction of each metric's variance
+    from pixel noise (None without noise); ``conditioned``: whether starts were kept outside
+    the zone; ``samples``: ``(x (m, D) quantities as run, start clearance (m,), metrics
+    {name: (m,)})`` of A and B, independent draws (for :func:`failure_drivers`)."""
 
     indices: SobolIndices
     calls: list
-    caps: dict
+    bounds: dict
+    censored: dict
     dropped: dict
     noise_share: dict | None
+    conditioned: bool
     samples: tuple
     timings: dict
 
@@ -188,16 +196,27 @@ def _outputs(metrics, names):
 
 
 def sobol_study(base: Scenario, model: UncertaintyModel, n, *, seed=0,
-                metrics=SOBOL_METRICS, chunk=128, confidence=CONFIDENCE,
-                n_resamples=N_RESAMPLES, progress=True) -> SobolStudy:
+                metrics=SOBOL_METRICS, chunk=128, condition_starts=True,
+                confidence=CONFIDENCE, n_resamples=N_RESAMPLES, progress=True) -> SobolStudy:
     """Sobol' indices of the study metrics with respect to the model's quantities.
 
     ``n`` base samples (a power of two): ``n (d + 2)`` closed-loop runs through
     :func:`~jaxvs.studies.run_study` in chunks of ``chunk``, plus ``n`` more with other noise
-    when the base has pixel noise. ``seed`` seeds the estimator's design, its bootstrap and
-    (``seed + 1``, ``+ 2``, ``+ 3``; ``+ 4`` for the noise check) the pixel noise of the
-    calls. Failed runs and metrics that are not finite on healthy runs: module docstring
-    (a metric with no finite healthy value in A is dropped and listed in ``dropped``).
+    when the base has pixel noise. ``seed`` seeds the estimator's design, its bootstrap, the
+    start redraws and (``seed + 1``, ``+ 2``, ``+ 3``; ``+ 4`` for the noise check) the pixel
+    noise of the calls.
+
+    Starts: with ``condition_starts`` and a model ``start_margin``, a point whose start lies
+    too near the obstacle redraws ``q0`` deterministically from its own ``q0`` uniforms
+    (:meth:`~jaxvs.uncertainty.UncertaintyModel.from_unit` with a key): the runs follow the
+    model's conditioned distribution, as in its Monte Carlo studies, and the function stays
+    a deterministic function of independent inputs, so the estimator holds; the ``q0``
+    indices are then those of the ``q0`` draw, and the obstacle's include its effect through
+    the conditioning. Without, every point runs as drawn (starts may lie in the zone).
+
+    Metrics: every value is censored to the range of matrix A's healthy runs (outliers
+    beyond it and failed runs count as its worst end; module docstring); a metric not finite
+    on some healthy run of A is dropped.
     """
     check_chunk(chunk)
     if not isinstance(model, UncertaintyModel):
@@ -212,46 +231,48 @@ def sobol_study(base: Scenario, model: UncertaintyModel, n, *, seed=0,
         raise StudyError(f"unknown metrics {unknown}; choose from {SOBOL_METRICS}")
     metrics = list(metrics)
     noisy = bool(np.any(np.asarray(base.sensor.pixel_noise) > 0))
-    calls, caps, dropped, store = [], {}, {}, []
+    conditioned = bool(condition_starts and model.start_margin is not None)
+    key = jax.random.PRNGKey(seed) if conditioned else None
+    calls, bounds, censored, dropped, store = [], {}, {}, {}, []
     t0 = time.perf_counter()
 
     def simulate_points(u, noise_seed, desc):
-        batch = model.from_unit(base, np.asarray(u, np.float64).T)
+        batch = model.from_unit(base, np.asarray(u, np.float64).T, key=key)
         m = u.shape[1]
         res = run_study(lambda idx: take(batch, np.asarray(idx)), m, chunk=chunk,
                         noise_seed=noise_seed, progress=progress, desc=desc)
-        return res.metrics
+        return batch, res.metrics
 
     def func(u):
         k = len(calls)
         desc = ("sobol A", "sobol B", "sobol AB")[min(k, 2)]
-        met = simulate_points(u, seed + 1 + k, desc)
+        batch, met = simulate_points(u, seed + 1 + k, desc)
         y = _outputs(met, metrics)
-        failed = y[metrics.index("failed")] > 0 if "failed" in metrics else (
-            np.asarray(met["status"]) != 0)
-        if k == 0:  # the caps come from matrix A's healthy runs
+        failed = np.asarray(met["status"]) != 0
+        if k == 0:  # the range of matrix A's healthy runs
             for i, name in enumerate(metrics):
                 ok = y[i][~failed]
-                ok = ok[np.isfinite(ok)]
                 if name == "failed":
                     continue
-                if ok.size == 0:
-                    dropped[name] = "no finite value among healthy runs"
+                if ok.size == 0 or not np.all(np.isfinite(ok)):
+                    dropped[name] = ("no healthy run" if ok.size == 0
+                                     else "not finite on some healthy runs")
                     continue
-                if not np.all(np.isfinite(y[i][~failed])):
-                    dropped[name] = "not finite on some healthy runs"
-                    continue
-                caps[name] = float(ok.min() if name in LOWER_IS_WORSE else ok.max())
+                bounds[name] = [float(ok.min()), float(ok.max())]
         for i, name in enumerate(metrics):
-            if name in caps:
-                y[i] = np.where(failed, caps[name], y[i])
-                y[i] = np.where(np.isfinite(y[i]), y[i], caps[name])
+            if name in bounds:
+                lo, hi = bounds[name]
+                worst = lo if name in LOWER_IS_WORSE else hi
+                out = ~failed & np.isfinite(y[i]) & ((y[i] < lo) | (y[i] > hi))
+                censored[name] = censored.get(name, 0) + int(out.sum())
+                y[i] = np.where(failed | ~np.isfinite(y[i]), worst, np.clip(y[i], lo, hi))
             elif name != "failed":
                 y[i] = 0.0  # dropped: a constant output (indices 0), removed below
         calls.append({"call": desc.split()[1], "runs": int(u.shape[1]),
                       "failed": int(failed.sum())})
         if k < 2:
-            store.append((np.asarray(u).T.copy(), met))
+            store.append((np.asarray(u).T.copy(), quantity_values(model, batch),
+                          start_clearance(batch), met))
         return y
 
     idx = sobol_indices(func, len(labels), n, seed=seed, confidence=confidence,
@@ -264,10 +285,10 @@ def sobol_study(base: Scenario, model: UncertaintyModel, n, *, seed=0,
 
     noise_share = None
     if noisy:  # matrix A again with other pixel noise: the noise part of the variance
-        u_a, met_a = store[0]
-        met_b = simulate_points(u_a.T, seed + 4, "noise check")
+        u_a, _, _, met_a = store[0]
+        _, met_b = simulate_points(u_a.T, seed + 4, "noise check")
         ya, yb = _outputs(met_a, metrics), _outputs(met_b, metrics)
-        y_all = np.concatenate([_outputs(met_a, metrics), _outputs(store[1][1], metrics)], 1)
+        y_all = np.concatenate([ya, _outputs(store[1][3], metrics)], 1)
         noise_share = {}
         for i, name in enumerate(metrics):
             if name in dropped:
@@ -276,13 +297,17 @@ def sobol_study(base: Scenario, model: UncertaintyModel, n, *, seed=0,
                     if name != "failed" else np.ones(ya.shape[1], bool))
             both &= np.isfinite(ya[i]) & np.isfinite(yb[i])
             ok = np.isfinite(y_all[i])
+            if name in bounds:
+                ok &= (y_all[i] >= bounds[name][0]) & (y_all[i] <= bounds[name][1])
             var = np.var(y_all[i][ok]) if ok.any() else 0.0
             noise_share[name] = (float(0.5 * np.mean((ya[i][both] - yb[i][both]) ** 2) / var)
                                  if both.any() and var > 0 else None)
-    u_ab = np.concatenate([store[0][0], store[1][0]])
-    met_ab = {k: np.concatenate([store[0][1][k], store[1][1][k]]) for k in store[0][1]}
-    return SobolStudy(indices=idx, calls=calls, caps=caps, dropped=dropped,
-                      noise_share=noise_share, samples=(u_ab, met_ab),
+    x_ab = np.concatenate([store[0][1], store[1][1]])
+    clr_ab = np.concatenate([store[0][2], store[1][2]])
+    met_ab = {k: np.concatenate([store[0][3][k], store[1][3][k]]) for k in store[0][3]}
+    return SobolStudy(indices=idx, calls=calls, bounds=bounds, censored=censored,
+                      dropped=dropped, noise_share=noise_share, conditioned=conditioned,
+                      samples=(x_ab, clr_ab, met_ab),
                       timings={"sobol_s": t_sobol, "total_s": time.perf_counter() - t0})
 
 
