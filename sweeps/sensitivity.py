@@ -46,7 +46,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import fail, script_errors, start  # noqa: E402
 
 PRESETS = ("paper", "realistic")
-PLOT_METRICS = ("ise", "max_err", "min_clearance", "effort", "param_error", "failed")
+PLOT_METRICS = ("ise", "max_err", "min_clearance", "effort", "param_error", "failed",
+                "log_ise", "log_max_err", "zone_penalty")
 FRICTION_PERCENT = 50.0
 
 
@@ -225,7 +226,9 @@ def analyse(name, base, model, args):
                   "healthy_runs": int(loc.healthy.sum()),
                   "importance": "mean over healthy runs of |d metric / d x| * std(x), "
                                 "metric units",
-                  "metrics": loc.ranking()}
+                  "metrics": {**loc.ranking(),
+                              **{k: v for k, v in loc.ranking(log=True).items()
+                                 if k in sens.LOG_METRICS}}}
     agree = sens.compare_rankings(idx, loc)
     t3 = time.perf_counter()
     timings = {"sobol_s": t1 - t0, "gradient_s": t2 - t1, "post_s": t3 - t2,
@@ -276,9 +279,9 @@ def gradient_figure(loc, idx, title, metrics=PLOT_METRICS):
     """Share of the gradient importance beside the share of the total Sobol' index."""
     from matplotlib.figure import Figure
 
-    metrics = [m for m in metrics if m in loc.metrics and m in idx.outputs]
+    metrics = [m for m in metrics if m.removeprefix("log_") in loc.metrics and m in idx.outputs]
     d = len(loc.inputs)
-    imp = loc.importance()
+    imp, imp_log = loc.importance(), loc.importance(log=True)
     ncol = min(3, max(1, len(metrics)))
     nrow = max(1, -(-len(metrics) // ncol))
     fig = Figure(figsize=(5.2 * ncol, 0.22 * d * nrow + 1.2 * nrow), layout="constrained")
@@ -286,7 +289,7 @@ def gradient_figure(loc, idx, title, metrics=PLOT_METRICS):
     y = np.arange(d)
     for k, m in enumerate(metrics):
         ax = axes[k // ncol][k % ncol]
-        g = imp[loc.metrics.index(m)]
+        g = (imp_log if m.startswith("log_") else imp)[loc.metrics.index(m.removeprefix("log_"))]
         st = np.clip(idx.total_order[idx.outputs.index(m)], 0, None)
         for off, v, lab, col in ((-0.2, g, "gradient  mean|dm/dx| std(x)", "tab:green"),
                                  (0.2, st, "Sobol' ST", "tab:orange")):
@@ -365,7 +368,7 @@ def _report(name, block):
     print(f"[{name}] {s['evaluations']} Sobol' runs (failed: {fails}); "
           f"{block['gradient_ranking']['healthy_runs']}/{block['gradient_ranking']['runs']} "
           f"healthy gradient runs")
-    for m in ("ise", "max_err", "failed"):
+    for m in ("ise", "log_ise", "max_err", "failed"):
         if m in s["top_total"]:
             top = ", ".join(f"{r['quantity']} {r['ST']:.2f} {_ci(r['ST_ci'])}"
                             for r in s["top_total"][m][:3])

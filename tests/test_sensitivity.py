@@ -226,7 +226,7 @@ def test_script_writes_summary_with_sobol_and_gradient_ranking(tmp_path, local, 
     labels = studies.default_model().dimension_labels()
     sob = s["sobol"]["paper"]
     assert sob["n"] == 2 and sob["evaluations"] == 2 * (len(labels) + 2)
-    assert set(sob["indices"]) >= {"ise", "min_clearance", "failed"}
+    assert set(sob["indices"]) >= {"ise", "min_clearance", "failed", "log_ise"}
     assert "max_err" in sob["dropped_metrics"]  # 0.3 s runs end before the 2 s transient
     assert sob["starts_conditioned"] and set(sob["censored_to"]) >= {"ise", "min_clearance"}
     assert set(sob["indices"]["ise"]) == set(labels)
@@ -235,6 +235,8 @@ def test_script_writes_summary_with_sobol_and_gradient_ranking(tmp_path, local, 
     assert sorted(r["quantity"] for r in g) == sorted(labels)
     assert s["seed"] == 0 and s["version"] == jaxvs.__version__ and "run_info" in s
     assert s["config"]["runs"] == 2 and "rank_agreement" in s and "failure_drivers" in s
+    assert "log_ise" in s["gradient_ranking"]["paper"]["metrics"]
+    assert "log_ise" in s["rank_agreement"]["paper"]
     assert (out / "sensitivity_paper.png").stat().st_size > 0
     assert (out / "gradient_paper.png").stat().st_size > 0
 

@@ -59,7 +59,10 @@ from .monte_carlo import MonteCarlo
 # Continuous metrics of a run (jaxvs.Metrics) used by the analyses; "failed" is status != 0.
 GRADIENT_METRICS = ("ise", "effort", "zone_penalty", "max_err", "min_clearance", "max_tau",
                     "param_error")
-SOBOL_METRICS = GRADIENT_METRICS + ("failed",)
+# log_X: the logarithm of the (censored) metric X, from the same runs: one extreme run
+# carries less of its variance.
+LOG_METRICS = ("log_ise", "log_max_err")
+SOBOL_METRICS = GRADIENT_METRICS + ("failed",) + LOG_METRICS
 LOWER_IS_WORSE = ("min_clearance",)  # the worst value of these is the smallest
 CONFIDENCE = 0.95
 N_RESAMPLES = 999
@@ -189,10 +192,12 @@ class SobolStudy:
 
 
 def _outputs(metrics, names):
-    """Rows (s, m) of the metrics ``names`` (``failed`` = status != 0) of a study."""
+    """Rows (s, m) of the metrics ``names`` (``failed`` = status != 0; ``log_X``: X, the
+    logarithm is taken after censoring) of a study."""
     failed = np.asarray(metrics["status"]) != 0
     return np.stack([failed.astype(np.float64) if k == "failed"
-                     else np.asarray(metrics[k], np.float64) for k in names])
+                     else np.asarray(metrics[k.removeprefix("log_")], np.float64)
+                     for k in names])
 
 
 def sobol_study(base: Scenario, model: UncertaintyModel, n, *, seed=0,
@@ -258,6 +263,9 @@ def sobol_study(base: Scenario, model: UncertaintyModel, n, *, seed=0,
                     dropped[name] = ("no healthy run" if ok.size == 0
                                      else "not finite on some healthy runs")
                     continue
+                if name.startswith("log_") and ok.min() <= 0:
+                    dropped[name] = "not positive on some healthy runs"
+                    continue
                 bounds[name] = [float(ok.min()), float(ok.max())]
         for i, name in enumerate(metrics):
             if name in bounds:
@@ -266,6 +274,8 @@ def sobol_study(base: Scenario, model: UncertaintyModel, n, *, seed=0,
                 out = ~failed & np.isfinite(y[i]) & ((y[i] < lo) | (y[i] > hi))
                 censored[name] = censored.get(name, 0) + int(out.sum())
                 y[i] = np.where(failed | ~np.isfinite(y[i]), worst, np.clip(y[i], lo, hi))
+                if name.startswith("log_"):
+                    y[i] = np.log(y[i])
             elif name != "failed":
                 y[i] = 0.0  # dropped: a constant output (indices 0), removed below
         calls.append({"call": desc.split()[1], "runs": int(u.shape[1]),
@@ -289,6 +299,10 @@ def sobol_study(base: Scenario, model: UncertaintyModel, n, *, seed=0,
         _, met_b = simulate_points(u_a.T, seed + 4, "noise check")
         ya, yb = _outputs(met_a, metrics), _outputs(met_b, metrics)
         y_all = np.concatenate([ya, _outputs(store[1][3], metrics)], 1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            for i, name in enumerate(metrics):
+                if name.startswith("log_"):
+                    ya[i], yb[i], y_all[i] = np.log(ya[i]), np.log(yb[i]), np.log(y_all[i])
         noise_share = {}
         for i, name in enumerate(metrics):
             if name in dropped:
@@ -298,7 +312,8 @@ def sobol_study(base: Scenario, model: UncertaintyModel, n, *, seed=0,
             both &= np.isfinite(ya[i]) & np.isfinite(yb[i])
             ok = np.isfinite(y_all[i])
             if name in bounds:
-                ok &= (y_all[i] >= bounds[name][0]) & (y_all[i] <= bounds[name][1])
+                lo, hi = np.log(bounds[name]) if name.startswith("log_") else bounds[name]
+                ok &= (y_all[i] >= lo) & (y_all[i] <= hi)
             var = np.var(y_all[i][ok]) if ok.any() else 0.0
             noise_share[name] = (float(0.5 * np.mean((ya[i][both] - yb[i][both]) ** 2) / var)
                                  if both.any() and var > 0 else None)
@@ -428,22 +443,30 @@ class LocalSensitivities:
         """Standard deviation of every quantity over the sample (D,)."""
         return np.std(self.x, axis=0)
 
-    def importance(self):
+    def importance(self, log=False):
         """``mean over masked runs of |d metric / d x_j| · std(x_j)`` (M, D), in metric
-        units (NaN where no run is left)."""
+        units (NaN where no run is left); ``log``: of ``log metric`` (``|d m / d x| / |m|``,
+        dimensionless; runs with ``m = 0`` masked)."""
         m = self.mask()
-        a = np.abs(np.where(m[:, :, None], self.jac, 0.0)).sum(0)
+        jac = self.jac
+        if log:
+            m = m & (self.values != 0)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                jac = jac / np.abs(self.values)[:, :, None]
+        a = np.abs(np.where(m[:, :, None], jac, 0.0)).sum(0)
         cnt = m.sum(0)[:, None]
         with np.errstate(invalid="ignore", divide="ignore"):
             return np.where(cnt > 0, a / cnt, np.nan) * self.spread()[None, :]
 
-    def ranking(self):
+    def ranking(self, log=False):
         """``{metric: [{"quantity", "importance", "share"}, …]}`` sorted by importance
-        (``share``: fraction of the metric's summed importance)."""
-        imp = self.importance()
-        m = self.mask()
+        (``share``: fraction of the metric's summed importance); ``log``: of ``log metric``,
+        keyed ``log_<metric>``."""
+        imp = self.importance(log=log)
+        m = self.mask() & ((self.values != 0) if log else True)
         out = {}
         for i, name in enumerate(self.metrics):
+            name = f"log_{name}" if log else name
             tot = np.nansum(imp[i])
             order = np.argsort(-np.nan_to_num(imp[i], nan=-1.0), kind="stable")
             out[name] = {"runs_used": int(m[:, i].sum()),
@@ -491,18 +514,20 @@ def local_sensitivities(base: Scenario, model: UncertaintyModel, n_runs, *, seed
 def compare_rankings(sobol: SobolIndices, local: LocalSensitivities):
     """Spearman rank correlation, per metric both analyses have, between the Sobol' total
     indices and the gradient importances of the quantities: ``{metric: {"rho", "p_value",
-    "top_sobol", "top_gradient"}}`` (``rho`` None where a ranking is constant or missing)."""
+    "top_sobol", "top_gradient"}}`` (``rho`` None where a ranking is constant or missing);
+    a ``log_X`` output is compared with the importances of ``log X``."""
     from scipy.stats import spearmanr
 
     if list(sobol.inputs) != list(local.inputs):
         raise StudyError("the two analyses must be of the same quantities")
-    imp = local.importance()
+    imp, imp_log = local.importance(), local.importance(log=True)
     out = {}
-    for name in local.metrics:
-        if name not in sobol.outputs:
+    for name in sobol.outputs:
+        base = name.removeprefix("log_")
+        if base not in local.metrics:
             continue
         st = sobol.total_order[sobol.outputs.index(name)]
-        g = imp[local.metrics.index(name)]
+        g = (imp_log if name.startswith("log_") else imp)[local.metrics.index(base)]
         ok = np.isfinite(st) & np.isfinite(g)
         rho = p = None
         if ok.sum() >= 3 and np.ptp(st[ok]) > 0 and np.ptp(g[ok]) > 0:
