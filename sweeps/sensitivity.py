@@ -24,8 +24,10 @@ about 2 s).
 
 Writes into --out: summary.json ("sobol", "gradient_ranking", "rank_agreement",
 "failure_drivers" per preset; config, seed, version, timings and host facts under
-"run_info"), sensitivity_<preset>.png (Sobol' indices with intervals) and
-gradient_<preset>.png (gradient ranking beside the total indices).
+"run_info"), samples_<preset>.npz (the quantities and metrics of the Sobol' A and B runs;
+the gradient sample's quantities, metrics, Jacobians and status), sensitivity_<preset>.png
+(Sobol' indices with intervals) and gradient_<preset>.png (gradient ranking beside the total
+indices).
 
     python sweeps/sensitivity.py --out results/sensitivity           # 128 samples x 8 s
     python sweeps/sensitivity.py --out results/sens256 --runs 256 --seed 0
@@ -234,8 +236,12 @@ def analyse(name, base, model, args):
     timings = {"sobol_s": t1 - t0, "gradient_s": t2 - t1, "post_s": t3 - t2,
                "sobol_runs": idx.n_evaluations + (idx.n if sob.noise_share is not None else 0),
                "gradient_runs": args.runs}
+    arrays = dict(quantities=np.array(sob.indices.inputs), sobol_x=x_ab,
+                  sobol_start_clearance=clr_ab, **{f"sobol_{k}": v for k, v in met.items()},
+                  grad_metrics=np.array(loc.metrics), grad_x=loc.x, grad_values=loc.values,
+                  grad_jac=loc.jac, grad_status=loc.status, grad_start_clearance=clr_mc)
     return dict(sobol=block_sobol, gradient_ranking=block_grad, rank_agreement=agree,
-                failure_drivers=drivers, timings=timings), sob, loc
+                failure_drivers=drivers, timings=timings), sob, loc, arrays
 
 
 def sobol_figure(idx, title, metrics=PLOT_METRICS):
@@ -318,7 +324,7 @@ def main(argv=None):
     start(args)
 
     import jaxvs
-    from jaxvs._io import run_info, savefig, write_json
+    from jaxvs._io import run_info, savefig, write_json, write_npz
 
     t0 = time.perf_counter()
     with script_errors(args):
@@ -330,8 +336,10 @@ def main(argv=None):
         blocks, files = {}, ["summary.json"]
         try:
             for name, (base, model, text) in presets.items():
-                block, sob, loc = analyse(name, base, model, args)
+                block, sob, loc, arrays = analyse(name, base, model, args)
                 blocks[name] = {"setup": text, **block}
+                write_npz(out / f"samples_{name}.npz", **arrays)
+                files.append(f"samples_{name}.npz")
                 if not args.no_plots:
                     f1, f2 = f"sensitivity_{name}.png", f"gradient_{name}.png"
                     savefig(sobol_figure(sob.indices, name), out / f1, dpi=110)

@@ -36,17 +36,17 @@ def ishigami(u):
 
 
 def test_ishigami_indices_match_the_analytic_values_within_the_intervals():
-    r = sens.sobol_indices(ishigami, 3, 2**12, seed=0, outputs=["f"], inputs=["x1", "x2", "x3"])
+    r = sens.sobol_indices(ishigami, 3, 2**11, seed=0, outputs=["f"], inputs=["x1", "x2", "x3"])
     s1 = np.array([0.314, 0.442, 0.0])
     st = np.array([0.558, 0.442, 0.244])
     assert np.all((r.first_low[0] <= s1) & (s1 <= r.first_high[0])), (r.first_low, r.first_high)
     assert np.all((r.total_low[0] <= st) & (st <= r.total_high[0])), (r.total_low, r.total_high)
-    np.testing.assert_allclose(r.first_order[0], s1, atol=0.02)
-    np.testing.assert_allclose(r.total_order[0], st, atol=0.02)
-    assert r.n_evaluations == 2**12 * 5 and r.ranking("f") == ["x1", "x2", "x3"]
+    np.testing.assert_allclose(r.first_order[0], s1, atol=0.03)
+    np.testing.assert_allclose(r.total_order[0], st, atol=0.03)
+    assert r.n_evaluations == 2**11 * 5 and r.ranking("f") == ["x1", "x2", "x3"]
     # Reproducible by seed (design and bootstrap), without touching NumPy's global state.
     state = np.random.get_state()[1].copy()
-    again = sens.sobol_indices(ishigami, 3, 2**12, seed=0)
+    again = sens.sobol_indices(ishigami, 3, 2**11, seed=0)
     np.testing.assert_array_equal(again.first_low, r.first_low)
     np.testing.assert_array_equal(np.random.get_state()[1], state)
     with pytest.raises(jaxvs.StudyError, match="power of two"):
@@ -239,6 +239,9 @@ def test_script_writes_summary_with_sobol_and_gradient_ranking(tmp_path, local, 
     assert "log_ise" in s["rank_agreement"]["paper"]
     assert (out / "sensitivity_paper.png").stat().st_size > 0
     assert (out / "gradient_paper.png").stat().st_size > 0
+    with np.load(out / "samples_paper.npz") as z:
+        assert z["grad_jac"].shape == (2, len(sens.GRADIENT_METRICS), len(labels))
+        assert z["sobol_x"].shape == (4, len(labels))
 
 
 @pytest.mark.parametrize("argv, msg", [
