@@ -210,15 +210,18 @@ def validate(sc: Scenario) -> Scenario:
             raise ScenarioError(f"{name} must be {kind} (eigenvalues of its symmetric part "
                                 f"{'>' if name in _POS_DEF else '>='} 0), got min eigenvalue {ev:g}")
 
-    # The fixed step must be inside the integrator's stability region for the filter poles.
+    # The filters' step (dt, or control_period for a digital controller, whose states step
+    # once per tick) must be inside the integrator's stability region for their poles.
     stable = _STABLE[sc.integrator]
+    h, what = _filter_step(sc)
     for name, poles in _filter_poles(vals, np):
-        if not np.all(stable(sc.dt * poles)):
+        if not np.all(stable(h * poles)):
             fast = np.abs(poles).max()
             raise ScenarioError(
-                f"dt={sc.dt} s is too large for the filter poles of {name} (fastest |pole| "
-                f"{fast:.4g} rad/s): dt * pole must lie in the {sc.integrator} stability region "
-                f"(for real poles dt < {2.785 if sc.integrator == 'rk4' else 2.0} / |pole|)")
+                f"{what}={h} s is too large for the filter poles of {name} (fastest |pole| "
+                f"{fast:.4g} rad/s): {what} * pole must lie in the {sc.integrator} stability "
+                f"region (for real poles {what} < {2.785 if sc.integrator == 'rk4' else 2.0} / "
+                f"|pole|)")
 
     # The image Jacobian must be invertible at the start (Assumption 4.2).
     det = np.asarray(start_det_rel(sc))
@@ -228,6 +231,11 @@ def validate(sc: Scenario) -> Scenario:
             f"{np.abs(det).min():.3g}; it must be >= max(1e-3, min_det_rel) "
             f"(J is singular at q2 = 0 or ±pi when the object is centred)")
     return sc
+
+
+def _filter_step(sc):
+    """The step the filters are integrated with, and its field name."""
+    return (sc.control_period, "control_period") if sc.control_period else (sc.dt, "dt")
 
 
 def _filter_poles(v, xp):
@@ -295,7 +303,7 @@ def traced_validity(sc: Scenario):
         ok &= jnp.all(_definite(v[name], strict=name in _POS_DEF))
     stable = _STABLE[sc.integrator]
     for _, poles in _filter_poles(v, jnp):
-        ok &= jnp.all(stable(sc.dt * poles, jnp))
+        ok &= jnp.all(stable(_filter_step(sc)[0] * poles, jnp))
     det = jax.lax.stop_gradient(start_det_rel(sc))
     ok &= jnp.abs(det) >= jnp.maximum(1e-3, v["min_det_rel"])
     return ok

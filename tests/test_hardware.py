@@ -115,6 +115,9 @@ def test_latency_beyond_the_buffer_is_refused_before_compiling():
             actuator=jaxvs.Actuator(tau_max=np.array([10.0, 10.0]))))
     with pytest.raises(jaxvs.ScenarioError, match="control_period=0.0015 s must be a whole"):
         jaxvs.simulate(jaxvs.paper_scenario(control_period=1.5e-3))
+    # The controller's states step by control_period: the filter poles are checked at it.
+    with pytest.raises(jaxvs.ScenarioError, match="control_period=0.02 s is too large"):
+        jaxvs.simulate(jaxvs.paper_scenario(control_period=0.02, duration=1.0))
     # A longer buffer admits the latency.
     jaxvs.validate(sc.replace(frame_buffer=8, sensor=sc.sensor.replace(latency=0.1)))
     assert rollout.TRACE_COUNT[0] == before
