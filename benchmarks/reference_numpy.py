@@ -1,6 +1,6 @@
 """Plain-NumPy reference implementation of the jaxvs closed loop.
 
-Written from ``SPEC.md`` (sections 2-8) alone, independently of the ``jaxvs``
+Written from the specification (``docs/model.md`` §2-§8) alone, independently of the ``jaxvs``
 package.  It serves two purposes:
 
 * a speed baseline: the vectorised NumPy code a user would write instead of
@@ -45,9 +45,9 @@ FORCE_MODES = ("refractory", "attractive", "off")
 
 
 def paper_params(**overrides):
-    """Parameters of the paper scenario (SPEC §2-§8), with optional overrides.
+    """Parameters of the paper scenario (docs/model.md §2-§8), with optional overrides.
 
-    Values marked [chosen] in SPEC.md: depth Z, circle centre, obstacle radius
+    Values marked [chosen] in docs/model.md: depth Z, circle centre, obstacle radius
     rho, force stiffness k, theta_hat0 = 0.6 theta (all 40 % low).  If
     ``theta_hat0`` is not overridden it is 0.6 * theta_true of the final
     (overridden) physical parameters.
@@ -76,13 +76,13 @@ def paper_params(**overrides):
 
 
 def _theta_entries(p):
-    """The 7 entries of theta (SPEC §2), each a float or a (B,) array."""
+    """The 7 entries of theta (docs/model.md §2), each a float or a (B,) array."""
     m1, m2, lc1, lc2 = p["m1"], p["m2"], p["lc1"], p["lc2"]
     return (m1 * lc1 ** 2, m1 * lc1, m2 * lc2 ** 2, m2 * lc2, m2, p["I1"], p["I2"])
 
 
 def theta_true(p):
-    """True parameter vector theta = [m1 lc1², m1 lc1, m2 lc2², m2 lc2, m2, I1, I2] (SPEC §2).
+    """True parameter vector theta = [m1 lc1², m1 lc1, m2 lc2², m2 lc2, m2, I1, I2] (docs/model.md §2).
 
     Shape (7,) for scalar parameters, (7, B) for per-run parameters.
     """
@@ -98,7 +98,7 @@ def _consts(p):
         raise ValueError(f"force_mode must be one of {FORCE_MODES}")
     return SimpleNamespace(
         l1=l1, l2=l2, g=g,
-        # true dynamics (SPEC §2): H11 = h11 + 2 hk cos q2, H12 = h12 + hk cos q2
+        # true dynamics (docs/model.md §2): H11 = h11 + 2 hk cos q2, H12 = h12 + hk cos q2
         h11=m1 * lc1 ** 2 + m2 * (l1 ** 2 + lc2 ** 2) + I1 + I2,
         h12=m2 * lc2 ** 2 + I2,
         h22=m2 * lc2 ** 2 + I2,
@@ -117,10 +117,10 @@ def _consts(p):
 
 
 def initial_state(p, batch=1):
-    """Initial state (SPEC §8), shape (batch, 19).
+    """Initial state (docs/model.md §8), shape (batch, 19).
 
     q = (30°, 45°), q' = 0, theta_hat = theta_hat0, z' = 0, xi_o = xi_o' = 0,
-    and (SPEC §4, revision 2) z = the object position reconstructed from the
+    and (docs/model.md §4, revision 2) z = the object position reconstructed from the
     first image, p(q) + R(phi) xi(0) / k_c.
     """
     x = np.zeros((19, batch))
@@ -156,7 +156,7 @@ def _solve(M, w1, w2):
 
 
 def _kinematics(q1, q2, l1, l2):
-    """Trigonometric terms and end-effector (camera) position p(q) (SPEC §1)."""
+    """Trigonometric terms and end-effector (camera) position p(q) (docs/model.md §1)."""
     s1, c1 = np.sin(q1), np.cos(q1)
     s2, c2 = np.sin(q2), np.cos(q2)
     s12 = s1 * c2 + c1 * s2
@@ -167,7 +167,7 @@ def _kinematics(q1, q2, l1, l2):
 
 
 def _camera(kin, so1, so2, dq1, dq2, v1, v2, kc, l1, l2):
-    """Image and image Jacobians in closed form (SPEC §3, paper eq. 5-7).
+    """Image and image Jacobians in closed form (docs/model.md §3, paper eq. 5-7).
 
     Returns ``xi, J, J_o, J', J_o'`` where the derivatives are total time
     derivatives along (q', v) with v = v_o_hat standing in for s_o'.
@@ -188,7 +188,7 @@ def _camera(kin, so1, so2, dq1, dq2, v1, v2, kc, l1, l2):
 
 
 def _force(p1, p2, c):
-    """Fictitious force F on the end effector and clearance |d| (SPEC §5, eq. 1).
+    """Fictitious force F on the end effector and clearance |d| (docs/model.md §5, eq. 1).
 
     d is the vector from the end effector to the nearest point of the obstacle
     circle (centre o, radius rho): d = u (1 - rho/|u|) with u = o - p.
@@ -208,7 +208,7 @@ def _force(p1, p2, c):
 
 
 def _regressor(c, s1, s2, c2, s12, dq1, dq2, qa1, qa2, qb1, qb2):
-    """Distinct entries of Y(q, q', qa, qb) with Y theta = H qa + C(q,q') qb + g (SPEC §2).
+    """Distinct entries of Y(q, q', qa, qb) with Y theta = H qa + C(q,q') qb + g (docs/model.md §2).
 
     Y = [[a, b, s, y14, y15, a, s],
          [0, 0, s, y24, 0,   0, s]]
@@ -240,7 +240,7 @@ def _Y_T(Y, n1, n2):
 
 
 def _dynamics(c, s1, s2, c2, s12, dq1, dq2, qb1, qb2):
-    """True H(q), C(q, q') qb and g(q) (SPEC §2)."""
+    """True H(q), C(q, q') qb and g(q) (docs/model.md §2)."""
     H = (c.h11 + 2.0 * c.hk * c2, c.h12 + c.hk * c2, c.h12 + c.hk * c2, c.h22)
     h = c.hk * s2
     Cqb = (-h * (dq2 * qb1 + (dq1 + dq2) * qb2), h * dq1 * qb1)
@@ -249,7 +249,7 @@ def _dynamics(c, s1, s2, c2, s12, dq1, dq2, qb1, qb2):
 
 
 def _closed_loop(x, t, c, out):
-    """Evaluate the closed loop (SPEC §2-§8) on a row-major state x (19, B).
+    """Evaluate the closed loop (docs/model.md §2-§8) on a row-major state x (19, B).
 
     Writes dx/dt into ``out`` (19, B) and returns the per-run outputs
     (image, image error, torque, end effector, clearance).  ``t`` is a scalar
@@ -324,7 +324,7 @@ def _closed_loop(x, t, c, out):
 
 
 def rhs(x, t, p):
-    """Closed-loop vector field dx/dt (SPEC §8), x of shape (B, 19) -> (B, 19).
+    """Closed-loop vector field dx/dt (docs/model.md §8), x of shape (B, 19) -> (B, 19).
 
     ``t`` is a scalar (or an array of shape (B,), one time per row).
     """
@@ -384,7 +384,7 @@ def _rk4(x, dt, n_steps, c, record=None):
 
 
 def simulate_rk4(p, x0, dt, n_steps, dtype=np.float64):
-    """Integrate the closed loop with classical RK4 (SPEC §8); returns the final state (B, 19).
+    """Integrate the closed loop with classical RK4 (docs/model.md §8); returns the final state (B, 19).
 
     ``dtype`` is the floating type of the whole computation (float64 or float32).
     """

@@ -100,7 +100,7 @@ def inertia_terms(th, l1, c2):
 
 
 def coriolis_h(th, l1, s2):
-    """``h = m2 l1 lc2 sin q2``; ``C = [[-h q2', -h (q1' + q2')], [h q1', 0]]`` (SPEC §2)."""
+    """``h = m2 l1 lc2 sin q2``; ``C = [[-h q2', -h (q1' + q2')], [h q1', 0]]`` (docs/model.md §2)."""
     return l1 * s2 * th[3]
 
 

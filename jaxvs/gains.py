@@ -3,7 +3,7 @@
 ``"log:2:200:16"``.
 
 :data:`GAIN_SHAPES` is read off the :class:`~jaxvs.Gains` defaults, so a new gain is known
-here as soon as it is a field there. ``Lambda``, ``K``, ``Gamma``, ``L`` are matrices (SPEC
+here as soon as it is a field there. ``Lambda``, ``K``, ``Gamma``, ``L`` are matrices (docs/model.md
 §6–§7); ``Mm``, ``Bb``, ``Kk`` hold the diagonals of the impedance matrices (§5); ``b0``,
 ``b1`` are the velocity-filter scalars (§4).
 

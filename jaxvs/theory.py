@@ -1,4 +1,4 @@
-"""Section 5 of the paper, checked numerically along a run (SPEC §13; docs/model.md §9, §13).
+"""Section 5 of the paper, checked numerically along a run (docs/model.md §13; docs/model.md §9, §13).
 
 Along the saved states of ``simulate(sc, save_every=k)`` (:meth:`jaxvs.Rollout.states`) this
 module evaluates the closed-loop right-hand side :func:`jaxvs.closed_loop.rhs` (vmapped over
@@ -26,7 +26,7 @@ identity of the closed loop, so with jvp derivatives it vanishes to rounding;
 :func:`identity_residual_fd` evaluates it with a finite-difference ``nu''`` along the saved
 trajectory instead, where it measures integration and differencing error.
 
-Constants (eq. 26–30, as SPEC §13 writes them): ``mu_K = sigma_min(K)``, ``mu =
+Constants (eq. 26–30, as docs/model.md §13 writes them): ``mu_K = sigma_min(K)``, ``mu =
 sigma_min(Gamma^-1 L)``, ``gamma_L = sigma_max(Gamma^-1 L)``, ``beta_1 = ½ sup_q
 sigma_max(H)`` (closed form: ``lambda_max`` is convex in ``H`` and ``H`` is affine in
 ``cos q2``, so the sup is at ``q2 = 0`` or ``pi``), ``beta_2 = ½ sigma_max(Gamma^-1)``,
@@ -137,7 +137,7 @@ class Constants:
     The steps ``nu'^T K nu' >= mu_K |nu'|²`` and ``theta~^T Gamma^-1 L theta~ >= mu
     |theta~|²`` of eq. (26) need ``K`` and ``Gamma^-1 L`` symmetric (diagonal gains, or
     ``Gamma`` and ``L`` commuting); otherwise the smallest eigenvalue of the symmetric part,
-    which may be below the smallest singular value, is the valid constant. The SPEC's
+    which may be below the smallest singular value, is the valid constant. The specification's
     singular values are kept; :attr:`Summary.frac_eq30_violated` checks eq. (30) pointwise."""
 
     mu_K: object
@@ -471,7 +471,7 @@ class Summary:
     ``eps_sup`` = sup |eps| over the run, ``eps_late``, ``eps_paper_late`` = max
     over the late window, ``eps_gap_late`` = max |eps - eps_paper| / max |eps| there.
     ``residual_rel`` = max |eq. 21 residual| / max of the largest term; ``dV_rel`` = max
-    |V' - eq. 24| / max |V'|. ``delta, eta, gamma`` of the SPEC envelope; ``failed``."""
+    |V' - eq. 24| / max |V'|. ``delta, eta, gamma`` of the envelope from t = 0; ``failed``."""
 
     V0: object
     V_late: object
@@ -504,7 +504,7 @@ class Summary:
 
 @pytree_dataclass
 class Analysis:
-    """:func:`analyze` of one run: the :class:`Trace`, the :class:`Constants`, the SPEC
+    """:func:`analyze` of one run: the :class:`Trace`, the :class:`Constants`, the
     envelope ``bound`` (from ``t = 0``), the envelope restarted at ``t_restart``
     (``bound_restart``) and the :class:`Summary`."""
 
@@ -531,7 +531,7 @@ def analyze(rollout, scenario: Scenario, *, late_start=None, t_restart=None,
     ``late_start`` (s; default the last quarter of the saved times) starts the late window;
     ``t_restart`` (s; default ``scenario.transient``) restarts the second envelope, with its
     own ``delta, eta`` and ``sup |eps|`` over ``[t_restart, t]`` (the start-up transient of
-    the velocity filter dominates the SPEC ``sup |eps|``); ``rtol`` as in
+    the velocity filter dominates ``sup |eps|``); ``rtol`` as in
     :func:`violations`. Jitted (one compilation per trajectory length and options)."""
     _check(rollout, scenario)
     return _analyze_jit(rollout, _cast(scenario), late_start, t_restart, rtol)

@@ -45,9 +45,9 @@ def measured_vs_predicted(points):
     :class:`jaxvs.theory.Summary` fields ``V_late``, ``ultimate``, ``ultimate_restart``,
     ``envelope_late``, ``envelope_late_restart``, ``e_late``, ``e_bound``,
     ``e_bound_restart``. Left: late-time max V against the envelope of eq. (30) in the late
-    window (filled: from t = 0, SPEC; open: restarted after the transient) and the ultimate
-    bound rho/gamma (×: SPEC, +: restarted). Right: late
-    max |e| against its bound (filled: SPEC envelope; open: restarted)."""
+    window (filled: from t = 0, docs/model.md §13; open: restarted after the transient) and the ultimate
+    bound rho/gamma (×: from t = 0, +: restarted). Right: late
+    max |e| against its bound (filled: envelope from t = 0; open: restarted)."""
     fig = _figure(figsize=(12, 5.2), layout="constrained")
     axV, axE = fig.subplots(1, 2)
     xs_v, ys_v, xs_e, ys_e = [], [], [], []
@@ -85,7 +85,7 @@ def measured_vs_predicted(points):
                    "ρ/γ (× from t = 0, + restarted)")
     axV.set_ylabel("measured: max V over the late window")
     axV.set_title("Lyapunov function V (eq. 22) against eq. (30)")
-    axE.set_xlabel("predicted |e| bound (● SPEC envelope, ○ restarted)")
+    axE.set_xlabel("predicted |e| bound (● envelope from t = 0, ○ restarted)")
     axE.set_ylabel("measured: max |e| over the late window (px)")
     axE.set_title("image error against the bound from V (Prop. 5.1 c)")
     axV.legend(fontsize=7, loc="upper left")
@@ -111,7 +111,7 @@ def envelopes(t, V, env, env_restart, eps=None, eps_paper=None, labels=None):
         ax.plot(t, np.where(np.isfinite(env[i]), env[i], np.nan), color=col, ls="--", lw=1)
         ax.plot(t, np.where(np.isfinite(env_r[i]), env_r[i], np.nan), color=col, ls=":",
                 lw=1.2)
-    ax.plot([], [], color="k", ls="--", lw=1, label="envelope from t = 0 (SPEC)")
+    ax.plot([], [], color="k", ls="--", lw=1, label="envelope from t = 0 (docs/model.md §13)")
     ax.plot([], [], color="k", ls=":", lw=1.2, label="envelope restarted after transient")
     ax.set_yscale("log")
     ax.set_ylabel("V (eq. 22)")

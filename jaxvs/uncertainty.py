@@ -16,8 +16,8 @@ scenario (except the absolute forms ``Uniform(low=, high=)``, ``Normal(std, mean
 ``Fixed``). Vector fields (``q0`` (2,), ``path.center`` (2,), ``obstacle.center`` (2,),
 ``theta_hat0`` (7,)) get independent draws per component; parameters broadcast to the field
 shape. ``camera.*`` is the *true* camera; the controller's ``camera_model`` stays nominal, so
-sampling it is a calibration error (SPEC §3). Sampling ``plant.*`` changes the true plant
-only; ``theta_hat0`` is the controller's prior and is sampled on its own (SPEC §7).
+sampling it is a calibration error (docs/model.md §3). Sampling ``plant.*`` changes the true plant
+only; ``theta_hat0`` is the controller's prior and is sampled on its own (docs/model.md §7).
 
 Keyed sampling: the draw for run ``i`` and field ``name`` comes from
 ``fold_in(fold_in(key, i), crc32(name))``, so a run's sample does not depend on the batch,

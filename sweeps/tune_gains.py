@@ -1,6 +1,6 @@
 """Tune the controller gains by gradient descent through the closed loop.
 
-Starts from the paper's gains (SPEC §6–§7), minimises the objective of :mod:`jaxvs.tuning`
+Starts from the paper's gains (docs/model.md §6–§7), minimises the objective of :mod:`jaxvs.tuning`
 (weighted ISE + effort + r-zone penalty) over a batch of Monte Carlo plants (masses, centres
 of gravity and inertias ±``--spread`` %) with Adam, and then
 

@@ -1,4 +1,4 @@
-"""Camera in hand (SPEC §3): closed-form Jacobians against autodiff and finite differences.
+"""Camera in hand (docs/model.md §3): closed-form Jacobians against autodiff and finite differences.
 
 Central differences with step h have truncation error O(h²) and rounding O(eps/h); with
 h = 1e-6 in float64 both are below ~1e-8 relative, hence the 1e-7 tolerance.
@@ -72,7 +72,7 @@ def test_reconstruction_inverts_projection(setup):
 
 
 def test_jacobian_is_singular_at_q2_zero_when_centred():
-    """At xi = 0, det J = k_c² l1 l2 sin q2 (SPEC §3)."""
+    """At xi = 0, det J = k_c² l1 l2 sin q2 (docs/model.md §3)."""
     plant, cam = Plant(), Camera()
     for q2 in (0.3, 1.2, -2.0, 0.0):
         q = np.array([0.5, q2])

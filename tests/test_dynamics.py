@@ -1,4 +1,4 @@
-"""Robot dynamics identities (SPEC §2, paper Properties 3.1 and 3.2), in float64.
+"""Robot dynamics identities (docs/model.md §2, paper Properties 3.1 and 3.2), in float64.
 
 Tolerances: these are algebraic identities evaluated in float64 on O(1)–O(100) quantities, so
 they hold to a few ulps; 1e-12 relative leaves room for rounding only.

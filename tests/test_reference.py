@@ -1,5 +1,5 @@
-"""jaxvs against independent implementations of the same equations (SPEC §2–§8):
-``benchmarks/reference_numpy.py`` (plain NumPy, written from SPEC alone, closed-form
+"""jaxvs against independent implementations of the same equations (docs/model.md §2–§8):
+``benchmarks/reference_numpy.py`` (plain NumPy, written from the specification alone, closed-form
 Jacobians derived separately) and SciPy's adaptive ``solve_ivp`` on that right-hand side."""
 
 import sys
@@ -37,7 +37,7 @@ def test_outputs_match_numpy_reference():
 
 
 def test_rk4_at_1ms_matches_adaptive_integration():
-    """SPEC §8: RK4 at 1 ms agrees with an adaptive solver to ~1e-8 rad in q. Over 2 s
+    """docs/model.md §8: RK4 at 1 ms agrees with an adaptive solver to ~1e-8 rad in q. Over 2 s
     (before the obstacle), against RK45 at rtol = atol = 1e-10: observed 3.5e-10 rad."""
     p = ref.paper_params()
     x_ivp = ref.simulate_scipy(p, ref.initial_state(p)[0], 2.0, rtol=1e-10, atol=1e-10)

@@ -248,7 +248,7 @@ def test_step_check_tells_integrator_limits_from_controller_limits():
 
 
 def _start_clearance(batch):
-    """|p(q0) - c| - rho (m) from the forward kinematics of SPEC §1, written out here."""
+    """|p(q0) - c| - rho (m) from the forward kinematics of docs/model.md §1, written out here."""
     q1, q2 = batch.q0[:, 0], batch.q0[:, 1]
     l1, l2 = batch.plant.l1, batch.plant.l2
     p = np.stack([l1 * np.sin(q1) + l2 * np.sin(q1 + q2),

@@ -1,4 +1,4 @@
-"""Section 5 checks (jaxvs.theory, SPEC §13): the closed-loop identity of eq. (21), the exact
+"""Section 5 checks (jaxvs.theory, docs/model.md §13): the closed-loop identity of eq. (21), the exact
 eps against a finite difference, the constants and envelope of eq. (26)–(30), vmapping."""
 
 import jax

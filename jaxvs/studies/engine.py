@@ -1,6 +1,6 @@
 """The study engine: runs streamed in chunks through one compiled, sharded, vmapped simulator.
 
-A study is ``n_runs`` closed loops (SPEC §8), each a :class:`~jaxvs.Scenario` that is a pure
+A study is ``n_runs`` closed loops (docs/model.md §8), each a :class:`~jaxvs.Scenario` that is a pure
 function of its run index (``build(indices)``; keyed sampling, :mod:`jaxvs.uncertainty`). Runs
 are streamed in chunks of ``chunk`` scenarios through one compiled ``jit(shard_map(vmap(
 simulate)))`` whose batch axis is split over every device of ``jax.devices()`` (a 1-D

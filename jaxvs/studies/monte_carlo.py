@@ -73,7 +73,7 @@ def default_model(spread: float = 1.0, start_margin: float = START_MARGIN) -> Un
 
     True plant: each of m1, m2, lc1, lc2, I1, I2 uniform ±20 %, a tip payload uniform in
     [0, 1] kg; the controller's theta_hat(0) uniform in [0.6, 1.4] theta (about 40 %
-    uncertainty, SPEC §7); initial joints normal, 3 deg, conditioned on the start: a run
+    uncertainty, docs/model.md §7); initial joints normal, 3 deg, conditioned on the start: a run
     whose end effector would start closer than r + 5 mm to the obstacle surface draws its
     joints again (keyed by run and attempt), so no run starts inside the r-zone (the nominal
     start lies r + 9.8 mm away); object path centre normal 1 cm, radius ±10 %, speed ±20 %;
@@ -105,7 +105,7 @@ def plant_batch(base: Scenario, seed: int, n: int, percent: float = 20.0) -> Sce
     """``n`` Monte Carlo plants around ``base``: ``m1, m2, lc1, lc2, I1, I2`` each scaled by
     ``1 + percent/100 · U[-1, 1]``, run ``i`` from ``fold_in(PRNGKey(seed), i)`` (via
     :class:`~jaxvs.uncertainty.UncertaintyModel`); ``theta_hat0`` stays the controller's
-    nominal prior (SPEC §7)."""
+    nominal prior (docs/model.md §7)."""
     model = UncertaintyModel({f"plant.{k}": Uniform(percent)
                               for k in ("m1", "m2", "lc1", "lc2", "I1", "I2")})
     return model.sample(base, int(seed), np.arange(n))
