@@ -20,12 +20,16 @@ def test_quick_benchmark_runs_and_agrees(tmp_path):
     assert res["all_agree"] is True
     # jaxvs float64 against the NumPy batch version and against solve_ivp, before timing
     assert res["correctness"]["numpy_float64"]["max_rel_err"] <= 1e-8
-    assert res["correctness"]["scipy_rk45_rtol1e-10"]["max_abs_err_q_rad"] <= 1e-6
+    # RK4's own error at 1 ms over the stiff 0.1 s start-up is 1.85e-6 rad (fourth order:
+    # 5.6e-9 at 0.25 ms); the quick check's tolerance is 1e-5 (bench.check_correctness).
+    ivp = res["correctness"]["scipy_rk45_rtol1e-10"]
+    assert ivp["max_abs_err_q_rad"] <= ivp["tol"] == 1e-5
     assert res["forward"] and all(r["batch_agrees_with_single_run"] for r in res["forward"])
     assert {r["dtype"] for r in res["numpy"]} == {"float32", "float64"}
     assert all(r["agree"] for r in res["numpy"] + res["scipy"])
     assert res["gradient"]["gradients_agree"] is True
     assert len(res["scaling"]) >= 2
+    assert res["realistic"]["forward"] and all(r["finite"] for r in res["realistic"]["gradient"])
     for r in res["forward"]:
         assert r["compile_s"] > 0 and r["run_steps_per_s"] > 0
     assert "Forward throughput" in proc.stdout and "NumPy batch baseline" in proc.stdout

@@ -32,7 +32,8 @@ def fake_rollout(n_finite, *, t_fail=None, max_tau=250.0, runs=None):
         xi=col(100 * c, 50 * s), xi_err=col(-100 * np.exp(-t) * c, 30 * np.exp(-t) * s),
         xi_o=col(0 * t, 0 * t), ee=col(0.6 + 0.2 * c, -0.45 + 0.2 * s),
         target=col(0.6 + 0.2 * c, -0.45 + 0.2 * s), tau=col(100 * c, 20 * s),
-        clearance=col(0.1 + 0.05 * c)[:, 0])
+        clearance=col(0.1 + 0.05 * c)[:, 0], z=col(0.6 + 0.2 * c, -0.45 + 0.2 * s),
+        dz=col(-0.2 * s, 0.2 * c), dxi_o=col(0 * t, 0 * t))
     final = State(q=np.zeros(2), dq=np.zeros(2), theta_hat=np.ones(7), z=np.zeros(2),
                   dz=np.zeros(2), xi_o=np.zeros(2), dxi_o=np.zeros(2))
     metrics = jaxvs.Metrics(ise=1.0, effort=1.0, zone_penalty=0.0, max_err=1.0,
