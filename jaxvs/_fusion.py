@@ -1,21 +1,76 @@
-"""Fusion boundaries for XLA's CPU code (a speed device, not part of the model)."""
+"""Fusion boundaries for XLA's CPU code (a speed device, not part of the model).
+
+XLA's CPU fusion gives every output of a fusion its own kernel, and copies a shared
+elementwise subexpression into each consuming kernel. A closed-loop step that is left to it
+computes the trigonometry and the controller many times over. :func:`materialize` marks a
+set of values that are computed together, in **one** kernel that writes them all, and read
+by later kernels (``benchmarks/README.md``, "what was tried").
+
+The kernel is a variadic ``reduce`` over a new leading axis of size 2 holding each value
+twice, combined with ``max`` (``max(v, v) = v`` exactly, NaN included): XLA fuses the
+producers of all the values into that one reduction, and a value shared by several of them is
+computed once per element. Under ``vmap`` the batch axis goes after the size-2 axis, so the
+batch stays the fastest-varying axis and the kernel vectorises over runs. It is the identity
+for ``jvp`` (tangents pass through) and hence for ``grad``.
+
+``FORM = "cond"`` selects the previous device (a ``lax.cond`` on the time, whose operands XLA
+computes once and copies); it is kept for the benchmark's comparison of the two forms.
+"""
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jax import lax
+from jax import custom_batching, lax
+
+FORM = "reduce"
+
+
+def _lowest(dtype):
+    """The identity of ``max`` for ``dtype``: -inf, the smallest integer, or False."""
+    if dtype == jnp.bool_:
+        return False
+    if jnp.issubdtype(dtype, jnp.floating):
+        return -jnp.inf
+    return jnp.iinfo(dtype).min
+
+
+def _twice_reduce(leaves):
+    ops = [jnp.stack([a, a]) for a in leaves]
+    inits = [jnp.array(_lowest(a.dtype), a.dtype) for a in leaves]
+    comb = lambda xs, ys: tuple(x | y if x.dtype == jnp.bool_ else jnp.maximum(x, y)  # noqa: E731
+                                for x, y in zip(xs, ys))
+    return list(lax.reduce(ops, inits, comb, (0,)))
+
+
+@custom_batching.custom_vmap
+def _kernel(leaves):
+    return _twice_reduce(leaves)
+
+
+@_kernel.def_vmap
+def _kernel_vmap(axis_size, in_batched, leaves):
+    leaves = [a if b else jnp.broadcast_to(a, (axis_size,) + a.shape)
+              for a, b in zip(leaves, in_batched[0])]
+    return _kernel(leaves), [True] * len(leaves)
+
+
+@jax.custom_jvp
+def _one_kernel(leaves):
+    return _kernel(leaves)
+
+
+@_one_kernel.defjvp
+def _one_kernel_jvp(primals, tangents):
+    return _one_kernel(primals[0]), tangents[0]
 
 
 def materialize(values, t):
-    """Identity that makes XLA compute ``values`` once and store them.
-
-    XLA's CPU fusion copies shared elementwise subexpressions into every consuming fusion; a
-    conditional is a fusion boundary, so its operands are computed once. The predicate
-    depends only on the (unbatched) time so that ``vmap`` keeps the conditional.
-    (``lax.optimization_barrier`` is no substitute: XLA's CPU fusion goes through it.)
-    The closed loop uses five per evaluation and the rollout step one; each point trades a
-    few extra kernels for less recomputation (measured in ``benchmarks/README.md``).
-    """
-    never = lambda v: jax.tree_util.tree_map(jnp.zeros_like, v)  # noqa: E731 (t >= 0 always)
-    return lax.cond(t > -1.0, lambda v: v, never, values)
+    """Identity on the pytree ``values``: XLA computes all its leaves in one kernel and
+    stores them. ``t`` is the (unbatched) time, used by ``FORM = "cond"`` only."""
+    if FORM == "cond":
+        never = lambda v: jax.tree_util.tree_map(jnp.zeros_like, v)  # noqa: E731 (t >= 0)
+        return lax.cond(t > -1.0, lambda v: v, never, values)
+    leaves, treedef = jax.tree_util.tree_flatten(values)
+    leaves = [jnp.asarray(a) for a in leaves]
+    return jax.tree_util.tree_unflatten(treedef, _one_kernel(leaves))

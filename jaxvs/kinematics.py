@@ -10,6 +10,8 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
+from .fastmath import sincos
+
 
 class Trig(NamedTuple):
     """Sines and cosines of ``q1``, ``q2`` and ``phi = q1 + q2`` (the camera angle)."""
@@ -25,8 +27,13 @@ class Trig(NamedTuple):
 def trig(q1, q2, xp=jnp) -> Trig:
     """:class:`Trig` of the joint angles (scalars or equally shaped arrays, rad); ``xp`` is
     ``jax.numpy`` or, for float64 host-side checks, ``numpy``."""
-    return Trig(xp.sin(q1), xp.cos(q1), xp.sin(q2), xp.cos(q2), xp.sin(q1 + q2),
-                xp.cos(q1 + q2))
+    if xp is not jnp:
+        return Trig(xp.sin(q1), xp.cos(q1), xp.sin(q2), xp.cos(q2), xp.sin(q1 + q2),
+                    xp.cos(q1 + q2))
+    s1, c1 = sincos(q1)
+    s2, c2 = sincos(q2)
+    s12, c12 = sincos(q1 + q2)
+    return Trig(s1, c1, s2, c2, s12, c12)
 
 
 def end_effector_terms(l1, l2, tr: Trig):

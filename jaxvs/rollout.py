@@ -252,7 +252,8 @@ def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Roll
                             > sc.max_joint_speed, OVERSPEED, 0)
                 | jnp.where(jnp.abs(det_rel) < sc.min_det_rel, SINGULAR, 0)
                 | jnp.where(in_view, 0, OUT_OF_VIEW))
-        code = materialize(code, t)  # computed once, not in each of the selects below
+        # the new state and its failure code once, not in each of the selects below
+        xn, code = materialize((xn, code), t)
         ok = alive & (code == 0)
         x = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), xn, x)
         acc["status"] = jnp.where(alive, code, acc["status"]).astype(jnp.int32)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from .fastmath import sincos
 from ._pytree import array_field, pytree_dataclass
 
 
@@ -22,8 +23,8 @@ class CirclePath:
 
 def position_terms(center, radius, omega, phase, t):
     """Object position ``(x, y)`` (m) at time ``t`` (s); ``center`` a pair."""
-    a = omega * t + phase
-    return center[0] + radius * jnp.cos(a), center[1] + radius * jnp.sin(a)
+    s, c = sincos(omega * t + phase)
+    return center[0] + radius * c, center[1] + radius * s
 
 
 def position(path: CirclePath, t):
