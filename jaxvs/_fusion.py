@@ -10,11 +10,13 @@ The kernel is a variadic ``reduce`` over a new leading axis of size 2 holding ea
 twice, combined with ``max`` (``max(v, v) = v`` exactly, NaN included): XLA fuses the
 producers of all the values into that one reduction, and a value shared by several of them is
 computed once per element. Under ``vmap`` the batch axis goes after the size-2 axis, so the
-batch stays the fastest-varying axis and the kernel vectorises over runs. It is the identity
-for ``jvp`` (tangents pass through) and hence for ``grad``.
+batch stays the fastest-varying axis and the kernel vectorises over runs. Tangents (``jvp``,
+and through them ``grad``) go through a conditional, which is linear and so transposes.
 
-``FORM = "cond"`` selects the previous device (a ``lax.cond`` on the time, whose operands XLA
-computes once and copies); it is kept for the benchmark's comparison of the two forms.
+``FORM = "cond"`` selects the previous device for the values too (a ``lax.cond`` on the
+time, whose operands XLA computes once and copies; the predicate depends only on the
+unbatched time so that ``vmap`` keeps the conditional); it is kept for the benchmark's
+comparison of the two forms.
 """
 
 from __future__ import annotations
@@ -55,22 +57,28 @@ def _kernel_vmap(axis_size, in_batched, leaves):
     return _kernel(leaves), [True] * len(leaves)
 
 
+def _cond_identity(values, t):
+    never = lambda v: jax.tree_util.tree_map(jnp.zeros_like, v)  # noqa: E731 (t >= 0 always)
+    return lax.cond(t > -1.0, lambda v: v, never, values)
+
+
 @jax.custom_jvp
-def _one_kernel(leaves):
+def _one_kernel(leaves, t):
     return _kernel(leaves)
 
 
 @_one_kernel.defjvp
 def _one_kernel_jvp(primals, tangents):
-    return _one_kernel(primals[0]), tangents[0]
+    leaves, t = primals
+    # the tangents are computed once too: a conditional is linear, so it transposes (grad)
+    return _one_kernel(leaves, t), _cond_identity(tangents[0], t)
 
 
 def materialize(values, t):
     """Identity on the pytree ``values``: XLA computes all its leaves in one kernel and
     stores them. ``t`` is the (unbatched) time, used by ``FORM = "cond"`` only."""
     if FORM == "cond":
-        never = lambda v: jax.tree_util.tree_map(jnp.zeros_like, v)  # noqa: E731 (t >= 0)
-        return lax.cond(t > -1.0, lambda v: v, never, values)
+        return _cond_identity(values, t)
     leaves, treedef = jax.tree_util.tree_flatten(values)
     leaves = [jnp.asarray(a) for a in leaves]
-    return jax.tree_util.tree_unflatten(treedef, _one_kernel(leaves))
+    return jax.tree_util.tree_unflatten(treedef, _one_kernel(leaves, jnp.asarray(t)))

@@ -1,10 +1,13 @@
 """Sine and cosine together, vectorisable (a speed device, not part of the model).
 
-XLA's CPU code evaluates ``jnp.sin``/``jnp.cos`` of float32 in a form that costs about ten
-times a polynomial when it sits inside a larger fusion (``benchmarks/README.md``, "what was
-tried"). :func:`sincos` reduces the argument once by ``pi/2`` (Cody–Waite, three parts) and
-evaluates the minimax polynomials of Cephes' ``sinf``/``cosf``, in plain multiply-adds that
-XLA fuses and vectorises. float64 (and any other dtype) uses ``jnp.sin``/``jnp.cos``.
+Inside a large fusion, XLA's CPU code for float32 ``jnp.sin``/``jnp.cos`` costs about ten
+multiply-add chains of the same length (``benchmarks/README.md``, "what was tried").
+:func:`sincos` reduces the argument once by ``pi/2`` (Cody–Waite, three parts) and evaluates
+the minimax polynomials of Cephes' ``sinf``/``cosf`` in plain multiply-adds, which XLA fuses
+and vectorises over runs. float64 (and any other dtype) keeps ``jnp.sin``/``jnp.cos``.
+
+``FORM = "jnp"`` selects ``jnp.sin``/``jnp.cos`` for float32 too (the benchmark's previous
+form).
 """
 
 from __future__ import annotations
@@ -24,7 +27,9 @@ FORM = "poly"
 
 
 def sincos(x):
-    """``(sin x, cos x)``; float32: within 2 ulp... for |x| < 8192 rad."""
+    """``(sin x, cos x)`` elementwise. float32: within 1.2e-7 of the exact values for
+    |x| <= 100 rad (``tests/test_fastpath.py``); the three-part reduction holds to
+    |x| ~ 8000 rad, beyond which the error grows with |x|."""
     x = jnp.asarray(x)
     if x.dtype != jnp.float32 or FORM != "poly":
         return jnp.sin(x), jnp.cos(x)

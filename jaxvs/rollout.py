@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from . import _fusion
 from ._fusion import materialize
 from ._pytree import pytree_dataclass
 from .actuator import saturate_terms
@@ -143,7 +144,72 @@ def simulate(scenario: Scenario, *, save_every: int = 1, key=None, checkpoint_ev
     if scenario.dtype == "float64" and not jax.config.jax_enable_x64:
         raise ScenarioError("dtype='float64' needs jax_enable_x64: call "
                             "jax.config.update('jax_enable_x64', True) first")
-    return _simulate(_cast(scenario), key, save_every, checkpoint_every)
+    return _batchable(save_every, checkpoint_every)(_cast(scenario), key)
+
+
+# --- batches in tiles -------------------------------------------------------------------------
+#
+# Under ``vmap`` on a CPU, a batch of more than ``TILE`` runs is cut into tiles of ``TILE``
+# runs (the last one padded with copies of the first run) that run one after the other, each
+# over the whole horizon: a tile's per-run constants and intermediate values stay in the
+# core's cache through all its steps, where a batch of thousands streams them from memory at
+# every kernel (``benchmarks/README.md``, "what was tried"). Every run is computed by the
+# same code whatever the batch size, so its numbers do not depend on it. On other platforms,
+# and under differentiation (the tangent rule is the plain batched loop), nothing changes.
+
+TILE = 256
+
+
+@functools.lru_cache(maxsize=None)
+def _batchable(save_every: int, checkpoint_every: int):
+    """``_simulate`` for fixed static options, batched in tiles under ``vmap``."""
+    plain = functools.partial(_simulate, save_every=save_every,
+                              checkpoint_every=checkpoint_every)
+
+    @jax.custom_batching.custom_vmap
+    def run(sc, key):
+        return plain(sc, key)
+
+    @run.def_vmap
+    def run_batched(axis_size, in_batched, sc, key):
+        args = (sc, key)
+        leaves, treedef = jax.tree_util.tree_flatten(args)
+        flags = jax.tree_util.tree_leaves(in_batched)
+        idx = [i for i, f in enumerate(flags) if f]
+
+        def one(batched_leaves):
+            full = list(leaves)
+            for i, a in zip(idx, batched_leaves):
+                full[i] = a
+            return plain(*jax.tree_util.tree_unflatten(treedef, full))
+
+        blv = [leaves[i] for i in idx]
+        tile = TILE
+        if axis_size <= tile or jax.default_backend() != "cpu":
+            out = jax.vmap(one)(blv)
+        else:
+            n_tiles = -(-axis_size // tile)
+            pad = n_tiles * tile - axis_size
+
+            def tiles(a):
+                if pad:
+                    a = jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])])
+                return a.reshape((n_tiles, tile) + a.shape[1:])
+
+            out = lax.map(jax.vmap(one), [tiles(a) for a in blv])
+            out = jax.tree_util.tree_map(
+                lambda a: a.reshape((n_tiles * tile,) + a.shape[2:])[:axis_size], out)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    @jax.custom_jvp
+    def batchable(sc, key):
+        return run(sc, key)
+
+    @batchable.defjvp
+    def batchable_jvp(primals, tangents):
+        return jax.jvp(plain, primals, tangents)
+
+    return batchable
 
 
 TRACE_COUNT = [0]  # number of times the closed loop was traced (for recompilation checks)
@@ -253,7 +319,10 @@ def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Roll
                 | jnp.where(jnp.abs(det_rel) < sc.min_det_rel, SINGULAR, 0)
                 | jnp.where(in_view, 0, OUT_OF_VIEW))
         # the new state and its failure code once, not in each of the selects below
-        xn, code = materialize((xn, code), t)
+        if _fusion.FORM == "cond":
+            code = materialize(code, t)
+        else:
+            xn, code = materialize((xn, code), t)
         ok = alive & (code == 0)
         x = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), xn, x)
         acc["status"] = jnp.where(alive, code, acc["status"]).astype(jnp.int32)

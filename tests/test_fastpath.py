@@ -1,0 +1,144 @@
+"""The speed devices of the compiled loop change no result (benchmarks/README.md, "what was
+tried"): the float32 sine/cosine, the one-kernel fusion points and the batch tiles."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxvs
+from jaxvs import _fusion, fastmath, rollout
+
+
+def test_sincos_float32_accuracy():
+    """Against float64 NumPy over |x| <= 100 rad (joint angles and the object's phase over
+    long runs stay far inside): at most 1.2e-7 absolute, i.e. within 2 ulp of 1 (float32
+    eps is 1.19e-7) and as close as ``jnp.sin`` itself (3e-8 to 6e-8 here)."""
+    x = np.concatenate([np.linspace(-100, 100, 200_001), np.linspace(-1e-3, 1e-3, 1001),
+                        np.pi / 2 * np.arange(-60, 61)]).astype(np.float32)
+    s, c = jax.jit(fastmath.sincos)(x)
+    x64 = x.astype(np.float64)
+    assert s.dtype == jnp.float32
+    assert np.max(np.abs(np.asarray(s, np.float64) - np.sin(x64))) < 1.2e-7
+    assert np.max(np.abs(np.asarray(c, np.float64) - np.cos(x64))) < 1.2e-7
+    # odd/even symmetry and exact values at 0
+    np.testing.assert_array_equal(np.asarray(s)[::-1], -np.asarray(s))
+    assert float(jax.jit(fastmath.sincos)(np.float32(0))[1]) == 1.0
+
+
+def test_sincos_float64_is_jnp():
+    """float64 keeps ``jnp.sin``/``jnp.cos`` (the reference match to 1e-12 depends on it)."""
+    x = jnp.linspace(-10, 10, 101, dtype=jnp.float64) if jax.config.jax_enable_x64 else None
+    if x is None:
+        pytest.skip("needs x64")
+    s, c = fastmath.sincos(x)
+    np.testing.assert_array_equal(s, jnp.sin(x))
+    np.testing.assert_array_equal(c, jnp.cos(x))
+
+
+def test_sincos_gradient():
+    """d/dx (sin, cos) = (cos, -sin) to float32 rounding."""
+    x = jnp.linspace(-4, 4, 33, dtype=jnp.float32)
+    ds = jax.vmap(jax.grad(lambda v: fastmath.sincos(v)[0]))(x)
+    dc = jax.vmap(jax.grad(lambda v: fastmath.sincos(v)[1]))(x)
+    np.testing.assert_allclose(ds, np.cos(np.asarray(x, np.float64)), atol=3e-7)
+    np.testing.assert_allclose(dc, -np.sin(np.asarray(x, np.float64)), atol=3e-7)
+
+
+def test_materialize_is_the_identity():
+    """Values (negative, NaN, inf, integers, booleans) and tangents pass through unchanged,
+    batched or not."""
+    v = (jnp.array([-3.0, jnp.nan, -jnp.inf, 0.0, 2.5]), jnp.array([-7, 0, 3, -1, 9], jnp.int32),
+         jnp.array([True, False, True, False, False]))
+    out = jax.jit(lambda v: _fusion.materialize(v, 0.0))(v)
+    for a, b in zip(out, v):
+        np.testing.assert_array_equal(a, b)
+    out = jax.vmap(lambda a, i, p: _fusion.materialize((a, i, p), 0.0))(*v)
+    for a, b in zip(out, v):
+        np.testing.assert_array_equal(a, b)
+    f = lambda x: jnp.sum(_fusion.materialize((x * x, x), 0.0)[0])  # noqa: E731
+    x = jnp.array([1.0, -2.0, 3.0])
+    np.testing.assert_array_equal(jax.grad(f)(x), 2 * x)
+    np.testing.assert_array_equal(jax.jvp(f, (x,), (jnp.ones(3),))[1], 2 * jnp.sum(x))
+
+
+@pytest.fixture(scope="module")
+def batch():
+    sc = jaxvs.paper_scenario(duration=0.2, dtype="float32")
+    pay = jnp.linspace(0.0, 1.0, 21)
+    return sc, pay
+
+
+def _runs(sc, pay, tile):
+    old = rollout.TILE
+    rollout.TILE = tile
+    jax.clear_caches()
+    rollout._batchable.cache_clear()
+    try:
+        f = jax.jit(jax.vmap(lambda p: jaxvs.simulate(sc.replace(
+            plant=sc.plant.replace(payload=p)), save_every=50)))
+        return f(pay)
+    finally:
+        rollout.TILE = old
+        jax.clear_caches()
+        rollout._batchable.cache_clear()
+
+
+def test_tiles_change_no_bit(batch):
+    """A batch of 21 runs in tiles of 8 (three tiles, the last padded) gives the same bits as
+    one vmapped batch, trajectories, final states and metrics."""
+    sc, pay = batch
+    a, b = _runs(sc, pay, 8), _runs(sc, pay, 1000)
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_tiles_gradients(batch):
+    """Reverse and forward mode through a tiled batch equal those of the plain batch (the
+    tangent rule is the plain batched loop); the finite difference agrees to 2e-3."""
+    sc, pay = batch
+
+    def obj(logk, tile):
+        old = rollout.TILE
+        rollout.TILE = tile
+        try:
+            one = lambda p: jaxvs.simulate(sc.replace(  # noqa: E731
+                gains=sc.gains.replace(K=jnp.diag(jnp.exp(logk))),
+                plant=sc.plant.replace(payload=p)), save_every=0,
+                checkpoint_every=50).metrics.ise
+            return jnp.mean(jax.vmap(one)(pay))
+        finally:
+            rollout.TILE = old
+
+    x = jnp.log(jnp.array([200.0, 150.0]))
+    jax.clear_caches()
+    rollout._batchable.cache_clear()
+    g8 = jax.grad(obj)(x, 8)
+    jf8 = jax.jacfwd(obj)(x, 8)
+    jax.clear_caches()
+    rollout._batchable.cache_clear()
+    g = jax.grad(obj)(x, 1000)
+    np.testing.assert_allclose(g8, g, rtol=1e-6)
+    np.testing.assert_allclose(jf8, g, rtol=1e-4)
+    h = 1e-2
+    fd = [(obj(x.at[i].add(h), 8) - obj(x.at[i].add(-h), 8)) / (2 * h) for i in range(2)]
+    np.testing.assert_allclose(g8, fd, rtol=2e-3)
+    assert float(obj(x, 8)) == pytest.approx(float(obj(x, 1000)), rel=0, abs=0)
+
+
+def test_previous_forms_agree():
+    """The forms kept for the benchmark's comparison (conditional fusion points, ``jnp``
+    sine/cosine) give the paper run to float32 rounding (5e-6 relative over 2 s)."""
+    sc = jaxvs.paper_scenario(duration=2.0, dtype="float32")
+    new = np.asarray(jaxvs.simulate(sc, save_every=0).final.flat())
+    old_forms = (_fusion.FORM, fastmath.FORM)
+    try:
+        _fusion.FORM, fastmath.FORM = "cond", "jnp"
+        jax.clear_caches()
+        rollout._batchable.cache_clear()
+        old = np.asarray(jaxvs.simulate(sc, save_every=0).final.flat())
+    finally:
+        _fusion.FORM, fastmath.FORM = old_forms
+        jax.clear_caches()
+        rollout._batchable.cache_clear()
+    np.testing.assert_allclose(new, old, rtol=5e-6, atol=5e-6)
