@@ -26,10 +26,11 @@ from .actuator import saturate_terms
 from .dynamics import forward_dynamics_terms, friction_terms, theta_after_step, theta_from_plant
 from .features import mean_pair, project_points, reconstruct_mean, reference_points_terms, rms_pair
 from .filters import velocity_filter_accel
-from .impedance import fictitious_force_terms, impedance_accel, obstacle_distance_terms
+from .impedance import (fictitious_force_terms, impedance_accel, obstacle_distance_terms,
+                        wall_distance_terms)
 from .kinematics import Trig, end_effector_terms, trig
 from .sensor import quantize_terms
-from .target import position_terms
+from .target import line_position_terms, position_terms
 
 STATE_SIZES = {"q": 2, "dq": 2, "theta_hat": 7, "z": 2, "dz": 2, "xi_o": 2, "dxi_o": 2}
 
@@ -85,7 +86,9 @@ class Params:
     controller, ``frame_ticks`` (control ticks per camera frame) and ``latency_ticks`` (int).
     Feature points (§10): ``points`` (m pairs, m) and ``points_xi_d`` (m pairs, px).
     Static: ``force_mode``, ``controller``, ``hardware`` (the real-hardware effects on),
-    ``n_points`` (0: the paper's single point).
+    ``n_points`` (0: the paper's single point), ``obstacle_kind`` and ``path_kind`` (§4–§5);
+    ``obstacle_normal`` (pair) only for a wall, ``path_direction`` (pair) only for a line
+    path (empty otherwise, so the default program is unchanged).
     """
 
     theta: tuple
@@ -128,6 +131,10 @@ class Params:
     points: tuple = ()
     points_xi_d: tuple = ()
     n_points: int = static_field(default=0)
+    obstacle_kind: str = static_field(default="circle")
+    obstacle_normal: tuple = ()
+    path_kind: str = static_field(default="circle")
+    path_direction: tuple = ()
 
 
 def _pair(v):
@@ -153,6 +160,11 @@ def derive(scenario) -> Params:
         latency_ticks = jnp.round(jnp.asarray(sn.latency) / tc).astype(jnp.int32)
     else:
         frame_ticks = latency_ticks = jnp.zeros((), jnp.int32)
+    shapes = dict(obstacle_kind=obs.kind, path_kind=path.kind)  # §4–§5; default: circles
+    if obs.kind == "wall":
+        shapes["obstacle_normal"] = _pair(obs.normal)
+    if path.kind == "line":
+        shapes["path_direction"] = _pair(path.direction)
     return Params(theta=tuple(th[..., i] for i in range(7)), l1=pl.l1, l2=pl.l2,
                   gravity=pl.gravity, kc=scenario.camera.kc, kc_hat=scenario.camera_model.kc,
                   path_center=_pair(path.center), path_radius=path.radius,
@@ -166,11 +178,15 @@ def derive(scenario) -> Params:
                   friction_coulomb=_pair(pl.friction_coulomb),
                   tau_max=_pair(scenario.actuator.tau_max), quantize=sn.quantize,
                   half_view=_pair(0.5 * sn.image_size), pixel_noise=sn.pixel_noise,
-                  frame_ticks=frame_ticks, latency_ticks=latency_ticks, **pts, **gains)
+                  frame_ticks=frame_ticks, latency_ticks=latency_ticks, **pts, **gains,
+                  **shapes)
 
 
 def object_position(params: Params, t):
     """The object's position ``s_o(t)`` (pair, m) on the scenario's path."""
+    if params.path_kind == "line":
+        return line_position_terms(params.path_center, params.path_direction,
+                                   params.path_radius, params.path_omega, params.path_phase, t)
     return position_terms(params.path_center, params.path_radius, params.path_omega,
                           params.path_phase, t)
 
@@ -213,8 +229,11 @@ class Outputs(NamedTuple):
 
 def sense_obstacle(P: Params, tr: Trig, p):
     """Fictitious force (eq. 1) into the image plane, ``F_img = J_o F`` with the controller's
-    camera gain; returns ``(|d|, F_img pair)``."""
-    dist, ux, uy = obstacle_distance_terms(P.obstacle_center, P.obstacle_radius, p)
+    camera gain; returns ``(|d|, F_img pair)``. ``|d|`` is signed for a wall (§5)."""
+    if P.obstacle_kind == "wall":
+        dist, ux, uy = wall_distance_terms(P.obstacle_center, P.obstacle_normal, p)
+    else:
+        dist, ux, uy = obstacle_distance_terms(P.obstacle_center, P.obstacle_radius, p)
     fx, fy = fictitious_force_terms(P.force_mode, P.obstacle_r, P.obstacle_stiffness, dist,
                                     ux, uy)
     return dist, rotate_t(tr.c12, tr.s12, P.kc_hat * fx, P.kc_hat * fy)

@@ -176,11 +176,16 @@ FIELD_DEFAULTS = {name: np.asarray(v, np.float64) for name, v in _field_values(S
 FIELD_SHAPES = {name: v.shape for name, v in FIELD_DEFAULTS.items()}
 def scenario_to_dict(sc: Scenario) -> dict:
     """A JSON-able record of a scenario (for the files beside results): every array leaf under
-    its dotted field name (``"plant.m1"``) as nested lists, and every static field."""
+    its dotted field name (``"plant.m1"``) as nested lists, and every static field (those of
+    a group under their dotted name: ``"obstacle.kind"``)."""
     out = {name: np.asarray(v, np.float64).tolist() for name, v in _field_values(sc)}
     for f in dataclasses.fields(sc):
+        v = getattr(sc, f.name)
         if f.metadata.get("static"):
-            out[f.name] = getattr(sc, f.name)
+            out[f.name] = v
+        elif dataclasses.is_dataclass(v):
+            out.update((f"{f.name}.{g.name}", getattr(v, g.name))
+                       for g in dataclasses.fields(v) if g.metadata.get("static"))
     return out
 
 

@@ -16,9 +16,10 @@ import numpy as np
 from .controller import CONTROLLERS
 from .errors import ScenarioError
 from .filters import velocity_filter_poles
-from .impedance import FORCE_MODES, impedance_poles
+from .impedance import FORCE_MODES, OBSTACLE_KINDS, impedance_poles
 from .integrators import INTEGRATORS
 from .scenario import DTYPES, FIELD_DEFAULTS, FIELD_SHAPES, Scenario, _field_values
+from .target import PATH_KINDS
 
 # Effects of real hardware (docs/model.md §11), modelled only when Scenario.hardware is on.
 _HARDWARE = ("sensor.quantize", "sensor.image_size", "actuator.tau_max",
@@ -35,6 +36,26 @@ _NONNEGATIVE = ("plant.gravity", "plant.payload", "plant.payload_step", "plant.p
 _MAY_BE_INF = ("sensor.image_size", "actuator.tau_max")  # +inf: unbounded
 _POS_DEF = ("gains.Lambda", "gains.K")
 _POS_SEMIDEF = ("gains.Gamma", "gains.L")  # Gamma = 0: no adaptation (jaxvs.baselines)
+MIN_DIRECTION = 1e-6  # smallest |obstacle.normal| of a wall, |path.direction| of a line path
+
+
+def _directions(sc):
+    """``[(field, what)]`` of the direction vectors the scenario's shapes use (normalised in
+    the loop, so they must not vanish)."""
+    out = []
+    if sc.obstacle.kind == "wall":
+        out.append(("obstacle.normal", "the wall's normal (obstacle.kind='wall')"))
+    if sc.path.kind == "line":
+        out.append(("path.direction", "the line path's direction (path.kind='line')"))
+    return out
+
+
+def _unused(sc):
+    """Leaves the scenario's static shapes do not read (a circle's ``obstacle.normal``, a
+    circle path's ``path.direction``): their values are not checked, so the default
+    program is the one without them."""
+    return ({"obstacle.normal"} if sc.obstacle.kind != "wall" else set()) | (
+        {"path.direction"} if sc.path.kind != "line" else set())
 
 
 def is_concrete(tree) -> bool:
@@ -65,6 +86,11 @@ def validate_static(sc: Scenario) -> Scenario:
         raise ScenarioError(f"dtype must be one of {DTYPES}, got {sc.dtype!r}")
     if sc.force_mode not in FORCE_MODES:
         raise ScenarioError(f"force_mode must be one of {FORCE_MODES}, got {sc.force_mode!r}")
+    if sc.obstacle.kind not in OBSTACLE_KINDS:
+        raise ScenarioError(f"obstacle.kind is static: one of {OBSTACLE_KINDS}, "
+                            f"got {sc.obstacle.kind!r}")
+    if sc.path.kind not in PATH_KINDS:
+        raise ScenarioError(f"path.kind is static: one of {PATH_KINDS}, got {sc.path.kind!r}")
     if sc.controller not in CONTROLLERS:
         raise ScenarioError(f"controller must be one of {CONTROLLERS}, got {sc.controller!r}")
     if sc.integrator not in INTEGRATORS:
@@ -173,7 +199,7 @@ def validate(sc: Scenario) -> Scenario:
     """Check a concrete scenario (leaves may carry leading batch axes); raise
     :class:`ScenarioError` naming the first bad field and its valid range. Returns ``sc``."""
     validate_static(sc)
-    vals = {}
+    vals, skip = {}, _unused(sc)
     for name, v in _field_values(sc):
         try:
             a = np.asarray(v, dtype=np.float64)
@@ -183,7 +209,8 @@ def validate(sc: Scenario) -> Scenario:
         if a.ndim < len(shape) or a.shape[a.ndim - len(shape):] != shape:
             raise ScenarioError(f"{name} must have shape {shape} (plus leading batch axes), "
                                 f"got shape {a.shape}")
-        if not np.all(np.isfinite(a) | ((a == np.inf) & (name in _MAY_BE_INF))):
+        finite = np.isfinite(a) | ((a == np.inf) & (name in _MAY_BE_INF))
+        if name not in skip and not np.all(finite):
             raise ScenarioError(f"{name} must be finite{' or +inf' if name in _MAY_BE_INF else ''}"
                                 f", got {a}")
         vals[name] = a
@@ -202,6 +229,15 @@ def validate(sc: Scenario) -> Scenario:
     for name in _NONNEGATIVE:
         if np.any(vals[name] < 0):
             raise ScenarioError(f"{name} must be >= 0, got min {vals[name].min():g}")
+    for name, what in _directions(sc):
+        n = np.hypot(vals[name][..., 0], vals[name][..., 1])
+        if np.any(n < MIN_DIRECTION):
+            raise ScenarioError(f"{name} ({what}) must be a non-zero vector, |{name}| >= "
+                                f"{MIN_DIRECTION:g} (it is normalised), got min length {n.min():g}")
+    if sc.obstacle.kind == "wall" and np.any(vals["obstacle.radius"] != 0):
+        raise ScenarioError(f"obstacle.radius must be 0 for a wall (obstacle.kind='wall' is the "
+                            f"line through obstacle.center), got "
+                            f"{np.unique(vals['obstacle.radius']).tolist()}")
     for name in _POS_DEF + _POS_SEMIDEF:
         a = vals[name]
         ev = np.linalg.eigvalsh(0.5 * (a + np.swapaxes(a, -1, -2))).min()
@@ -288,6 +324,8 @@ def traced_validity(sc: Scenario):
     v = jax.tree_util.tree_map(jax.lax.stop_gradient, dict(_field_values(sc)))
     ok = jnp.asarray(True)
     for name, a in v.items():
+        if name in _unused(sc):
+            continue
         ok &= jnp.all(jnp.isfinite(a) | ((a == jnp.inf) & (name in _MAY_BE_INF)))
     q = v["sensor.quantize"]
     ok &= jnp.all((q == 0) | (q == 1))
@@ -299,6 +337,10 @@ def traced_validity(sc: Scenario):
         ok &= jnp.all(v[name] > 0)
     for name in _NONNEGATIVE:
         ok &= jnp.all(v[name] >= 0)
+    for name, _ in _directions(sc):
+        ok &= jnp.all(jnp.hypot(v[name][..., 0], v[name][..., 1]) >= MIN_DIRECTION)
+    if sc.obstacle.kind == "wall":
+        ok &= jnp.all(v["obstacle.radius"] == 0)
     for name in _POS_DEF + _POS_SEMIDEF:
         ok &= jnp.all(_definite(v[name], strict=name in _POS_DEF))
     stable = _STABLE[sc.integrator]

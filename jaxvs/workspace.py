@@ -12,6 +12,10 @@ any ``a`` for the attractive one), the filter holds the end effector on the same
 obstacle centre at ``a' = a + (r - a) k / (k + K_k)`` (``k`` the force stiffness, ``K_k`` the
 mean of the impedance stiffness diagonal): ``K_k (a' - a) = k (r - a')``. A negative margin
 means the task asks the end effector to leave the workspace.
+
+A wall (``obstacle.kind = "wall"``, docs/model.md §5) has the signed distance
+``n_hat . (p - center)`` and moves the point along ``n_hat``; a line path (``path.kind =
+"line"``, §4) is sampled like the circle, over the same phase span.
 """
 
 from __future__ import annotations
@@ -34,9 +38,17 @@ def end_effector(plant, q):
     return np.stack(end_effector_terms(_f64(plant.l1), _f64(plant.l2), tr), -1)
 
 
+def _unit(v):
+    v = _f64(v)
+    return v / np.hypot(v[..., :1], v[..., 1:])
+
+
 def start_clearance(sc):
-    """``|p(q0) - obstacle.center| - obstacle.radius`` (m), shape of the run axes."""
+    """``|p(q0) - obstacle.center| - obstacle.radius`` (m), shape of the run axes; for a wall
+    the signed distance ``n_hat . (p(q0) - obstacle.center)``."""
     p = end_effector(sc.plant, sc.q0)
+    if sc.obstacle.kind == "wall":
+        return np.sum(_unit(sc.obstacle.normal) * (p - _f64(sc.obstacle.center)), -1)
     return (np.linalg.norm(p - _f64(sc.obstacle.center), axis=-1) - _f64(sc.obstacle.radius))
 
 
@@ -66,8 +78,19 @@ def _reach_margin(sc, pick):
     kk = pick(sc.gains.Kk).mean(-1)
     span = np.sign(omega) * np.minimum(np.abs(omega) * sc.duration, 2 * np.pi)
     ang = phase[:, None] + span[:, None] * np.linspace(0.0, 1.0, PATH_SAMPLES)[None]
-    s = c[:, None, :] + radius[:, None, None] * np.stack([np.cos(ang), np.sin(ang)], -1)
-    if sc.force_mode != "off":
+    if sc.path.kind == "line":
+        u = _unit(pick(sc.path.direction))
+        s = c[:, None, :] + (radius[:, None] * np.sin(ang))[..., None] * u[:, None, :]
+    else:
+        s = c[:, None, :] + radius[:, None, None] * np.stack([np.cos(ang), np.sin(ang)], -1)
+    wall = sc.obstacle.kind == "wall"
+    if sc.force_mode != "off" and wall:
+        n = _unit(pick(sc.obstacle.normal))[:, None, :]
+        a = np.sum(n * (s - o[:, None, :]), -1)
+        eq = a + (r[:, None] - a) * (k / (k + kk))[:, None]
+        moved = np.where(a < r[:, None], eq, a) if sc.force_mode == "refractory" else eq
+        s = s + (moved - a)[..., None] * n
+    elif sc.force_mode != "off":
         d = s - o[:, None, :]
         dn = np.maximum(np.linalg.norm(d, axis=-1), 1e-12)
         a = dn - rho[:, None]
