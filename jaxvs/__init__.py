@@ -32,6 +32,7 @@ from .errors import TuningError as TuningError
 from .scenario import paper_scenario as paper_scenario
 from .scenario import realistic_scenario as realistic_scenario
 from .scenario import contour_scenario as contour_scenario
+from .scenario import wall_scenario as wall_scenario
 from .features import Pattern as Pattern
 from .features import square_pattern as square_pattern
 from .sensor import Sensor as Sensor
@@ -39,6 +40,7 @@ from .actuator import Actuator as Actuator
 from . import baselines as baselines
 from .scenario import validate as validate
 from .target import CirclePath as CirclePath
+from .target import line_path as line_path
 from .uncertainty import Fixed as Fixed
 from .uncertainty import LogNormal as LogNormal
 from .uncertainty import Normal as Normal

@@ -46,7 +46,7 @@ def _scenario(args):
     """The validated paper scenario of the options (raises ``UsageError``)."""
     from .errors import JaxvsError
     from .features import square_pattern
-    from .scenario import contour_scenario, paper_scenario
+    from .scenario import contour_scenario, paper_scenario, wall_scenario
 
     if args.save_every < 1:
         raise UsageError(f"--save-every must be an integer >= 1, got {args.save_every}")
@@ -56,9 +56,9 @@ def _scenario(args):
             raise UsageError(f"--{name} must be a positive finite number of seconds, got {v:g}")
     try:
         kw = dict(duration=args.duration, dt=args.dt, dtype=args.dtype)
-        if args.scenario == "contour":
-            sc = contour_scenario(**kw, **({"force_mode": args.force_mode}
-                                           if args.force_mode else {}))
+        if args.scenario in ("contour", "wall"):
+            preset = contour_scenario if args.scenario == "contour" else wall_scenario
+            sc = preset(**kw, **({"force_mode": args.force_mode} if args.force_mode else {}))
         else:
             sc = paper_scenario(**kw, force_mode=args.force_mode or "refractory")
             if args.scenario == "pattern":
@@ -205,12 +205,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force-mode", default=None,
                    choices=("refractory", "attractive", "off"),
                    help="fictitious force of eq. 1 (docs/model.md §5; default refractory, "
-                        "attractive for --scenario contour)")
-    p.add_argument("--scenario", default="paper", choices=("paper", "pattern", "contour"),
+                        "attractive for --scenario contour and wall)")
+    p.add_argument("--scenario", default="paper",
+                   choices=("paper", "pattern", "contour", "wall"),
                    help="paper: the Section 6 run; pattern: four feature points in a 4 cm "
                         "square and the least-squares law (docs/model.md §10); contour: "
-                        "contour tracking with the attractive force around a 0.1 m obstacle "
-                        "(docs/model.md §5) (default paper)")
+                        "contour tracking with the attractive force around a circular "
+                        "obstacle of radius 0.12 m; wall: contour tracking along a straight "
+                        "wall, the object moving back and forth along it (docs/model.md §5) "
+                        "(default paper)")
     p.set_defaults(func=_paper)
     return parser
 

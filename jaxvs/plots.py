@@ -70,10 +70,44 @@ def _mark_failure(ax, rollout):
         ax.axvline(t, color="C3", ls="-.", lw=1, label=f"diverged at t = {t:.3g} s")
 
 
+def _draw_wall(ax, obstacle, points):
+    """The wall (``obstacle.kind == "wall"``) as a line and its r-zone as a strip, over the
+    stretch of the wall that the finite ``points`` (n, 2) project onto, plus 10 cm each side."""
+    from matplotlib.patches import Polygon
+
+    c = np.asarray(obstacle.center, np.float64)
+    n = np.asarray(obstacle.normal, np.float64)
+    n = n / np.hypot(*n)
+    u = np.array([-n[1], n[0]])  # along the wall
+    pts = points[_finite_rows(points)] if len(points) else np.zeros((0, 2))
+    s = (pts - c) @ u if len(pts) else np.zeros(1)
+    a, b = s.min() - 0.1, s.max() + 0.1
+    r = float(obstacle.r)
+    ax.add_patch(Polygon([c + a * u, c + b * u, c + b * u + r * n, c + a * u + r * n],
+                         color="C3", alpha=0.12, zorder=1, label=f"r-zone (r = {r:g} m)"))
+    ax.plot(*np.stack([c + a * u, c + b * u]).T, color="C3", lw=3, zorder=1, label="wall")
+    w = 0.03  # m: the solid side, hatched
+    ax.add_patch(Polygon([c + a * u, c + b * u, c + b * u - w * n, c + a * u - w * n],
+                         fill=False, hatch="///", color="C3", lw=0, zorder=1))
+
+
+def _at_least_square(ax, ratio=0.6):
+    """Widen the shorter axis range to ``ratio`` times the longer one (equal aspect keeps a
+    long straight wall from flattening the plot into a strip)."""
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    span = ratio * max(x1 - x0, y1 - y0)
+    if x1 - x0 < span:
+        m = 0.5 * (x0 + x1)
+        ax.set_xlim(m - span / 2, m + span / 2)
+    if y1 - y0 < span:
+        m = 0.5 * (y0 + y1)
+        ax.set_ylim(m - span / 2, m + span / 2)
+
+
 def plot_path(rollout, scenario, ax=None):
-    """Fig. 2: end-effector and object paths in the work plane, the obstacle, its r-zone and
-    the start point. The object path is drawn dashed on top of the end-effector line so that
-    it stays visible where the two coincide."""
+    """Fig. 2: end-effector and object paths in the work plane, the obstacle (a circle, or a
+    wall drawn as a line), its r-zone and the start point. The object path is drawn dashed on
+    top of the end-effector line so that it stays visible where the two coincide."""
     from matplotlib.patches import Circle
 
     ax = ax or new_axes(FIGSIZE["path"])
@@ -90,18 +124,28 @@ def plot_path(rollout, scenario, ax=None):
         if _t_fail(rollout) is not None and i1 > i0:
             ax.plot(ee[i1, 0], ee[i1, 1], "X", color="C3", mec="k", ms=7, zorder=4,
                     label="last sample before divergence")
-    c = np.asarray(scenario.obstacle.center, np.float64)
-    rho, r = float(scenario.obstacle.radius), float(scenario.obstacle.r)
-    ax.add_patch(Circle(c, rho + r, color="C3", alpha=0.12, zorder=1,
-                        label=f"r-zone (r = {r:g} m)"))
-    ax.add_patch(Circle(c, max(rho, 0.004), color="C3", zorder=1,
-                        label="obstacle" + (f" (radius {rho:g} m)" if rho > 0 else " (a point)")))
+    wall = getattr(scenario.obstacle, "kind", "circle") == "wall"
+    if wall:
+        _draw_wall(ax, scenario.obstacle, np.concatenate([ee, tg]))
+    else:
+        c = np.asarray(scenario.obstacle.center, np.float64)
+        rho, r = float(scenario.obstacle.radius), float(scenario.obstacle.r)
+        ax.add_patch(Circle(c, rho + r, color="C3", alpha=0.12, zorder=1,
+                            label=f"r-zone (r = {r:g} m)"))
+        ax.add_patch(Circle(c, max(rho, 0.004), color="C3", zorder=1,
+                            label="obstacle" + (f" (radius {rho:g} m)" if rho > 0
+                                                else " (a point)")))
     ax.set_aspect("equal")
     ax.autoscale_view()
+    if wall:
+        _at_least_square(ax)
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_title("End-effector trajectory in the work plane")
-    ax.legend(loc="best", fontsize=8)
+    if wall:  # the free side above the data is empty; two columns keep the legend short
+        ax.legend(loc="upper center", fontsize=8, ncol=2)
+    else:
+        ax.legend(loc="best", fontsize=8)
     return ax
 
 

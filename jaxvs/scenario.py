@@ -24,7 +24,7 @@ from .errors import ScenarioError  # noqa: F401 (re-exported)
 from .features import Pattern
 from .impedance import Obstacle
 from .sensor import Sensor
-from .target import CirclePath
+from .target import CirclePath, line_path
 
 DTYPES = ("float32", "float64")
 
@@ -121,6 +121,31 @@ def contour_scenario(**changes) -> Scenario:
                       obstacle=base.obstacle.replace(center=np.asarray(base.path.center,
                                                                        np.float64).copy(),
                                                      radius=0.12))
+    sc = sc.replace(**changes)
+    validate(sc)
+    return sc
+
+
+def wall_scenario(**changes) -> Scenario:
+    """Contour tracking along a straight wall with the attractive force (docs/model.md §5)
+    **[chosen]**: the object moves back and forth along the horizontal line y = -0.45 m,
+    ``s_o(t) = (0.5 + 0.2 sin(1.05 t), -0.45)`` m (the default circle's centre, radius and
+    speed as the stroke's centre, amplitude and angular rate), and the wall is the line
+    y = -0.53 m with its normal (0, 1) pointing up to the free side, so the object moves 8 cm
+    from the surface, as in :func:`contour_scenario`. The attractive force pulls the end
+    effector to r = 0.1 m and the impedance filter holds it near the contour, at the
+    equilibrium a' = a + (r - a) k / (k + K_k) = 9.82 cm from the wall. The arm starts on the
+    contour (distance r from the wall, force zero) 2 cm above the object's start point,
+    elbow up. Every other value as :func:`paper_scenario`."""
+    base = Scenario()
+    c, u, n = np.asarray(base.path.center, np.float64), (1.0, 0.0), np.array([0.0, 1.0])
+    gap = 0.08  # m, object to wall
+    wall = c - gap * n
+    start = wall + float(base.obstacle.r) * n
+    sc = base.replace(force_mode="attractive", q0=_inverse_kinematics(base.plant, start),
+                      path=line_path(c, u, base.path.radius, base.path.omega,
+                                     base.path.phase),
+                      obstacle=base.obstacle.replace(kind="wall", center=wall, normal=n))
     sc = sc.replace(**changes)
     validate(sc)
     return sc

@@ -122,9 +122,16 @@ def test_help_cites_the_model_page(capsys):
 
 
 def test_paper_command_runs_the_pattern_and_contour_scenarios(tmp_path):
-    for name in ("pattern", "contour"):
+    for name in ("pattern", "contour", "wall"):
         out = tmp_path / name
         assert main(["paper", "--scenario", name, "--out", str(out), "--duration", "1",
                      "--save-every", "50"]) == 0
         m = json.loads((out / "metrics.json").read_text())
         assert m["metrics"]["status"] == 0 and (out / "fig2_path.png").exists()
+        cfg = m["config"]
+        wall = name == "wall"
+        assert cfg["obstacle.kind"] == ("wall" if wall else "circle")
+        assert cfg["path.kind"] == ("line" if wall else "circle")
+        assert cfg["force_mode"] == ("attractive" if name != "pattern" else "refractory")
+    cfg = json.loads((tmp_path / "wall" / "metrics.json").read_text())["config"]
+    assert cfg["obstacle.normal"] == [0.0, 1.0] and cfg["obstacle.center"] == [0.5, -0.53]

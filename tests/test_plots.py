@@ -75,6 +75,25 @@ def test_path_figure_shows_object_obstacle_and_start():
     assert by["end effector"].get_alpha() < 1
 
 
+def test_path_figure_draws_a_wall_as_a_line():
+    """A wall (obstacle.kind = "wall") is a straight line along the wall direction, with its
+    r-zone strip; the object path and the start are in the legend too."""
+    sc = jaxvs.wall_scenario()
+    ro = fake_rollout(N)
+    ax = plots.plot_path(ro, sc)
+    handles, labels = ax.get_legend_handles_labels()
+    by = dict(zip(labels, handles))
+    assert {"wall", "object path", "end effector", "start (end effector)"} <= set(labels)
+    assert any(s.startswith("r-zone") for s in labels)
+    assert not any(s.startswith("obstacle") for s in labels)
+    xy = by["wall"].get_xydata()
+    np.testing.assert_allclose(xy[:, 1], -0.53)  # horizontal, through the wall's centre
+    x = np.asarray(ro.ee)[:, 0]
+    assert xy[:, 0].min() < x.min() - 0.05 and xy[:, 0].max() > x.max() + 0.05  # spans them
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    assert y0 < -0.53 and y1 - y0 >= 0.5 * (x1 - x0)  # not squashed into a strip
+
+
 def test_torque_figure_marks_the_true_peak():
     ro = fake_rollout(N, max_tau=321.0)  # above every saved sample (100 N m)
     ax = plots.plot_torques(ro)

@@ -10,6 +10,7 @@ import jaxvs
 from jaxvs import ScenarioError, rollout
 
 SC = jaxvs.paper_scenario()
+WALL = jaxvs.wall_scenario()
 
 CASES = [
     (SC.replace(plant=SC.plant.replace(m1=-1.0)), r"plant\.m1 must be > 0"),
@@ -37,6 +38,24 @@ CASES = [
     (SC.replace(force_mode="repulsive"), r"force_mode must be one of"),
     (SC.replace(dtype="float16"), r"dtype must be one of"),
     (SC.replace(sensor=SC.sensor.replace(pixel_noise=-1.0)), r"sensor\.pixel_noise must be >= 0"),
+    # a straight wall and a line path (docs/model.md §4-§5)
+    (SC.replace(obstacle=SC.obstacle.replace(kind="square")),
+     r"obstacle\.kind is static: one of \('circle', 'wall'\), got 'square'"),
+    (SC.replace(path=SC.path.replace(kind="spiral")),
+     r"path\.kind is static: one of \('circle', 'line'\), got 'spiral'"),
+    (WALL.replace(obstacle=WALL.obstacle.replace(normal=np.zeros(2))),
+     r"obstacle\.normal \(the wall's normal.*\) must be a non-zero vector, \|obstacle\.normal\| "
+     r">= 1e-06"),
+    (WALL.replace(obstacle=WALL.obstacle.replace(normal=np.array([np.inf, 1.0]))),
+     r"obstacle\.normal must be finite"),
+    (WALL.replace(obstacle=WALL.obstacle.replace(normal=np.ones(3))),
+     r"obstacle\.normal must have shape \(2,\)"),
+    (WALL.replace(obstacle=WALL.obstacle.replace(radius=0.05)),
+     r"obstacle\.radius must be 0 for a wall"),
+    (WALL.replace(path=WALL.path.replace(direction=np.array([0.0, 1e-9]))),
+     r"path\.direction \(the line path's direction.*\) must be a non-zero vector"),
+    (WALL.replace(path=WALL.path.replace(direction=np.array([np.nan, 1.0]))),
+     r"path\.direction must be finite"),
 ]
 
 
@@ -125,3 +144,16 @@ def test_invalid_values_under_vmap_give_a_status_code(change):
     assert float(m.t_fail[1]) == 0.0 and np.isnan(float(m.ise[1]))
     assert jaxvs.describe_status(int(m.status[1])).startswith("invalid input")
     np.testing.assert_allclose(m.ise[0], good.ise, rtol=1e-6)
+
+
+def test_wall_fields_under_vmap_and_unused_fields():
+    """Under vmap a zero wall normal gives Status.INVALID_INPUT; a circle does not read
+    obstacle.normal (nor a circle path path.direction), so their values are not checked."""
+    sc = WALL.replace(duration=0.05)
+    bad = sc.replace(obstacle=sc.obstacle.replace(normal=np.zeros(2)))
+    both = jax.tree_util.tree_map(lambda a, b: np.stack([np.asarray(a, np.float64),
+                                                         np.asarray(b, np.float64)]), sc, bad)
+    m = jax.vmap(lambda s: jaxvs.simulate(s, save_every=0).metrics)(both)
+    assert int(m.status[0]) == 0 and int(m.status[1]) == int(jaxvs.Status.INVALID_INPUT)
+    jaxvs.validate(SC.replace(obstacle=SC.obstacle.replace(normal=np.array([np.nan, 0.0])),
+                              path=SC.path.replace(direction=np.zeros(2))))
