@@ -4,8 +4,8 @@ Array leaves (vmappable, differentiable): the plant, the true camera and the con
 camera model, the object path, the obstacle, the gains, ``theta_hat0``, the initial joint
 state, the desired image point, the pixel-noise level and the metric settings. Static
 (part of the compiled program): ``dt``, ``duration``, ``force_mode``, ``integrator``,
-``controller``,
-``dtype``.
+``controller``, ``dtype``, and the shapes ``obstacle.kind`` (circle or wall) and ``path.kind``
+(circle or line).
 """
 
 from __future__ import annotations
