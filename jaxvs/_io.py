@@ -42,9 +42,35 @@ def _jsonable(obj):
     if isinstance(obj, (np.ndarray, np.generic)) or hasattr(obj, "__array__"):
         a = np.asarray(obj)
         return _jsonable(a.tolist()) if a.ndim else _jsonable(a.item())
+    if isinstance(obj, float) and np.isnan(obj):
+        return None  # JSON has no NaN: a missing value (null)
     if isinstance(obj, float) and not np.isfinite(obj):
-        return str(obj)  # JSON has no inf/nan
+        return str(obj)  # JSON has no inf: "inf" / "-inf" (an unbounded limit)
     return obj
+
+
+def check_out_dir(out, what="--out") -> Path:
+    """Make sure ``out`` is (or can be made) a writable folder: create it, then create and
+    remove a temporary file in it. Raises :class:`~jaxvs.errors.StudyError` naming ``what``
+    (the option or argument) and the reason; returns the path."""
+    from .errors import StudyError
+
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise StudyError(f"{what} {out}: exists and is not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise StudyError(f"{what} {out}: cannot create the folder "
+                         f"({exc.strerror or exc})") from exc
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path, prefix=".jaxvs-write-check-")
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as exc:
+        raise StudyError(f"{what} {out}: the folder is not writable "
+                         f"({exc.strerror or exc})") from exc
+    return path
 
 
 def write_json(path, obj):
