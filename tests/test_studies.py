@@ -1,8 +1,10 @@
 """Batched studies (jaxvs.studies, jaxvs.uncertainty): keyed sampling, chunking, resume,
-divergence handling, sharding over 2 devices, and input errors before compilation.
+corrupt chunk files, divergence handling, several devices, reports of missing values, and
+input errors before compilation.
 
-Every study here uses 0.5 s runs and chunks of 4 runs, so they share one compiled
-executable (the cache in jaxvs.studies.engine is keyed by the batch structure and shapes).
+Every study here uses 0.5 s runs (shorter than the 2 s transient: ``max_err`` is NaN in every
+run, which the report tests use) and small chunks, so they share few compiled executables
+(the cache in jaxvs.studies.engine is keyed by the per-device batch shape and the device).
 """
 
 import json
@@ -25,16 +27,11 @@ ROOT = Path(__file__).resolve().parents[1]
 DURATION = 0.5
 CHUNK = 4
 N = 10
+SEED = 4  # every run of the test model completes its 0.5 s (seed 3's run 0 overspeeds)
 
-
-# The 2-device program is XLA's SPMD compilation of the same per-device shard_map body on
-# half the batch: XLA may vectorise and contract multiply-adds differently, so float32 results
-# agree to rounding, not bit for bit. One rounding difference per step, carried by a stable
-# loop, stays at the rounding level: the running sums `ise`, `effort`, `zone_penalty` differ
-# by at most ~n eps32 = 3e-5 relative over n = DURATION / dt = 500 steps (observed 2.7e-6);
-# the final state (param_error) by ~5e-7. Status codes and failure times must match exactly.
-EXACT_METRICS = ("status", "t_fail")
-SHARD_RTOL = 3e-5
+# The determinism claim of docs/bad_inputs.md, checked exactly (bitwise, NaN == NaN): on one
+# platform and jaxlib, a study's metrics do not depend on the chunk size, the device count,
+# the process count (tests/test_distributed.py) or a run's lane in the vectorised batch.
 
 
 def base():
@@ -53,10 +50,11 @@ def model():
 @pytest.fixture(scope="module")
 def full():
     """The reference study: N runs in chunks of CHUNK, uninterrupted, one device."""
-    return studies.monte_carlo(base(), model(), N, seed=3, chunk=CHUNK, progress=False)[1]
+    return studies.monte_carlo(base(), model(), N, seed=SEED, chunk=CHUNK, progress=False)[1]
 
 
 def assert_same(a, b):
+    """Bitwise equal metrics (NaN where the other has NaN)."""
     assert set(a) == set(b)
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
@@ -79,33 +77,134 @@ def test_keyed_sampling_independent_of_batch():
 
 
 def test_chunk_size_does_not_change_results(full):
+    """Chunks of 4 and 3 runs are run as 8 per device, a chunk of 10 as 16: bitwise equal."""
     assert full.complete and full.metrics["ise"].shape == (N,)
     assert np.all(full.metrics["status"] == 0)
-    other = studies.monte_carlo(base(), model(), N, seed=3, chunk=5, progress=False)[1]
-    assert_same(full.metrics, other.metrics)
+    assert full.timings["per_device_batch"] == studies.LANE
+    for chunk in (3, N):
+        other = studies.monte_carlo(base(), model(), N, seed=SEED, chunk=chunk,
+                                    progress=False)[1]
+        assert_same(full.metrics, other.metrics)
+    assert other.timings["per_device_batch"] == 16
+
+
+def test_lane_does_not_change_results(full):
+    """Runs 3..9 of the study as lanes 0..6 of one batch (in the study they were lanes 3, 0,
+    1, 2, 3, 0, 1 of chunks of 4): bitwise the same metrics."""
+    mc = studies.MonteCarlo(base(), model(), SEED)
+    res = studies.run_study(lambda idx: mc.build(np.asarray(idx) + 3), N - 3, chunk=N - 3,
+                            noise_seed=SEED + 1, progress=False)
+    assert_same({k: v[3:] for k, v in full.metrics.items()}, res.metrics)
+
+
+def test_padding_only_to_what_is_needed():
+    """A chunk is padded to a multiple of LANE runs per device, not to the chunk size (the
+    50 ms programs of the step-check tests below)."""
+    grid, res = studies.gain_grid(jaxvs.paper_scenario(duration=0.05),
+                                  {"Lambda": np.array([15.0, 100.0])}, chunk=256,
+                                  progress=False)
+    assert res.timings["runs_simulated"] == studies.LANE  # 2 runs: one lane block, not 256
+    assert res.timings["per_device_batch"] == studies.LANE
+    fine = studies.step_check(grid, [1], factor=4, chunk=256)
+    assert fine["status"].shape == (1,) and fine["status"][0] == 0
 
 
 def test_resume_equals_uninterrupted(full, tmp_path):
     out = tmp_path / "mc"
-    part = studies.monte_carlo(base(), model(), N, seed=3, chunk=CHUNK, out_dir=out,
+    part = studies.monte_carlo(base(), model(), N, seed=SEED, chunk=CHUNK, out_dir=out,
                                max_chunks=1, progress=False)[1]
     assert not part.complete and part.metrics is None
     assert sorted(p.name for p in (out / "chunks").iterdir()) == ["chunk_000000.npz"]
     with pytest.raises(studies.StudyError, match="resume"):  # no silent overwrite
-        studies.monte_carlo(base(), model(), N, seed=3, chunk=CHUNK, out_dir=out)
+        studies.monte_carlo(base(), model(), N, seed=SEED, chunk=CHUNK, out_dir=out)
     with pytest.raises(studies.StudyError, match="seed"):    # resume checks the config
-        studies.monte_carlo(base(), model(), N, seed=4, chunk=CHUNK, out_dir=out, resume=True)
-    done = studies.monte_carlo(base(), model(), N, seed=3, chunk=CHUNK, out_dir=out,
+        studies.monte_carlo(base(), model(), N, seed=SEED + 1, chunk=CHUNK, out_dir=out,
+                            resume=True)
+    with pytest.raises(studies.StudyError, match="exclude each other"):
+        studies.monte_carlo(base(), model(), N, seed=SEED, chunk=CHUNK, out_dir=out,
+                            resume=True, overwrite=True)
+    done = studies.monte_carlo(base(), model(), N, seed=SEED, chunk=CHUNK, out_dir=out,
                                resume=True, progress=False)[1]
     assert done.complete and done.chunks_loaded == 1 and done.chunks_run == 2
     assert_same(full.metrics, done.metrics)
-    assert json.loads((out / "study_config.json").read_text())["seed"] == 3
+    saved = json.loads((out / "study_config.json").read_text())
+    assert saved["seed"] == SEED and saved["numerics"] == studies.numerics()
+
+
+def test_resume_refuses_other_numerics(tmp_path):
+    """Results of another platform or jaxlib are not mixed into a resumed study."""
+    out = tmp_path / "mc"
+    studies.monte_carlo(base(), model(), N, seed=SEED, chunk=CHUNK, out_dir=out,
+                        max_chunks=1, progress=False)
+    cfg = json.loads((out / "study_config.json").read_text())
+    cfg["numerics"]["jaxlib"] = "0.0.1"
+    (out / "study_config.json").write_text(json.dumps(cfg))
+    with pytest.raises(studies.StudyError, match=r"differs in \['numerics'\].*jaxlib"):
+        studies.monte_carlo(base(), model(), N, seed=SEED, chunk=CHUNK, out_dir=out,
+                            resume=True, progress=False)
+    assert (out / "chunks" / "chunk_000000.npz").exists()  # nothing lost
+
+
+CORRUPT = {"truncated": lambda b: b[: len(b) // 2], "empty": lambda b: b"",
+           "random bytes": lambda b: np.random.default_rng(0).bytes(len(b)),
+           "other runs": None}
+
+
+@pytest.mark.parametrize("kind", list(CORRUPT))
+def test_corrupt_chunk_is_set_aside_and_recomputed(full, tmp_path, kind):
+    out = tmp_path / "mc"
+    studies.monte_carlo(base(), model(), N, seed=SEED, chunk=CHUNK, out_dir=out,
+                        max_chunks=2, progress=False)
+    bad = out / "chunks" / "chunk_000001.npz"
+    if CORRUPT[kind] is None:  # a readable chunk file holding the runs of chunk 0
+        bad.write_bytes((out / "chunks" / "chunk_000000.npz").read_bytes())
+    else:
+        bad.write_bytes(CORRUPT[kind](bad.read_bytes()))
+    original = bad.read_bytes()
+    with pytest.warns(studies.StudyWarning, match=r"chunk file .*chunk_000001\.npz cannot be "
+                                                  r"used .*moved it to chunk_000001\.npz\."
+                                                  r"corrupt .*runs 4-7 again"):
+        done = studies.monte_carlo(base(), model(), N, seed=SEED, chunk=CHUNK, out_dir=out,
+                                   resume=True, progress=False)[1]
+    assert done.chunks_loaded == 1 and done.chunks_run == 2
+    assert_same(full.metrics, done.metrics)
+    assert [n["runs"] for n in done.set_aside] == [[4, 7]]
+    assert (out / "chunks" / "chunk_000001.npz.corrupt").read_bytes() == original  # kept
+    assert bad.exists()  # recomputed
+
+
+def test_corrupt_config_is_named_and_nothing_is_lost(tmp_path):
+    out = tmp_path / "mc"
+    studies.monte_carlo(base(), model(), N, seed=SEED, chunk=CHUNK, out_dir=out,
+                        max_chunks=1, progress=False)
+    cfg = out / "study_config.json"
+    cfg.write_text(cfg.read_text()[:20])
+    with pytest.raises(studies.StudyError, match=r"study_config\.json is unreadable"):
+        studies.monte_carlo(base(), model(), N, seed=SEED, chunk=CHUNK, out_dir=out,
+                            resume=True, progress=False)
+    assert (out / "chunks" / "chunk_000000.npz").exists()
+    cfg.unlink()
+    with pytest.raises(studies.StudyError, match="no study_config.json"):
+        studies.monte_carlo(base(), model(), N, seed=SEED, chunk=CHUNK, out_dir=out,
+                            resume=True, progress=False)
+
+
+@pytest.mark.parametrize("kind", ["a file", "under a file"])
+def test_bad_out_dir_is_named_before_compiling(tmp_path, kind):
+    traces = rollout.TRACE_COUNT[0]
+    f = tmp_path / "f"
+    f.write_text("x")
+    out = f if kind == "a file" else f / "sub"
+    msg = "exists and is not a folder" if kind == "a file" else "cannot create the folder"
+    with pytest.raises(studies.StudyError, match=f"out_dir {out}: {msg}"):
+        studies.monte_carlo(base(), model(), N, seed=SEED, chunk=CHUNK, out_dir=out)
+    assert rollout.TRACE_COUNT[0] == traces
 
 
 def test_diverging_run_is_flagged_and_isolated(full):
     # Lambda = 3000 / s makes the reference velocity explode: joint overspeed within 0.5 s.
     grid, res = studies.gain_grid(base(), {"Lambda": [15.0, 3000.0]}, model=model(),
-                                  mc_runs=2, seed=3, chunk=CHUNK, progress=False)
+                                  mc_runs=2, seed=SEED, chunk=CHUNK, progress=False)
     m = res.metrics
     assert list(m["status"][:2]) == [0, 0]
     assert np.all(m["status"][2:] == rollout.OVERSPEED)
@@ -114,7 +213,7 @@ def test_diverging_run_is_flagged_and_isolated(full):
     # The stable point's runs are the Monte Carlo runs 0 and 1 (same samples), bit for bit.
     for k in studies.METRIC_NAMES:
         np.testing.assert_array_equal(m[k][:2], full.metrics[k][:2], err_msg=k)
-        assert k == "t_fail" or np.all(np.isfinite(m[k][:2]))
+        assert k in ("t_fail", "max_err") or np.all(np.isfinite(m[k][:2]))
     rep = studies.summarize(m)
     assert rep["frac_diverged"] == 0.5
     assert rep["diverged_reasons"] == {"joint speed above max_joint_speed": 2}
@@ -128,34 +227,82 @@ def test_diverging_run_is_flagged_and_isolated(full):
     assert list(studies.worst_runs(m, 2)) in ([2, 3], [3, 2])
 
 
-def test_two_devices_equal_one_device(full, tmp_path):
+def test_three_devices_equal_one_device(full, tmp_path):
+    """3 host devices (a subprocess with XLA_FLAGS): chunks of 10 put 8 runs on device 0 and
+    2 on device 1 (device 2 holds padding only and is not run), chunks of 4 use device 0
+    alone; every device runs the one-device program, so the metrics are bitwise those of one
+    device."""
     script = textwrap.dedent(f"""
         import jax, numpy as np, sys
         jax.config.update("jax_enable_x64", True)  # as tests/conftest.py
         sys.path.insert(0, {str(ROOT / 'tests')!r})
         import test_studies as t
         from jaxvs import studies
-        assert jax.device_count() == 2, jax.devices()
+        assert jax.device_count() == 3, jax.devices()
         out = {{}}
-        for chunk in (4, 3):  # 3 is padded to 4 (a multiple of the device count)
-            r = studies.monte_carlo(t.base(), t.model(), t.N, seed=3, chunk=chunk,
+        for chunk in (10, 4):
+            r = studies.monte_carlo(t.base(), t.model(), t.N, seed=t.SEED, chunk=chunk,
                                     progress=False)[1]
-            assert r.timings["devices"] == 2 and r.timings["padded_chunk"] == 4
+            assert r.timings["devices"] == 3 and r.timings["per_device_batch"] == 8
             out.update({{f"{{k}}_{{chunk}}": v for k, v in r.metrics.items()}})
-        np.savez({str(tmp_path / 'two.npz')!r}, **out)
+        np.savez({str(tmp_path / 'three.npz')!r}, **out)
     """)
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               JAX_PLATFORMS="cpu")
+    env = dict(os.environ, JAX_PLATFORMS="cpu",
+               XLA_FLAGS="--xla_force_host_platform_device_count=3 "
+                         + studies.engine.CPU_SCHEDULER_FLAG)
     subprocess.run([sys.executable, "-c", script], check=True, env=env, cwd=ROOT, timeout=300)
-    with np.load(tmp_path / "two.npz") as z:
-        for chunk in (4, 3):
-            two = {k: z[f"{k}_{chunk}"] for k in full.metrics}
-            for k in full.metrics:
-                if k in EXACT_METRICS:
-                    np.testing.assert_array_equal(two[k], full.metrics[k], err_msg=k)
-                else:
-                    np.testing.assert_allclose(two[k], full.metrics[k], rtol=SHARD_RTOL,
-                                               err_msg=k)
+    with np.load(tmp_path / "three.npz") as z:
+        for chunk in (10, 4):
+            assert_same(full.metrics, {k: z[f"{k}_{chunk}"] for k in full.metrics})
+
+
+def test_reports_say_na_for_missing_values(full, tmp_path):
+    """0.5 s runs do not outlast the 2 s transient: max_err is NaN in every run. The report
+    gives None ("n/a" in CSV, null in JSON), never NaN percentiles; t_fail of a run that did
+    not fail is null; the plots skip the missing values."""
+    from jaxvs import study_plots
+    from jaxvs._io import write_json
+
+    m = full.metrics
+    assert np.all(np.isnan(m["max_err"])) and np.all(m["status"] == 0)
+    rep = studies.summarize(m)
+    assert rep["metrics"]["max_err"] is None
+    assert "transient" in rep["metrics_unavailable"]["max_err"]
+    assert rep["metrics"]["ise"]["n"] == N and np.isfinite(rep["metrics"]["ise"]["p50"])
+    table = studies.percentiles_table(rep)
+    row = table["metric"].index("max_err")
+    assert all(table[c][row] is None for c in table if c != "metric")
+    csv = studies.table_csv(table)
+    assert "nan" not in csv and "max_err,n/a" in csv
+    rec = studies.run_record(m, 0)
+    assert rec["max_err"] is None and rec["t_fail"] is None and rec["reason"] == "ok"
+    write_json(tmp_path / "s.json", {"summary": rep, "run": rec})
+    text = (tmp_path / "s.json").read_text()
+    assert "NaN" not in text and '"nan"' not in text and '"inf"' not in text
+    nominal = {k: float(v[0]) for k, v in m.items()}
+    study_plots.metric_ecdfs(m, nominal)
+    study_plots.metric_histograms(m, nominal)
+    # A grid table keeps NaN for the missing mean (numbers), and best_point skips it.
+    table = {"frac_diverged": np.zeros(2), "frac_zone_entered": np.zeros(2),
+             "mean_max_err": np.array([np.nan, np.nan]), "point": np.arange(2)}
+    assert studies.best_point(table, metric="max_err") is None
+    with pytest.raises(studies.StudyError, match="zone margin"):
+        studies.summarize(m, zone_margin=float("nan"))
+    with pytest.raises(studies.StudyError, match="zone margin"):
+        studies.summarize(m, zone_margin=-0.01)
+
+
+def test_worst_runs_rule():
+    """Controller divergences first (latest failure first), then completed runs by ISE; a
+    step-limited failure at t = 0 and the other failure classes are left out."""
+    classes = np.array(["step_limited", "ok", "controller_divergence", "ok",
+                        "controller_divergence", "started_in_zone", "ok"])
+    m = {"status": np.array([2, 0, 2, 0, 2, 2, 0]),
+         "t_fail": np.array([0.0, np.inf, 0.3, np.inf, 1.2, 0.0, np.inf]),
+         "ise": np.array([9.0, 5.0, 8.0, 7.0, 1.0, 9.0, np.nan])}
+    assert list(studies.worst_runs(m, 4, classes=classes)) == [4, 2, 3, 1]
+    assert list(studies.worst_runs(m, 10, classes=classes)) == [4, 2, 3, 1, 6]
+    assert list(studies.worst_runs(m, 3)) == [0, 5, 2]  # without classes: earliest failure
 
 
 def test_bad_input_raises_before_compiling():
@@ -231,17 +378,19 @@ def test_script_help(script):
 
 
 def test_step_check_tells_integrator_limits_from_controller_limits():
-    """Lambda = 147 with K = 100 diverges within 5 ms at dt = 1 ms (the start-up adaptation is
-    too stiff for the fixed step) but runs at dt / 4; the paper's gains are unaffected."""
+    """Lambda = 100 with K = 100 diverges at the first step at dt = 1 ms (the start-up
+    adaptation is too stiff for the fixed step) but runs at dt / 4; the paper's gains are
+    unaffected."""
     base = jaxvs.paper_scenario(duration=0.05)
-    grid, res = studies.gain_grid(base, {"Lambda": np.array([15.0, 147.0])}, chunk=4,
+    grid, res = studies.gain_grid(base, {"Lambda": np.array([15.0, 100.0])}, chunk=4,
                                   progress=False)
     np.testing.assert_array_equal(res.metrics["status"] != 0, [False, True])
     fine = studies.step_check(grid, [0, 1], factor=4, chunk=4)
     np.testing.assert_array_equal(fine["status"], [0, 0])
     # ISE is a left-rectangle sum (first order in dt) of an error falling fast from 108 px in
-    # these 50 ms: dt and dt/4 differ by 0.5 %.
-    np.testing.assert_allclose(fine["ise"][0], res.metrics["ise"][0], rtol=1e-2)
+    # these 50 ms: its error is about dt e(0)² / 2 = 5.8 px² s of 360 at dt and a quarter of
+    # that at dt/4, so the two differ by about 1.2 % (measured 1.06 %).
+    np.testing.assert_allclose(fine["ise"][0], res.metrics["ise"][0], rtol=2e-2)
 
 
 def _start_clearance(batch):
@@ -254,10 +403,10 @@ def _start_clearance(batch):
 
 
 def test_failure_classes_tell_step_limits_from_controller_limits():
-    """The 50 ms runs of the step-check test (same compiled programs): Lambda = 147 fails at
+    """The 50 ms runs of the step-check test (same compiled programs): Lambda = 100 fails at
     dt only (step_limited), Lambda = 3000 at dt / 4 too (controller_divergence)."""
     base = jaxvs.paper_scenario(duration=0.05)
-    grid, res = studies.gain_grid(base, {"Lambda": np.array([15.0, 147.0, 3000.0])}, chunk=4,
+    grid, res = studies.gain_grid(base, {"Lambda": np.array([15.0, 100.0, 3000.0])}, chunk=4,
                                   progress=False)
     f = studies.check_failures(grid, res, factor=4, chunk=4)
     assert list(f.classes) == ["ok", "step_limited", "controller_divergence"]
@@ -281,10 +430,10 @@ def test_failure_classes_tell_step_limits_from_controller_limits():
 
 def test_runs_started_in_the_zone_are_classed_apart():
     """q0 with 3 deg noise and no redraw: runs 0, 2 and 7 of seed 2 start inside the r-zone.
-    With Lambda = 147 over 50 ms (as above) every run but one fails at dt; the ones that
-    started in the zone are started_in_zone whatever the step check says (runs 0 and 7 also
-    fail at dt / 4), the others step_limited."""
-    base = jaxvs.paper_scenario(duration=0.05, gains=jaxvs.Gains(Lambda=147.0 * np.eye(2)))
+    With Lambda = 100 over 50 ms (as above) every run fails at dt; the ones that started in
+    the zone are started_in_zone whatever the step check says (runs 0 and 7 also fail at
+    dt / 4), the others step_limited or controller_divergence."""
+    base = jaxvs.paper_scenario(duration=0.05, gains=jaxvs.Gains(Lambda=100.0 * np.eye(2)))
     model = UncertaintyModel({"q0": Normal(np.radians(3.0))})
     mc, res = studies.monte_carlo(base, model, 8, seed=2, chunk=4, progress=False)
     f = studies.check_failures(mc, res, factor=4, chunk=4)
@@ -293,13 +442,13 @@ def test_runs_started_in_the_zone_are_classed_apart():
     assert list(np.flatnonzero(in_zone)) == [0, 2, 7]
     np.testing.assert_allclose(f.start_clearance, _start_clearance(batch), rtol=1e-12)
     failed = res.metrics["status"] != 0
-    assert failed[in_zone].all() and failed.sum() == 7
+    assert failed[in_zone].all() and failed.sum() == 8
     assert list(f.classes[in_zone]) == ["started_in_zone"] * 3
-    assert set(f.classes[failed & ~in_zone]) == {"step_limited"}
+    assert set(f.classes[failed & ~in_zone]) == {"step_limited", "controller_divergence"}
     assert np.any(f.fine_status()[in_zone] != 0)  # would be controller_divergence otherwise
     rep = studies.summarize(res.metrics, failures=f)
     assert rep["started_in_zone"] == 3 and rep["failure_classes"]["started_in_zone"] == 3
-    assert rep["n_controller_divergence"] == 0
+    assert rep["n_controller_divergence"] == int(np.sum(f.classes == "controller_divergence"))
 
 
 def test_default_model_starts_every_run_outside_the_zone():

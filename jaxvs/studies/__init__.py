@@ -1,6 +1,7 @@
 """Batched studies: Monte Carlo robustness and gain grids, streamed in chunks over devices.
 
-``engine``: chunked, sharded streaming with resume and a compile cache (:func:`run_study`);
+``engine``: chunked streaming over every device with resume and a compile cache
+(:func:`run_study`; bitwise independent of chunk size and device count, docs/bad_inputs.md);
 ``monte_carlo``: :class:`MonteCarlo`, :func:`monte_carlo` and the default uncertainty model;
 ``grid``: :class:`GainGrid`, :func:`gain_grid`; ``failures``: the step check and the failure
 classes; ``reports``: headline figures and tables. Gain names and ranges are
@@ -14,9 +15,13 @@ from ..gains import parse_range as parse_range
 from ..gains import set_gain as set_gain
 from ..rollout import METRIC_NAMES as METRIC_NAMES
 from ..rollout import TRAJECTORY_FIELDS as TRAJECTORY_FIELDS
+from .engine import LANE as LANE
 from .engine import StudyResult as StudyResult
+from .engine import StudyWarning as StudyWarning
 from .engine import constant_build as constant_build
 from .engine import init_distributed as init_distributed
+from .engine import numerics as numerics
+from .engine import on_main as on_main
 from .engine import run_study as run_study
 from .engine import simulate_runs as simulate_runs
 from .failures import FAILURE_CLASSES as FAILURE_CLASSES
@@ -34,22 +39,25 @@ from .monte_carlo import monte_carlo as monte_carlo
 from .monte_carlo import plant_batch as plant_batch
 from .reports import BEST_CRITERION as BEST_CRITERION
 from .reports import PERCENTILES as PERCENTILES
+from .reports import WORST_RULE as WORST_RULE
 from .reports import REPORT_METRICS as REPORT_METRICS
 from .reports import ZONE_MARGIN as ZONE_MARGIN
 from .reports import best_point as best_point
 from .reports import grid_table as grid_table
 from .reports import percentiles_table as percentiles_table
+from .reports import run_record as run_record
 from .reports import runs_table as runs_table
 from .reports import summarize as summarize
 from .reports import table_csv as table_csv
 from .reports import worst_runs as worst_runs
 from .reports import zone_entered as zone_entered
 
-__all__ = ["BEST_CRITERION", "FAILURE_CLASSES", "METRIC_NAMES", "PERCENTILES", "REPORT_METRICS",
-           "START_MARGIN", "TRAJECTORY_FIELDS", "ZONE_MARGIN", "Failures", "GainGrid",
-           "MonteCarlo", "StudyError", "StudyResult", "best_point", "check_failures",
-           "classify", "concat_batches", "constant_build", "default_model", "gain_grid",
-           "grid_points", "grid_table", "init_distributed", "monte_carlo", "parse_gain_name",
-           "parse_range", "percentiles_table", "plant_batch", "run_study", "runs_table",
+__all__ = ["BEST_CRITERION", "FAILURE_CLASSES", "LANE", "METRIC_NAMES", "PERCENTILES",
+           "REPORT_METRICS", "START_MARGIN", "TRAJECTORY_FIELDS", "WORST_RULE", "ZONE_MARGIN",
+           "Failures", "GainGrid", "MonteCarlo", "StudyError", "StudyResult", "StudyWarning",
+           "best_point", "check_failures", "classify", "concat_batches", "constant_build",
+           "default_model", "gain_grid", "grid_points", "grid_table", "init_distributed",
+           "monte_carlo", "numerics", "on_main", "parse_gain_name", "parse_range",
+           "percentiles_table", "plant_batch", "run_record", "run_study", "runs_table",
            "set_gain", "simulate_runs", "step_check", "summarize", "table_csv", "worst_runs",
            "zone_entered"]
