@@ -27,8 +27,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import (add_common_args, fail, require_complete, script_errors,  # noqa: E402
-                     start, study_options)
+from _common import (add_common_args, check_args, integer, nonnegative, plural,  # noqa: E402
+                     prepare_out, require_complete, scenario, script_errors, start,
+                     study_options)
 
 
 def model_text():
@@ -38,74 +39,103 @@ def model_text():
     return " ".join(default_model.__doc__.split("\n\n")[1].split())
 
 
-def parse(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+def build_parser():
+    p = argparse.ArgumentParser(prog="monte_carlo.py", description=__doc__.split("\n\n")[0],
                                 epilog="Uncertainty model: " + model_text(),
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     add_common_args(p, default_out="results/monte_carlo", default_chunk=250)
-    p.add_argument("--runs", type=int, default=1000, help="number of runs (default: 1000)")
-    p.add_argument("--spread", type=float, default=1.0,
-                   help="scale every spread of the uncertainty model (default: 1)")
-    p.add_argument("--worst", type=int, default=5,
-                   help="replay and plot the K worst runs (by ISE; diverged first) (default: 5)")
+    p.add_argument("--runs", type=integer(1), default=1000,
+                   help="number of runs (default: %(default)s)")
+    p.add_argument("--spread", type=nonnegative, default=1.0,
+                   help="scale every spread of the uncertainty model (default: %(default)g)")
+    p.add_argument("--worst", type=integer(0), default=5,
+                   help="replay and plot the K worst runs: controller divergences first, then "
+                        "completed runs by ISE; step-limited and other failures are left out "
+                        "(default: %(default)s)")
     p.add_argument("--traj-runs", default="",
                    help="comma-separated run indices whose decimated trajectories to save")
-    p.add_argument("--save-every", type=int, default=20,
-                   help="trajectory decimation in steps (default: 20, i.e. 50 Hz)")
-    return p.parse_args(argv)
+    p.add_argument("--save-every", type=integer(1), default=20,
+                   help="trajectory decimation in steps, at most the number of steps "
+                        "(default: %(default)s, i.e. 50 Hz)")
+    return p
+
+
+def parse(argv=None):
+    p = build_parser()
+    args = p.parse_args(argv)
+    try:
+        args.traj_runs = [int(x) for x in args.traj_runs.split(",") if x.strip()]
+    except ValueError:
+        p.error(f"argument --traj-runs: must be comma-separated integers, got "
+                f"{args.traj_runs!r}")
+    bad = [i for i in args.traj_runs if not 0 <= i < args.runs]
+    check_args(p, args, [
+        (bool(bad), f"argument --traj-runs: run indices must lie in [0, {args.runs}) "
+                    f"(--runs), got {bad}"),
+        (args.save_every * args.dt > args.duration * (1 + 1e-9),
+         f"argument --save-every: at most the number of steps (--duration / --dt = "
+         f"{args.duration / args.dt:.0f}), got {args.save_every}")])
+    return args
 
 
 def main(argv=None):
     args = parse(argv)
     is_main = start(args)
 
+    from jaxvs import studies
+
+    with script_errors(args):
+        base = scenario(args)
+        model = studies.default_model(args.spread)
+        out = prepare_out(args)
+        t0 = time.perf_counter()
+        mc, res = studies.monte_carlo(base, model, args.runs, **study_options(args))
+        require_complete(res)
+        # Every process takes part in the step check (a study over all devices) and makes
+        # the replay; process 0 alone writes.
+        m = res.metrics
+        failures = studies.check_failures(mc, res, factor=args.check_step, chunk=args.chunk,
+                                          progress=not args.no_progress and is_main)
+        summary = studies.summarize(m, zone_margin=args.zone_margin, failures=failures)
+        t1 = time.perf_counter()
+        worst = studies.worst_runs(m, args.worst, classes=failures.classes)
+        replay = sorted(set(worst.tolist()) | set(args.traj_runs))
+        # One replay batch: the nominal run first, then the chosen runs (keyed: the same runs).
+        both = studies.simulate_runs(
+            lambda idx: studies.concat_batches(studies.constant_build(base)([0]),
+                                               mc.build(idx[1:])),
+            [0, *replay], save_every=args.save_every, noise_seed=args.seed + 1)
+        t_replay = time.perf_counter() - t1
+        if not is_main:
+            return 0
+        _write(args, out, base, model, mc, res, failures, summary, worst, replay, both,
+               t0, t_replay)
+    return 0
+
+
+def _write(args, out, base, model, mc, res, failures, summary, worst, replay, both, t0,
+           t_replay):
     import jax
 
     import jaxvs
     from jaxvs import studies, study_plots
     from jaxvs._io import run_info, savefig, write_json, write_npz, write_text
 
-    with script_errors(args):
-        traj_runs = [int(x) for x in args.traj_runs.split(",") if x.strip()]
-        if any(not 0 <= i < args.runs for i in traj_runs):
-            fail(f"--traj-runs must lie in [0, {args.runs})")
-        if args.save_every < 1 or args.worst < 0:
-            fail("--save-every must be >= 1 and --worst >= 0")
-        base = jaxvs.paper_scenario(duration=args.duration, dt=args.dt, dtype=args.dtype)
-        model = studies.default_model(args.spread)
-        t0 = time.perf_counter()
-        mc, res = studies.monte_carlo(base, model, args.runs, **study_options(args))
-    require_complete(res)
-    if not is_main:
-        return 0
-
-    out = Path(args.out)
     m = res.metrics
-    failures = studies.check_failures(mc, res, factor=args.check_step, chunk=args.chunk,
-                                      progress=not args.no_progress)
-    summary = studies.summarize(m, zone_margin=args.zone_margin, failures=failures)
-    t1 = time.perf_counter()
-    worst = studies.worst_runs(m, args.worst)
-    replay = sorted(set(worst.tolist()) | set(traj_runs))
-    # One replay batch: the nominal run first, then the chosen runs (keyed: the same runs).
-    both = studies.simulate_runs(
-        lambda idx: studies.concat_batches(studies.constant_build(base)([0]),
-                                           mc.build(idx[1:])),
-        [0, *replay], save_every=args.save_every, noise_seed=args.seed + 1)
     nominal = jax.tree_util.tree_map(lambda a: a[:1], both)
     trajs = jax.tree_util.tree_map(lambda a: a[1:], both) if replay else None
-    nominal_metrics = {k: float(np.asarray(getattr(nominal.metrics, k))[0])
-                       for k in studies.METRIC_NAMES}
-    t_replay = time.perf_counter() - t1
-
+    nominal_metrics = studies.run_record(
+        {k: np.asarray(getattr(nominal.metrics, k)) for k in studies.METRIC_NAMES}, 0)
     check = None
     if failures.factor and failures.checked.size:
         ok = int((np.asarray(failures.fine["status"]) == 0).sum())
+        n_failed = int(failures.checked.size)
         check = {"factor": args.check_step, "dt_fine": args.dt / args.check_step,
-                 "diverged_runs": int(failures.checked.size), "ok_at_fine_step": ok,
-                 "frac_diverged_at_fine_step": (failures.checked.size - ok) / args.runs}
-        print(f"step check: of {failures.checked.size} runs that failed at dt={args.dt:g} s, "
-              f"{ok} run without failure at dt/{args.check_step}")
+                 "diverged_runs": n_failed, "ok_at_fine_step": ok,
+                 "frac_diverged_at_fine_step": (n_failed - ok) / args.runs}
+        print(f"step check: of the {plural(n_failed, 'run')} that failed at dt = {args.dt:g} s, "
+              f"{ok} {'completes' if ok == 1 else 'complete'} without failure at "
+              f"dt/{args.check_step}")
 
     table = studies.runs_table(res, sorted(model.dists), mc.build, failures=failures)
     write_text(out / "runs.csv", studies.table_csv(table))
@@ -117,10 +147,11 @@ def main(argv=None):
     files = ["summary.json", "runs.csv", "percentiles.csv", "study_config.json"]
     if trajs is not None:
         files.append("trajectories.npz")
+    plot_nominal = {k: np.nan if v is None else v for k, v in nominal_metrics.items()}
     if not args.no_plots:
-        savefig(study_plots.metric_ecdfs(m, nominal_metrics, zone_margin=args.zone_margin),
+        savefig(study_plots.metric_ecdfs(m, plot_nominal, zone_margin=args.zone_margin),
                 out / "monte_carlo_ecdf.png", dpi=110)
-        savefig(study_plots.metric_histograms(m, nominal_metrics), out / "monte_carlo_hist.png",
+        savefig(study_plots.metric_histograms(m, plot_nominal), out / "monte_carlo_hist.png",
                 dpi=110)
         files += ["monte_carlo_ecdf.png", "monte_carlo_hist.png"]
         if len(worst):
@@ -140,25 +171,27 @@ def main(argv=None):
     info["timings"] = {**res.timings, "replay_s": t_replay,
                        "wall_s": time.perf_counter() - t0,
                        "chunks_loaded": res.chunks_loaded, "chunks_run": res.chunks_run}
+    info["chunks_set_aside"] = res.set_aside
     headline = _headline(summary, failures.factor)
     write_json(out / "summary.json", {
         "study": "monte_carlo", "config": res.config, "uncertainty_model": model_text(),
         "nominal": nominal_metrics, "headline": headline, **summary, "step_check": check,
-        "worst_runs": [{"run": int(i), "reason": jaxvs.describe_status(m["status"][i]),
-                        "failure_class": str(failures.classes[i]),
-                        **{k: m[k][i] for k in studies.METRIC_NAMES}} for i in worst],
+        "worst_rule": studies.WORST_RULE,
+        "worst_runs": [{"run": int(i), "failure_class": str(failures.classes[i]),
+                        **studies.run_record(m, i)} for i in worst],
         "files": files, "run_info": info})
     h = summary["metrics"]
     cls = summary["failure_classes"]
-    print(f"{summary['n_runs']} runs: {headline['frac_divergence']:.2%} {headline['what']}; "
-          f"failures by class "
+    print(f"{plural(summary['n_runs'], 'run')}: {headline['frac_divergence']:.2%} "
+          f"{headline['what']}; failures by class "
           + ", ".join(f"{k} {v}" for k, v in cls.items())
           + f"; {summary['started_in_zone']} started in the zone; "
           f"{summary['frac_zone_entered']:.2%} entered the zone")
-    if h["ise"] is not None:
-        print(f"ISE p50 {h['ise']['p50']:.4g} p95 {h['ise']['p95']:.4g} px² s; max_err p95 "
-              f"{h['max_err']['p95']:.3g} px; wrote {out}")
-    return 0
+    pct = lambda k, p, f: "n/a" if h[k] is None else format(h[k][p], f)  # noqa: E731
+    print(f"ISE p50 {pct('ise', 'p50', '.4g')} p95 {pct('ise', 'p95', '.4g')} px² s; max_err "
+          f"p95 {pct('max_err', 'p95', '.3g')} px"
+          + (" (runs not longer than the transient)"
+             if h["max_err"] is None and summary["n_ok"] else "") + f"; wrote {out}")
 
 
 def _headline(summary, factor):

@@ -76,8 +76,17 @@ class StudyWarning(UserWarning):
 
 def init_distributed(**kwargs):
     """``jax.distributed.initialize(**kwargs)`` (coordinator address, process count and id;
-    on SLURM / cloud TPU they are detected). Call once per process before any JAX work."""
-    jax.distributed.initialize(**kwargs)
+    on SLURM / cloud TPU they are detected) before any JAX work; returns ``(process index,
+    process count)``. Once started, a second call only checks ``num_processes`` and
+    ``process_id`` against the running setup (so that several studies can run in one
+    process)."""
+    if jax.distributed.is_initialized():
+        now = {"num_processes": jax.process_count(), "process_id": jax.process_index()}
+        bad = {k: v for k, v in kwargs.items() if k in now and v is not None and v != now[k]}
+        if bad:
+            raise StudyError(f"jax.distributed already runs with {now}, not {bad}")
+    else:
+        jax.distributed.initialize(**kwargs)
     return jax.process_index(), jax.process_count()
 
 

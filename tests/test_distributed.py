@@ -1,0 +1,135 @@
+"""Two processes on loopback (``jax.distributed`` over 127.0.0.1, one CPU device each) run a
+Monte Carlo study with a diverging run and a gain grid with the default ``--check-step``
+(the failed runs and the grid's best point re-run at dt/4: studies every process must take
+part in), and must finish and write the very files one process writes.
+
+Small on purpose: 20 runs of 1 s in chunks of 10 (8 runs per device with two processes, 16
+with one: the determinism claim of docs/bad_inputs.md across per-device batch sizes and
+process counts) and a 2-point grid. ``--spread 2.4`` makes run 2 diverge. Both drivers run
+the Monte Carlo script and then the grid script in one interpreter (their ``main(argv)``),
+with a persistent compilation cache shared by the runs, to keep the test short. A hang is a
+failure after TIMEOUT seconds, not a stuck suite.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+TIMEOUT = 300  # s per stage; the whole test takes about 60-80 s on 2 shared cores
+MC = ["--runs", "20", "--chunk", "10", "--duration", "1", "--spread", "2.4"]
+GRID = ["--axis", "K=50,100", "--duration", "1", "--chunk", "10"]
+COMMON = ["--no-progress", "--no-plots", "--host-devices", "1"]
+
+DRIVER = """
+import json, sys
+sys.path.insert(0, {sweeps!r})
+import monte_carlo, gain_grid
+extra = json.loads(sys.argv[1])
+codes = [monte_carlo.main({mc!r} + ["--out", {out!r} + "/mc"] + extra),
+         gain_grid.main({grid!r} + ["--out", {out!r} + "/grid"] + extra)]
+sys.exit(max(codes))
+"""
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _start(out, extra, env):
+    code = DRIVER.format(sweeps=str(ROOT / "sweeps"), mc=MC + COMMON, grid=GRID + COMMON,
+                         out=str(out))
+    return subprocess.Popen([sys.executable, "-c", code, json.dumps(extra)], cwd=ROOT,
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, start_new_session=True)
+
+
+def _wait(procs):
+    """Wait for every process; on a timeout stop them all (their own process groups) and
+    fail with their output."""
+    outs = []
+    try:
+        for p in procs:
+            outs.append(p.communicate(timeout=TIMEOUT)[0])
+    except subprocess.TimeoutExpired:
+        for p in procs:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+        logs = "\n----\n".join((p.communicate()[0] or "")[-3000:] for p in procs)
+        pytest.fail(f"the processes did not finish within {TIMEOUT} s (a hang):\n{logs}")
+    for p, o in zip(procs, outs):
+        assert p.returncode == 0, o[-4000:]
+    return outs
+
+
+def _summary(path):
+    s = json.loads(path.read_text())
+    s.pop("run_info")
+    s["config"].pop("chunk")  # the only config entry that is allowed to differ
+    return s
+
+
+def test_two_processes_write_what_one_process_writes(tmp_path):
+    env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu",
+               JAX_COMPILATION_CACHE_DIR=str(tmp_path / "cache"),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    env.pop("XLA_FLAGS", None)
+    one, two = tmp_path / "one", tmp_path / "two"
+    (out_one,) = _wait([_start(one, [], env)])
+    port = _free_port()
+    outs = _wait([_start(two, ["--distributed", "--coordinator", f"127.0.0.1:{port}",
+                               "--num-processes", "2", "--process-id", str(i)], env)
+                  for i in range(2)])
+    assert "1 run that failed at dt = 0.001 s" in out_one  # the step check had work to do
+    for study, table in (("mc", "runs.csv"), ("grid", "points.csv"), ("grid", "runs.csv")):
+        assert (two / study / table).read_bytes() == (one / study / table).read_bytes(), table
+        assert _summary(two / study / "summary.json") == _summary(one / study / "summary.json")
+    info = json.loads((two / "mc" / "summary.json").read_text())["run_info"]
+    assert info["process_count"] == 2 and info["timings"]["per_device_batch"] == 8
+    assert json.loads((one / "mc" / "summary.json").read_text())["run_info"]["timings"][
+        "per_device_batch"] == 16
+    assert "step check: best point" in outs[0]  # process 0 reports; process 1 is quiet
+    assert "step check" not in outs[1] and "Traceback" not in outs[1]
+    assert sorted(p.name for p in (two / "mc" / "chunks").iterdir()) == [
+        "chunk_000000.npz", "chunk_000001.npz"]
+
+
+def test_a_failure_on_process_0_stops_both_processes_with_its_message(tmp_path):
+    """A resume whose saved config differs: process 0 finds it, both processes stop at once
+    with the same message (not a Gloo error or a hang)."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
+    env.pop("XLA_FLAGS", None)
+    out = tmp_path / "mc"
+    (out / "chunks").mkdir(parents=True)
+    (out / "study_config.json").write_text(json.dumps({"study": "monte_carlo", "seed": 99}))
+    port = _free_port()
+    procs = [subprocess.Popen(
+        [sys.executable, str(ROOT / "sweeps" / "monte_carlo.py"), *MC, *COMMON, "--resume",
+         "--out", str(out), "--distributed", "--coordinator", f"127.0.0.1:{port}",
+         "--num-processes", "2", "--process-id", str(i)], cwd=ROOT, env=env,
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+        for i in range(2)]
+    outs = []
+    try:
+        for p in procs:
+            outs.append(p.communicate(timeout=TIMEOUT)[0])
+    except subprocess.TimeoutExpired:
+        for p in procs:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+        pytest.fail("a config mismatch hung the processes")
+    for p, o in zip(procs, outs):
+        assert p.returncode == 2, o[-3000:]
+        assert f"error: cannot resume in {out}: the saved study config differs in" in o
+        assert "Traceback" not in o
