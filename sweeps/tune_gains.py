@@ -9,13 +9,15 @@ of gravity and inertias ±``--spread`` %) with Adam, and then
   same number of closed-loop simulations (``iters × batch``);
 * simulates the nominal scenario before and after tuning (image error and torques).
 
-Writes to ``--out``: ``tuned_gains.json``, ``summary.json`` (held-out objective before and
-after, the gains, timings and host facts under ``run_info``), ``loss_history.csv``,
-``tuning_loss.png`` and ``tuning_before_after.png`` (also copied to ``--docs`` if given).
+Writes to ``--out`` (default ``results/tune_gains``): ``tuned_gains.json``, ``summary.json``
+(held-out objective before and after, the gains, timings and host facts under ``run_info``),
+``loss_history.csv``, ``tuning_loss.png`` and ``tuning_before_after.png`` (also copied to
+``--docs`` if given). Every option, the folders and the tuning problem are checked before
+anything is simulated (docs/bad_inputs.md; exit 2).
 
 Example::
 
-    python sweeps/tune_gains.py --out runs/tune --seed 0 --iters 40
+    python sweeps/tune_gains.py --out results/tune --seed 0 --iters 40
 """
 
 from __future__ import annotations
@@ -27,59 +29,128 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import fail, integer, nonnegative, number, positive  # noqa: E402
 
-def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--out", type=Path, default=Path("runs/tune_gains"), help="output folder")
-    p.add_argument("--seed", type=int, default=0, help="seed of the training plants")
-    p.add_argument("--heldout-seed", type=int, default=None,
-                   help="seed of the held-out plants (default: seed + 1000)")
-    p.add_argument("--iters", type=int, default=40, help="gradient steps")
-    p.add_argument("--horizon", type=float, default=6.0,
-                   help="simulated seconds per run (6 s includes the r-zone entry at ~4.4 s "
-                        "and the exit at ~5.4 s)")
-    p.add_argument("--batch", type=int, default=8, help="training plants per gradient step")
-    p.add_argument("--heldout", type=int, default=32, help="held-out plants")
-    p.add_argument("--spread", type=float, default=20.0,
-                   help="plant uncertainty, percent (uniform on m1, m2, lc1, lc2, I1, I2)")
+SEED_MAX = 2**31 - 1
+
+
+def build_parser():
+    p = argparse.ArgumentParser(prog="tune_gains.py", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    seed = integer(0, SEED_MAX)
+    p.add_argument("--out", type=Path, default=Path("results/tune_gains"),
+                   help="output folder, created if needed; must be writable "
+                        "(default: %(default)s)")
+    p.add_argument("--seed", type=seed, default=0,
+                   help="seed of the training plants (default: %(default)s)")
+    p.add_argument("--heldout-seed", type=seed, default=None,
+                   help="seed of the held-out plants, not --seed (default: --seed + 1000)")
+    p.add_argument("--iters", type=integer(1), default=40,
+                   help="gradient steps (default: %(default)s)")
+    p.add_argument("--horizon", type=positive, default=6.0,
+                   help="simulated seconds per run, a whole number of 1 ms steps (default: "
+                        "%(default)g; 6 s includes the r-zone entry at ~4.4 s and the exit at "
+                        "~5.4 s)")
+    p.add_argument("--batch", type=integer(1), default=8,
+                   help="training plants per gradient step (default: %(default)s)")
+    p.add_argument("--heldout", type=integer(1), default=32,
+                   help="held-out plants (default: %(default)s)")
+    p.add_argument("--spread", type=number(0, hi=99.0), default=20.0,
+                   help="plant uncertainty, percent, 0 to 99 (uniform on m1, m2, lc1, lc2, I1, "
+                        "I2) (default: %(default)g)")
     p.add_argument("--tune", default="Lambda,K,Kk",
-                   help="comma-separated gains to tune (Lambda, K, Gamma, L, Mm, Bb, Kk)")
+                   help="comma-separated gains to tune (Lambda, K, Gamma, L, Mm, Bb, Kk) "
+                        "(default: %(default)s)")
     p.add_argument("--shared", action="store_true",
                    help="one scalar per gain instead of one per diagonal entry")
-    p.add_argument("--transform", default="log", choices=("log", "softplus"))
-    p.add_argument("--lr", type=float, default=0.1, help="peak learning rate (log-gain units)")
-    p.add_argument("--schedule", default="cosine", choices=("cosine", "warmup_cosine", "constant"))
-    p.add_argument("--clip", type=float, default=1.0, help="global gradient-norm clip")
+    p.add_argument("--transform", default="log", choices=("log", "softplus"),
+                   help="parametrisation of the tuned gains (default: %(default)s)")
+    p.add_argument("--lr", type=positive, default=0.1,
+                   help="peak learning rate, log-gain units (default: %(default)g)")
+    p.add_argument("--schedule", default="cosine", choices=("cosine", "warmup_cosine", "constant"),
+                   help="learning-rate schedule (default: %(default)s)")
+    p.add_argument("--clip", type=positive, default=1.0,
+                   help="global gradient-norm clip (default: %(default)g)")
     p.add_argument("--mode", default="auto", choices=("auto", "reverse", "forward"),
                    help="reverse (checkpointed) or forward-mode gradients; auto: forward while "
-                        "batch x tuned scalars <= 192")
-    p.add_argument("--checkpoint-every", type=int, default=250,
-                   help="remat chunk (steps) for reverse mode; 0 = none")
-    p.add_argument("--w-ise", type=float, default=1e-3, help="weight of ISE, 1/(px^2 s)")
-    p.add_argument("--w-effort", type=float, default=1e-3, help="weight of effort, 1/(N^2 m^2 s)")
-    p.add_argument("--w-zone", type=float, default=1e5, help="weight of r-zone penalty, 1/(m^2 s)")
-    p.add_argument("--grid-span", type=float, default=4.0,
-                   help="grid cells cover [v/span, v*span] around each paper gain")
+                        "batch x tuned scalars <= 192 (default: %(default)s)")
+    p.add_argument("--checkpoint-every", type=integer(0), default=250,
+                   help="remat chunk (steps) for reverse mode; 0 = none (default: %(default)s)")
+    p.add_argument("--w-ise", type=nonnegative, default=1e-3,
+                   help="weight of ISE, 1/(px^2 s) (default: %(default)g)")
+    p.add_argument("--w-effort", type=nonnegative, default=1e-3,
+                   help="weight of effort, 1/(N^2 m^2 s) (default: %(default)g)")
+    p.add_argument("--w-zone", type=nonnegative, default=1e5,
+                   help="weight of r-zone penalty, 1/(m^2 s) (default: %(default)g)")
+    p.add_argument("--grid-span", type=number(1, strict=True), default=4.0,
+                   help="grid cells cover [v/span, v*span] around each paper gain, span > 1 "
+                        "(default: %(default)g)")
     p.add_argument("--grid-per-entry", action="store_true",
                    help="grid over every tuned scalar instead of one factor per gain")
     p.add_argument("--no-grid", action="store_true", help="skip the grid-sweep baseline")
-    p.add_argument("--plot-duration", type=float, default=20.0,
-                   help="seconds of the nominal before/after simulation")
+    p.add_argument("--plot-duration", type=positive, default=20.0,
+                   help="seconds of the nominal before/after simulation, a whole number of "
+                        "1 ms steps (default: %(default)g)")
     p.add_argument("--docs", type=Path, default=None, help="also save the plots here")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def parse_args(argv=None):
+    p = build_parser()
     args = p.parse_args(argv)
-    for name in ("iters", "batch", "heldout"):
-        if getattr(args, name) < 1:
-            p.error(f"--{name} must be >= 1, got {getattr(args, name)}")
-    for name in ("horizon", "lr", "clip", "plot_duration"):
-        if not getattr(args, name) > 0:
-            p.error(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
     if args.heldout_seed is None:
         args.heldout_seed = args.seed + 1000
+        if args.heldout_seed > SEED_MAX:
+            p.error(f"argument --heldout-seed: --seed + 1000 is above {SEED_MAX}; give "
+                    f"--heldout-seed")
     if args.heldout_seed == args.seed:
-        p.error("--heldout-seed must differ from --seed (held-out plants)")
+        p.error("argument --heldout-seed: must differ from --seed (held-out plants)")
     return args
+
+
+def prepare(args):
+    """Everything the options decide, checked before anything is simulated: the folders,
+    the objective, the tuned gains, the plant batches and the nominal run. Raises a
+    ``JaxvsError`` naming the option."""
+    from jaxvs._io import check_out_dir
+    from jaxvs.errors import JaxvsError, TuningError
+    from jaxvs.scenario import paper_scenario
+    from jaxvs.tuning import Objective, parametrize, plant_batch
+    from jaxvs.tuning.objective import tuning_batch
+
+    check_out_dir(args.out, "--out")
+    if args.docs is not None:
+        check_out_dir(args.docs, "--docs")
+    base = paper_scenario()
+    for opt, v in (("--horizon", args.horizon), ("--plot-duration", args.plot_duration)):
+        try:
+            paper_scenario(duration=float(v))
+        except JaxvsError as exc:
+            raise TuningError(f"{opt} {v:g}: {exc}") from exc
+    objective = Objective(w_ise=args.w_ise, w_effort=args.w_effort, w_zone=args.w_zone,
+                          horizon=args.horizon, checkpoint_every=args.checkpoint_every).check()
+    try:
+        parametrization = parametrize(args.tune, base, transform=args.transform,
+                                      shared=args.shared)
+    except JaxvsError as exc:
+        raise TuningError(f"--tune {args.tune!r}: {exc}") from exc
+    train = plant_batch(base, args.seed, args.batch, args.spread)
+    held = plant_batch(base, args.heldout_seed, args.heldout, args.spread)
+    for opt, batch in (("--spread", train), ("--spread", held)):
+        try:
+            tuning_batch(batch, objective.horizon)
+        except JaxvsError as exc:
+            raise TuningError(f"{opt} {args.spread:g}: {exc}") from exc
+    return base, objective, parametrization, train, held
+
+
+def _na(v, spec):
+    """``format(v, spec)``, or ``n/a`` (right-aligned) for a missing value (NaN: ``max_err``
+    when the horizon is not longer than the transient)."""
+    v = float(v)
+    return format(v, spec) if np.isfinite(v) else format("n/a", f">{spec.split('.')[0]}")
 
 
 def _gains_json(gains):
@@ -144,8 +215,23 @@ def _plot_before_after(runs, path_list, savefig):
 
 
 def main(argv=None):
+    """Run the tuning; bad input is a one-line error (exit 2) before anything is simulated,
+    a file error while writing exit 1."""
     args = parse_args(argv)
+    t_start = time.perf_counter()
+    try:
+        prepared = prepare(args)
+    except ValueError as exc:  # every jaxvs input error is a ValueError
+        fail(str(exc))
+    try:
+        return _run(args, *prepared, t_start=t_start, argv=argv)
+    except ValueError as exc:
+        fail(str(exc))
+    except OSError as exc:
+        fail(f"{exc}", code=1)
 
+
+def _run(args, base, objective, parametrization, train, held, *, t_start, argv):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -155,17 +241,8 @@ def main(argv=None):
     from jaxvs import simulate
     from jaxvs._io import run_info, savefig, write_json, write_text
     from jaxvs.rollout import METRIC_NAMES
-    from jaxvs.scenario import paper_scenario
-    from jaxvs.tuning import (Objective, evaluate, grid_search, parametrize, plant_batch,
-                              tune)
+    from jaxvs.tuning import evaluate, grid_search, tune
 
-    t_start = time.perf_counter()
-    base = paper_scenario()
-    objective = Objective(w_ise=args.w_ise, w_effort=args.w_effort, w_zone=args.w_zone,
-                          horizon=args.horizon, checkpoint_every=args.checkpoint_every).check()
-    parametrization = parametrize(args.tune, base, transform=args.transform, shared=args.shared)
-    train = plant_batch(base, args.seed, args.batch, args.spread)
-    held = plant_batch(base, args.heldout_seed, args.heldout, args.spread)
     print(f"tuning {parametrization.size} scalars ({args.tune}{', shared' if args.shared else ''}) on "
           f"{args.batch} plants (±{args.spread:g} %, seed {args.seed}), horizon "
           f"{args.horizon:g} s, {args.iters} iterations, mode {args.mode}", flush=True)
@@ -213,7 +290,8 @@ def main(argv=None):
     for k, e in heldout.items():
         m = e["metrics"]
         print(f"{k:>10} {e['objective']:10.4f} {m['ise']:10.2f} {m['effort']:10.1f} "
-              f"{m['zone_penalty']:10.3g} {m['max_err']:8.3f} {m['min_clearance']:8.4f} "
+              f"{m['zone_penalty']:10.3g} {_na(m['max_err'], '8.3f')} "
+              f"{_na(m['min_clearance'], '8.4f')} "
               f"{e['n_diverged']:8d}")
 
     # Nominal scenario (paper plant) over --plot-duration, before and after.
