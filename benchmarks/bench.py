@@ -3,8 +3,9 @@
     python benchmarks/bench.py            # full run (about 10 min on 2 CPU cores)
     python benchmarks/bench.py --quick    # small run (< 1 min), used by tests/test_benchmarks.py
 
-Prints tables and writes JSON (``--out``, default ``benchmarks/results.json``, written
-atomically). A *run-step* is one RK4 step of one closed loop (SPEC §8), so throughput is
+Prints tables and writes JSON atomically: a full run to ``--out`` (default
+``benchmarks/results.json``, the committed figures); a ``--quick`` run only to ``--out`` when
+it is given, so that it never replaces the committed full results. A *run-step* is one RK4 step of one closed loop (SPEC §8), so throughput is
 ``batch * n_steps / seconds``. Compile time is measured apart from run time (``lower`` +
 ``compile``); run times are the best of ``--reps`` calls after one warm-up call, because the
 machine may be shared.
@@ -27,16 +28,27 @@ import sys
 import time
 
 
-def _parse():
+RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results.json")
+
+
+def _parse(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="small run (< 1 min)")
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results.json"))
+    ap.add_argument("--out", default=None,
+                    help="JSON file of the results (default: benchmarks/results.json for a full "
+                         "run; none for --quick)")
     ap.add_argument("--reps", type=int, default=None, help="timed repetitions (best is kept)")
     ap.add_argument("--host-devices", type=int, default=None,
                     help="XLA host devices for the sharded rows (default: usable cores)")
     ap.add_argument("--max-batch", type=int, default=None,
                     help="largest batch of the throughput table (default 16384; 1048576 on GPU)")
-    return ap.parse_args()
+    return ap.parse_args(argv)
+
+
+def output_path(args):
+    """Where the JSON goes: ``--out`` if given, else benchmarks/results.json for a full run
+    and nowhere for ``--quick`` (a quick run never replaces the committed full results)."""
+    return args.out or (None if args.quick else RESULTS)
 
 
 ARGS = _parse() if __name__ == "__main__" else None
@@ -417,9 +429,11 @@ def main():
         and all(r["agree"] for r in res["numpy"]) and all(r["agree"] for r in res["scipy"])
         and res["gradient"]["gradients_agree"])
     res["total_s"] = time.perf_counter() - t_start
-    write_json(args.out, res)
+    out = output_path(args)
+    if out is not None:
+        write_json(out, res)
     print(f"\nall implementations agree: {res['all_agree']}; total {res['total_s']:.0f} s; "
-          f"wrote {args.out}")
+          + (f"wrote {out}" if out else "no JSON written (--quick without --out)"))
     return 0 if res["all_agree"] else 1
 
 
