@@ -1,0 +1,369 @@
+"""The command lines (sweeps/*.py, ``jaxvs paper``) with bad input: each case gets its exact
+message and exit code before anything is simulated, and leaves what was computed before in
+place (docs/bad_inputs.md lists the same cases). The scripts' ``main(argv)`` runs in-process;
+a tripwire on every simulating entry point (the study engine's compiled programs and replays,
+``jaxvs.simulate``, the tuner) fails a case that would simulate.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import tempfile
+import warnings
+from pathlib import Path
+
+import pytest
+
+import jaxvs
+import jaxvs.rollout
+import jaxvs.studies.engine as engine
+import jaxvs.tuning
+from jaxvs import cli
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(f"sweep_{name}", ROOT / "sweeps" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+SCRIPTS = {name: _load(name) for name in ("monte_carlo", "gain_grid", "tune_gains")}
+
+
+@pytest.fixture(autouse=True)
+def _restore(monkeypatch):
+    """start() sets XLA_FLAGS and the warning format; undo both after each test."""
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
+    monkeypatch.setattr(warnings, "formatwarning", warnings.formatwarning)
+
+
+@pytest.fixture
+def tripwire(monkeypatch):
+    """Any simulation fails the test."""
+    def boom(*args, **kwargs):
+        raise AssertionError("a bad-input case started a simulation")
+
+    monkeypatch.setattr(engine, "_programs", boom)
+    monkeypatch.setattr(engine, "_traj_fn", boom)
+    monkeypatch.setattr(jaxvs.rollout, "simulate", boom)
+    monkeypatch.setattr(jaxvs, "simulate", boom)
+    for name in ("tune", "evaluate", "grid_search"):
+        monkeypatch.setattr(jaxvs.tuning, name, boom)
+
+
+def _paths(tmp_path):
+    """Placeholders of the cases: FILE a regular file, OUT a fresh folder, RO a folder that
+    cannot be written (a chmod 555 folder, or /sys when running as root)."""
+    f = tmp_path / "file"
+    f.write_text("x")
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    if _writable(ro):  # root ignores the mode
+        ro = Path("/sys")
+        if not ro.is_dir() or _writable(ro):
+            ro = None
+    return {"FILE": str(f), "OUT": str(tmp_path / "out"), "RO": None if ro is None else str(ro)}
+
+
+def _writable(folder):
+    try:
+        fd, name = tempfile.mkstemp(dir=folder)
+    except OSError:
+        return False
+    os.close(fd)
+    os.unlink(name)
+    return True
+
+
+def _run(script, argv):
+    """The exit code of a script's main(argv), or of ``jaxvs`` (cli)."""
+    try:
+        return cli.main(argv) if script == "jaxvs" else SCRIPTS[script].main(argv)
+    except SystemExit as exc:
+        return exc.code
+
+
+# (id, script, argv, exact last line of stderr); the argv and message may use FILE, OUT, RO.
+MC = ["--host-devices", "1", "--out", "OUT"]
+GG = MC
+TG = ["--out", "OUT"]
+CASES = [
+    # Monte Carlo
+    ("mc check-step 1", "monte_carlo", MC + ["--check-step", "1"],
+     "monte_carlo.py: error: argument --check-step: must be an integer >= 2 or 0, got '1'"),
+    ("mc check-step -2", "monte_carlo", MC + ["--check-step", "-2"],
+     "monte_carlo.py: error: argument --check-step: must be an integer >= 2 or 0, got '-2'"),
+    ("mc zone-margin nan", "monte_carlo", MC + ["--zone-margin", "nan"],
+     "monte_carlo.py: error: argument --zone-margin: must be a finite number, got 'nan'"),
+    ("mc zone-margin -0.01", "monte_carlo", MC + ["--zone-margin", "-0.01"],
+     "monte_carlo.py: error: argument --zone-margin: must be a number >= 0, got '-0.01'"),
+    ("mc runs 0", "monte_carlo", MC + ["--runs", "0"],
+     "monte_carlo.py: error: argument --runs: must be an integer >= 1, got '0'"),
+    ("mc runs 1.5", "monte_carlo", MC + ["--runs", "1.5"],
+     "monte_carlo.py: error: argument --runs: must be an integer, got '1.5'"),
+    ("mc chunk 0", "monte_carlo", MC + ["--chunk", "0"],
+     "monte_carlo.py: error: argument --chunk: must be an integer >= 1, got '0'"),
+    ("mc duration 0", "monte_carlo", MC + ["--duration", "0"],
+     "monte_carlo.py: error: argument --duration: must be a number > 0, got '0'"),
+    ("mc duration not whole steps", "monte_carlo", MC + ["--duration", "0.0015"],
+     "monte_carlo.py: error: argument --duration/--dt: duration must be a whole number of "
+     "steps (>= 1) of dt=0.001, got duration=0.0015"),
+    ("mc dt nan", "monte_carlo", MC + ["--dt", "nan"],
+     "monte_carlo.py: error: argument --dt: must be a finite number, got 'nan'"),
+    ("mc dt too large", "monte_carlo", MC + ["--dt", "0.05"],
+     "error: --duration/--dt: dt=0.05 s is too large for the filter "
+     "poles of gains.b0/gains.b1 (fastest |pole| 200 rad/s): dt * pole must lie in the rk4 "
+     "stability region (for real poles dt < 2.785 / |pole|)"),
+    ("mc spread -1", "monte_carlo", MC + ["--spread", "-1"],
+     "monte_carlo.py: error: argument --spread: must be a number >= 0, got '-1'"),
+    ("mc seed -1", "monte_carlo", MC + ["--seed", "-1"],
+     "monte_carlo.py: error: argument --seed: must be an integer in [0, 2147483646], got '-1'"),
+    ("mc worst -1", "monte_carlo", MC + ["--worst", "-1"],
+     "monte_carlo.py: error: argument --worst: must be an integer >= 0, got '-1'"),
+    ("mc save-every 0", "monte_carlo", MC + ["--save-every", "0"],
+     "monte_carlo.py: error: argument --save-every: must be an integer >= 1, got '0'"),
+    ("mc save-every above steps", "monte_carlo", MC + ["--duration", "2", "--save-every", "5000"],
+     "monte_carlo.py: error: argument --save-every: at most the number of steps (--duration / "
+     "--dt = 2000), got 5000"),
+    ("mc traj-runs not integers", "monte_carlo", MC + ["--traj-runs", "5,x"],
+     "monte_carlo.py: error: argument --traj-runs: must be comma-separated integers, got '5,x'"),
+    ("mc traj-runs out of range", "monte_carlo", MC + ["--runs", "40", "--traj-runs", "3,40"],
+     "monte_carlo.py: error: argument --traj-runs: run indices must lie in [0, 40) (--runs), "
+     "got [40]"),
+    ("mc max-chunks -1", "monte_carlo", MC + ["--max-chunks", "-1"],
+     "monte_carlo.py: error: argument --max-chunks: must be an integer >= 0, got '-1'"),
+    ("mc host-devices 0", "monte_carlo", ["--host-devices", "0", "--out", "OUT"],
+     "monte_carlo.py: error: argument --host-devices: must be an integer >= 1, got '0'"),
+    ("mc resume and overwrite", "monte_carlo", MC + ["--resume", "--overwrite"],
+     "monte_carlo.py: error: argument --overwrite: not allowed with argument --resume"),
+    ("mc coordinator without distributed", "monte_carlo", MC + ["--coordinator", "h:1"],
+     "monte_carlo.py: error: --coordinator needs --distributed"),
+    ("mc bad coordinator", "monte_carlo", MC + ["--distributed", "--coordinator", "host"],
+     "monte_carlo.py: error: --coordinator must be HOST:PORT, got 'host'"),
+    ("mc process-id too large", "monte_carlo",
+     MC + ["--distributed", "--num-processes", "2", "--process-id", "2"],
+     "monte_carlo.py: error: --process-id must be < --num-processes (2), got 2"),
+    ("mc out is a file", "monte_carlo", ["--host-devices", "1", "--out", "FILE"],
+     "error: --out FILE: exists and is not a folder"),
+    ("mc out under a file", "monte_carlo", ["--host-devices", "1", "--out", "FILE/sub"],
+     "error: --out FILE/sub: cannot create the folder (Not a directory)"),
+    ("mc out read-only", "monte_carlo", ["--host-devices", "1", "--out", "RO"],
+     "error: --out RO: the folder is not writable (Permission denied)"),
+    # gain grid
+    ("grid unknown gain", "gain_grid", GG + ["--axis", "Kp=1,2"],
+     "gain_grid.py: error: argument --axis: unknown gain name 'Kp'; valid: Lambda, K, Gamma, "
+     "L, Mm, Bb, Kk, b0, b1 (matrices/vectors also as e.g. 'K[0]', 'Kk[1]')"),
+    ("grid axis twice", "gain_grid", GG + ["--axis", "K=1,2", "--axis", "K=3"],
+     "gain_grid.py: error: argument --axis: axis K given twice"),
+    ("grid axes set one entry", "gain_grid", GG + ["--axis", "K=1", "--axis", "K[0]=2"],
+     "gain_grid.py: error: argument --axis: gain axes 'K' and 'K[0]' set the same entry"),
+    ("grid axis without range", "gain_grid", GG + ["--axis", "K"],
+     "gain_grid.py: error: argument --axis: must be NAME=RANGE, got 'K'"),
+    ("grid empty range", "gain_grid", GG + ["--axis", "K=log:1:10:0"],
+     "gain_grid.py: error: argument --axis: empty range 'log:1:10:0'"),
+    ("grid non-finite value", "gain_grid", GG + ["--axis", "K=nan"],
+     "gain_grid.py: error: argument --axis: gain axis 'K' has non-finite values: [nan]"),
+    ("grid invalid point", "gain_grid", GG + ["--axis", "K=0,100"],
+     "error: --axis: grid point 0 {'K': 0.0}: gains.K must be positive "
+     "definite (eigenvalues of its symmetric part > 0), got min eigenvalue 0"),
+    ("grid unknown metric", "gain_grid", GG + ["--metric", "foo"],
+     "gain_grid.py: error: argument --metric: invalid choice: 'foo' (choose from 'ise', "
+     "'max_err', 'min_clearance', 'max_tau', 'param_error', 'effort', 'zone_penalty')"),
+    ("grid mc-runs -1", "gain_grid", GG + ["--mc-runs", "-1"],
+     "gain_grid.py: error: argument --mc-runs: must be an integer >= 0, got '-1'"),
+    ("grid spread without mc-runs", "gain_grid", GG + ["--spread", "2"],
+     "gain_grid.py: error: argument --spread: needs --mc-runs >= 1 (the grid runs the nominal "
+     "scenario otherwise)"),
+    ("grid check-step 1", "gain_grid", GG + ["--check-step", "1"],
+     "gain_grid.py: error: argument --check-step: must be an integer >= 2 or 0, got '1'"),
+    ("grid zone-margin nan", "gain_grid", GG + ["--zone-margin", "nan"],
+     "gain_grid.py: error: argument --zone-margin: must be a finite number, got 'nan'"),
+    ("grid out is a file", "gain_grid", ["--host-devices", "1", "--out", "FILE"],
+     "error: --out FILE: exists and is not a folder"),
+    ("grid out read-only", "gain_grid", ["--host-devices", "1", "--out", "RO"],
+     "error: --out RO: the folder is not writable (Permission denied)"),
+    # gain tuning
+    ("tune unknown gain", "tune_gains", TG + ["--tune", "Kp"],
+     "error: --tune 'Kp': unknown gain name 'Kp'; tunable gains are Lambda, K, Gamma, L, Mm, "
+     "Bb, Kk"),
+    ("tune gain twice", "tune_gains", TG + ["--tune", "Lambda,Lambda"],
+     "error: --tune 'Lambda,Lambda': tune names a gain twice: ['Lambda', 'Lambda']"),
+    ("tune nothing", "tune_gains", TG + ["--tune", ""],
+     "error: --tune '': tune must name at least one gain of Lambda, K, Gamma, L, Mm, Bb, Kk"),
+    ("tune spread 120", "tune_gains", TG + ["--spread", "120"],
+     "tune_gains.py: error: argument --spread: must be a number <= 99, got '120'"),
+    ("tune spread -5", "tune_gains", TG + ["--spread", "-5"],
+     "tune_gains.py: error: argument --spread: must be a number >= 0, got '-5'"),
+    ("tune horizon 0", "tune_gains", TG + ["--horizon", "0"],
+     "tune_gains.py: error: argument --horizon: must be a number > 0, got '0'"),
+    ("tune horizon not whole steps", "tune_gains", TG + ["--horizon", "0.0015"],
+     "error: --horizon 0.0015: duration must be a whole number of steps (>= 1) of dt=0.001, "
+     "got duration=0.0015"),
+    ("tune w-ise -1", "tune_gains", TG + ["--w-ise", "-1"],
+     "tune_gains.py: error: argument --w-ise: must be a number >= 0, got '-1'"),
+    ("tune w-effort inf", "tune_gains", TG + ["--w-effort", "inf"],
+     "tune_gains.py: error: argument --w-effort: must be a finite number, got 'inf'"),
+    ("tune w-zone nan", "tune_gains", TG + ["--w-zone", "nan"],
+     "tune_gains.py: error: argument --w-zone: must be a finite number, got 'nan'"),
+    ("tune checkpoint-every -1", "tune_gains", TG + ["--checkpoint-every", "-1"],
+     "tune_gains.py: error: argument --checkpoint-every: must be an integer >= 0, got '-1'"),
+    ("tune checkpoint-every 1.5", "tune_gains", TG + ["--checkpoint-every", "1.5"],
+     "tune_gains.py: error: argument --checkpoint-every: must be an integer, got '1.5'"),
+    ("tune plot-duration 0", "tune_gains", TG + ["--plot-duration", "0"],
+     "tune_gains.py: error: argument --plot-duration: must be a number > 0, got '0'"),
+    ("tune plot-duration not whole steps", "tune_gains", TG + ["--plot-duration", "1.0005"],
+     "error: --plot-duration 1.0005: duration must be a whole number of steps (>= 1) of "
+     "dt=0.001, got duration=1.0005"),
+    ("tune grid-span 1", "tune_gains", TG + ["--grid-span", "1"],
+     "tune_gains.py: error: argument --grid-span: must be a number > 1, got '1'"),
+    ("tune iters 0", "tune_gains", TG + ["--iters", "0"],
+     "tune_gains.py: error: argument --iters: must be an integer >= 1, got '0'"),
+    ("tune batch 0", "tune_gains", TG + ["--batch", "0"],
+     "tune_gains.py: error: argument --batch: must be an integer >= 1, got '0'"),
+    ("tune lr 0", "tune_gains", TG + ["--lr", "0"],
+     "tune_gains.py: error: argument --lr: must be a number > 0, got '0'"),
+    ("tune clip inf", "tune_gains", TG + ["--clip", "inf"],
+     "tune_gains.py: error: argument --clip: must be a finite number, got 'inf'"),
+    ("tune held-out seed = seed", "tune_gains", TG + ["--heldout-seed", "0"],
+     "tune_gains.py: error: argument --heldout-seed: must differ from --seed (held-out "
+     "plants)"),
+    ("tune seed + 1000 too large", "tune_gains", TG + ["--seed", "2147483000"],
+     "tune_gains.py: error: argument --heldout-seed: --seed + 1000 is above 2147483647; give "
+     "--heldout-seed"),
+    ("tune out is a file", "tune_gains", ["--out", "FILE"],
+     "error: --out FILE: exists and is not a folder"),
+    ("tune out under a file", "tune_gains", ["--out", "FILE/sub"],
+     "error: --out FILE/sub: cannot create the folder (Not a directory)"),
+    ("tune out read-only", "tune_gains", ["--out", "RO"],
+     "error: --out RO: the folder is not writable (Permission denied)"),
+    ("tune docs is a file", "tune_gains", TG + ["--docs", "FILE"],
+     "error: --docs FILE: exists and is not a folder"),
+    # jaxvs paper (jaxvs/cli.py)
+    ("paper dt 0", "jaxvs", ["paper", "--out", "OUT", "--dt", "0"],
+     "jaxvs: error: --dt must be a positive finite number of seconds, got 0"),
+    ("paper duration -1", "jaxvs", ["paper", "--out", "OUT", "--duration", "-1"],
+     "jaxvs: error: --duration must be a positive finite number of seconds, got -1"),
+    ("paper duration nan", "jaxvs", ["paper", "--out", "OUT", "--duration", "nan"],
+     "jaxvs: error: --duration must be a positive finite number of seconds, got nan"),
+    ("paper duration not whole steps", "jaxvs", ["paper", "--out", "OUT", "--duration", "1.0005"],
+     "jaxvs: error: duration must be a whole number of steps (>= 1) of dt=0.001, got "
+     "duration=1.0005"),
+    ("paper dt too large", "jaxvs", ["paper", "--out", "OUT", "--dt", "0.05"],
+     "jaxvs: error: dt=0.05 s is too large for the filter poles of gains.b0/gains.b1 (fastest "
+     "|pole| 200 rad/s): dt * pole must lie in the rk4 stability region (for real poles dt < "
+     "2.785 / |pole|)"),
+    ("paper save-every 0", "jaxvs", ["paper", "--out", "OUT", "--save-every", "0"],
+     "jaxvs: error: --save-every must be an integer >= 1, got 0"),
+    ("paper save-every above steps", "jaxvs",
+     ["paper", "--out", "OUT", "--duration", "1", "--save-every", "5000"],
+     "jaxvs: error: --save-every must be at most the number of steps (--duration / --dt = "
+     "1000), got 5000"),
+    ("paper save-every 1.5", "jaxvs", ["paper", "--out", "OUT", "--save-every", "1.5"],
+     "jaxvs paper: error: argument --save-every: must be an integer, got '1.5'"),
+    ("paper dtype float16", "jaxvs", ["paper", "--out", "OUT", "--dtype", "float16"],
+     "jaxvs paper: error: argument --dtype: invalid choice: 'float16' (choose from "
+     "'float32', 'float64')"),
+    ("paper out is a file", "jaxvs", ["paper", "--out", "FILE"],
+     "jaxvs: error: --out FILE: exists and is not a folder"),
+    ("paper out read-only", "jaxvs", ["paper", "--out", "RO"],
+     "jaxvs: error: --out RO: the folder is not writable (Permission denied)"),
+]
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
+def test_bad_input_is_refused_before_simulating(case, tmp_path, capsys, tripwire):
+    _, script, argv, message = case
+    paths = _paths(tmp_path)
+    if "RO" in " ".join(argv) and paths["RO"] is None:
+        pytest.skip("no read-only folder here")
+
+    def sub(text):
+        for k, v in paths.items():
+            text = text.replace(k, v or k)
+        return text
+
+    code = _run(script, [sub(a) for a in argv])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert err and err[-1] == sub(message)
+    out = Path(paths["OUT"])
+    assert not (out / "chunks").exists() and not (out / "summary.json").exists()
+
+
+SMALL = ["--host-devices", "1", "--runs", "10", "--chunk", "5", "--duration", "0.05",
+         "--no-progress", "--no-plots", "--worst", "2"]
+
+
+def test_monte_carlo_script_small_run(tmp_path, capsys):
+    """A whole (tiny) run: 0.05 s runs (shorter than the transient: max_err is missing and
+    said to be), the step check, the replay, the files; JSON without NaN or "inf"."""
+    out = tmp_path / "mc"
+    assert SCRIPTS["monte_carlo"].main(SMALL + ["--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "10 runs:" in text and "max_err p95 n/a px (runs not longer than the transient)" in text
+    s = json.loads((out / "summary.json").read_text())
+    assert s["metrics"]["max_err"] is None and "transient" in s["metrics_unavailable"]["max_err"]
+    assert s["nominal"]["t_fail"] is None and s["nominal"]["max_err"] is None
+    assert s["worst_rule"] == jaxvs.studies.WORST_RULE and len(s["worst_runs"]) == 2
+    raw = (out / "summary.json").read_text()
+    assert "NaN" not in raw and '"nan"' not in raw
+    assert "n/a" in (out / "percentiles.csv").read_text()
+    assert s["config"]["numerics"] == jaxvs.studies.numerics()
+
+
+def test_bad_option_on_a_saved_study_loses_nothing(tmp_path, capsys, monkeypatch):
+    """An interrupted study, then bad options on the same --out: refused before anything is
+    simulated, every chunk file is left as it was; then --resume completes it, setting a
+    corrupt chunk aside with a warning that names it."""
+    out = tmp_path / "mc"
+    argv = SMALL + ["--out", str(out), "--check-step", "0"]
+    assert _run("monte_carlo", argv + ["--max-chunks", "1"]) == 3
+    chunks = out / "chunks"
+    saved = {p.name: p.read_bytes() for p in chunks.iterdir()}
+    assert list(saved) == ["chunk_000000.npz"]
+    for bad, msg in ((["--check-step", "1"], "--check-step: must be an integer >= 2 or 0"),
+                     (["--seed", "7", "--resume"], "the saved study config differs in ['seed']"),
+                     ([], "already holds 1 chunk files of a study; pass resume=True (--resume)")):
+        assert _run("monte_carlo", argv + bad) == 2
+        assert msg in capsys.readouterr().err
+        assert {p.name: p.read_bytes() for p in chunks.iterdir()} == saved
+    (chunks / "chunk_000001.npz").write_bytes(b"")  # an empty file where chunk 1 goes
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert SCRIPTS["monte_carlo"].main(argv + ["--resume"]) == 0
+    msgs = [str(w.message) for w in caught if issubclass(w.category, jaxvs.studies.StudyWarning)]
+    assert msgs == [f"chunk file {chunks / 'chunk_000001.npz'} cannot be used (not a readable "
+                    f"npz file: EOFError: No data left in file); moved it to "
+                    f"chunk_000001.npz.corrupt and computing its runs 5-9 again"]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["run_info"]["chunks_set_aside"][0]["runs"] == [5, 9]
+    assert (chunks / "chunk_000000.npz").read_bytes() == saved["chunk_000000.npz"]
+    assert (chunks / "chunk_000001.npz.corrupt").exists()
+
+
+def test_help_texts_state_each_default_once():
+    for name, mod in SCRIPTS.items():
+        parser = mod.build_parser()
+        text = parser.format_help()
+        assert "(default: None)" not in text, name
+        fmt = parser._get_formatter()
+        for action in parser._actions:
+            if action.help:
+                assert fmt._expand_help(action).count("(default") <= 1, (name, action.dest)
+
+
+def test_quick_benchmark_writes_no_file_by_default():
+    """bench.py --quick writes JSON only to --out; a full run defaults to the committed
+    benchmarks/results.json."""
+    spec = importlib.util.spec_from_file_location("bench", ROOT / "benchmarks" / "bench.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    assert bench.output_path(bench._parse(["--quick"])) is None
+    assert bench.output_path(bench._parse(["--quick", "--out", "q.json"])) == "q.json"
+    assert bench.output_path(bench._parse([])) == str(ROOT / "benchmarks" / "results.json")
