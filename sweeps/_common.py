@@ -148,16 +148,17 @@ def check_args(parser, args, extra=()):
 
 
 def start(args):
-    """Before any JAX work: set the CPU host-device count (with the XLA scheduler flag that
-    several host devices need), start jax.distributed if asked and check that every process
-    got the same options, enable x64 if asked, and select matplotlib's file-only backend.
-    Returns whether this is process 0."""
+    """Before any JAX work: set the CPU host-device count (with XLA's concurrency-optimized
+    scheduler off: with it, two host devices deadlocked on 2 cores, jaxvs/studies/engine.py),
+    start jax.distributed if asked and check that every process got the same options,
+    enable x64 if asked, and select matplotlib's file-only backend. Returns whether this is
+    process 0."""
     flags = os.environ.get("XLA_FLAGS", "")
     if args.host_devices > 1 and "xla_force_host_platform_device_count" not in flags:
         flags = f"{flags} --xla_force_host_platform_device_count={args.host_devices}".strip()
     if "xla_force_host_platform_device_count" in flags and (
             CPU_SCHEDULER_FLAG.split("=")[0] not in flags):
-        flags = f"{flags} {CPU_SCHEDULER_FLAG}"  # several host devices deadlock without it
+        flags = f"{flags} {CPU_SCHEDULER_FLAG}"  # fewer pool threads waiting: engine.py
     os.environ["XLA_FLAGS"] = flags
     import jax
 

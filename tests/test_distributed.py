@@ -105,17 +105,26 @@ def test_two_processes_write_what_one_process_writes(tmp_path):
         "chunk_000000.npz", "chunk_000001.npz"]
 
 
-def test_a_failure_on_process_0_stops_both_processes_with_its_message(tmp_path):
-    """A resume whose saved config differs: process 0 finds it, both processes stop at once
-    with the same message (not a Gloo error or a hang)."""
+@pytest.mark.parametrize("case", ["saved config differs", "different options"])
+def test_a_bad_input_stops_both_processes_with_one_message(tmp_path, case):
+    """A resume whose saved config differs (process 0 finds it) or processes started with
+    different options: both processes stop at once, exit 2, with the same message (not a
+    Gloo error or a hang)."""
     env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
     env.pop("XLA_FLAGS", None)
     out = tmp_path / "mc"
-    (out / "chunks").mkdir(parents=True)
-    (out / "study_config.json").write_text(json.dumps({"study": "monte_carlo", "seed": 99}))
+    if case == "saved config differs":
+        (out / "chunks").mkdir(parents=True)
+        (out / "study_config.json").write_text(json.dumps({"study": "monte_carlo", "seed": 9}))
+        extra = [["--resume"], ["--resume"]]
+        message = f"error: cannot resume in {out}: the saved study config differs in"
+    else:
+        extra = [[], ["--seed", "1"]]
+        message = ("error: the processes were started with different options; give every "
+                   "process the same options (only --process-id differs)")
     port = _free_port()
     procs = [subprocess.Popen(
-        [sys.executable, str(ROOT / "sweeps" / "monte_carlo.py"), *MC, *COMMON, "--resume",
+        [sys.executable, str(ROOT / "sweeps" / "monte_carlo.py"), *MC, *COMMON, *extra[i],
          "--out", str(out), "--distributed", "--coordinator", f"127.0.0.1:{port}",
          "--num-processes", "2", "--process-id", str(i)], cwd=ROOT, env=env,
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
@@ -128,8 +137,7 @@ def test_a_failure_on_process_0_stops_both_processes_with_its_message(tmp_path):
         for p in procs:
             if p.poll() is None:
                 os.killpg(p.pid, signal.SIGKILL)
-        pytest.fail("a config mismatch hung the processes")
+        pytest.fail(f"{case}: the processes hung")
     for p, o in zip(procs, outs):
         assert p.returncode == 2, o[-3000:]
-        assert f"error: cannot resume in {out}: the saved study config differs in" in o
-        assert "Traceback" not in o
+        assert message in o and "Traceback" not in o

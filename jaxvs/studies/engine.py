@@ -73,9 +73,10 @@ LANE = 8
 # that go round the devices (docs/bad_inputs.md); one device, or accelerators, run their
 # whole share in one call.
 CPU_CALL_MAX = 64
-# XLA:CPU flag that the sweep scripts set with several host devices: with XLA's
-# concurrency-optimized scheduler even 125-run SPMD shards hung (same pool); it costs nothing
-# measurable.
+# XLA:CPU flag that the sweep scripts also set with several host devices: with XLA's
+# concurrency-optimized scheduler on, even 2 x 125-run SPMD shards hung (the same pool);
+# with calls of CPU_CALL_MAX runs nothing hung with or without it, and it changed neither the
+# results nor the speed measurably.
 CPU_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
 
 
