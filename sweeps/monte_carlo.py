@@ -157,9 +157,10 @@ def _write(args, out, base, model, mc, res, failures, summary, worst, replay, bo
         if len(worst):
             sel = [replay.index(i) for i in worst]
             sub = jax.tree_util.tree_map(lambda a: a[np.asarray(sel)], trajs)
-            labels = [f"run {i}: ISE {m['ise'][i]:.3g}, "
-                      f"{jaxvs.describe_status(m['status'][i])} ({failures.classes[i]})"
-                      for i in worst]
+            labels = [f"run {i}: ISE {m['ise'][i]:.3g}" + (
+                "" if m["status"][i] == 0 else
+                f", {jaxvs.describe_status(m['status'][i])} at {m['t_fail'][i]:.3g} s "
+                f"({failures.classes[i]})") for i in worst]
             fig = study_plots.worst_runs_figure(
                 nominal, sub, labels,
                 obstacle=(np.asarray(base.obstacle.center), float(base.obstacle.r)))
