@@ -180,12 +180,15 @@ def start(args):
 
 
 def _same_options(args):
-    """Every process must run the same study: compare a checksum of the options (all but
-    --process-id) across processes; all of them stop with the same message if they differ."""
+    """Every process must run the same study: compare a checksum of the options across
+    processes (all but --process-id, --host-devices, whose default is the host's core count
+    and which the engine checks as equal device counts, and --no-progress); all of them stop
+    with the same message if they differ."""
     import numpy as np
     from jax.experimental import multihost_utils
 
-    opts = {k: v for k, v in sorted(vars(args).items()) if k != "process_id"}
+    local = ("process_id", "host_devices", "no_progress")
+    opts = {k: v for k, v in sorted(vars(args).items()) if k not in local}
     crc = np.array([zlib.crc32(repr(opts).encode()) & 0x7FFFFFFF], np.int32)
     all_crc = np.asarray(multihost_utils.process_allgather(crc, tiled=True))
     if len(set(all_crc.tolist())) > 1:
