@@ -1,7 +1,7 @@
 """The study engine: runs streamed in chunks through one compiled, vmapped simulator per
 device.
 
-A study is ``n_runs`` closed loops (SPEC §8), each a :class:`~jaxvs.Scenario` that is a pure
+A study is ``n_runs`` closed loops (docs/model.md §8), each a :class:`~jaxvs.Scenario` that is a pure
 function of its run index (``build(indices)``; keyed sampling, :mod:`jaxvs.uncertainty`). Runs
 are streamed in chunks of ``chunk`` scenarios. A chunk is split into equal slices, one per
 device of ``jax.devices()``; every slice holds a multiple of :data:`LANE` runs (the chunk is
