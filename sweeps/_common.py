@@ -18,7 +18,6 @@ import warnings
 import zlib
 
 SEED_MAX = 2**31 - 2  # seeds are uint32 PRNG keys; a study also uses seed + 1 (pixel noise)
-CPU_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"  # engine.py
 
 
 # --- argument types: checked while parsing, before anything else -----------------------------
@@ -119,7 +118,7 @@ def check_args(parser, args, extra=()):
     ``(bad, message)`` pairs of the script, then the distributed options. The rest of the
     scenario (e.g. a ``--dt`` too large for the filter poles) is :func:`scenario`'s."""
     import jaxvs
-    from jaxvs.scenario import validate_static
+    from jaxvs.validation import validate_static
 
     try:
         validate_static(jaxvs.Scenario(duration=args.duration, dt=args.dt, dtype=args.dtype))
@@ -148,17 +147,12 @@ def check_args(parser, args, extra=()):
 
 
 def start(args):
-    """Before any JAX work: set the CPU host-device count (with XLA's concurrency-optimized
-    scheduler off: with it, two host devices deadlocked on 2 cores, jaxvs/studies/engine.py),
-    start jax.distributed if asked and check that every process got the same options,
-    enable x64 if asked, and select matplotlib's file-only backend. Returns whether this is
-    process 0."""
+    """Before any JAX work: set the CPU host-device count, start jax.distributed if asked and
+    check that every process got the same options, enable x64 if asked, and select
+    matplotlib's file-only backend. Returns whether this is process 0."""
     flags = os.environ.get("XLA_FLAGS", "")
     if args.host_devices > 1 and "xla_force_host_platform_device_count" not in flags:
         flags = f"{flags} --xla_force_host_platform_device_count={args.host_devices}".strip()
-    if "xla_force_host_platform_device_count" in flags and (
-            CPU_SCHEDULER_FLAG.split("=")[0] not in flags):
-        flags = f"{flags} {CPU_SCHEDULER_FLAG}"  # fewer pool threads waiting: engine.py
     os.environ["XLA_FLAGS"] = flags
     import jax
 

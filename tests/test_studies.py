@@ -233,10 +233,8 @@ def test_diverging_run_is_flagged_and_isolated(full):
 def test_three_devices_equal_one_device(full, tmp_path):
     """3 host devices (a subprocess with XLA_FLAGS): chunks of 10 put 8 runs on device 0 and
     2 on device 1 (device 2 holds padding only and is not run), chunks of 4 use device 0
-    alone, and a chunk of 200 runs in 4 calls of 64 that go round the devices (several CPU
-    host devices run calls of at most CPU_CALL_MAX runs); every device runs the one-device
-    program, so the metrics are bitwise those of one device (here in one call of 200)."""
-    big = 200
+    alone; every device runs the one-device program, so the metrics are bitwise those of one
+    device."""
     script = textwrap.dedent(f"""
         import jax, numpy as np, sys
         jax.config.update("jax_enable_x64", True)  # as tests/conftest.py
@@ -245,33 +243,26 @@ def test_three_devices_equal_one_device(full, tmp_path):
         from jaxvs import studies
         assert jax.device_count() == 3, jax.devices()
         out = {{}}
-        for n, chunk, call in ((t.N, 10, 8), (t.N, 4, 8), ({big}, {big}, 64)):
-            r = studies.monte_carlo(t.base(), t.model(), n, seed=t.SEED, chunk=chunk,
+        for chunk in (10, 4):
+            r = studies.monte_carlo(t.base(), t.model(), t.N, seed=t.SEED, chunk=chunk,
                                     progress=False)[1]
-            assert r.timings["devices"] == 3 and r.timings["per_device_batch"] == call
+            assert r.timings["devices"] == 3 and r.timings["per_device_batch"] == 8
             out.update({{f"{{k}}_{{chunk}}": v for k, v in r.metrics.items()}})
         np.savez({str(tmp_path / 'three.npz')!r}, **out)
     """)
     env = dict(os.environ, JAX_PLATFORMS="cpu",
                XLA_FLAGS="--xla_force_host_platform_device_count=3")
     subprocess.run([sys.executable, "-c", script], check=True, env=env, cwd=ROOT, timeout=300)
-    ref = studies.monte_carlo(base(), model(), big, seed=SEED, chunk=big, progress=False)[1]
-    assert ref.timings["per_device_batch"] == big
     with np.load(tmp_path / "three.npz") as z:
         for chunk in (10, 4):
             assert_same(full.metrics, {k: z[f"{k}_{chunk}"] for k in full.metrics})
-        assert_same(ref.metrics, {k: z[f"{k}_{big}"] for k in full.metrics})
-    assert_same(full.metrics, {k: v[:N] for k, v in ref.metrics.items()})
 
 
-def test_call_size():
-    """Runs per call: the least multiple of LANE that holds a device's share; with several
-    CPU host devices at most CPU_CALL_MAX."""
-    eng = studies.engine
-    assert eng.call_size(1, 2) == 8 and eng.call_size(64, 2) == 32
-    assert eng.call_size(250, 2) == 128 and eng.call_size(250, 1) == 256
-    assert eng.call_size(250, 2, cpu_multi=True) == 64 == eng.call_size(200, 3, True)
-    assert eng.call_size(100, 2, cpu_multi=True) == 56
+def test_per_device_batch():
+    """Runs per device: the least multiple of LANE that holds a device's share."""
+    pdb = studies.engine.per_device_batch
+    assert pdb(1, 2) == 8 and pdb(64, 2) == 32
+    assert pdb(250, 2) == 128 and pdb(250, 1) == 256 and pdb(200, 3) == 72
 
 
 def test_reports_say_na_for_missing_values(full, tmp_path):

@@ -63,21 +63,6 @@ from ..scenario import Scenario
 # differently (the vector loop's remainder, measured for sizes 9, 10 and 12); multiples of 8
 # gave bitwise equal runs for every size and lane position tried (docs/bad_inputs.md).
 LANE = 8
-# Several CPU host devices running at once can deadlock in jaxlib's batched LAPACK kernels:
-# the traced validity check of a scenario (scenario.traced_validity) calls eigvalsh on the
-# batch, and for a large batch jaxlib splits that call over XLA's intra-op thread pool and
-# waits for the pieces from a thread of the same pool; with as many devices as cores, every
-# pool thread waits (measured on 2 cores: 2 devices x 128 runs per call hang in 5 of 5 tries,
-# gdb shows both pool threads in jax::ParallelBatchMap under lapack_ssyevd_ffi; 64, 72 and 96
-# never hung). So several CPU host devices run a chunk in calls of at most CPU_CALL_MAX runs
-# that go round the devices (docs/bad_inputs.md); one device, or accelerators, run their
-# whole share in one call.
-CPU_CALL_MAX = 64
-# XLA:CPU flag that the sweep scripts also set with several host devices: with XLA's
-# concurrency-optimized scheduler on, even 2 x 125-run SPMD shards hung (the same pool);
-# with calls of CPU_CALL_MAX runs nothing hung with or without it, and it changed neither the
-# results nor the speed measurably.
-CPU_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
 
 
 class StudyWarning(UserWarning):
@@ -253,14 +238,6 @@ def per_device_batch(n, n_devices):
     return LANE * max(1, -(-n // (n_devices * LANE)))
 
 
-def call_size(n, n_devices, cpu_multi=False):
-    """Runs per compiled call for a chunk of ``n`` runs: :func:`per_device_batch` (one call
-    per device), or with several CPU host devices in a process (``cpu_multi``) at most
-    :data:`CPU_CALL_MAX` (see there; the calls then go round the devices)."""
-    per = per_device_batch(n, n_devices)
-    return CPU_CALL_MAX if cpu_multi and per > CPU_CALL_MAX else per
-
-
 # --- chunk files -----------------------------------------------------------------------------
 
 def check_chunk(chunk):
@@ -402,7 +379,6 @@ def run_study(build, n_runs, *, chunk=256, config=None, out_dir=None, resume=Fal
     t_start = time.perf_counter()
     devices, local = _slots()
     n_dev = len(devices)
-    cpu_multi = len(local) > 1 and local[0][1].platform == "cpu"
     n_chunks = -(-n_runs // chunk)
     ranges = [np.arange(c * chunk, min((c + 1) * chunk, n_runs)) for c in range(n_chunks)]
 
@@ -435,47 +411,38 @@ def run_study(build, n_runs, *, chunk=256, config=None, out_dir=None, resume=Fal
     base_key = jax.random.PRNGKey(int(noise_seed)) if noisy else None
 
     def launch(c):
-        # Call j runs [j * size, (j + 1) * size) of the padded chunk on device slot
-        # j % n_dev; a call that holds padding only is not run.
         idx = ranges[c]
-        size = call_size(idx.size, n_dev, cpu_multi)
-        n_calls = -(-idx.size // size)
-        per_slot = -(-n_calls // n_dev)
-        batch = pad(build(idx), n_calls * size)
+        per = per_device_batch(idx.size, n_dev)
+        batch = pad(build(idx), per * n_dev)
         keys = None
         if noisy:
-            pidx = np.concatenate([idx, np.repeat(idx[:1], n_calls * size - idx.size)])
+            pidx = np.concatenate([idx, np.repeat(idx[:1], per * n_dev - idx.size)])
             keys = np.asarray(jax.vmap(lambda i: jax.random.fold_in(base_key, i))(pidx))
-        one = take(batch, np.arange(size))
-        mine = [(g, d, m * n_dev + g) for g, d in local for m in range(per_slot)]
-        work = [(g, d, j) for g, d, j in mine if j < n_calls]
-        exes, t_c = _programs(one, noisy, sorted({(g, d) for g, d, _ in work}))
+        one = take(batch, np.arange(per))
+        work = [(g, d) for g, d in local if g * per < idx.size]  # others hold padding only
+        exes, t_c = _programs(one, noisy, work)
         outs = {}
-        for g, d, j in work:
-            sl = np.arange(j * size, (j + 1) * size)
+        for g, d in work:
+            sl = np.arange(g * per, (g + 1) * per)
             x = jax.device_put(take(batch, sl), d)
             k = jax.device_put(keys[sl], d) if noisy else None
-            outs[j] = exes[g](x, k)
+            outs[g] = exes[g](x, k)
         r = np.asarray(batch.obstacle.r)[:idx.size]
-        shapes = _out_shapes(one, noisy) if len(work) < len(mine) else None
-        return (outs, [j for _, _, j in mine], per_slot, shapes, r), t_c, n_calls * size
+        shapes = _out_shapes(one, noisy) if len(work) < len(local) else None
+        return (outs, shapes, r), t_c, min(n_dev, -(-idx.size // per)) * per
 
     def finish(c, launched):
-        outs, calls, per_slot, shapes, r = launched
+        outs, shapes, r = launched
         parts = []
-        for j in calls:  # (local slot, m) order
-            if j in outs:
-                parts.append(_host(outs[j]))
+        for g, _ in local:
+            if g in outs:
+                parts.append(_host(outs[g]))
             else:  # not run: a placeholder of the right shape, cut off below
                 parts.append(jax.tree_util.tree_map(lambda a: np.zeros(a.shape, a.dtype),
                                                     shapes))
         m = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *parts)
         if jax.process_count() > 1:
             m = multihost_utils.process_allgather(m, tiled=True)
-        # (slot, m, run) -> call order j = m * n_dev + slot
-        m = jax.tree_util.tree_map(
-            lambda a: np.swapaxes(a.reshape(n_dev, per_slot, -1, *a.shape[1:]), 0, 1)
-            .reshape(-1, *a.shape[1:]), m)
         n = ranges[c].size
         res = {k: np.asarray(getattr(m, k))[:n] for k in METRIC_NAMES}
         res["obstacle_r"] = r
@@ -518,7 +485,7 @@ def run_study(build, n_runs, *, chunk=256, config=None, out_dir=None, resume=Fal
                    runs_computed=int(n_new), runs_simulated=int(simulated),
                    runs_per_s=n_new / t_run if t_run > 0 else None,
                    devices=n_dev, processes=jax.process_count(),
-                   per_device_batch=call_size(min(chunk, n_runs), n_dev, cpu_multi),
+                   per_device_batch=per_device_batch(min(chunk, n_runs), n_dev),
                    total_s=time.perf_counter() - t_start)
     return StudyResult(metrics=metrics, complete=complete, n_runs=int(n_runs), config=config,
                        timings=timings, chunks_loaded=int(done.sum()), chunks_run=len(todo),
