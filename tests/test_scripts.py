@@ -165,13 +165,13 @@ CASES = [
     ("grid axis twice", "gain_grid", GG + ["--axis", "K=1,2", "--axis", "K=3"],
      "gain_grid.py: error: argument --axis: axis K given twice"),
     ("grid axes set one entry", "gain_grid", GG + ["--axis", "K=1", "--axis", "K[0]=2"],
-     "gain_grid.py: error: argument --axis: gain axes 'K' and 'K[0]' set the same entry"),
+     "gain_grid.py: error: argument --axis: grid axes 'K' and 'K[0]' set the same entry"),
     ("grid axis without range", "gain_grid", GG + ["--axis", "K"],
      "gain_grid.py: error: argument --axis: must be NAME=RANGE, got 'K'"),
     ("grid empty range", "gain_grid", GG + ["--axis", "K=log:1:10:0"],
      "gain_grid.py: error: argument --axis: empty range 'log:1:10:0'"),
     ("grid non-finite value", "gain_grid", GG + ["--axis", "K=nan"],
-     "gain_grid.py: error: argument --axis: gain axis 'K' has non-finite values: [nan]"),
+     "gain_grid.py: error: argument --axis: grid axis 'K' has non-finite values: [nan]"),
     ("grid invalid point", "gain_grid", GG + ["--axis", "K=0,100"],
      "error: --axis: grid point 0 {'K': 0.0}: gains.K must be positive "
      "definite (eigenvalues of its symmetric part > 0), got min eigenvalue 0"),
@@ -194,11 +194,12 @@ CASES = [
     # gain tuning
     ("tune unknown gain", "tune_gains", TG + ["--tune", "Kp"],
      "error: --tune 'Kp': unknown gain name 'Kp'; tunable gains are Lambda, K, Gamma, L, Mm, "
-     "Bb, Kk"),
+     "Bb, Kk, b0, b1"),
     ("tune gain twice", "tune_gains", TG + ["--tune", "Lambda,Lambda"],
      "error: --tune 'Lambda,Lambda': tune names a gain twice: ['Lambda', 'Lambda']"),
     ("tune nothing", "tune_gains", TG + ["--tune", ""],
-     "error: --tune '': tune must name at least one gain of Lambda, K, Gamma, L, Mm, Bb, Kk"),
+     "error: --tune '': tune must name at least one gain of Lambda, K, Gamma, L, Mm, Bb, Kk, "
+     "b0, b1"),
     ("tune spread 120", "tune_gains", TG + ["--spread", "120"],
      "tune_gains.py: error: argument --spread: must be a number <= 99, got '120'"),
     ("tune spread -5", "tune_gains", TG + ["--spread", "-5"],
