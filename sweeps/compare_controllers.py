@@ -19,7 +19,9 @@ slowest speed without an obstacle pass.
 One study (jaxvs.studies.run_study) per static structure, each resumable in its own
 subfolder of --out: ideal-adaptive-family (the four parameter presets in one compiled
 program), ideal-ibvs, realistic-adaptive-family, realistic-ibvs. Failed runs are re-run at
-dt/F (--check-step, with the same pixel noise) and classed (jaxvs.studies.failures).
+dt/F (--check-step, pixel noise keyed as in the study) and classed
+(jaxvs.studies.failures). With --distributed every process runs every study and step check;
+process 0 alone writes.
 
 Writes into --out: summary.json ("controllers": per controller, per setting, per speed:
 ISE and max error after the transient (median, p95), min clearance (min, median), peak
@@ -39,15 +41,14 @@ import dataclasses
 import json
 import math
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import (add_common_args, fail, require_complete, script_errors,  # noqa: E402
-                     start)
+from _common import (add_common_args, check_args, fail, integer, prepare_out,  # noqa: E402
+                     require_complete, script_errors, start)
 
 CONTROLLERS = ("adaptive", "known_dynamics", "fixed_model", "no_sigma_mod", "ibvs")
 # The static structures: the four parameter presets share one compiled program.
@@ -136,8 +137,9 @@ class Comparison:
 
 # --- options ------------------------------------------------------------------------------
 
-def parse(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+def build_parser():
+    p = argparse.ArgumentParser(prog="compare_controllers.py",
+                                description=__doc__.split("\n\n")[0],
                                 epilog=__doc__.split("\n\n", 1)[1],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     add_common_args(p, default_out="results/compare_controllers", default_chunk=200)
@@ -147,7 +149,7 @@ def parse(argv=None):
             a.help = (f"simulated time per run, s (default: {DEFAULT_DURATION:g} s, so that "
                       f"the slowest default speed, 0.25 rad/s, also passes the obstacle's "
                       f"r-zone, at 20-24 s; the paper's runs are 20 s)")
-    p.add_argument("--runs", type=int, default=16,
+    p.add_argument("--runs", type=integer(1), default=16,
                    help="plants of the Monte Carlo sample (runs per controller, speed and "
                         "setting) (default: %(default)s)")
     p.add_argument("--speeds", default=",".join(f"{w:g}" for w in DEFAULT_SPEEDS),
@@ -164,7 +166,14 @@ def parse(argv=None):
                         "gains.L=diag:0.5 (one value, broadcast, or one per component; diag: "
                         "sets a square matrix's diagonal); repeatable; to check an "
                         "explanation by switching its cause off")
-    return p.parse_args(argv)
+    return p
+
+
+def parse(argv=None):
+    p = build_parser()
+    args = p.parse_args(argv)
+    check_args(p, args)  # --duration/--dt, the distributed options
+    return args
 
 
 def _names(text, allowed, what):
@@ -230,26 +239,8 @@ def _override(text, settings):
 
 
 def check_options(args):
-    """Everything that needs no JAX: exit 2 on the first bad option."""
-    if args.runs < 1:
-        fail(f"--runs must be >= 1, got {args.runs}")
-    if args.chunk < 1:
-        fail(f"--chunk must be >= 1, got {args.chunk}")
-    if args.check_step != 0 and args.check_step < 2:
-        fail(f"--check-step must be 0 (off) or an integer >= 2, got {args.check_step}")
-    if not (math.isfinite(args.duration) and args.duration > 0):
-        fail(f"--duration must be a finite number > 0 (s), got {args.duration}")
-    if not (math.isfinite(args.dt) and args.dt > 0):
-        fail(f"--dt must be a finite number > 0 (s), got {args.dt}")
-    if not (math.isfinite(args.zone_margin) and args.zone_margin >= 0):
-        fail(f"--zone-margin must be >= 0 (m), got {args.zone_margin}")
-    if args.max_chunks is not None and args.max_chunks < 0:
-        fail(f"--max-chunks must be >= 0, got {args.max_chunks}")
-    if args.resume and args.overwrite:
-        fail("--resume and --overwrite exclude each other")
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        fail(f"--out {out} exists and is not a folder")
+    """The lists and overrides (the other options are checked while parsing): exit 2 on the
+    first bad one, before any JAX work."""
     args.speed_list = _speeds(args.speeds)
     args.controller_list = _names(args.controllers, CONTROLLERS, "controllers")
     args.setting_list = _names(args.settings, SETTINGS, "settings")
@@ -288,18 +279,20 @@ def make_studies(args):
 
 
 def chunk_of(n_runs, max_chunk):
-    """Equal chunks of at most ``max_chunk`` runs (the engine pads every chunk to one
-    compiled size, so an unequal last chunk would compute padding)."""
+    """Equal chunks of at most ``max_chunk`` runs (a smaller last chunk could need another
+    compiled batch size)."""
     return -(-n_runs // -(-n_runs // max_chunk))
 
 
 def check_before_running(args, plan):
-    """Validate every batch (and the step-check scenario) and the output folders before any
-    simulation; exit 2 with the reason."""
-    from jaxvs._io import _jsonable
+    """Validate every batch (and the step-check scenario) on every process, and the output
+    folders on process 0 (told to every process), before any simulation; a bad one raises
+    with the reason (exit 2)."""
+    from jaxvs._io import _jsonable, check_out_dir
     from jaxvs.batching import validate_batch
+    from jaxvs.errors import StudyError
+    from jaxvs.studies import numerics, on_main
 
-    out = Path(args.out)
     for name, st in plan:
         chunk = chunk_of(st.n_runs, args.chunk)
         for s in range(0, st.n_runs, chunk):
@@ -310,100 +303,40 @@ def check_before_running(args, plan):
                 validate_batch(st.build(np.arange(min(st.n_runs, chunk))).replace(
                     dt=args.dt / args.check_step))
             except ValueError as exc:
-                fail(f"--check-step {args.check_step}: the re-check at dt/{args.check_step} "
-                     f"is not a valid scenario ({name}): {exc}")
-        folder = out / name
-        if folder.exists() and not folder.is_dir():
-            fail(f"{folder} exists and is not a folder")
-        chunks = list((folder / "chunks").glob("chunk_*.npz")) if folder.is_dir() else []
-        cfg_path = folder / "study_config.json"
-        if args.resume and cfg_path.exists():
-            want = _jsonable({**st.config(), "n_runs": st.n_runs, "chunk": chunk})
-            saved = json.loads(cfg_path.read_text())
-            if saved != want:
-                diff = sorted(k for k in set(saved) | set(want) if saved.get(k) != want.get(k))
-                fail(f"cannot resume in {folder}: the saved study config differs in {diff}; "
-                     f"use the same settings or another --out")
-        elif chunks and not args.overwrite:
-            fail(f"{folder} already holds {len(chunks)} chunk files of a study; pass "
-                 f"--resume to continue it or --overwrite to start over")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=out, prefix=".write-test."):
-            pass
-    except OSError as exc:
-        fail(f"--out {out} is not a writable folder: {exc}")
+                raise StudyError(f"--check-step {args.check_step}: the re-check at "
+                                 f"dt/{args.check_step} is not a valid scenario ({name}): "
+                                 f"{exc}") from exc
 
+    def folders():
+        out = Path(args.out)
+        for name, st in plan:
+            folder = check_out_dir(out / name, "--out")
+            chunks = list((folder / "chunks").glob("chunk_*.npz"))
+            cfg_path = folder / "study_config.json"
+            if args.resume and cfg_path.exists():
+                want = _jsonable({**st.config(), "n_runs": st.n_runs,  # as run_study saves it
+                                  "chunk": chunk_of(st.n_runs, args.chunk),
+                                  "numerics": numerics()})
+                try:
+                    saved = json.loads(cfg_path.read_text())
+                except (OSError, ValueError) as exc:
+                    raise StudyError(f"cannot resume in {folder}: {cfg_path} is unreadable "
+                                     f"({exc}); use another --out, or --overwrite to start "
+                                     f"over") from exc
+                if saved != want:
+                    diff = (sorted(k for k in set(saved) | set(want)
+                                   if saved.get(k) != want.get(k))
+                            if isinstance(saved, dict) else ["(all)"])
+                    raise StudyError(f"cannot resume in {folder}: the saved study config "
+                                     f"differs in {diff}; use the same settings or another "
+                                     f"--out")
+            elif chunks and not args.overwrite:
+                raise StudyError(f"{folder} already holds {len(chunks)} chunk files of a "
+                                 f"study; pass --resume to continue it or --overwrite to "
+                                 f"start over")
+        return None, {}
 
-# --- the step check with the study's own noise -------------------------------------------
-
-_RERUN = {}
-
-
-def rerun(build, runs, *, noise_seed, chunk, progress=False, desc="re-run"):
-    """Metrics ``{name: (len(runs),)}`` of study runs ``runs`` built by ``build`` (indices
-    into the study), pixel noise keyed by the run's own index exactly as ``run_study`` keys it
-    (``fold_in(PRNGKey(noise_seed), i)``).
-
-    The engine's ``step_check`` keys the re-run by the position in ``runs`` instead, so a
-    noisy run would be re-checked with other noise; this helper keeps it. Sharded over this
-    process's devices (jit of a vmap, batch axis split)."""
-    import jax
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
-    from tqdm.auto import tqdm
-
-    from jaxvs.batching import pad
-    from jaxvs.rollout import METRIC_NAMES, simulate
-
-    runs = np.asarray(runs, np.int64).reshape(-1)
-    devices = jax.local_devices()
-    n_dev = len(devices)
-    size = max(2, -(-min(chunk, runs.size) // n_dev)) * n_dev
-    mesh = Mesh(np.array(devices), ("batch",))
-    shard = NamedSharding(mesh, PartitionSpec("batch"))
-    out = {k: [] for k in METRIC_NAMES}
-    key0 = jax.random.PRNGKey(int(noise_seed))
-    bar = tqdm(total=runs.size, unit="run", desc=desc, disable=not progress)
-    for s in range(0, runs.size, size):
-        idx = runs[s:s + size]
-        batch = pad(build(idx), size)
-        noisy = bool(np.any(np.asarray(batch.sensor.pixel_noise) > 0))
-        if noisy not in _RERUN:
-            f = lambda sc, k: simulate(sc, save_every=0, key=k).metrics  # noqa: E731
-            _RERUN[noisy] = jax.jit(jax.vmap(f, in_axes=(0, 0 if noisy else None)))
-        pidx = np.concatenate([idx, np.repeat(idx[:1], size - idx.size)])
-        keys = (jax.device_put(np.asarray(jax.vmap(lambda i: jax.random.fold_in(key0, i))(pidx)),
-                               shard) if noisy else None)
-        m = _RERUN[noisy](jax.device_put(batch, shard), keys)
-        for k in METRIC_NAMES:
-            out[k].append(np.asarray(getattr(m, k))[:idx.size])
-        bar.update(idx.size)
-    bar.close()
-    return {k: np.concatenate(v) for k, v in out.items()}
-
-
-def classify_failures(study, res, factor, chunk, progress):
-    """:func:`jaxvs.studies.check_failures`, with the re-run at ``dt / factor`` keyed as the
-    study (:func:`rerun`)."""
-    from jaxvs import studies
-    from jaxvs.studies.failures import NOT_RUN
-
-    f0 = studies.check_failures(study, res, factor=0)
-    if not factor:
-        return f0
-    status = np.asarray(res.metrics["status"])
-    failed = np.flatnonzero(status != 0)
-    if failed.size == 0:
-        return dataclasses.replace(f0, factor=int(factor))
-    fine = dataclasses.replace(study, base=study.base.replace(dt=study.base.dt / factor))
-    m = rerun(fine.build, failed, noise_seed=study.seed + 1, chunk=chunk, progress=progress,
-              desc=f"step check dt/{factor}")
-    fine_status = np.full(status.shape, NOT_RUN, np.int64)
-    fine_status[failed] = m["status"]
-    reach = np.where(np.isnan(f0.reach_margin), np.inf, f0.reach_margin)
-    classes = studies.classify(status, f0.started_in_zone, reach, fine_status)
-    return dataclasses.replace(f0, classes=classes, factor=int(factor), checked=failed,
-                               fine=m)
+    on_main(folders)
 
 
 # --- reports ------------------------------------------------------------------------------
@@ -481,9 +414,9 @@ def main(argv=None):
     from jaxvs.uncertainty import get_field
 
     t0 = time.perf_counter()
-    out = Path(args.out)
     with script_errors(args):
         plan = make_studies(args)
+        out = prepare_out(args)
         check_before_running(args, plan)
         results = {}
         budget = args.max_chunks
@@ -496,20 +429,26 @@ def main(argv=None):
             if budget is not None:
                 budget = max(0, budget - res.chunks_run)
             results[name] = res
-    for res in results.values():
-        require_complete(res)
+        for res in results.values():
+            require_complete(res)
+        # Every process takes part in the step checks (studies over every device); process 0
+        # alone writes. The re-runs at dt/F draw the pixel noise of the study's own runs.
+        t1 = time.perf_counter()
+        checks = {name: studies.check_failures(st, results[name], factor=args.check_step,
+                                               chunk=args.chunk,
+                                               progress=not args.no_progress and is_main)
+                  for name, st in plan}
+        t_check = time.perf_counter() - t1
     if not is_main:
         return 0
 
-    t1 = time.perf_counter()
     controllers = {c: {"description": _description(c)} for c in args.controller_list}
     table = {}
     studies_info = {}
     for name, st in plan:
         res = results[name]
         m = res.metrics
-        failures = classify_failures(st, res, args.check_step, args.chunk,
-                                     not args.no_progress)
+        failures = checks[name]
         c, s, j = st.decode(np.arange(st.n_runs))
         for ci, ctrl in enumerate(st.controllers):
             per = controllers[ctrl].setdefault(st.setting, {})
@@ -533,7 +472,6 @@ def main(argv=None):
                               "step_checked_runs": int(failures.checked.size),
                               "timings": {**res.timings, "chunks_loaded": res.chunks_loaded,
                                           "chunks_run": res.chunks_run}}
-    t_check = time.perf_counter() - t1
     # Rows in the order setting, controller, speed, plant (as the studies run them).
     rows = {k: np.concatenate(v) for k, v in table.items()}
     order = np.lexsort((rows["run"], rows["speed"],

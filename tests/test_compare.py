@@ -1,6 +1,6 @@
 """sweeps/compare_controllers.py: the five controllers x speeds x settings over one plant
 sample, resumable, its step check keyed by the study's own noise, bad options refused before
-any simulation.
+any simulation with a message naming the option.
 
 One tiny comparison (2 plants, 2 speeds, 1 s runs) is run once for the module; the other
 tests reuse its folder and its compiled programs."""
@@ -112,19 +112,30 @@ def test_resume_loads_every_study_and_a_rerun_without_it_is_refused(tiny, monkey
     assert exc.value.code == 2
 
 
-def test_step_check_rerun_keeps_the_study_noise(tiny):
-    """rerun() of runs [3, 1] of the realistic IBVS study at the study's own step reproduces
-    them (pixel noise keyed by the study's run index); another noise seed does not."""
+def test_step_check_keys_the_study_noise(tiny):
+    """The step check re-runs chosen runs of a study with their own pixel noise (run_study's
+    noise_index, as studies.step_check passes it): runs [3, 1] of the realistic IBVS study,
+    re-run so at the study's own step, are its runs bit for bit; keyed by their position
+    instead, run 3 draws run 0's noise and differs."""
     st = dict(cc.make_studies(cc_args(TINY)))["realistic-ibvs"]
-    rows = [r for r in _rows(tiny) if r["study"] == "realistic-ibvs"]
-    ise = {int(r["study_run"]): float(r["ise"]) for r in rows}
-    status = {int(r["study_run"]): int(r["status"]) for r in rows}
+    with np.load(tiny / "realistic-ibvs" / "chunks" / "chunk_000000.npz") as z:
+        assert list(z["indices"]) == list(range(st.n_runs))
+        saved = {k: z[k] for k in z.files}
     runs = np.array([3, 1])
-    m = cc.rerun(st.build, runs, noise_seed=st.seed + 1, chunk=4)
-    np.testing.assert_array_equal(m["status"], [status[3], status[1]])
-    np.testing.assert_allclose(m["ise"], [ise[3], ise[1]], rtol=1e-5)
-    other = cc.rerun(st.build, runs, noise_seed=st.seed + 8, chunk=4)
-    assert np.abs(other["ise"] / m["ise"] - 1).max() > 1e-4
+
+    def again(noise_index):
+        return studies.run_study(lambda idx: st.build(runs[np.asarray(idx)]), runs.size,
+                                 chunk=4, noise_seed=st.seed + 1, noise_index=noise_index,
+                                 progress=False).metrics
+
+    m = again(runs)
+    for k in studies.METRIC_NAMES:
+        np.testing.assert_array_equal(m[k], saved[k][runs], err_msg=k)
+    other = again(None)
+    assert other["ise"][0] != m["ise"][0] and other["ise"][1] == m["ise"][1]
+    with pytest.raises(studies.StudyError, match="noise_index must be 2 integers"):
+        studies.run_study(lambda idx: st.build(runs[np.asarray(idx)]), 2,
+                          noise_seed=1, noise_index=[3.0, 1.0], progress=False)
 
 
 BAD = [
@@ -148,7 +159,6 @@ def test_bad_options_exit_2_before_any_simulation(bad, tmp_path, monkeypatch):
         raise AssertionError("a simulation started")
 
     monkeypatch.setattr(studies, "run_study", boom)
-    monkeypatch.setattr(cc, "rerun", boom)
     with pytest.raises(SystemExit) as exc:
         cc.main([*TINY, "--out", str(tmp_path / "o"), *bad])
     assert exc.value.code == 2

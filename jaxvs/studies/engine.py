@@ -343,8 +343,8 @@ def _host(tree):
 
 
 def run_study(build, n_runs, *, chunk=256, config=None, out_dir=None, resume=False,
-              overwrite=False, max_chunks=None, noise_seed=None, progress=True,
-              desc="runs") -> StudyResult:
+              overwrite=False, max_chunks=None, noise_seed=None, noise_index=None,
+              progress=True, desc="runs") -> StudyResult:
     """Stream runs ``0 … n_runs-1`` through the vmapped simulator on every device.
 
     Every chunk is built and validated, and ``out_dir`` checked, before anything is compiled.
@@ -361,6 +361,10 @@ def run_study(build, n_runs, *, chunk=256, config=None, out_dir=None, resume=Fal
       max_chunks: stop after running this many new chunks (an interruption, for tests).
       noise_seed: run ``i`` draws pixel noise from ``fold_in(PRNGKey(noise_seed), i)``;
         needed only when a run has ``sensor.pixel_noise > 0``.
+      noise_index: integers ``(n_runs,)``: run ``i`` draws its noise from
+        ``fold_in(PRNGKey(noise_seed), noise_index[i])`` instead (a re-run of chosen runs of
+        a study with the study's own noise: ``build(idx)`` builds study runs
+        ``noise_index[idx]``).
       progress: show a progress bar (process 0 only).
       desc: label of the progress bar.
 
@@ -376,6 +380,11 @@ def run_study(build, n_runs, *, chunk=256, config=None, out_dir=None, resume=Fal
     if resume and overwrite:
         raise StudyError("resume and overwrite exclude each other: resume continues the study "
                          "in out_dir, overwrite discards it")
+    if noise_index is not None:
+        noise_index = np.asarray(noise_index)
+        if noise_index.shape != (n_runs,) or not np.issubdtype(noise_index.dtype, np.integer):
+            raise StudyError(f"noise_index must be {n_runs} integers (one per run), got shape "
+                             f"{noise_index.shape} of {noise_index.dtype}")
     t_start = time.perf_counter()
     devices, local = _slots()
     n_dev = len(devices)
@@ -417,6 +426,8 @@ def run_study(build, n_runs, *, chunk=256, config=None, out_dir=None, resume=Fal
         keys = None
         if noisy:
             pidx = np.concatenate([idx, np.repeat(idx[:1], per * n_dev - idx.size)])
+            if noise_index is not None:
+                pidx = noise_index[pidx]
             keys = np.asarray(jax.vmap(lambda i: jax.random.fold_in(base_key, i))(pidx))
         one = take(batch, np.arange(per))
         work = [(g, d) for g, d in local if g * per < idx.size]  # others hold padding only

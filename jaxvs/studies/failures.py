@@ -37,8 +37,11 @@ NOT_RUN = -1  # fine_status of a run that was not re-run
 def step_check(study, runs, *, factor=4, chunk=256, progress=False):
     """Re-run runs ``runs`` of a study (a :class:`~jaxvs.studies.MonteCarlo` or
     :class:`~jaxvs.studies.GainGrid`: anything with ``base``, ``seed`` and ``build``) with
-    the step ``dt / factor``. Returns their metrics ``{name: (len(runs),)}`` (``None`` for
-    no runs)."""
+    the step ``dt / factor``, pixel noise keyed by the run's index in the study as there
+    (noise seed ``seed + 1``: a camera frame gets the study's noise; a continuous loop draws
+    per step, so ``dt / F`` draws other samples). A study over every device and process:
+    every process must call it. Returns their metrics ``{name: (len(runs),)}`` (``None`` for no
+    runs)."""
     _check_factor(factor)
     runs = np.asarray(runs, np.int64).reshape(-1)
     if runs.size == 0:
@@ -46,7 +49,7 @@ def step_check(study, runs, *, factor=4, chunk=256, progress=False):
     fine = dataclasses.replace(study, base=study.base.replace(dt=study.base.dt / factor))
     res = run_study(lambda idx: fine.build(runs[np.asarray(idx)]), runs.size, chunk=chunk,
                     config={"step_check": factor}, noise_seed=study.seed + 1,
-                    progress=progress, desc=f"step check dt/{factor}")
+                    noise_index=runs, progress=progress, desc=f"step check dt/{factor}")
     return res.metrics
 
 
