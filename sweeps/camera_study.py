@@ -43,8 +43,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import (add_common_args, fail, require_complete, script_errors,  # noqa: E402
-                     start, study_options)
+from _common import (add_common_args, check_args, fail, integer, nonnegative,  # noqa: E402
+                     positive, prepare_out, require_complete, script_errors, start,
+                     study_options)
 
 AXES = ("sensor.frame_rate", "sensor.latency")
 
@@ -61,12 +62,12 @@ def _floats(text, what):
     return v
 
 
-def parse(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+def build_parser():
+    p = argparse.ArgumentParser(prog="camera_study.py", description=__doc__.split("\n\n")[0],
                                 epilog=__doc__.split("\n\n", 1)[1],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     add_common_args(p, default_out="results/camera_study", default_chunk=192)
-    p.add_argument("--runs", type=int, default=64,
+    p.add_argument("--runs", type=integer(1), default=64,
                    help="Monte Carlo samples per grid point (the same at every point) "
                         "(default: 64)")
     p.add_argument("--frame-rates", default="1000,200,100,50,25",
@@ -76,14 +77,14 @@ def parse(argv=None):
     p.add_argument("--grid", choices=("cross", "product"), default="cross",
                    help="cross: frame rates at zero latency and latencies at --latency-rate; "
                         "product: every pair (default: cross)")
-    p.add_argument("--latency-rate", type=float, default=50.0,
+    p.add_argument("--latency-rate", type=positive, default=50.0,
                    help="frame rate of the latency sweep, Hz (default: 50)")
     p.add_argument("--hardware", choices=("ideal", "realistic"), default="realistic",
                    help="the rest of realistic_scenario(), or the paper's ideal loop with only "
                         "the camera timing changed (default: realistic)")
-    p.add_argument("--control-period", type=float, default=1e-3,
+    p.add_argument("--control-period", type=positive, default=1e-3,
                    help="digital controller period, s; a multiple of --dt (default: 1e-3)")
-    p.add_argument("--pixel-noise", type=float, default=None,
+    p.add_argument("--pixel-noise", type=nonnegative, default=None,
                    help="image noise, px std per frame (default: the hardware's, 0.5 px "
                         "realistic, 0 ideal)")
     p.add_argument("--model", choices=("plant", "default"), default="plant",
@@ -91,12 +92,19 @@ def parse(argv=None):
                         "tip payload uniform [0, 1] kg) or default (jaxvs.studies."
                         "default_model: also theta_hat0, q0, path, obstacle, camera) "
                         "(default: plant)")
-    p.add_argument("--spread", type=float, default=1.0,
+    p.add_argument("--spread", type=nonnegative, default=1.0,
                    help="scale every spread of the sample (default: 1)")
     p.add_argument("--gains", type=Path, default=None,
                    help="JSON file of gains to use instead of the paper's ({name: value or "
                         "diagonal}, e.g. tuned_gains.json of sweeps/tune_realistic.py)")
-    return p.parse_args(argv)
+    return p
+
+
+def parse(argv=None):
+    p = build_parser()
+    args = p.parse_args(argv)
+    check_args(p, args)  # --duration/--dt, the distributed options
+    return args
 
 
 def grid_points(frame_rates, latencies, grid, latency_rate):
@@ -367,14 +375,6 @@ def main(argv=None):
     args = parse(argv)
     frame_rates = _floats(args.frame_rates, "frame-rates")
     latencies_ms = _floats(args.latencies, "latencies")
-    if args.runs < 1:
-        fail("--runs must be >= 1")
-    if not (args.control_period > 0 and math.isfinite(args.control_period)):
-        fail(f"--control-period must be > 0 s, got {args.control_period:g}")
-    if args.pixel_noise is not None and not args.pixel_noise >= 0:
-        fail(f"--pixel-noise must be >= 0 px, got {args.pixel_noise:g}")
-    if args.spread < 0:
-        fail("--spread must be >= 0")
     check_timing(frame_rates + [args.latency_rate], latencies_ms, args.control_period)
     is_main = start(args)
 
@@ -388,19 +388,21 @@ def main(argv=None):
         base = build_base(args, fb)
         model = sample_model(args.model, args.spread)
         axes = {AXES[0]: f, AXES[1]: lat}
+        out = prepare_out(args)
         grid, res = studies.gain_grid(base, axes, mode="zip", model=model, mc_runs=args.runs,
                                       **study_options(args))
+        require_complete(res)
         # The nominal plant at every point (the same compiled program as the sample's).
         nominal_grid = studies.GainGrid(base, axes, mode="zip")
         nominal = studies.run_study(nominal_grid.build, nominal_grid.n_runs, chunk=args.chunk,
                                     noise_seed=args.seed + 1, progress=False, desc="nominal")
-    require_complete(res)
+        # Every process takes part in the step check (a study over every device); process 0
+        # alone writes.
+        failures = studies.check_failures(grid, res, factor=args.check_step, chunk=args.chunk,
+                                          progress=not args.no_progress and is_main)
     if not is_main:
         return 0
 
-    out = Path(args.out)
-    failures = studies.check_failures(grid, res, factor=args.check_step, chunk=args.chunk,
-                                      progress=not args.no_progress)
     rows = point_rows(grid, res, nominal.metrics, failures)
     write_text(out / "camera_study.csv", studies.table_csv(rows_csv(rows)))
     runs = studies.runs_table(res, failures=failures)
