@@ -125,10 +125,11 @@ def check_args(parser, args, extra=()):
     except jaxvs.ScenarioError as exc:
         parser.error(f"argument --duration/--dt: {exc}")
     problems = list(extra)
-    if not args.distributed:
-        given = [o for o, v in (("--coordinator", args.coordinator),
-                                ("--num-processes", args.num_processes),
-                                ("--process-id", args.process_id)) if v is not None]
+    if not args.distributed:  # (a script without the distributed options has none given)
+        given = [o for o, v in (("--coordinator", getattr(args, "coordinator", None)),
+                                ("--num-processes", getattr(args, "num_processes", None)),
+                                ("--process-id", getattr(args, "process_id", None)))
+                 if v is not None]
         problems.append((bool(given), f"{', '.join(given)} "
                                       f"{'needs' if len(given) == 1 else 'need'} --distributed"))
     else:

@@ -45,7 +45,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import fail, script_errors, start  # noqa: E402
+from _common import (SEED_MAX, check_args, integer, nonnegative, number,  # noqa: E402
+                     positive, prepare_out, script_errors, seed, start)
 
 PRESETS = ("paper", "realistic")
 PLOT_METRICS = ("ise", "max_err", "min_clearance", "effort", "param_error", "failed",
@@ -53,22 +54,23 @@ PLOT_METRICS = ("ise", "max_err", "min_clearance", "effort", "param_error", "fai
 FRICTION_PERCENT = 50.0
 
 
-def parse(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+def build_parser():
+    p = argparse.ArgumentParser(prog="sensitivity.py", description=__doc__.split("\n\n")[0],
                                 epilog=__doc__.split("\n\n", 1)[1],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="results/sensitivity",
-                   help="output directory (default: %(default)s)")
-    p.add_argument("--seed", type=int, default=0,
-                   help="seed of the Sobol' design, the bootstrap, the Monte Carlo sample and "
-                        "the pixel noise (default: 0)")
-    p.add_argument("--runs", type=int, default=128,
+                   help="output folder, created if needed; must be writable "
+                        "(default: %(default)s)")
+    p.add_argument("--seed", type=seed, default=0,
+                   help=f"seed of the Sobol' design, the bootstrap, the Monte Carlo sample and "
+                        f"the pixel noise, 0 to {SEED_MAX} (default: 0)")
+    p.add_argument("--runs", type=integer(2), default=128,
                    help="Sobol' base samples n, a power of two: n (d + 2) runs per preset; "
                         "also the size of the gradient sample (default: %(default)s)")
-    p.add_argument("--duration", type=float, default=8.0,
+    p.add_argument("--duration", type=positive, default=8.0,
                    help="simulated time per run, s (default: 8 s, the first obstacle pass "
                         "and the start of the second lap; the paper runs 20 s)")
-    p.add_argument("--dt", type=float, default=1e-3, help="RK4 step, s (default: 1e-3)")
+    p.add_argument("--dt", type=positive, default=1e-3, help="RK4 step, s (default: 1e-3)")
     p.add_argument("--dtype", choices=("float32", "float64"), default="float32",
                    help="simulation precision (default: float32)")
     p.add_argument("--design", choices=("random", "lhs", "sobol"), default="sobol",
@@ -86,62 +88,54 @@ def parse(argv=None):
     p.add_argument("--free-starts", action="store_true",
                    help="Sobol' runs start as drawn, also inside the obstacle's r-zone (default: "
                         "starts kept outside it, as in the Monte Carlo studies)")
-    p.add_argument("--spread", type=float, default=1.0,
+    p.add_argument("--spread", type=nonnegative, default=1.0,
                    help="scale every spread of the uncertainty models (default: 1)")
-    p.add_argument("--confidence", type=float, default=0.95,
+    p.add_argument("--confidence", type=number(0, strict=True), default=0.95,
                    help="confidence level of the bootstrap intervals (default: 0.95)")
-    p.add_argument("--resamples", type=int, default=999,
+    p.add_argument("--resamples", type=integer(2), default=999,
                    help="bootstrap resamples (default: 999)")
-    p.add_argument("--chunk", type=int, default=128,
+    p.add_argument("--chunk", type=integer(1), default=128,
                    help="runs per compiled call of the Sobol' runs (default: %(default)s)")
-    p.add_argument("--jac-chunk", type=int, default=64,
+    p.add_argument("--jac-chunk", type=integer(1), default=64,
                    help="runs per compiled call of the gradient runs (default: %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
-    p.add_argument("--host-devices", type=int, default=os.cpu_count() or 1, metavar="N",
+    p.add_argument("--host-devices", type=integer(1), default=os.cpu_count() or 1, metavar="N",
                    help="on a CPU, split the batch over N host devices (ignored on "
                         "accelerators and when XLA_FLAGS sets the count) (default: the number "
                         "of cores, %(default)s)")
-    p.set_defaults(distributed=False)
+    p.set_defaults(distributed=False)  # one process (start() reads it)
+    return p
+
+
+def parse(argv=None):
+    p = build_parser()
     args = p.parse_args(argv)
     args.presets = PRESETS if args.preset == "both" else (args.preset,)
+    check_args(p, args, _problems(args))
     return args
 
 
-def check_args(args):
-    """Every option and the output folder, before anything is simulated (exit 2)."""
+def _problems(args):
+    """The checks across options (``(bad, message)``, for ``_common.check_args``); parses
+    --realistic-filter into ``args.filter``."""
     n = args.runs
-    if n < 2 or n & (n - 1):
-        fail(f"--runs must be a power of two >= 2 (Sobol' balance), got {n}")
-    for name in ("duration", "dt"):
-        v = getattr(args, name)
-        if not np.isfinite(v) or v <= 0:
-            fail(f"--{name} must be a positive number of seconds, got {v}")
-    if not 0 < args.confidence < 1:
-        fail(f"--confidence must lie in (0, 1), got {args.confidence}")
-    if args.resamples < 2:
-        fail(f"--resamples must be >= 2, got {args.resamples}")
-    if args.chunk < 1 or args.jac_chunk < 1:
-        fail("--chunk and --jac-chunk must be >= 1")
-    if not np.isfinite(args.spread) or args.spread < 0:
-        fail(f"--spread must be a finite number >= 0, got {args.spread}")
+    problems = [(n & (n - 1) != 0,
+                 f"argument --runs: must be a power of two >= 2 (Sobol' balance), got {n}"),
+                (args.confidence >= 1,
+                 f"argument --confidence: must lie in (0, 1), got {args.confidence:g}")]
+    args.filter = None
     try:
         b0, b1 = (float(v) for v in args.realistic_filter.split(","))
     except ValueError:
-        fail(f"--realistic-filter must be B0,B1 (two numbers), got {args.realistic_filter!r}")
-    if not (np.isfinite(b0) and np.isfinite(b1) and b0 > 0 and b1 > 0):
-        fail(f"--realistic-filter gains must be positive, got {args.realistic_filter!r}")
-    args.filter = (b0, b1)
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        fail(f"--out {out} exists and is not a directory")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / f".write_test_{os.getpid()}"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as exc:
-        fail(f"--out {out} is not a writable directory: {exc}")
+        problems.append((True, f"argument --realistic-filter: must be B0,B1 (two numbers), "
+                               f"got {args.realistic_filter!r}"))
+    else:
+        problems.append((not (np.isfinite(b0) and np.isfinite(b1) and b0 > 0 and b1 > 0),
+                         f"argument --realistic-filter: the gains must be positive finite "
+                         f"numbers, got {args.realistic_filter!r}"))
+        args.filter = (b0, b1)
+    return problems
 
 
 def setups(args):
@@ -153,6 +147,10 @@ def setups(args):
     common = dict(duration=args.duration, dt=args.dt, dtype=args.dtype)
     out = {}
     for name in args.presets:
+        try:  # the options' scenario of each preset, validated (named by the options)
+            (jaxvs.paper_scenario if name == "paper" else jaxvs.realistic_scenario)(**common)
+        except jaxvs.ScenarioError as exc:
+            raise jaxvs.ScenarioError(f"--duration/--dt ({name} preset): {exc}") from exc
         model = studies.default_model(args.spread)
         if name == "paper":
             base = jaxvs.paper_scenario(**common)
@@ -318,9 +316,6 @@ def gradient_figure(loc, idx, title, metrics=PLOT_METRICS):
 
 def main(argv=None):
     args = parse(argv)
-    check_args(args)
-    if args.host_devices < 1:
-        fail("--host-devices must be >= 1")
     start(args)
 
     import jaxvs
@@ -332,7 +327,7 @@ def main(argv=None):
         for name, (base, model, _) in presets.items():
             with_design(model, args.design, args.runs).sample(base, args.seed,
                                                               np.arange(min(args.runs, 2)))
-        out = Path(args.out)
+        out = prepare_out(args)
         blocks, files = {}, ["summary.json"]
         try:
             for name, (base, model, text) in presets.items():

@@ -21,14 +21,15 @@ and theory_envelopes.png.
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import SEED_MAX, fail, integer, number, seed  # noqa: E402
 
 DT = 1e-3
 K_VALUES = (50.0, 100.0, 200.0, 400.0)          # N m s/rad, K = k I (paper: 100)
@@ -43,58 +44,51 @@ SCALING_HORIZON = 3.5
 CHUNK = 64
 
 
-def parse(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+def build_parser():
+    p = argparse.ArgumentParser(prog="theory_check.py", description=__doc__.split("\n\n")[0],
                                 epilog=__doc__.split("\n\n", 1)[1],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="results/theory_check",
-                   help="output directory (default: %(default)s)")
-    p.add_argument("--seed", type=int, default=0, help="PRNG seed of the plant sample "
-                   "(default: 0)")
-    p.add_argument("--runs", type=int, default=192,
+                   help="output folder, created if needed; must be writable "
+                        "(default: %(default)s)")
+    p.add_argument("--seed", type=seed, default=0,
+                   help=f"PRNG seed of the plant sample, 0 to {SEED_MAX} (default: %(default)s)")
+    p.add_argument("--runs", type=integer(1, 100_000), default=192,
                    help="plants in the Monte Carlo sample, simulated at every sweep point "
                         "(default: %(default)s)")
-    p.add_argument("--duration", type=float, default=20.0,
-                   help="simulated time per run, s, a whole number of 1 ms steps, > 4 "
-                        "(default: %(default)s)")
-    p.add_argument("--save-every", type=int, default=10,
+    p.add_argument("--duration", type=number(4.0, strict=True), default=20.0,
+                   help="simulated time per run, s, a whole number of 1 ms steps, > 4 (past "
+                        "the 2 s transient, with a late window) (default: %(default)g)")
+    p.add_argument("--save-every", type=integer(1), default=10,
                    help="save (and analyse) every k-th state (default: %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    return p.parse_args(argv)
+    return p
 
 
-def fail(msg, code=2):
-    print(f"error: {msg}", file=sys.stderr)
-    raise SystemExit(code)
-
-
-def check_args(a):
-    """Every option and the output folder, before anything is simulated."""
-    if not 1 <= a.runs <= 100_000:
-        fail(f"--runs must be an integer in [1, 100000], got {a.runs}")
-    if not 0 <= a.seed < 2 ** 31:
-        fail(f"--seed must lie in [0, 2**31), got {a.seed}")
-    if not (math.isfinite(a.duration) and a.duration > 4.0):
-        fail(f"--duration must be a finite number of seconds > 4 (past the 2 s transient, "
-             f"with a late window), got {a.duration}")
+def parse(argv=None):
+    """The options, checked together (exit 2) before any JAX work."""
+    p = build_parser()
+    a = p.parse_args(argv)
     n = round(a.duration / DT)
     if abs(n * DT - a.duration) > 1e-9 * a.duration:
-        fail(f"--duration must be a whole number of {DT * 1e3:g} ms steps, got {a.duration}")
-    if a.save_every < 1:
-        fail(f"--save-every must be >= 1, got {a.save_every}")
+        p.error(f"argument --duration: must be a whole number of {DT * 1e3:g} ms steps, got "
+                f"{a.duration:g}")
     if n // a.save_every < 40:
-        fail(f"--save-every {a.save_every} leaves {n // a.save_every} saved samples over "
-             f"{a.duration} s; at least 40 are needed (a late window of >= 10)")
-    out = Path(a.out)
-    if out.exists() and not out.is_dir():
-        fail(f"--out {out} exists and is not a directory")
+        p.error(f"argument --save-every: {a.save_every} leaves {n // a.save_every} saved "
+                f"samples over {a.duration:g} s; at least 40 are needed (a late window of "
+                f">= 10)")
+    return a
+
+
+def check_out(a):
+    """The output folder (created, writable), before anything is simulated."""
+    from jaxvs._io import check_out_dir
+    from jaxvs.errors import StudyError
+
     try:
-        out.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=out, prefix=".write-test-"):
-            pass
-    except OSError as exc:
-        fail(f"--out {out} is not a writable directory: {exc}")
-    return out
+        return check_out_dir(a.out, "--out")
+    except StudyError as exc:
+        fail(str(exc))
 
 
 def sweep_points():
@@ -205,7 +199,7 @@ def identity_scaling(jaxvs, theory):
 
 def main(argv=None):
     args = parse(argv)
-    out = check_args(args)
+    out = check_out(args)
     t_start = time.perf_counter()
 
     import jax

@@ -38,6 +38,9 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import SEED_MAX, integer, nonnegative, number, positive, seed  # noqa: E402
+
 DIAGNOSES = ("realistic (reference)", "camera every tick (1 kHz, latency 20 ms)",
              "latency 0 (50 Hz)", "no pixel noise, no quantisation", "no torque limits",
              "no friction", "velocity filter poles at -50 rad/s (b0 2500, b1 100)",
@@ -48,51 +51,55 @@ def _floats(text, what, p):
     try:
         v = [float(x) for x in text.split(",") if x.strip()]
     except ValueError:
-        p.error(f"--{what} must be comma-separated numbers, got {text!r}")
+        p.error(f"argument --{what}: must be comma-separated numbers, got {text!r}")
     if not v or not all(math.isfinite(x) and x > 0 for x in v):
-        p.error(f"--{what} must be positive numbers, got {text!r}")
+        p.error(f"argument --{what}: must be positive finite numbers, got {text!r}")
     return v
 
 
-def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+def build_parser():
+    p = argparse.ArgumentParser(prog="tune_realistic.py", description=__doc__.split("\n\n")[0],
                                 epilog=__doc__.split("\n\n", 1)[1],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=Path("results/tune_realistic"),
-                   help="output folder (default: %(default)s)")
-    p.add_argument("--seed", type=int, default=0,
-                   help="seed of the training plants; their noise uses seed + 1 (default: 0)")
-    p.add_argument("--heldout-seed", type=int, default=None,
+                   help="output folder, created if needed; must be writable "
+                        "(default: %(default)s)")
+    p.add_argument("--seed", type=seed, default=0,
+                   help=f"seed of the training plants, 0 to {SEED_MAX}; their noise uses seed "
+                        f"+ 1 (default: 0)")
+    p.add_argument("--heldout-seed", type=seed, default=None,
                    help="seed of the held-out plants; their noise uses it + 1 (default: seed + "
                         "1000)")
     p.add_argument("--horizons", default="1.5,6",
                    help="tuning stages: simulated seconds per run in each (default: %(default)s)")
-    p.add_argument("--iters", type=int, default=40,
+    p.add_argument("--iters", type=integer(1), default=40,
                    help="gradient steps per stage (default: %(default)s)")
-    p.add_argument("--batch", type=int, default=4,
+    p.add_argument("--batch", type=integer(1), default=4,
                    help="training plants per gradient step (default: %(default)s)")
-    p.add_argument("--heldout", type=int, default=16, help="held-out plants (default: 16)")
-    p.add_argument("--spread", type=float, default=20.0,
-                   help="plant uncertainty, percent (uniform on m1, m2, lc1, lc2, I1, I2) "
-                        "(default: %(default)s)")
+    p.add_argument("--heldout", type=integer(1), default=16,
+                   help="held-out plants (default: 16)")
+    p.add_argument("--spread", type=number(0, hi=99.0), default=20.0,
+                   help="plant uncertainty, percent, 0 to 99 (uniform on m1, m2, lc1, lc2, I1, "
+                        "I2) (default: %(default)s)")
     p.add_argument("--tune", default="b0,b1,Lambda,K,Mm,Bb,Kk",
                    help="gains to tune (default: %(default)s)")
-    p.add_argument("--lr", type=float, default=0.1,
+    p.add_argument("--lr", type=positive, default=0.1,
                    help="peak learning rate, log-gain units (default: %(default)s)")
     p.add_argument("--schedule", default="cosine",
                    choices=("cosine", "warmup_cosine", "constant"))
-    p.add_argument("--clip", type=float, default=1.0, help="global gradient-norm clip")
+    p.add_argument("--clip", type=positive, default=1.0, help="global gradient-norm clip")
     p.add_argument("--mode", default="auto", choices=("auto", "reverse", "forward"),
                    help="gradient mode; auto: forward while batch x tuned scalars <= 192")
-    p.add_argument("--checkpoint-every", type=int, default=250,
+    p.add_argument("--checkpoint-every", type=integer(0), default=250,
                    help="remat chunk (ticks) for reverse mode")
-    p.add_argument("--w-ise", type=float, default=1e-3, help="weight of ISE, 1/(px² s)")
-    p.add_argument("--w-effort", type=float, default=1e-3,
+    p.add_argument("--w-ise", type=nonnegative, default=1e-3, help="weight of ISE, 1/(px² s)")
+    p.add_argument("--w-effort", type=nonnegative, default=1e-3,
                    help="weight of effort, 1/(N² m² s)")
-    p.add_argument("--w-zone", type=float, default=1e5, help="weight of r-zone penalty, 1/(m² s)")
-    p.add_argument("--eval-duration", type=float, default=20.0,
+    p.add_argument("--w-zone", type=nonnegative, default=1e5,
+                   help="weight of r-zone penalty, 1/(m² s)")
+    p.add_argument("--eval-duration", type=positive, default=20.0,
                    help="seconds of the held-out and nominal runs (default: the paper's 20)")
-    p.add_argument("--save-every", type=int, default=10,
+    p.add_argument("--save-every", type=integer(1), default=10,
                    help="trajectory decimation of the nominal runs, ticks (default: 10)")
     p.add_argument("--slow-filter", default="2500,100", metavar="B0,B1",
                    help="also evaluate the paper's gains with only the velocity filter changed "
@@ -101,25 +108,26 @@ def parse_args(argv=None):
     p.add_argument("--no-diagnose", action="store_true",
                    help="skip the runs that switch one hardware effect off at a time")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def parse_args(argv=None):
+    p = build_parser()
     args = p.parse_args(argv)
     args.horizon_list = _floats(args.horizons, "horizons", p)
     args.slow = None
     if args.slow_filter.strip().lower() != "none":
         args.slow = _floats(args.slow_filter, "slow-filter", p)
         if len(args.slow) != 2:
-            p.error(f"--slow-filter must be B0,B1 or none, got {args.slow_filter!r}")
-    for name in ("iters", "batch", "heldout", "save_every"):
-        if getattr(args, name) < 1:
-            p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    for name in ("lr", "clip", "eval_duration"):
-        if not getattr(args, name) > 0:
-            p.error(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
-    if not args.spread >= 0:
-        p.error(f"--spread must be >= 0, got {args.spread}")
+            p.error(f"argument --slow-filter: must be B0,B1 or none, got "
+                    f"{args.slow_filter!r}")
     if args.heldout_seed is None:
         args.heldout_seed = args.seed + 1000
+        if args.heldout_seed > SEED_MAX:
+            p.error(f"argument --heldout-seed: --seed + 1000 is above {SEED_MAX}; give "
+                    f"--heldout-seed")
     if args.heldout_seed == args.seed:
-        p.error("--heldout-seed must differ from --seed (held-out plants)")
+        p.error("argument --heldout-seed: must differ from --seed (held-out plants)")
     return args
 
 
@@ -281,8 +289,9 @@ def main(argv=None):
     from tqdm.auto import tqdm
 
     import jaxvs
-    from jaxvs._io import run_info, savefig, write_json, write_text
+    from jaxvs._io import check_out_dir, run_info, savefig, write_json, write_text
     from jaxvs.batching import concat, take
+    from jaxvs.errors import TuningError
     from jaxvs.studies import simulate_runs
     from jaxvs.tuning import Objective, parametrize, plant_batch, tune
 
@@ -290,15 +299,27 @@ def main(argv=None):
     # Everything is checked before anything compiles: the stage and evaluation scenarios,
     # the parametrisation (bounds, starting values) and the objectives.
     try:
+        check_out_dir(args.out, "--out")
         base = jaxvs.realistic_scenario(dtype=args.dtype)
-        for h in args.horizon_list + [args.eval_duration]:
-            jaxvs.validate(base.replace(duration=float(h)))
+        for opt, hs in (("--horizons", args.horizon_list), ("--eval-duration",
+                                                            [args.eval_duration])):
+            for h in hs:
+                try:
+                    jaxvs.validate(base.replace(duration=float(h)))
+                except jaxvs.ScenarioError as exc:
+                    raise jaxvs.ScenarioError(f"{opt} {h:g}: {exc}") from exc
         evalb = base.replace(duration=float(args.eval_duration))
         if args.slow is not None:
-            jaxvs.validate(base.replace(gains=base.gains.replace(b0=args.slow[0],
-                                                                 b1=args.slow[1])))
-        parametrization = parametrize(args.tune, base, dtype=np.float64 if args.dtype ==
-                                      "float64" else np.float32)
+            try:
+                jaxvs.validate(base.replace(gains=base.gains.replace(b0=args.slow[0],
+                                                                     b1=args.slow[1])))
+            except jaxvs.ScenarioError as exc:
+                raise jaxvs.ScenarioError(f"--slow-filter {args.slow_filter}: {exc}") from exc
+        try:
+            parametrization = parametrize(args.tune, base, dtype=np.float64 if args.dtype ==
+                                          "float64" else np.float32)
+        except jaxvs.JaxvsError as exc:
+            raise TuningError(f"--tune {args.tune!r}: {exc}") from exc
         objectives = [Objective(w_ise=args.w_ise, w_effort=args.w_effort, w_zone=args.w_zone,
                                 horizon=float(h), checkpoint_every=args.checkpoint_every,
                                 noise_seed=args.seed + 1).check() for h in args.horizon_list]

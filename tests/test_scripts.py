@@ -10,6 +10,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import sys
 import tempfile
 import warnings
 from pathlib import Path
@@ -28,11 +29,14 @@ ROOT = Path(__file__).resolve().parents[1]
 def _load(name):
     spec = importlib.util.spec_from_file_location(f"sweep_{name}", ROOT / "sweeps" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up
     spec.loader.exec_module(mod)
     return mod
 
 
-SCRIPTS = {name: _load(name) for name in ("monte_carlo", "gain_grid", "tune_gains")}
+SCRIPTS = {name: _load(name) for name in ("monte_carlo", "gain_grid", "tune_gains",
+                                          "camera_study", "compare_controllers",
+                                          "theory_check", "sensitivity", "tune_realistic")}
 
 
 @pytest.fixture(autouse=True)
@@ -248,6 +252,71 @@ CASES = [
      "error: --out RO: the folder is not writable (Permission denied)"),
     ("tune docs is a file", "tune_gains", TG + ["--docs", "FILE"],
      "error: --docs FILE: exists and is not a folder"),
+    # the other sweep scripts: the shared option types and checks, --out before any study
+    ("camera runs 0", "camera_study", MC + ["--runs", "0"],
+     "camera_study.py: error: argument --runs: must be an integer >= 1, got '0'"),
+    ("camera pixel-noise -1", "camera_study", MC + ["--pixel-noise", "-1"],
+     "camera_study.py: error: argument --pixel-noise: must be a number >= 0, got '-1'"),
+    ("camera control-period nan", "camera_study", MC + ["--control-period", "nan"],
+     "camera_study.py: error: argument --control-period: must be a finite number, got 'nan'"),
+    ("camera latency-rate 0", "camera_study", MC + ["--latency-rate", "0"],
+     "camera_study.py: error: argument --latency-rate: must be a number > 0, got '0'"),
+    ("camera 30 Hz frames", "camera_study", MC + ["--frame-rates", "50,30"],
+     "error: frame rate 30 Hz: its period 1/30 s = 33.33 ms is not a whole number of control "
+     "periods (1 ms); use 30.303 Hz (33 ms frames), or a --control-period that divides it"),
+    ("camera duration not whole steps", "camera_study", MC + ["--duration", "0.0015"],
+     "camera_study.py: error: argument --duration/--dt: duration must be a whole number of "
+     "steps (>= 1) of dt=0.001, got duration=0.0015"),
+    ("camera out is a file", "camera_study", ["--host-devices", "1", "--out", "FILE"],
+     "error: --out FILE: exists and is not a folder"),
+    ("compare runs 0", "compare_controllers", MC + ["--runs", "0"],
+     "compare_controllers.py: error: argument --runs: must be an integer >= 1, got '0'"),
+    ("compare check-step 1", "compare_controllers", MC + ["--check-step", "1"],
+     "compare_controllers.py: error: argument --check-step: must be an integer >= 2 or 0, "
+     "got '1'"),
+    ("compare speeds 0,1", "compare_controllers", MC + ["--speeds", "0,1"],
+     "error: --speeds must be finite numbers > 0 (rad/s), got '0,1'"),
+    ("compare num-processes without distributed", "compare_controllers",
+     MC + ["--num-processes", "2"],
+     "compare_controllers.py: error: --num-processes needs --distributed"),
+    ("compare out is a file", "compare_controllers", ["--host-devices", "1", "--out", "FILE"],
+     "error: --out FILE: exists and is not a folder"),
+    ("compare out read-only", "compare_controllers", ["--host-devices", "1", "--out", "RO"],
+     "error: --out RO: the folder is not writable (Permission denied)"),
+    ("theory runs 0", "theory_check", TG + ["--runs", "0"],
+     "theory_check.py: error: argument --runs: must be an integer in [1, 100000], got '0'"),
+    ("theory duration 3", "theory_check", TG + ["--duration", "3"],
+     "theory_check.py: error: argument --duration: must be a number > 4, got '3'"),
+    ("theory save-every 1000", "theory_check", TG + ["--save-every", "1000"],
+     "theory_check.py: error: argument --save-every: 1000 leaves 20 saved samples over 20 s; "
+     "at least 40 are needed (a late window of >= 10)"),
+    ("theory out is a file", "theory_check", ["--out", "FILE"],
+     "error: --out FILE: exists and is not a folder"),
+    ("sensitivity runs 3", "sensitivity", MC + ["--runs", "3"],
+     "sensitivity.py: error: argument --runs: must be a power of two >= 2 (Sobol' balance), "
+     "got 3"),
+    ("sensitivity confidence 1", "sensitivity", MC + ["--confidence", "1"],
+     "sensitivity.py: error: argument --confidence: must lie in (0, 1), got 1"),
+    ("sensitivity dt no divisor of the control period", "sensitivity", MC + ["--dt", "0.0004"],
+     "error: --duration/--dt (realistic preset): control_period=0.001 s must be a whole "
+     "multiple of dt=0.0004 s and divide duration=8.0 s"),
+    ("sensitivity out is a file", "sensitivity", ["--host-devices", "1", "--out", "FILE"],
+     "error: --out FILE: exists and is not a folder"),
+    ("tune_realistic spread 120", "tune_realistic", TG + ["--spread", "120"],
+     "tune_realistic.py: error: argument --spread: must be a number <= 99, got '120'"),
+    ("tune_realistic horizons not numbers", "tune_realistic", TG + ["--horizons", "1.5,x"],
+     "tune_realistic.py: error: argument --horizons: must be comma-separated numbers, got "
+     "'1.5,x'"),
+    ("tune_realistic horizon not whole steps", "tune_realistic", TG + ["--horizons", "1.0005"],
+     "error: --horizons 1.0005: duration must be a whole number of steps (>= 1) of dt=0.001, "
+     "got duration=1.0005"),
+    ("tune_realistic unknown gain", "tune_realistic", TG + ["--tune", "Kp"],
+     "error: --tune 'Kp': unknown gain name 'Kp'; tunable gains are Lambda, K, Gamma, L, Mm, "
+     "Bb, Kk, b0, b1"),
+    ("tune_realistic out is a file", "tune_realistic", ["--out", "FILE"],
+     "error: --out FILE: exists and is not a folder"),
+    ("tune_realistic out read-only", "tune_realistic", ["--out", "RO"],
+     "error: --out RO: the folder is not writable (Permission denied)"),
     # jaxvs paper (jaxvs/cli.py)
     ("paper dt 0", "jaxvs", ["paper", "--out", "OUT", "--dt", "0"],
      "jaxvs: error: --dt must be a positive finite number of seconds, got 0"),

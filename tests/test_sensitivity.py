@@ -262,4 +262,4 @@ def test_script_refuses_a_file_as_output_folder(tmp_path, capsys):
     f.write_text("")
     with pytest.raises(SystemExit) as e:
         load_script().main(["--out", str(f)])
-    assert e.value.code == 2 and "not a directory" in capsys.readouterr().err
+    assert e.value.code == 2 and "exists and is not a folder" in capsys.readouterr().err
