@@ -1,15 +1,15 @@
 """The study engine: runs streamed in chunks through one compiled, vmapped simulator per
 device.
 
-A study is ``n_runs`` closed loops (docs/model.md §8), each a :class:`~jaxvs.Scenario` that is a pure
-function of its run index (``build(indices)``; keyed sampling, :mod:`jaxvs.uncertainty`). Runs
-are streamed in chunks of ``chunk`` scenarios. A chunk is split into equal slices, one per
-device of ``jax.devices()``; every slice holds a multiple of :data:`LANE` runs (the chunk is
-padded to ``n_devices * LANE * ceil(n / (n_devices * LANE))`` runs, no more) and is placed on
-its device (:class:`jax.sharding.SingleDeviceSharding`) and run by that device's compiled
-``jit(vmap(simulate))``, all devices at once (asynchronous dispatch). Only the summary
-:class:`~jaxvs.Metrics` of a run are kept, so memory is bounded by the chunk, not the study.
-Compiled programs are cached by batch structure, shapes and device.
+A study is ``n_runs`` closed loops (docs/model.md §8), each a :class:`~jaxvs.Scenario` that is
+a pure function of its run index (``build(indices)``; keyed sampling,
+:mod:`jaxvs.uncertainty`). Runs are streamed in chunks of ``chunk`` scenarios. A chunk is
+split into equal slices, one per device of ``jax.devices()``; every slice holds a multiple of
+:data:`LANE` runs (the chunk is padded to ``n_devices * LANE * ceil(n / (n_devices * LANE))``
+runs, no more) and is placed on its device (:class:`jax.sharding.SingleDeviceSharding`) and
+run by that device's compiled ``jit(vmap(simulate))``, all devices at once (asynchronous
+dispatch). Only the summary :class:`~jaxvs.Metrics` of a run are kept, so memory is bounded by
+the chunk, not the study. Compiled programs are cached by batch structure, shapes and device.
 
 Determinism (docs/bad_inputs.md): every device runs the one-device program, never an SPMD
 partition of it, and a run's lane in a vector of :data:`LANE` runs does not change its
