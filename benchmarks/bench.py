@@ -24,6 +24,7 @@ sets no flags.
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import sys
 import time
@@ -102,7 +103,7 @@ def forward_fn(devices=None):
         mesh = Mesh(np.array(devices), ("batch",))
         f = jax.shard_map(f, mesh=mesh, in_specs=P("batch"), out_specs=P("batch"),
                           check_vma=False)
-    return jax.jit(f)
+    return jax.jit(f, compiler_options={} if _FORM["previous"] else jaxvs.compiler_options())
 
 
 def compile_timed(f, *args):
@@ -352,10 +353,11 @@ def gradient_cost(quick, reps):
         return jnp.mean(jax.vmap(one)(payload))
 
     x = jnp.log(jnp.array([15.0, 15.0, 100.0, 100.0], jnp.float32))
-    modes = [("forward (value)", jax.jit(lambda v: objective(v, 0))),
-             ("reverse, checkpoint_every=0", jax.jit(jax.grad(lambda v: objective(v, 0)))),
-             (f"reverse, checkpoint_every={c}", jax.jit(jax.grad(lambda v: objective(v, c)))),
-             ("forward mode (jacfwd)", jax.jit(jax.jacfwd(lambda v: objective(v, 0))))]
+    jit = functools.partial(jax.jit, compiler_options=jaxvs.compiler_options())
+    modes = [("forward (value)", jit(lambda v: objective(v, 0))),
+             ("reverse, checkpoint_every=0", jit(jax.grad(lambda v: objective(v, 0)))),
+             (f"reverse, checkpoint_every={c}", jit(jax.grad(lambda v: objective(v, c)))),
+             ("forward mode (jacfwd)", jit(jax.jacfwd(lambda v: objective(v, 0))))]
     if quick:  # reverse mode compiles in ~20 s; the quick run checks forward mode only
         modes = [modes[0], modes[3]]
     out, rows, results = [], [], {}
@@ -409,7 +411,7 @@ def realistic_rows(quick, reps, host_devices):
             f = jax.shard_map(f, mesh=Mesh(np.array(devices), ("batch",)),
                               in_specs=(P("batch"), P("batch")), out_specs=P("batch"),
                               check_vma=False)
-        return jax.jit(f)
+        return jax.jit(f, compiler_options=jaxvs.compiler_options())
 
     forms = [("1 device", None)]
     if host_devices and len(host_devices) > 1 and b % len(host_devices) == 0:
@@ -444,7 +446,8 @@ def realistic_rows(quick, reps, host_devices):
 
     x = jnp.log(jnp.array([100.0, 100.0], jnp.float32))
     grad_rows = []
-    for name, f in (("forward (value)", jax.jit(ise)), ("jacfwd, 2 tangents", jax.jit(
+    jit = functools.partial(jax.jit, compiler_options=jaxvs.compiler_options())
+    for name, f in (("forward (value)", jit(ise)), ("jacfwd, 2 tangents", jit(
             jax.jacfwd(ise)))):
         comp, tc = compile_timed(f, x)
         tr, val = best_time(comp, x, reps=reps)
@@ -480,13 +483,16 @@ def scaling(quick, reps):
 
 # --- this form against the previous one ------------------------------------------------------
 
-PREVIOUS_FORM = "fusion points as conditionals, jnp.sin/cos in float32, no batch tiles"
+PREVIOUS_FORM = ("fusion points as conditionals, jnp.sin/cos in float32, no batch tiles, "
+                 "XLA's default vector width")
+_FORM = {"previous": False}
 
 
 def use_form(previous):
     """Switch jaxvs between this form of the compiled step and the previous one (the same
     equations; ``benchmarks/README.md``, "what was tried"), and drop compiled programs."""
     from jaxvs import _fusion, fastmath, rollout
+    _FORM["previous"] = previous
     _fusion.FORM = "cond" if previous else "reduce"
     fastmath.FORM = "jnp" if previous else "poly"
     rollout.TILE = 1 << 62 if previous else _TILE

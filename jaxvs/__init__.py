@@ -24,6 +24,7 @@ from .rollout import Rollout as Rollout
 from .status import Status as Status
 from .status import describe_status as describe_status
 from .rollout import simulate as simulate
+from ._fusion import compiler_options as compiler_options
 from .scenario import Scenario as Scenario
 from .errors import JaxvsError as JaxvsError
 from .errors import ScenarioError as ScenarioError

@@ -82,3 +82,13 @@ def materialize(values, t):
     leaves, treedef = jax.tree_util.tree_flatten(values)
     leaves = [jnp.asarray(a) for a in leaves]
     return jax.tree_util.tree_unflatten(treedef, _one_kernel(leaves, jnp.asarray(t)))
+
+
+def compiler_options() -> dict:
+    """XLA options for programs that run the closed loop: on a CPU, 512-bit vectors
+    (``xla_cpu_prefer_vector_width``; XLA's default is 256), which vectorise the loop's
+    kernels over 16 float32 runs and change no result bit (``tests/test_fastpath.py``,
+    ``benchmarks/README.md``); nothing elsewhere. Pass them to ``jax.jit(f,
+    compiler_options=jaxvs.compiler_options())``; the studies, the tuner and ``jaxvs paper``
+    do."""
+    return {"xla_cpu_prefer_vector_width": 512} if jax.default_backend() == "cpu" else {}

@@ -96,13 +96,14 @@ def _paper(args) -> int:
     from . import __version__
     from ._io import run_info, write_json, write_npz
     from .plots import paper_figures
+    from ._fusion import compiler_options
     from .rollout import METRIC_NAMES, TRAJECTORY_FIELDS, simulate
     from .scenario import scenario_to_dict
     from .status import describe_status
 
     t0 = time.perf_counter()
     compiled = jax.jit(simulate, static_argnames=("save_every",)).lower(
-        sc, save_every=args.save_every).compile()
+        sc, save_every=args.save_every).compile(compiler_options=compiler_options())
     t1 = time.perf_counter()
     ro = jax.block_until_ready(compiled(sc))
     t2 = time.perf_counter()

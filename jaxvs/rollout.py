@@ -157,7 +157,7 @@ def simulate(scenario: Scenario, *, save_every: int = 1, key=None, checkpoint_ev
 # same code whatever the batch size, so its numbers do not depend on it. On other platforms,
 # and under differentiation (the tangent rule is the plain batched loop), nothing changes.
 
-TILE = 256
+TILE = 512
 
 
 @functools.lru_cache(maxsize=None)

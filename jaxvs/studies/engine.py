@@ -55,6 +55,7 @@ from .._io import _jsonable, check_out_dir, write_json, write_npz
 from ..batching import broadcast, pad, take, validate_batch
 from ..errors import StudyError
 from ..rollout import METRIC_NAMES
+from .._fusion import compiler_options
 from ..rollout import simulate
 from ..scenario import Scenario
 
@@ -196,7 +197,8 @@ def _specs(batch, noisy, device=None):
 
 
 def _fn(noisy):
-    return jax.jit(jax.vmap(_metrics_of, in_axes=(0, 0 if noisy else None)))
+    return jax.jit(jax.vmap(_metrics_of, in_axes=(0, 0 if noisy else None)),
+                   compiler_options=compiler_options())
 
 
 def _signature(batch, noisy):
@@ -540,4 +542,5 @@ def simulate_runs(build, indices, *, save_every=20, noise_seed=None):
 @functools.lru_cache(maxsize=None)
 def _traj_fn(save_every, noisy):
     return jax.jit(jax.vmap(lambda sc, k: simulate(sc, save_every=save_every, key=k),
-                            in_axes=(0, 0 if noisy else None)))
+                            in_axes=(0, 0 if noisy else None)),
+                   compiler_options=compiler_options())

@@ -52,6 +52,7 @@ compiled programs: define ``fn`` once, not as a fresh lambda per call, to avoid 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import warnings
 
@@ -63,6 +64,7 @@ from jax.flatten_util import ravel_pytree
 from ..batching import batch_scenarios, batch_size, broadcast
 from ..controller import Gains
 from ..errors import ScenarioError, TuningError
+from .._fusion import compiler_options
 from ..rollout import simulate
 from .parametrization import GainParametrization
 
@@ -228,8 +230,20 @@ def _grad_impl(parametrization, objective, mode, params, batch, valid):
 
 # Module-level jits with the parametrisation, objective and mode static: every BatchObjective
 # (and tune, evaluate) with equal settings and batch shape shares one compiled program.
-_value_jit = jax.jit(_value_impl, static_argnums=(0, 1))
-_grad_jit = jax.jit(_grad_impl, static_argnums=(0, 1, 2))
+@functools.lru_cache(maxsize=None)
+def _jits():
+    """The two jits, made on first use (their compiler options depend on the backend)."""
+    opts = compiler_options()
+    return (jax.jit(_value_impl, static_argnums=(0, 1), compiler_options=opts),
+            jax.jit(_grad_impl, static_argnums=(0, 1, 2), compiler_options=opts))
+
+
+def _value_jit(*args):
+    return _jits()[0](*args)
+
+
+def _grad_jit(*args):
+    return _jits()[1](*args)
 
 
 def _value_and_grad(parametrization, objective, mode, params, batch):
