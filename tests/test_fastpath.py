@@ -100,7 +100,7 @@ def test_tiles_change_no_bit(batch):
 def test_tiles_gradients(batch):
     """Reverse mode through a batch in tiles agrees with forward mode (1e-4) and with a
     central difference of the tiled forward pass (to 2e-3 of the largest component: the
-    float32 objective, ~10 px² s, rounds to ~1e-6 relative, and h = 0.01 in a log gain);
+    float32 objective's rounding divided by 2h, h = 0.01 in a log gain);
     the tangent rule is the plain batched loop."""
     sc, pay = batch
 
