@@ -87,8 +87,10 @@ def materialize(values, t):
 def compiler_options() -> dict:
     """XLA options for programs that run the closed loop: on a CPU, 512-bit vectors
     (``xla_cpu_prefer_vector_width``; XLA's default is 256), which vectorise the loop's
-    kernels over 16 float32 runs and change no result bit (``tests/test_fastpath.py``,
-    ``benchmarks/README.md``); nothing elsewhere. Pass them to ``jax.jit(f,
-    compiler_options=jaxvs.compiler_options())``; the studies, the tuner and ``jaxvs paper``
-    do."""
+    kernels over 16 float32 runs (``benchmarks/README.md``); nothing elsewhere. Pass them to
+    ``jax.jit(f, compiler_options=jaxvs.compiler_options())``; the tuner and ``jaxvs paper``
+    do. At batch 4096 the results are bitwise those of the default width, but a batch of 8
+    runs rounds differently from one of 16, so ``jaxvs.studies`` keeps the default width: its
+    bitwise independence of chunk size and device count rests on batches of multiples of 8
+    (``docs/bad_inputs.md``)."""
     return {"xla_cpu_prefer_vector_width": 512} if jax.default_backend() == "cpu" else {}

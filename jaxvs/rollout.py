@@ -153,9 +153,9 @@ def simulate(scenario: Scenario, *, save_every: int = 1, key=None, checkpoint_ev
 # runs (the last one padded with copies of the first run) that run one after the other, each
 # over the whole horizon: a tile's per-run constants and intermediate values stay in the
 # core's cache through all its steps, where a batch of thousands streams them from memory at
-# every kernel (``benchmarks/README.md``, "what was tried"). Every run is computed by the
-# same code whatever the batch size, so its numbers do not depend on it. On other platforms,
-# and under differentiation (the tangent rule is the plain batched loop), nothing changes.
+# every kernel (``benchmarks/README.md``, "what was tried"); the tiles change no result bit
+# (``tests/test_fastpath.py``). On other platforms, and under differentiation (the tangent
+# rule is the plain batched loop), nothing changes.
 
 TILE = 512
 

@@ -107,15 +107,18 @@ def test_attractive_force_holds_the_end_effector_near_the_wall():
 
 
 def test_default_shapes_do_not_enter_the_program():
-    """A circle's obstacle.normal and a circle path's path.direction are not read: the lowered
-    program of the default scenario is the same whatever their shape, so the paper run is
-    the program it was before walls and lines existed."""
+    """A circle's obstacle.normal and a circle path's path.direction are not read: set to
+    NaN, the default scenario's run is bitwise the same (a read would propagate the NaN),
+    while a wall's normal does change its run."""
     import jax
 
-    sc = jaxvs.paper_scenario(duration=0.01)
-    odd = sc.replace(obstacle=sc.obstacle.replace(normal=np.zeros(3)),
-                     path=sc.path.replace(direction=np.zeros(5)))
-    low = lambda s: jax.jit(jaxvs.simulate).lower(s).as_text()  # noqa: E731
-    assert low(sc) == low(odd)
-    wall = jaxvs.wall_scenario(duration=0.01)
-    assert low(wall) != low(wall.replace(obstacle=wall.obstacle.replace(normal=np.zeros(3))))
+    sc = jaxvs.paper_scenario(duration=0.05)
+    odd = sc.replace(obstacle=sc.obstacle.replace(normal=np.full(2, np.nan)),
+                     path=sc.path.replace(direction=np.full(2, np.nan)))
+    run = lambda s: jax.tree_util.tree_leaves(jaxvs.simulate(s, save_every=5))  # noqa: E731
+    for a, b in zip(run(sc), run(odd)):
+        np.testing.assert_array_equal(a, b)
+    wall = jaxvs.wall_scenario(duration=0.05)
+    tilted = wall.replace(obstacle=wall.obstacle.replace(normal=np.array([0.1, 1.0])))
+    assert not np.array_equal(jaxvs.simulate(wall, save_every=0).final.flat(),
+                              jaxvs.simulate(tilted, save_every=0).final.flat())

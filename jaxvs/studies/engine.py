@@ -55,7 +55,6 @@ from .._io import _jsonable, check_out_dir, write_json, write_npz
 from ..batching import broadcast, pad, take, validate_batch
 from ..errors import StudyError
 from ..rollout import METRIC_NAMES
-from .._fusion import compiler_options
 from ..rollout import simulate
 from ..scenario import Scenario
 
@@ -197,8 +196,10 @@ def _specs(batch, noisy, device=None):
 
 
 def _fn(noisy):
-    return jax.jit(jax.vmap(_metrics_of, in_axes=(0, 0 if noisy else None)),
-                   compiler_options=compiler_options())
+    # XLA's default vector width: the bitwise independence of the per-device batch (LANE)
+    # is measured for it (512-bit vectors, jaxvs.compiler_options(), round a batch of 8
+    # differently from one of 16)
+    return jax.jit(jax.vmap(_metrics_of, in_axes=(0, 0 if noisy else None)))
 
 
 def _signature(batch, noisy):
@@ -542,5 +543,4 @@ def simulate_runs(build, indices, *, save_every=20, noise_seed=None):
 @functools.lru_cache(maxsize=None)
 def _traj_fn(save_every, noisy):
     return jax.jit(jax.vmap(lambda sc, k: simulate(sc, save_every=save_every, key=k),
-                            in_axes=(0, 0 if noisy else None)),
-                   compiler_options=compiler_options())
+                            in_axes=(0, 0 if noisy else None)))
