@@ -491,19 +491,14 @@ _FORM = {"previous": False}
 def use_form(previous):
     """Switch jaxvs between this form of the compiled step and the previous one (the same
     equations; ``benchmarks/README.md``, "what was tried"), and drop compiled programs."""
-    from jaxvs import _fusion, fastmath, rollout
     _FORM["previous"] = previous
-    _fusion.FORM = "cond" if previous else "reduce"
-    fastmath.FORM = "jnp" if previous else "poly"
-    rollout.TILE = 1 << 62 if previous else _TILE
-    jax.clear_caches()
-    rollout._batchable.cache_clear()
+    _rollout.set_forms(*((1 << 62, "cond", "jnp") if previous else _THIS_FORM))
     _COMPILED.clear()
 
 
 from jaxvs import rollout as _rollout  # noqa: E402
 
-_TILE = _rollout.TILE
+_THIS_FORM = (_rollout.TILE, "reduce", "poly")
 
 
 def form_comparison(quick, reps, host_devices):

@@ -54,12 +54,13 @@ def concat(*batches):
     return jax.tree_util.tree_map(lambda *a: np.concatenate(a), *batches)
 
 
-def pad(batch, size: int):
-    """Every leaf's run axis padded to ``size`` by repeating run 0 (a valid scenario)."""
+def pad(batch, size: int, xp=np):
+    """Every leaf's run axis padded to ``size`` by repeating run 0 (a valid scenario);
+    ``xp`` is ``numpy`` (host arrays) or ``jax.numpy`` (inside a traced function)."""
     def pad_leaf(a):
-        a = np.asarray(a)
+        a = xp.asarray(a)
         extra = size - a.shape[0]
-        return np.concatenate([a, np.repeat(a[:1], extra, 0)]) if extra else a
+        return xp.concatenate([a, xp.repeat(a[:1], extra, 0)]) if extra else a
     return jax.tree_util.tree_map(pad_leaf, batch)
 
 

@@ -19,6 +19,7 @@ from . import _fusion
 from ._fusion import materialize
 from ._pytree import pytree_dataclass
 from .actuator import saturate_terms
+from .batching import pad
 from .closed_loop import State, derive, initial_state, rhs, sense_obstacle
 from .digital import PlantState, controller_rhs, initial_buffer, observe_plant, tick
 from .kinematics import end_effector_terms, trig
@@ -160,6 +161,20 @@ def simulate(scenario: Scenario, *, save_every: int = 1, key=None, checkpoint_ev
 TILE = 512
 
 
+def set_forms(tile: int, fusion: str, sin: str):
+    """Set the tile size, the form of the fusion points (``jaxvs._fusion.FORM``) and of the
+    float32 sine (``jaxvs.fastmath.FORM``), and drop compiled programs, which read them
+    while tracing (for the benchmark's comparison of forms and its tests); returns the
+    previous settings."""
+    from . import fastmath
+    global TILE
+    old = (TILE, _fusion.FORM, fastmath.FORM)
+    TILE, _fusion.FORM, fastmath.FORM = tile, fusion, sin
+    jax.clear_caches()
+    _batchable.cache_clear()
+    return old
+
+
 @functools.lru_cache(maxsize=None)
 def _batchable(save_every: int, checkpoint_every: int):
     """``_simulate`` for fixed static options, batched in tiles under ``vmap``."""
@@ -189,14 +204,9 @@ def _batchable(save_every: int, checkpoint_every: int):
             out = jax.vmap(one)(blv)
         else:
             n_tiles = -(-axis_size // tile)
-            pad = n_tiles * tile - axis_size
-
-            def tiles(a):
-                if pad:
-                    a = jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])])
-                return a.reshape((n_tiles, tile) + a.shape[1:])
-
-            out = lax.map(jax.vmap(one), [tiles(a) for a in blv])
+            tiled = [a.reshape((n_tiles, tile) + a.shape[1:])
+                     for a in pad(blv, n_tiles * tile, xp=jnp)]
+            out = lax.map(jax.vmap(one), tiled)
             out = jax.tree_util.tree_map(
                 lambda a: a.reshape((n_tiles * tile,) + a.shape[2:])[:axis_size], out)
         return out, jax.tree_util.tree_map(lambda _: True, out)

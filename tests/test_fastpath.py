@@ -1,6 +1,8 @@
 """The speed devices of the compiled loop change no result (benchmarks/README.md, "what was
 tried"): the float32 sine/cosine, the one-kernel fusion points and the batch tiles."""
 
+import contextlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -73,19 +75,23 @@ def batch():
     return sc, pay
 
 
-def _runs(sc, pay, tile):
-    old = rollout.TILE
-    rollout.TILE = tile
-    jax.clear_caches()
-    rollout._batchable.cache_clear()
+@contextlib.contextmanager
+def _forms(tile=None, fusion=None, sin=None):
+    """The tile size and the forms of the fusion points and the sine set for the duration
+    (``rollout.set_forms``); ``None`` keeps the current one."""
+    cur = (rollout.TILE, _fusion.FORM, fastmath.FORM)
+    old = rollout.set_forms(*(c if v is None else v for c, v in zip(cur, (tile, fusion, sin))))
     try:
+        yield
+    finally:
+        rollout.set_forms(*old)
+
+
+def _runs(sc, pay, tile):
+    with _forms(tile=tile):
         f = jax.jit(jax.vmap(lambda p: jaxvs.simulate(sc.replace(
             plant=sc.plant.replace(payload=p)), save_every=25)))
         return f(pay)
-    finally:
-        rollout.TILE = old
-        jax.clear_caches()
-        rollout._batchable.cache_clear()
 
 
 def test_tiles_change_no_bit(batch):
@@ -104,29 +110,21 @@ def test_tiles_gradients(batch):
     the tangent rule is the plain batched loop."""
     sc, pay = batch
 
-    def obj(logk, tile):
-        old = rollout.TILE
-        rollout.TILE = tile
-        try:
-            one = lambda p: jaxvs.simulate(sc.replace(  # noqa: E731
-                gains=sc.gains.replace(K=jnp.diag(jnp.exp(logk))),
-                plant=sc.plant.replace(payload=p)), save_every=0,
-                checkpoint_every=25).metrics.ise
-            return jnp.mean(jax.vmap(one)(pay))
-        finally:
-            rollout.TILE = old
+    def obj(logk):
+        one = lambda p: jaxvs.simulate(sc.replace(  # noqa: E731
+            gains=sc.gains.replace(K=jnp.diag(jnp.exp(logk))),
+            plant=sc.plant.replace(payload=p)), save_every=0,
+            checkpoint_every=25).metrics.ise
+        return jnp.mean(jax.vmap(one)(pay))
 
     x = jnp.log(jnp.array([200.0, 150.0]))
-    jax.clear_caches()
-    rollout._batchable.cache_clear()
-    g8 = jax.grad(obj)(x, 8)
-    jf8 = jax.jacfwd(obj)(x, 8)
-    np.testing.assert_allclose(jf8, g8, rtol=1e-4)
-    h = 1e-2
-    fd = [(obj(x.at[i].add(h), 8) - obj(x.at[i].add(-h), 8)) / (2 * h) for i in range(2)]
-    np.testing.assert_allclose(g8, fd, rtol=2e-3, atol=2e-3 * float(np.max(np.abs(fd))))
-    jax.clear_caches()
-    rollout._batchable.cache_clear()
+    with _forms(tile=8):
+        g8 = jax.grad(obj)(x)
+        jf8 = jax.jacfwd(obj)(x)
+        np.testing.assert_allclose(jf8, g8, rtol=1e-4)
+        h = 1e-2
+        fd = [(obj(x.at[i].add(h)) - obj(x.at[i].add(-h))) / (2 * h) for i in range(2)]
+        np.testing.assert_allclose(g8, fd, rtol=2e-3, atol=2e-3 * float(np.max(np.abs(fd))))
 
 
 def test_previous_forms_agree():
@@ -134,14 +132,6 @@ def test_previous_forms_agree():
     sine/cosine) give the paper run to float32 rounding (5e-6 relative over 2 s)."""
     sc = jaxvs.paper_scenario(duration=2.0, dtype="float32")
     new = np.asarray(jaxvs.simulate(sc, save_every=0).final.flat())
-    old_forms = (_fusion.FORM, fastmath.FORM)
-    try:
-        _fusion.FORM, fastmath.FORM = "cond", "jnp"
-        jax.clear_caches()
-        rollout._batchable.cache_clear()
+    with _forms(fusion="cond", sin="jnp"):
         old = np.asarray(jaxvs.simulate(sc, save_every=0).final.flat())
-    finally:
-        _fusion.FORM, fastmath.FORM = old_forms
-        jax.clear_caches()
-        rollout._batchable.cache_clear()
     np.testing.assert_allclose(new, old, rtol=5e-6, atol=5e-6)
