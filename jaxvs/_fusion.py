@@ -9,9 +9,12 @@ by later kernels (``benchmarks/README.md``, "what was tried").
 The kernel is a variadic ``reduce`` over a new leading axis of size 2 holding each value
 twice, combined with ``max`` (``max(v, v) = v`` exactly, NaN included): XLA fuses the
 producers of all the values into that one reduction, and a value shared by several of them is
-computed once per element. Under ``vmap`` the batch axis goes after the size-2 axis, so the
-batch stays the fastest-varying axis and the kernel vectorises over runs. Tangents (``jvp``,
-and through them ``grad``) go through a conditional, which is linear and so transposes.
+computed once per element. The reduce is the lowering of a primitive, ``materialize_p``,
+that is the identity on its operands: under ``vmap`` each operand keeps its own batch axis
+(the batch stays the fastest-varying axis, and values that are the same for every run stay
+unbatched); being linear, its tangent (``jvp``) and its transpose (``grad``) are the same
+one-kernel identity on the tangents and cotangents. Its outputs carry the name :data:`NAME`,
+which the rollout's checkpointing keeps under reverse mode (``jaxvs/rollout.py``).
 
 ``FORM = "cond"`` selects the previous device for the values too (a ``lax.cond`` on the
 time, whose operands XLA computes once and copies; the predicate depends only on the
@@ -23,9 +26,13 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jax import custom_batching, lax
+from jax import lax
+from jax.ad_checkpoint import checkpoint_name
+from jax.extend.core import Primitive
+from jax.interpreters import ad, batching, mlir
 
 FORM = "reduce"
+NAME = "jaxvs_fusion"  # the name of the stored values, for remat policies
 
 
 def _lowest(dtype):
@@ -37,7 +44,7 @@ def _lowest(dtype):
     return jnp.iinfo(dtype).min
 
 
-def _twice_reduce(leaves):
+def _twice_reduce(*leaves):
     ops = [jnp.stack([a, a]) for a in leaves]
     inits = [jnp.array(_lowest(a.dtype), a.dtype) for a in leaves]
     comb = lambda xs, ys: tuple(x | y if x.dtype == jnp.bool_ else jnp.maximum(x, y)  # noqa: E731
@@ -45,33 +52,53 @@ def _twice_reduce(leaves):
     return list(lax.reduce(ops, inits, comb, (0,)))
 
 
-@custom_batching.custom_vmap
-def _kernel(leaves):
-    return _twice_reduce(leaves)
+def _by_shape(*leaves):
+    """One kernel per shape among ``leaves`` (a variadic reduce takes operands of one
+    shape; under ``vmap`` the values that are the same for every run keep their own, smaller
+    shape)."""
+    out = list(leaves)
+    groups = {}
+    for i, a in enumerate(leaves):
+        groups.setdefault(a.shape, []).append(i)
+    for ix in groups.values():
+        for i, y in zip(ix, _twice_reduce(*[leaves[i] for i in ix])):
+            out[i] = y
+    return out
 
 
-@_kernel.def_vmap
-def _kernel_vmap(axis_size, in_batched, leaves):
-    leaves = [a if b else jnp.broadcast_to(a, (axis_size,) + a.shape)
-              for a, b in zip(leaves, in_batched[0])]
-    return _kernel(leaves), [True] * len(leaves)
+# ``materialize_p``: the identity on any number of arrays, lowered to one multi-output kernel.
+materialize_p = Primitive("jaxvs_materialize")
+materialize_p.multiple_results = True
+materialize_p.def_impl(lambda *xs: list(xs))
+materialize_p.def_abstract_eval(lambda *avals: list(avals))
+mlir.register_lowering(materialize_p, mlir.lower_fun(_by_shape, multiple_results=True))
+batching.primitive_batchers[materialize_p] = lambda args, dims: (materialize_p.bind(*args), dims)
+
+
+def _bind_nonzero(xs):
+    """``materialize_p`` on the non-zero (not symbolic-zero) entries of ``xs``."""
+    idx = [i for i, x in enumerate(xs) if type(x) is not ad.Zero]
+    out = list(xs)
+    for i, y in zip(idx, materialize_p.bind(*[xs[i] for i in idx]) if idx else []):
+        out[i] = y
+    return out
+
+
+def _jvp(primals, tangents):
+    return materialize_p.bind(*primals), _bind_nonzero(list(tangents))
+
+
+def _transpose(cts, *args):
+    return _bind_nonzero(list(cts))
+
+
+ad.primitive_jvps[materialize_p] = _jvp
+ad.primitive_transposes[materialize_p] = _transpose
 
 
 def _cond_identity(values, t):
     never = lambda v: jax.tree_util.tree_map(jnp.zeros_like, v)  # noqa: E731 (t >= 0 always)
     return lax.cond(t > -1.0, lambda v: v, never, values)
-
-
-@jax.custom_jvp
-def _one_kernel(leaves, t):
-    return _kernel(leaves)
-
-
-@_one_kernel.defjvp
-def _one_kernel_jvp(primals, tangents):
-    leaves, t = primals
-    # the tangents are computed once too: a conditional is linear, so it transposes (grad)
-    return _one_kernel(leaves, t), _cond_identity(tangents[0], t)
 
 
 def materialize(values, t):
@@ -81,7 +108,8 @@ def materialize(values, t):
         return _cond_identity(values, t)
     leaves, treedef = jax.tree_util.tree_flatten(values)
     leaves = [jnp.asarray(a) for a in leaves]
-    return jax.tree_util.tree_unflatten(treedef, _one_kernel(leaves, jnp.asarray(t)))
+    out = [checkpoint_name(a, NAME) for a in materialize_p.bind(*leaves)]
+    return jax.tree_util.tree_unflatten(treedef, out)
 
 
 def compiler_options() -> dict:

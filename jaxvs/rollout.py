@@ -14,6 +14,9 @@ import functools
 import jax
 import jax.numpy as jnp
 from jax import lax
+from jax.extend.core import Primitive
+from jax.interpreters import ad, mlir
+from jax.interpreters import batching as jax_batching
 
 from . import _fusion
 from ._fusion import materialize
@@ -175,6 +178,48 @@ def set_forms(tile: int, fusion: str, sin: str):
     return old
 
 
+# ``_spread_p``: ``bind(*xs, *refs, n=len(xs))`` returns ``xs`` unchanged; under ``vmap`` the
+# ``xs`` that are the same for every run (unbatched) are copied to every run (the batch size is
+# read from any batched entry of ``xs`` or ``refs``). Applied to the differentiated inputs and
+# their tangents, it makes their tangents and cotangents per run inside the loop, so that the
+# sum over runs of a shared gain's cotangent is formed once, after the loop, instead of at
+# every step (``benchmarks/README.md``, "what was tried").
+_spread_p = Primitive("jaxvs_spread")
+_spread_p.multiple_results = True
+_spread_p.def_impl(lambda *args, n: list(args[:n]))
+_spread_p.def_abstract_eval(lambda *avals, n: list(avals[:n]))
+mlir.register_lowering(_spread_p, mlir.lower_fun(lambda *args, n: list(args[:n]),
+                                                 multiple_results=True))
+
+
+def _spread_batch(args, dims, n):
+    size = next((a.shape[d] for a, d in zip(args, dims) if d is not None), None)
+    if size is None:
+        return list(args[:n]), list(dims[:n])
+    out = [a if d is not None else jnp.broadcast_to(a, (size,) + a.shape)
+           for a, d in zip(args[:n], dims[:n])]
+    return out, [0 if d is None else d for d in dims[:n]]
+
+
+def _spread_jvp(primals, tangents, n):
+    refs = primals[n:]
+    tans = [ad.instantiate_zeros(t) for t in tangents[:n]]
+    return _spread_p.bind(*primals, n=n), _spread_p.bind(*tans, *refs, n=n)
+
+
+def _spread_transpose(cts, *args, n):
+    return [ad.instantiate_zeros(c) for c in cts] + [None] * (len(args) - n)
+
+
+jax_batching.primitive_batchers[_spread_p] = _spread_batch
+ad.primitive_jvps[_spread_p] = _spread_jvp
+ad.primitive_transposes[_spread_p] = _spread_transpose
+
+
+def _spread(xs, refs):
+    return _spread_p.bind(*xs, *refs, n=len(xs)) if xs else []
+
+
 @functools.lru_cache(maxsize=None)
 def _batchable(save_every: int, checkpoint_every: int):
     """``_simulate`` for fixed static options, batched in tiles under ``vmap``."""
@@ -215,9 +260,25 @@ def _batchable(save_every: int, checkpoint_every: int):
     def batchable(sc, key):
         return run(sc, key)
 
-    @batchable.defjvp
     def batchable_jvp(primals, tangents):
-        return jax.jvp(plain, primals, tangents)
+        # only the inputs with a tangent (the others are symbolic zeros) are differentiated
+        leaves, treedef = jax.tree_util.tree_flatten(primals)
+        tans = treedef.flatten_up_to(tangents)
+        idx = [i for i, t in enumerate(tans)
+               if not isinstance(t, jax.custom_derivatives.SymbolicZero)]
+
+        def of_differentiated(*diff):
+            full = list(leaves)
+            for i, a in zip(idx, diff):
+                full[i] = a
+            return plain(*jax.tree_util.tree_unflatten(treedef, full))
+
+        d_prim, d_tan = [leaves[i] for i in idx], [tans[i] for i in idx]
+        refs = [a for a in leaves if jnp.issubdtype(jnp.result_type(a), jnp.number)]
+        d_prim, d_tan = _spread(d_prim, refs), _spread(d_tan, refs)
+        return jax.jvp(of_differentiated, d_prim, d_tan)
+
+    batchable.defjvp(batchable_jvp, symbolic_zeros=True)
 
     return batchable
 
@@ -350,9 +411,16 @@ def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Roll
                     target=vec(out.target), tau=vec(out.tau), clearance=m(out.clearance),
                     z=vec(x.z), dz=vec(x.dz), dxi_o=vec(x.dxi_o))
 
+    body = step
+    if checkpoint_every:
+        # under reverse mode a step keeps only the values of its fusion points (one kernel
+        # each, ``jaxvs._fusion``) and recomputes the rest from them
+        body = jax.checkpoint(step, prevent_cse=False,
+                              policy=jax.checkpoint_policies.save_only_these_names(_fusion.NAME))
+
     def run(carry, i0, length):
         """``length`` steps from step index ``i0`` without outputs."""
-        return lax.scan(step, carry, i0 + jnp.arange(length, dtype=jnp.int32))[0]
+        return lax.scan(body, carry, i0 + jnp.arange(length, dtype=jnp.int32))[0]
 
     def look(carry, i):
         """Outputs at the state of ``carry`` (index ``i``), whether it is alive, the time."""

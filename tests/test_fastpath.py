@@ -68,6 +68,34 @@ def test_materialize_is_the_identity():
     np.testing.assert_array_equal(jax.jvp(f, (x,), (jnp.ones(3),))[1], 2 * jnp.sum(x))
 
 
+def test_materialize_mixed_batching_and_derivatives():
+    """Under ``vmap`` a value that is the same for every run stays unbatched beside batched
+    ones (one kernel per shape); the tangent and the transpose are the identity too, also under
+    ``vmap`` of ``grad`` and ``grad`` of ``vmap``, and with one input not differentiated."""
+    c = jnp.float32(1.5)
+    xs = jnp.array([1.0, -2.0, 3.0], jnp.float32)
+    out = jax.jit(jax.vmap(lambda x: _fusion.materialize((x, c, 2 * c, x > 0), 0.0)))(xs)
+    np.testing.assert_array_equal(out[0], xs)
+    np.testing.assert_array_equal(out[1], np.full(3, 1.5))
+    np.testing.assert_array_equal(out[2], np.full(3, 3.0))
+    jaxpr = jax.make_jaxpr(jax.vmap(lambda x: _fusion.materialize((x, c, x > 0), 0.0)))(xs)
+    eqn = next(e for e in jaxpr.eqns if e.primitive is _fusion.materialize_p)
+    assert [v.aval.shape for v in eqn.outvars] == [(3,), (), (3,)]
+    np.testing.assert_array_equal(out[3], xs > 0)
+
+    def f(x, k):
+        a, b = _fusion.materialize((jnp.sin(x) * k, k * k), 0.0)
+        return a + b
+
+    per_run = jax.vmap(jax.grad(f, argnums=(0, 1)), (0, None))(xs, c)
+    np.testing.assert_allclose(per_run[0], np.cos(xs) * 1.5, rtol=1e-6)
+    np.testing.assert_allclose(per_run[1], np.sin(xs) + 3.0, rtol=1e-6)
+    g = jax.jit(jax.grad(lambda k: jnp.sum(jax.vmap(f, (0, None))(xs, k))))(c)
+    np.testing.assert_allclose(g, np.sum(np.sin(xs)) + 3 * 3.0, rtol=1e-6)
+    jf = jax.jit(jax.jacfwd(lambda k: jax.vmap(f, (0, None))(xs, k)))(c)
+    np.testing.assert_allclose(jf, np.sin(xs) + 3.0, rtol=1e-6)
+
+
 @pytest.fixture(scope="module")
 def batch():
     sc = jaxvs.paper_scenario(duration=0.1, dtype="float32")
