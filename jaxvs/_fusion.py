@@ -13,8 +13,9 @@ computed once per element. The reduce is the lowering of a primitive, ``material
 that is the identity on its operands: under ``vmap`` each operand keeps its own batch axis
 (the batch stays the fastest-varying axis, and values that are the same for every run stay
 unbatched); being linear, its tangent (``jvp``) and its transpose (``grad``) are the same
-one-kernel identity on the tangents and cotangents. Its outputs carry the name :data:`NAME`,
-which the rollout's checkpointing keeps under reverse mode (``jaxvs/rollout.py``).
+one-kernel identity on the tangents and cotangents (except where ``cond_tangents`` routes
+the tangents through a conditional). Its outputs carry the name :data:`NAME`, which the
+rollout's checkpointing keeps under reverse mode (``jaxvs/rollout.py``).
 
 ``FORM = "cond"`` selects the previous device for the values too (a ``lax.cond`` on the
 time, whose operands XLA computes once and copies; the predicate depends only on the
@@ -101,15 +102,30 @@ def _cond_identity(values, t):
     return lax.cond(t > -1.0, lambda v: v, never, values)
 
 
-def materialize(values, t):
+def materialize(values, t, cond_tangents=False):
     """Identity on the pytree ``values``: XLA computes all its leaves in one kernel and
-    stores them. ``t`` is the (unbatched) time, used by ``FORM = "cond"`` only."""
+    stores them. ``t`` is the (unbatched) time, read by the conditional forms only. With
+    ``cond_tangents`` the tangents go through a conditional instead of one kernel (for the
+    new state at the end of a step, whose tangent kernel would hold the whole step's tangent
+    update: ``benchmarks/README.md``, "what was tried")."""
     if FORM == "cond":
         return _cond_identity(values, t)
     leaves, treedef = jax.tree_util.tree_flatten(values)
     leaves = [jnp.asarray(a) for a in leaves]
-    out = [checkpoint_name(a, NAME) for a in materialize_p.bind(*leaves)]
-    return jax.tree_util.tree_unflatten(treedef, out)
+    out = (_cond_tangents(leaves, jnp.asarray(t)) if cond_tangents
+           else materialize_p.bind(*leaves))
+    return jax.tree_util.tree_unflatten(treedef, [checkpoint_name(a, NAME) for a in out])
+
+
+@jax.custom_jvp
+def _cond_tangents(leaves, t):
+    return materialize_p.bind(*leaves)
+
+
+@_cond_tangents.defjvp
+def _cond_tangents_jvp(primals, tangents):
+    leaves, t = primals
+    return _cond_tangents(leaves, t), _cond_identity(tangents[0], t)
 
 
 def compiler_options() -> dict:

@@ -393,7 +393,7 @@ def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Roll
         if _fusion.FORM == "cond":
             code = materialize(code, t)
         else:
-            xn, code = materialize((xn, code), t)
+            xn, code = materialize((xn, code), t, cond_tangents=True)
         ok = alive & (code == 0)
         x = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), xn, x)
         acc["status"] = jnp.where(alive, code, acc["status"]).astype(jnp.int32)
