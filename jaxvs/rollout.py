@@ -184,12 +184,15 @@ def set_forms(tile: int, fusion: str, sin: str):
 # their tangents, it makes their tangents and cotangents per run inside the loop, so that the
 # sum over runs of a shared gain's cotangent is formed once, after the loop, instead of at
 # every step (``benchmarks/README.md``, "what was tried").
+def _first_n(*args, n):
+    return list(args[:n])
+
+
 _spread_p = Primitive("jaxvs_spread")
 _spread_p.multiple_results = True
-_spread_p.def_impl(lambda *args, n: list(args[:n]))
-_spread_p.def_abstract_eval(lambda *avals, n: list(avals[:n]))
-mlir.register_lowering(_spread_p, mlir.lower_fun(lambda *args, n: list(args[:n]),
-                                                 multiple_results=True))
+_spread_p.def_impl(_first_n)
+_spread_p.def_abstract_eval(_first_n)
+mlir.register_lowering(_spread_p, mlir.lower_fun(_first_n, multiple_results=True))
 
 
 def _spread_batch(args, dims, n):
@@ -274,6 +277,8 @@ def _batchable(save_every: int, checkpoint_every: int):
             return plain(*jax.tree_util.tree_unflatten(treedef, full))
 
         d_prim, d_tan = [leaves[i] for i in idx], [tans[i] for i in idx]
+        # the batch size is read from the numeric inputs; a batch of PRNG keys alone leaves the
+        # gains shared (copying them there too measured no gain for forward mode)
         refs = [a for a in leaves if jnp.issubdtype(jnp.result_type(a), jnp.number)]
         d_prim, d_tan = _spread(d_prim, refs), _spread(d_tan, refs)
         return jax.jvp(of_differentiated, d_prim, d_tan)
