@@ -1,7 +1,7 @@
 """The jaxvs benchmark: forward throughput, baselines, gradient cost and scaling.
 
     python benchmarks/bench.py            # full run (about 10 min on 2 CPU cores)
-    python benchmarks/bench.py --quick    # small run (< 1 min), used by tests/test_benchmarks.py
+    python benchmarks/bench.py --quick    # small run (about 1.5 min), used by tests/test_benchmarks.py
 
 Prints tables and writes JSON atomically: a full run to ``--out`` (default
 ``benchmarks/results.json``, the committed figures); a ``--quick`` run only to ``--out`` when
@@ -35,7 +35,7 @@ RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results.json
 
 def _parse(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="small run (< 1 min)")
+    ap.add_argument("--quick", action="store_true", help="small run (about 1.5 min)")
     ap.add_argument("--out", default=None,
                     help="JSON file of the results (default: benchmarks/results.json for a full "
                          "run; none for --quick)")
@@ -414,8 +414,8 @@ def realistic_rows(quick, reps, host_devices):
         return jax.jit(f, compiler_options=jaxvs.compiler_options())
 
     forms = [("1 device", None)]
-    if host_devices and len(host_devices) > 1 and b % len(host_devices) == 0:
-        forms.append((f"sharded x{len(host_devices)}", host_devices))
+    if host_devices and len(host_devices) > 1 and b % len(host_devices) == 0 and not quick:
+        forms.append((f"sharded x{len(host_devices)}", host_devices))  # quick: 1 device
     out, rows = [], []
     batch = batched(sc, b)
     for form, devs in forms:
@@ -506,7 +506,7 @@ def form_comparison(quick, reps, host_devices):
     timed alternately (previous, this, previous, ...) on the same compiled programs."""
     b, n = (256, 100) if quick else (4096, 2000)
     configs = [("float32", "1 device", None)]
-    if host_devices and len(host_devices) > 1:
+    if host_devices and len(host_devices) > 1 and not quick:  # quick: the throughput rows
         configs.append(("float32", f"sharded x{len(host_devices)}", host_devices))
     if not quick:
         configs.append(("float64", "1 device", None))
