@@ -22,6 +22,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from . import _fusion
+from ._fusion import materialize
 from .actuator import saturate_terms
 from .camera import project_terms, reconstruct_terms
 from .closed_loop import (Outputs, Params, State, control_law, filter_accels, measure,
@@ -153,5 +155,11 @@ def tick(P: Params, integrate, tc, dt, substeps, x: State, buf, k, noise_of, fol
     else:
         carry, _ = lax.scan(sub, carry, jnp.arange(substeps, dtype=jnp.int32))
     y, acc = carry
+    if _fusion.FORM != "cond":  # (the benchmark's previous form has no such point)
+        # The plant's state after the substeps is a fusion point of its own (one kernel,
+        # ``jaxvs._fusion``); left to XLA, the substeps' RK4 landed in the step's last kernel
+        # beside the controller's update, and the realistic preset ran 2.4x slower
+        # (``benchmarks/README.md``, "what was tried").
+        y = materialize(y, t)
     x_next = c_next.replace(q=y.q, dq=y.dq)
     return x_next, buf, acc, det / (P.kc_hat ** 2 * P.l1 * P.l2), in_view, t_cap
