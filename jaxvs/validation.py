@@ -260,7 +260,8 @@ def validate(sc: Scenario) -> Scenario:
                 f"|pole|)")
 
     # The image Jacobian must be invertible at the start (Assumption 4.2).
-    det = np.asarray(start_det_rel(sc))
+    with jax.ensure_compile_time_eval():  # concrete values, also inside a caller's jit
+        det = np.asarray(start_det_rel(sc))
     if np.any(np.abs(det) < max(1e-3, float(vals["min_det_rel"].max()))):
         raise ScenarioError(
             f"q0 starts at a singular image Jacobian: |det J| / (k_c^2 l1 l2) = "

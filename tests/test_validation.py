@@ -157,3 +157,18 @@ def test_wall_fields_under_vmap_and_unused_fields():
     assert int(m.status[0]) == 0 and int(m.status[1]) == int(jaxvs.Status.INVALID_INPUT)
     jaxvs.validate(SC.replace(obstacle=SC.obstacle.replace(normal=np.array([np.nan, 0.0])),
                               path=SC.path.replace(direction=np.zeros(2))))
+
+
+def test_a_scenario_closed_over_by_a_jit_is_checked_and_runs():
+    """A concrete scenario closed over by the caller's ``jit`` (only the noise key traced):
+    the start check's arithmetic is evaluated eagerly, so a valid scenario runs (float64: to
+    1e-9 of the direct call; XLA folds the baked-in constants in another order) and a
+    singular start is refused with its message, as in a direct call."""
+    sc = jaxvs.paper_scenario(duration=0.05, dtype="float64", sensor=jaxvs.Sensor(pixel_noise=0.5))
+    k = jax.random.key(0)
+    got = jax.jit(lambda k: jaxvs.simulate(sc, key=k, save_every=0).metrics.ise)(k)
+    want = jaxvs.simulate(sc, key=k, save_every=0).metrics.ise
+    np.testing.assert_allclose(got, want, rtol=1e-9)
+    bad = _singular_start()
+    with pytest.raises(ScenarioError, match=r"q0 starts at a singular image Jacobian"):
+        jax.jit(lambda: jaxvs.simulate(bad, save_every=0).metrics.ise)()
