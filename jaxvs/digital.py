@@ -120,7 +120,14 @@ def tick(P: Params, integrate, tc, dt, substeps, x: State, buf, k, noise_of, fol
     n_slots = len(buf)
     # Camera: capture every frame_ticks ticks, deliver the newest frame that has arrived.
     j_now, phase = jnp.divmod(k, P.frame_ticks)
-    buf = _write(buf, j_now % n_slots, capture(P, x.q, t, noise_of(j_now)), phase == 0)
+    noise = noise_of(j_now)
+    if _fusion.FORM != "cond" and not isinstance(noise[0], float):
+        # The frame's noise is drawn at capture ticks only: a conditional wherever the frame
+        # rate is the same for all runs of a batch (under ``vmap`` with per-run frame rates
+        # both branches run and one is selected, as before).
+        zero = jnp.zeros((), x.q[0].dtype)
+        noise = lax.cond(phase == 0, lambda j: tuple(noise_of(j)), lambda j: (zero, zero), j_now)
+    buf = _write(buf, j_now % n_slots, capture(P, x.q, t, noise), phase == 0)
     j_del = jnp.maximum(k - P.latency_ticks, 0) // P.frame_ticks
     frame = _read(buf, j_del % n_slots)
     t_cap = (j_del * P.frame_ticks).astype(t.dtype) * tc
