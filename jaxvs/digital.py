@@ -109,8 +109,8 @@ def observe_plant(P: Params, y: PlantState, xi_o, tau_a, t) -> Outputs:
 
 def tick(P: Params, integrate, tc, dt, substeps, x: State, buf, k, noise_of, fold, acc):
     """One control tick from state ``x`` (component view) and frame buffer ``buf`` at tick
-    index ``k`` (int32). ``noise_of(j)`` is the noise pair of frame ``j``; ``fold(acc, out,
-    t)`` folds a plant step's observation into the metrics ``acc``.
+    index ``k`` (int32). ``noise_of(j)`` is the noise pair of frame ``j`` (``None``: no
+    noise); ``fold(acc, out, t)`` folds a plant step's observation into the metrics ``acc``.
 
     Returns ``(x_next, buf_next, acc, det_rel, in_view, t_capture)``: the singularity measure
     of the tick's Jacobian, whether the delivered frame shows the object, and its capture
@@ -120,13 +120,16 @@ def tick(P: Params, integrate, tc, dt, substeps, x: State, buf, k, noise_of, fol
     n_slots = len(buf)
     # Camera: capture every frame_ticks ticks, deliver the newest frame that has arrived.
     j_now, phase = jnp.divmod(k, P.frame_ticks)
-    noise = noise_of(j_now)
-    if _fusion.FORM != "cond" and not isinstance(noise[0], float):
+    if noise_of is None:
+        noise = (0.0, 0.0)
+    elif _fusion.FORM == "cond":
+        noise = noise_of(j_now)
+    else:
         # The frame's noise is drawn at capture ticks only: a conditional wherever the frame
         # rate is the same for all runs of a batch (under ``vmap`` with per-run frame rates
         # both branches run and one is selected, as before).
         zero = jnp.zeros((), x.q[0].dtype)
-        noise = lax.cond(phase == 0, lambda j: tuple(noise_of(j)), lambda j: (zero, zero), j_now)
+        noise = lax.cond(phase == 0, noise_of, lambda j: (zero, zero), j_now)
     buf = _write(buf, j_now % n_slots, capture(P, x.q, t, noise), phase == 0)
     j_del = jnp.maximum(k - P.latency_ticks, 0) // P.frame_ticks
     frame = _read(buf, j_del % n_slots)

@@ -334,7 +334,8 @@ def _digital(sc, params, key, dtype, x0):
         x, buf = xb
         fold = lambda a, out, t: _accumulate(a, out, t, dt, alive, sc)  # noqa: E731
         xn, buf, acc, det_rel, view, t_cap = tick(params, integrate, tc, dt, m, x, buf, k,
-                                                   noise_of, fold, acc)
+                                                   None if key is None else noise_of, fold,
+                                                   acc)
         t = k.astype(dtype) * tc
         return (xn, buf), acc, det_rel, view, t, t_cap
 

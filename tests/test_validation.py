@@ -162,8 +162,8 @@ def test_wall_fields_under_vmap_and_unused_fields():
 def test_a_scenario_closed_over_by_a_jit_is_checked_and_runs():
     """A concrete scenario closed over by the caller's ``jit`` (only the noise key traced):
     the start check's arithmetic is evaluated eagerly, so a valid scenario runs (float64: to
-    1e-9 of the direct call; XLA folds the baked-in constants in another order) and a
-    singular start is refused with its message, as in a direct call."""
+    1e-9 of the direct call, a different program, with the scenario's values as constants)
+    and a singular start is refused with its message, as in a direct call."""
     sc = jaxvs.paper_scenario(duration=0.05, dtype="float64", sensor=jaxvs.Sensor(pixel_noise=0.5))
     k = jax.random.key(0)
     got = jax.jit(lambda k: jaxvs.simulate(sc, key=k, save_every=0).metrics.ise)(k)
