@@ -84,6 +84,11 @@ def controller_rhs(P: Params, tr, dq, c: State, frame: Frame, f_img, t):
     return dc, tau, det
 
 
+# The controller's and the plant's right-hand sides, traced once for the integrator's stages
+# (a nested ``jit``: XLA inlines it, the program is the same).
+_controller_rhs = jax.jit(controller_rhs)
+
+
 class PlantState(NamedTuple):
     """The plant's part of the state during the substeps (pairs)."""
 
@@ -105,6 +110,11 @@ def observe_plant(P: Params, y: PlantState, xi_o, tau_a, t) -> Outputs:
     nan = jnp.full_like(dist, jnp.nan)
     return Outputs(xi=xt, e=e, tau=tau_a, ee=p, target=s_o, clearance=dist, det_rel=nan,
                    xi_meas=(nan, nan))
+
+
+@jax.jit
+def _plant_ddq(P: Params, y: PlantState, tau_a, t):
+    return plant_accel(P, trig(*y.q), y.dq, tau_a, t)[1]
 
 
 def tick(P: Params, integrate, tc, dt, substeps, x: State, buf, k, noise_of, fold, acc):
@@ -141,7 +151,7 @@ def tick(P: Params, integrate, tc, dt, substeps, x: State, buf, k, noise_of, fol
     _, f_img = sense_obstacle(P, tr, end_effector_terms(P.l1, P.l2, tr))
 
     def f(c, s):
-        dc, tau, det = controller_rhs(P, tr, x.dq, c, frame, f_img, s)
+        dc, tau, det = _controller_rhs(P, tr, x.dq, c, frame, f_img, s)
         return dc, (tau, det)
 
     c_next, (tau, det) = integrate(f, x, t, tc)
@@ -149,8 +159,7 @@ def tick(P: Params, integrate, tc, dt, substeps, x: State, buf, k, noise_of, fol
 
     # Plant: substeps at dt under the held torque, each step observed for the metrics.
     def plant_f(y, s):
-        _, ddq = plant_accel(P, trig(*y.q), y.dq, tau_a, s)
-        return PlantState(y.dq, ddq), None
+        return PlantState(y.dq, _plant_ddq(P, y, tau_a, s)), None
 
     def sub(carry, i):
         y, acc = carry

@@ -304,7 +304,10 @@ def _continuous(sc, params, key, dtype, x0):
 
     def advance(x, i, acc, alive):
         t = i.astype(dtype) * dt
-        xn, out = integrate(lambda y, s: rhs(params, y, s, noise_at(i)), x, t, dt)
+        noise = noise_at(i)
+        stage = ((lambda y, s: _rhs_traced(params, y, s)) if key is None
+                 else (lambda y, s: _rhs_noisy(params, y, s, noise)))
+        xn, out = integrate(stage, x, t, dt)
         acc = _accumulate(acc, out, t, dt, alive, sc)
         view = (in_view_terms(params.half_view[0], params.half_view[1], out.xi_meas)
                 if params.hardware else True)
@@ -315,6 +318,12 @@ def _continuous(sc, params, key, dtype, x0):
         return rhs(params, x, t, noise_at(i))[1], t
 
     return dict(x0=x0, n=sc.n_steps, advance=advance, observe=observe, state=lambda x: x)
+
+
+# The right-hand side traced once for the integrator's stages, which call it with arguments
+# of the same types (a nested ``jit``: XLA inlines it, the program is the same).
+_rhs_traced = jax.jit(lambda P, x, t: rhs(P, x, t))
+_rhs_noisy = jax.jit(rhs)
 
 
 def _digital(sc, params, key, dtype, x0):
@@ -455,11 +464,12 @@ def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Roll
     if save_every:  # the sample at the last index closes the trajectory
         last = sample(carry[0], *look(carry, jnp.int32(n_chunks * chunk)))
         traj = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]]), samples, last)
-    else:
-        shapes = jax.eval_shape(lambda c: sample(c[0], *look(c, jnp.int32(0))), carry)
-        traj = jax.tree_util.tree_map(lambda s: jnp.zeros((0, *s.shape), s.dtype), shapes)
-    carry = run(carry, jnp.int32(n_chunks * chunk), tail)
+    if tail:  # (a scan of length 0 would still trace the step)
+        carry = run(carry, jnp.int32(n_chunks * chunk), tail)
     out_end, alive_end, t_end = look(carry, jnp.int32(n))
+    if not save_every:  # empty samples, shaped from the last observation
+        shapes = jax.eval_shape(sample, carry[0], out_end, alive_end, t_end)
+        traj = jax.tree_util.tree_map(lambda s: jnp.zeros((0, *s.shape), s.dtype), shapes)
     x, acc = carry
     x = state_of(x)
     acc = _accumulate(acc, out_end, t_end, 0.0, alive_end, sc)
