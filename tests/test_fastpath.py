@@ -147,11 +147,12 @@ def test_tiles_gradients(batch):
 
     x = jnp.log(jnp.array([200.0, 150.0]))
     with _forms(tile=8):
-        g8 = jax.grad(obj)(x)
-        jf8 = jax.jacfwd(obj)(x)
+        g8 = jax.jit(jax.grad(obj))(x)  # (jitted: one program each, compiled once)
+        jf8 = jax.jit(jax.jacfwd(obj))(x)
         np.testing.assert_allclose(jf8, g8, rtol=1e-4)
         h = 1e-2
-        fd = [(obj(x.at[i].add(h)) - obj(x.at[i].add(-h))) / (2 * h) for i in range(2)]
+        f = jax.jit(obj)  # (one compiled program for the four values)
+        fd = [(f(x.at[i].add(h)) - f(x.at[i].add(-h))) / (2 * h) for i in range(2)]
         np.testing.assert_allclose(g8, fd, rtol=2e-3, atol=2e-3 * float(np.max(np.abs(fd))))
 
 

@@ -140,7 +140,8 @@ def test_rounding_passes_the_gradient_straight_through():
             quantize=q, pixel_noise=0.0))
         return jaxvs.simulate(s, save_every=0).metrics.ise
     k = jnp.array([100.0, 100.0])
-    gq, g0 = jax.grad(ise)(k, 1.0), jax.grad(ise)(k, 0.0)
+    grad = jax.jit(jax.grad(ise))  # (one compiled program for both values of q)
+    gq, g0 = grad(k, 1.0), grad(k, 0.0)
     assert np.all(np.isfinite(gq))
     np.testing.assert_allclose(gq, g0, rtol=0.2)
 

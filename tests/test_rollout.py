@@ -130,8 +130,9 @@ def test_checkpointing_changes_neither_values_nor_gradients():
         return jaxvs.simulate(s, save_every=0, checkpoint_every=ck).metrics.ise
 
     k = jnp.array([100.0, 100.0])
-    v0, g0 = jax.value_and_grad(loss)(k, 0)
-    v1, g1 = jax.value_and_grad(loss)(k, 50)
+    vg = jax.jit(jax.value_and_grad(loss), static_argnums=1)
+    v0, g0 = vg(k, 0)
+    v1, g1 = vg(k, 50)
     assert np.isfinite(g0).all() and np.abs(g0).max() > 0
     np.testing.assert_allclose(v1, v0, rtol=1e-12)
     np.testing.assert_allclose(g1, g0, rtol=1e-9)
