@@ -447,7 +447,14 @@ def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Roll
                 min_clearance=inf, max_tau=jnp.zeros((), dtype),
                 status=jnp.where(valid, 0, INVALID_INPUT).astype(jnp.int32),
                 t_fail=jnp.where(valid, inf, 0.0).astype(dtype))
-    carry = (x0, acc0)
+    # The initial carry per run under ``vmap`` and with (zero) tangents under ``jvp`` from the
+    # start, as the loop's carry is after one step anyway: the transformations of ``scan``
+    # then reach their fixed point without processing the step a second time (tracing).
+    refs = [a for a in jax.tree_util.tree_leaves((sc, key))
+            if jnp.issubdtype(jnp.result_type(a), jnp.number)
+            or jax.dtypes.issubdtype(jnp.result_type(a), jax.dtypes.prng_key)]
+    leaves, treedef = jax.tree_util.tree_flatten((x0, acc0))
+    carry = jax.tree_util.tree_unflatten(treedef, _spread(leaves, refs))
     chunk = save_every or checkpoint_every or n
     n_chunks, tail = divmod(n, chunk)
 
