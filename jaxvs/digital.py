@@ -16,6 +16,7 @@ frame's own joints; the control law uses the frame's image with the current join
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -24,6 +25,7 @@ from jax import lax
 
 from . import _fusion
 from ._fusion import materialize
+from ._guard import finite_cotangents
 from .actuator import saturate_terms
 from .camera import project_terms, reconstruct_terms
 from .closed_loop import (Outputs, Params, State, control_law, filter_accels, measure,
@@ -86,7 +88,9 @@ def controller_rhs(P: Params, tr, dq, c: State, frame: Frame, f_img, t):
 
 # The controller's and the plant's right-hand sides, traced once for the integrator's stages
 # (a nested ``jit``: XLA inlines it, the program is the same).
-_controller_rhs = jax.jit(controller_rhs)
+# Their inputs' cotangents are kept finite (``jaxvs._guard``).
+_controller_rhs = jax.jit(lambda P, tr, dq, c, frame, f_img, t: controller_rhs(
+    *finite_cotangents((P, tr, dq, c, frame, f_img)), t))
 
 
 class PlantState(NamedTuple):
@@ -114,13 +118,15 @@ def observe_plant(P: Params, y: PlantState, xi_o, tau_a, t) -> Outputs:
 
 @jax.jit
 def _plant_ddq(P: Params, y: PlantState, tau_a, t):
+    P, y, tau_a = finite_cotangents((P, y, tau_a))
     return plant_accel(P, trig(*y.q), y.dq, tau_a, t)[1]
 
 
 def tick(P: Params, integrate, tc, dt, substeps, x: State, buf, k, noise_of, fold, acc):
     """One control tick from state ``x`` (component view) and frame buffer ``buf`` at tick
     index ``k`` (int32). ``noise_of(j)`` is the noise pair of frame ``j`` (``None``: no
-    noise); ``fold(acc, out, t)`` folds a plant step's observation into the metrics ``acc``.
+    noise); ``fold(acc, out, t, ok=True)`` folds a plant step's observation into the metrics
+    ``acc`` (weighted zero where not ``ok``).
 
     Returns ``(x_next, buf_next, acc, det_rel, in_view, t_capture)``: the singularity measure
     of the tick's Jacobian, whether the delivered frame shows the object, and its capture
@@ -161,18 +167,26 @@ def tick(P: Params, integrate, tc, dt, substeps, x: State, buf, k, noise_of, fol
     def plant_f(y, s):
         return PlantState(y.dq, _plant_ddq(P, y, tau_a, s)), None
 
-    def sub(carry, i):
+    y0 = PlantState(x.q, x.dq)
+
+    def sub(carry, i, first=False):
         y, acc = carry
         s = t + i.astype(t.dtype) * dt
-        acc = fold(acc, observe_plant(P, y, x.xi_o, tau_a, s), s)
+        if first:  # the tick's start: the state the step began from
+            acc = fold(acc, observe_plant(P, y, x.xi_o, tau_a, s), s)
+        else:
+            # A substep after the plant overflowed inside the tick is not observed (the run
+            # fails at the tick's end): its observation is taken at the tick's start state and
+            # weighted zero, so that neither the metrics nor their gradients see the overflow.
+            ok = functools.reduce(jnp.logical_and, [jnp.isfinite(a) for a in (*y.q, *y.dq)])
+            y_obs = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), y, y0)
+            acc = fold(acc, observe_plant(P, y_obs, x.xi_o, tau_a, s), s, ok)
         y, _ = integrate(plant_f, y, s, dt)
         return (y, acc), None
 
-    carry = (PlantState(x.q, x.dq), acc)
-    if substeps == 1:
-        carry, _ = sub(carry, jnp.int32(0))
-    else:
-        carry, _ = lax.scan(sub, carry, jnp.arange(substeps, dtype=jnp.int32))
+    carry = sub((y0, acc), jnp.int32(0), first=True)[0]
+    if substeps > 1:
+        carry, _ = lax.scan(sub, carry, jnp.arange(1, substeps, dtype=jnp.int32))
     y, acc = carry
     if _fusion.FORM != "cond":  # (the benchmark's previous form has no such point)
         # The plant's state after the substeps is a fusion point of its own (one kernel,

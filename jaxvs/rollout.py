@@ -20,6 +20,7 @@ from jax.interpreters import batching as jax_batching
 
 from . import _fusion
 from ._fusion import materialize
+from ._guard import finite_cotangents
 from ._pytree import pytree_dataclass
 from .actuator import saturate_terms
 from .batching import pad
@@ -321,9 +322,10 @@ def _continuous(sc, params, key, dtype, x0):
 
 
 # The right-hand side traced once for the integrator's stages, which call it with arguments
-# of the same types (a nested ``jit``: XLA inlines it, the program is the same).
-_rhs_traced = jax.jit(lambda P, x, t: rhs(P, x, t))
-_rhs_noisy = jax.jit(rhs)
+# of the same types (a nested ``jit``: XLA inlines it, the program is the same). Its inputs'
+# cotangents are kept finite (``jaxvs._guard``: a failed run's step gives no NaN gradient).
+_rhs_traced = jax.jit(lambda P, x, t: rhs(*finite_cotangents((P, x)), t))
+_rhs_noisy = jax.jit(lambda P, x, t, noise: rhs(*finite_cotangents((P, x)), t, noise))
 
 
 def _digital(sc, params, key, dtype, x0):
@@ -341,7 +343,7 @@ def _digital(sc, params, key, dtype, x0):
 
     def advance(xb, k, acc, alive):
         x, buf = xb
-        fold = lambda a, out, t: _accumulate(a, out, t, dt, alive, sc)  # noqa: E731
+        fold = lambda a, out, t, ok=True: _accumulate(a, out, t, dt, alive & ok, sc)  # noqa
         xn, buf, acc, det_rel, view, t_cap = tick(params, integrate, tc, dt, m, x, buf, k,
                                                    None if key is None else noise_of, fold,
                                                    acc)

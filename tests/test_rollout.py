@@ -138,6 +138,36 @@ def test_checkpointing_changes_neither_values_nor_gradients():
     np.testing.assert_allclose(g1, g0, rtol=1e-9)
 
 
+@pytest.mark.parametrize("control_period,checkpoint_every", [(0.0, 25), (0.002, 0)])
+def test_a_failed_run_leaves_the_reverse_gradient_of_a_batch_finite(control_period,
+                                                                    checkpoint_every):
+    """A batch of the paper run and one that overflows in its first step (joint speeds of
+    1e200 rad/s at the start, no speed limit), in the continuous loop with checkpoints and in
+    the digital loop: the reverse-mode gradient of the batch's mean ISE is half the paper run's
+    own (the failed run's only sample, at t = 0, does not depend on K). It was NaN: ``0 *
+    inf`` in the failing step's reverse pass (``jaxvs._guard``). Tolerance 1e-9 relative:
+    float64, the two batches' sums differ in their last bits only."""
+    sc = jaxvs.paper_scenario(dtype="float64", duration=0.05, control_period=control_period)
+    sc = sc.replace(max_joint_speed=1e300)
+
+    def ise(logk, dq):
+        s = sc.replace(gains=sc.gains.replace(K=jnp.diag(jnp.exp(logk))), dq0=dq)
+        m = jaxvs.simulate(s, save_every=0, checkpoint_every=checkpoint_every).metrics
+        return m.ise, m.status
+
+    def mean_ise(logk, dq0):
+        v, status = jax.vmap(ise, (None, 0))(logk, dq0)
+        return jnp.mean(v), status
+
+    grad = jax.jit(jax.grad(mean_ise, has_aux=True))  # one program for both batches
+    x = jnp.log(jnp.array([100.0, 100.0]))
+    g, status = grad(x, jnp.array([[0.0, 0.0], [1e200, 1e200]]))
+    assert list(np.asarray(status)) == [0, rollout.NONFINITE]
+    alone, status = grad(x, jnp.zeros((2, 2)))  # the paper run twice: its own gradient
+    assert list(np.asarray(status)) == [0, 0] and np.abs(alone).max() > 0
+    np.testing.assert_allclose(g, 0.5 * alone, rtol=1e-9)
+
+
 def test_diverging_run_is_flagged_and_frozen():
     """An adaptation gain 10⁴ times the paper's makes the joint speed explode at once; the run
     is flagged with its reason and time, its state stays finite, later samples are NaN, and
