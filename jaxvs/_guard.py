@@ -43,7 +43,7 @@ def _jvp(primals, tangents):
     out = list(tangents)
     for i, t in zip(idx, _pass_p.bind(*[tangents[i] for i in idx]) if idx else []):
         out[i] = t
-    return _pass_p.bind(*primals), out
+    return list(primals), out  # (the primal values themselves: no new residuals)
 
 
 ad.primitive_jvps[_pass_p] = _jvp
