@@ -76,21 +76,22 @@ mlir.register_lowering(materialize_p, mlir.lower_fun(_by_shape, multiple_results
 batching.primitive_batchers[materialize_p] = lambda args, dims: (materialize_p.bind(*args), dims)
 
 
-def _bind_nonzero(xs):
-    """``materialize_p`` on the non-zero (not symbolic-zero) entries of ``xs``."""
+def bind_nonzero(prim, xs):
+    """The multiple-result primitive ``prim`` bound on the non-zero (not symbolic-zero)
+    entries of ``xs``; the zeros pass as they are (for linear primitives' rules)."""
     idx = [i for i, x in enumerate(xs) if type(x) is not ad.Zero]
     out = list(xs)
-    for i, y in zip(idx, materialize_p.bind(*[xs[i] for i in idx]) if idx else []):
+    for i, y in zip(idx, prim.bind(*[xs[i] for i in idx]) if idx else []):
         out[i] = y
     return out
 
 
 def _jvp(primals, tangents):
-    return materialize_p.bind(*primals), _bind_nonzero(list(tangents))
+    return materialize_p.bind(*primals), bind_nonzero(materialize_p, list(tangents))
 
 
 def _transpose(cts, *args):
-    return _bind_nonzero(list(cts))
+    return bind_nonzero(materialize_p, list(cts))
 
 
 ad.primitive_jvps[materialize_p] = _jvp

@@ -1,4 +1,4 @@
-"""A reverse-mode guard for the closed loop's right-hand sides (docs/model.md §8).
+"""A reverse-mode guard for the closed loop's right-hand sides (docs/model.md §8.5).
 
 A run that fails (overflows) inside a step is frozen at its last good state: the step's new
 state is not selected, so that the cotangent arriving at it is zero. Inside the step's
@@ -21,6 +21,8 @@ import jax.numpy as jnp
 from jax.extend.core import Primitive
 from jax.interpreters import ad, batching, mlir
 
+from ._fusion import bind_nonzero
+
 _ident = lambda *xs: list(xs)  # noqa: E731
 
 # identity; its transpose zeroes the non-finite entries of the cotangents
@@ -39,11 +41,8 @@ def _masked(c):
 
 
 def _jvp(primals, tangents):
-    idx = [i for i, t in enumerate(tangents) if type(t) is not ad.Zero]
-    out = list(tangents)
-    for i, t in zip(idx, _pass_p.bind(*[tangents[i] for i in idx]) if idx else []):
-        out[i] = t
-    return list(primals), out  # (the primal values themselves: no new residuals)
+    # (the primal values themselves: no new residuals)
+    return list(primals), bind_nonzero(_pass_p, list(tangents))
 
 
 ad.primitive_jvps[_pass_p] = _jvp

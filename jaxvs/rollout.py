@@ -305,10 +305,8 @@ def _continuous(sc, params, key, dtype, x0):
 
     def advance(x, i, acc, alive):
         t = i.astype(dtype) * dt
-        noise = noise_at(i)
-        stage = ((lambda y, s: _rhs_traced(params, y, s)) if key is None
-                 else (lambda y, s: _rhs_noisy(params, y, s, noise)))
-        xn, out = integrate(stage, x, t, dt)
+        noise = None if key is None else noise_at(i)
+        xn, out = integrate(lambda y, s: _rhs_stage(params, y, s, noise), x, t, dt)
         acc = _accumulate(acc, out, t, dt, alive, sc)
         view = (in_view_terms(params.half_view[0], params.half_view[1], out.xi_meas)
                 if params.hardware else True)
@@ -324,8 +322,9 @@ def _continuous(sc, params, key, dtype, x0):
 # The right-hand side traced once for the integrator's stages, which call it with arguments
 # of the same types (a nested ``jit``: XLA inlines it, the program is the same). Its inputs'
 # cotangents are kept finite (``jaxvs._guard``: a failed run's step gives no NaN gradient).
-_rhs_traced = jax.jit(lambda P, x, t: rhs(*finite_cotangents((P, x)), t))
-_rhs_noisy = jax.jit(lambda P, x, t, noise: rhs(*finite_cotangents((P, x)), t, noise))
+# ``noise=None``: none (a pytree without leaves, so that no zero is traced as an argument).
+_rhs_stage = jax.jit(lambda P, x, t, noise: rhs(*finite_cotangents((P, x)), t,
+                                                (0.0, 0.0) if noise is None else noise))
 
 
 def _digital(sc, params, key, dtype, x0):
