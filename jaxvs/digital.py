@@ -81,6 +81,11 @@ def controller_rhs(P: Params, tr, dq, c: State, frame: Frame, f_img, t):
     s_meas = reconstruct_terms(P.kc_hat, ftr, end_effector_terms(P.l1, P.l2, ftr), frame.xi)
     ddz, ddxo = filter_accels(P, c, s_meas, f_img)
     tau, dth, det = control_law(P, tr, c, frame.xi, ddxo, ddz, t)
+    if _fusion.FORM != "cond":  # (the benchmark's previous form has no such point)
+        # The stage's derivative is a fusion point (one kernel, ``jaxvs._fusion``), as the
+        # continuous loop's ``dx`` is; without it the realistic preset ran 2.7x slower, its
+        # four largest kernels 2-3x longer (``benchmarks/README.md``, "what was tried").
+        dth, ddz, ddxo = materialize((tuple(dth), ddz, ddxo), t)
     zero = (jnp.zeros_like(dq[0]), jnp.zeros_like(dq[1]))
     dc = State(q=zero, dq=zero, theta_hat=tuple(dth), z=c.dz, dz=ddz, xi_o=c.dxi_o, dxi_o=ddxo)
     return dc, tau, det
