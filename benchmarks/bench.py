@@ -395,7 +395,7 @@ def realistic_rows(quick, reps, host_devices):
     with 20 ms latency, noise, quantisation, field of view, torque limits, friction) against
     the ideal loop at the same batch and horizon, float32; run-steps counted per plant step.
     Also its gradient cost (forward-mode jacfwd of the ISE over 2 gains vs the forward pass)."""
-    b = 64 if quick else 4096
+    b = 256 if quick else 4096  # (quick: the ideal loop's program is the throughput row's)
     n = 100 if quick else 2000
     sc = jaxvs.realistic_scenario(duration=round(n * DT, 9), dtype="float32")
     keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(0), i))(jnp.arange(b))
@@ -518,6 +518,8 @@ def form_comparison(quick, reps, host_devices):
             use_form(prev)
             progs[prev] = compile_timed(forward_fn(devs), sc)
         use_form(False)
+        # this form's program is the throughput row's of the same configuration
+        _COMPILED[(dtype, b, n, len(devs) if devs else 1)] = progs[False]
         best = {True: float("inf"), False: float("inf")}
         pairs = []
         for _ in range(reps):
