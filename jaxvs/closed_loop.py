@@ -292,8 +292,9 @@ def measure(P: Params, xi):
 
 def rhs_points(P: Params, x: State, t, noise=(0.0, 0.0)):
     """:func:`rhs` for a pattern of feature points (docs/model.md §10); ``noise`` is added
-    to every point's image. Outputs: ``xi`` the mean image, ``e`` the RMS error pair."""
-    tr = trig(*x.q)
+    to every point's image. Outputs: ``xi`` the mean image, ``e`` the RMS error pair. The
+    fusion points are :func:`rhs`'s."""
+    tr = materialize(trig(*x.q), t)
     p = end_effector_terms(P.l1, P.l2, tr)
     s_o = object_position(P, t)
     xts = project_points(P.kc, tr, p, s_o, P.points)
@@ -301,10 +302,12 @@ def rhs_points(P: Params, x: State, t, noise=(0.0, 0.0)):
     s_meas = reconstruct_mean(P.kc_hat, tr, p, xis, P.points)
     dist, f_img = sense_obstacle(P, tr, p)
     ddz, ddxo = filter_accels(P, x, s_meas, f_img)
+    p, xts, xis, ddz, ddxo, dist = materialize((p, xts, xis, ddz, ddxo, dist), t)
     tau, dth, det = control_law(P, tr, x, xis, ddxo, ddz, t)
     tau, ddq = plant_accel(P, tr, x.dq, tau, t)
     dx = State(q=x.dq, dq=ddq, theta_hat=tuple(dth), z=x.dz, dz=ddz, xi_o=x.dxi_o,
                dxi_o=ddxo)
+    dx = materialize(dx, t)
     e = tuple((d[0] + x.xi_o[0] - a, d[1] + x.xi_o[1] - b)
               for d, (a, b) in zip(P.points_xi_d, xts))
     far = tuple(functools.reduce(jnp.maximum, [jnp.abs(xi[i]) for xi in xis]) for i in range(2))
