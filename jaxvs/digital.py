@@ -151,6 +151,9 @@ def tick(P: Params, integrate, tc, dt, substeps, x: State, buf, k, noise_of, fol
         # both branches run and one is selected, as before).
         zero = jnp.zeros((), x.q[0].dtype)
         noise = lax.cond(phase == 0, noise_of, lambda j: (zero, zero), j_now)
+        # The noise pair is a fusion point (one kernel, ``jaxvs._fusion``): without it a
+        # batch with per-run frame rates ran 1.5x slower (``benchmarks/README.md``).
+        noise = materialize(noise, t)
     buf = _write(buf, j_now % n_slots, capture(P, x.q, t, noise), phase == 0)
     j_del = jnp.maximum(k - P.latency_ticks, 0) // P.frame_ticks
     frame = _read(buf, j_del % n_slots)
