@@ -164,3 +164,30 @@ def test_previous_forms_agree():
     with _forms(fusion="cond", sin="jnp"):
         old = np.asarray(jaxvs.simulate(sc, save_every=0).final.flat())
     np.testing.assert_allclose(new, old, rtol=5e-6, atol=5e-6)
+
+
+@pytest.mark.parametrize("case", ["digital loop", "feature pattern"])
+def test_fusion_points_change_no_result(case):
+    """The fusion points are identities: the digital loop's (the controller's stage
+    derivative, a frame's noise, the plant's state after the substeps) and those of a feature
+    pattern's right-hand side. Against the conditional form, which has none of the digital
+    loop's, float64 runs over 0.5 s agree to 1e-12 relative: rounding only (quantisation
+    off, so that no pixel flips; docs/model.md §11)."""
+    from jaxvs.features import square_pattern
+    if case == "digital loop":
+        sc = jaxvs.realistic_scenario(dtype="float64", duration=0.5)
+        sc, key = sc.replace(sensor=sc.sensor.replace(quantize=0.0)), jax.random.key(2)
+    else:
+        sc = jaxvs.paper_scenario(dtype="float64", duration=0.5)
+        sc, key = sc.replace(pattern=square_pattern(sc)), None
+
+    def run():
+        r = jaxvs.simulate(sc, save_every=0, key=key)
+        return np.concatenate([np.asarray(r.final.flat()),
+                               [float(r.metrics.ise), float(r.metrics.effort)]])
+
+    new = run()
+    with _forms(fusion="cond"):
+        old = run()
+    assert np.all(np.isfinite(new))
+    np.testing.assert_allclose(new, old, rtol=1e-12, atol=1e-12)
