@@ -76,14 +76,20 @@ mlir.register_lowering(materialize_p, mlir.lower_fun(_by_shape, multiple_results
 batching.primitive_batchers[materialize_p] = lambda args, dims: (materialize_p.bind(*args), dims)
 
 
-def bind_nonzero(prim, xs):
-    """The multiple-result primitive ``prim`` bound on the non-zero (not symbolic-zero)
-    entries of ``xs``; the zeros pass as they are (for linear primitives' rules)."""
-    idx = [i for i, x in enumerate(xs) if type(x) is not ad.Zero]
+def bind_where(prim, xs, pick):
+    """The multiple-result primitive ``prim`` bound on the entries ``x`` of ``xs`` with
+    ``pick(x)``; the others pass as they are."""
+    idx = [i for i, x in enumerate(xs) if pick(x)]
     out = list(xs)
     for i, y in zip(idx, prim.bind(*[xs[i] for i in idx]) if idx else []):
         out[i] = y
     return out
+
+
+def bind_nonzero(prim, xs):
+    """``prim`` bound on the non-zero (not symbolic-zero) entries of ``xs``; the zeros pass
+    as they are (for linear primitives' rules)."""
+    return bind_where(prim, xs, lambda x: type(x) is not ad.Zero)
 
 
 def _jvp(primals, tangents):

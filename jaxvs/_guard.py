@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from jax.extend.core import Primitive
 from jax.interpreters import ad, batching, mlir
 
-from ._fusion import bind_nonzero
+from ._fusion import bind_nonzero, bind_where
 
 _ident = lambda *xs: list(xs)  # noqa: E731
 
@@ -53,9 +53,6 @@ def finite_cotangents(tree):
     """Identity on the pytree ``tree`` (values and tangents); under reverse mode, non-finite
     cotangents of its float leaves become zero (module docstring)."""
     leaves, treedef = jax.tree_util.tree_flatten(tree)
-    idx = [i for i, a in enumerate(leaves)
-           if hasattr(a, "dtype") and jnp.issubdtype(a.dtype, jnp.inexact)]
-    out = list(leaves)
-    for i, y in zip(idx, _pass_p.bind(*[jnp.asarray(leaves[i]) for i in idx]) if idx else []):
-        out[i] = y
+    out = bind_where(_pass_p, leaves,
+                     lambda a: hasattr(a, "dtype") and jnp.issubdtype(a.dtype, jnp.inexact))
     return jax.tree_util.tree_unflatten(treedef, out)

@@ -16,7 +16,6 @@ frame's own joints; the control law uses the frame's image with the current join
 
 from __future__ import annotations
 
-import functools
 from typing import NamedTuple
 
 import jax
@@ -32,6 +31,7 @@ from .closed_loop import (Outputs, Params, State, control_law, filter_accels, me
                           object_position, plant_accel, sense_obstacle)
 from .kinematics import end_effector_terms, trig
 from .sensor import in_view_terms
+from .status import all_finite
 
 
 class Frame(NamedTuple):
@@ -186,7 +186,7 @@ def tick(P: Params, integrate, tc, dt, substeps, x: State, buf, k, noise_of, fol
             # A substep after the plant overflowed inside the tick is not observed (the run
             # fails at the tick's end): its observation is taken at the tick's start state and
             # weighted zero, so that neither the metrics nor their gradients see the overflow.
-            ok = functools.reduce(jnp.logical_and, [jnp.isfinite(a) for a in (*y.q, *y.dq)])
+            ok = all_finite(y)
             y_obs = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), y, y0)
             acc = fold(acc, observe_plant(P, y_obs, x.xi_o, tau_a, s), s, ok)
         y, _ = integrate(plant_f, y, s, dt)

@@ -33,7 +33,7 @@ from .integrators import INTEGRATORS
 from .scenario import Scenario
 from .validation import check_unbatched, is_concrete, traced_validity, validate, \
     validate_static
-from .status import Status, describe_status  # noqa: F401 (re-exported)
+from .status import Status, all_finite, describe_status  # noqa: F401 (re-exported)
 
 # Failure reasons (bit flags of ``Metrics.status``), kept under their old names.
 NONFINITE, OVERSPEED, SINGULAR = int(Status.NONFINITE), int(Status.OVERSPEED), int(Status.SINGULAR)
@@ -398,9 +398,7 @@ def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Roll
         x_in = jax.tree_util.tree_map(lambda a, b: jnp.where(alive, a, b), x, x0)
         xn, acc, det_rel, in_view, t, t_code = advance(x_in, i, acc, alive)
         st = state_of(xn)
-        finite = functools.reduce(jnp.logical_and,
-                                  [jnp.isfinite(a) for a in jax.tree_util.tree_leaves(st)])
-        code = (jnp.where(finite, 0, NONFINITE)
+        code = (jnp.where(all_finite(st), 0, NONFINITE)
                 | jnp.where(jnp.maximum(jnp.abs(st.dq[0]), jnp.abs(st.dq[1]))
                             > sc.max_joint_speed, OVERSPEED, 0)
                 | jnp.where(jnp.abs(det_rel) < sc.min_det_rel, SINGULAR, 0)

@@ -5,6 +5,10 @@ a batch reports which runs failed and why instead of raising inside traced code.
 from __future__ import annotations
 
 import enum
+import functools
+
+import jax
+import jax.numpy as jnp
 
 
 class Status(enum.IntFlag):
@@ -36,3 +40,10 @@ def describe_status(code: int) -> str:
     if code == 0:
         return "ok"
     return "; ".join(s.message for s in Status if code & s)
+
+
+def all_finite(tree):
+    """Whether every leaf of ``tree`` is finite, elementwise over the leaves' common shape
+    (the test behind ``Status.NONFINITE``)."""
+    return functools.reduce(jnp.logical_and,
+                            [jnp.isfinite(a) for a in jax.tree_util.tree_leaves(tree)])

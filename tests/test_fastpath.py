@@ -10,6 +10,7 @@ import pytest
 
 import jaxvs
 from jaxvs import _fusion, fastmath, rollout
+from jaxvs.features import square_pattern
 
 
 def test_sincos_float32_accuracy():
@@ -173,7 +174,6 @@ def test_fusion_points_change_no_result(case):
     pattern's right-hand side. Against the conditional form, which has none of the digital
     loop's, float64 runs over 0.5 s agree to 1e-12 relative: rounding only (quantisation
     off, so that no pixel flips; docs/model.md §11)."""
-    from jaxvs.features import square_pattern
     if case == "digital loop":
         sc = jaxvs.realistic_scenario(dtype="float64", duration=0.5)
         sc, key = sc.replace(sensor=sc.sensor.replace(quantize=0.0)), jax.random.key(2)
