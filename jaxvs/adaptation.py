@@ -21,6 +21,18 @@ def adaptation_terms(Gamma, L, rows, nu, theta_hat):
             for i in range(7)]
 
 
+def adaptation_input_terms(Gamma, rows, nu):
+    """``Gamma Y^T nu'`` (7 components), the part of eq. (18) driven by the tracking error
+    (what a digital controller may hold over a tick, docs/model.md §11)."""
+    ytn = regressor_transpose_apply(*rows, nu[0], nu[1])
+    return [sum(Gamma[i][j] * ytn[j] for j in range(7)) for i in range(7)]
+
+
+def leakage_terms(L, theta_hat):
+    """``L theta^`` (7 components), the sigma-modification's leakage of eq. (18)."""
+    return [sum(L[i][j] * theta_hat[j] for j in range(7)) for i in range(7)]
+
+
 def adaptation_rate(gains, plant, q, dq, dqr, ddqr, theta_hat):
     """``theta^' = Gamma Y(q, q', qr'', qr')^T (qr' - q') - L theta^`` (eq. 18), ``(..., 7)``,
     with ``q, q', qr', qr''`` ``(..., 2)`` and ``theta^`` ``(..., 7)``."""

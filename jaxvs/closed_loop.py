@@ -19,7 +19,7 @@ import jax.numpy as jnp
 
 from ._fusion import materialize
 from ._pytree import components, pytree_dataclass, static_field
-from .adaptation import adaptation_terms
+from .adaptation import adaptation_input_terms, adaptation_terms
 from .camera import project_terms, reconstruct_terms, rotate_t
 from .controller import GAIN_SHAPES, ibvs_torque_terms, reference_terms, torque_terms
 from .actuator import saturate_terms
@@ -192,9 +192,10 @@ def object_position(params: Params, t):
 
 
 def initial_state(params: Params, scenario, noise=(0.0, 0.0)) -> State:
-    """Initial state (docs/model.md §4, §8), component view: ``q0, dq0, theta_hat0``,
-    ``z' = 0``, ``xi_o = xi_o' = 0`` and ``z`` the object position reconstructed from the
-    first measured image (true camera, plus ``noise`` px) with the controller's camera model."""
+    """Initial state (docs/model.md §4, §8, §11), component view: ``q0, dq0, theta_hat0``,
+    ``z' = 0``, ``xi_o = xi_o' = 0`` and ``z`` the object position reconstructed with the
+    controller's camera model from the first measured image as delivered: the true image plus
+    ``noise`` px, quantised where the scenario quantises (the frame of ``t = 0``)."""
     q0, dq0 = _pair(scenario.q0), _pair(scenario.dq0)
     zero = jnp.zeros_like(q0[0])
     tr = trig(*q0)
@@ -202,11 +203,12 @@ def initial_state(params: Params, scenario, noise=(0.0, 0.0)) -> State:
     s_o = object_position(params, zero)
     if params.n_points:  # the filter's input for a pattern (§10)
         xis = project_points(params.kc, tr, p, s_o, params.points)
-        xis = tuple((a + noise[0], b + noise[1]) for a, b in xis)
+        xis = tuple(measure(params, (a + noise[0], b + noise[1])) for a, b in xis)
         z = reconstruct_mean(params.kc_hat, tr, p, xis, params.points)
     else:
         xi = project_terms(params.kc, tr, p, s_o)
-        z = reconstruct_terms(params.kc_hat, tr, p, (xi[0] + noise[0], xi[1] + noise[1]))
+        xi = measure(params, (xi[0] + noise[0], xi[1] + noise[1]))
+        z = reconstruct_terms(params.kc_hat, tr, p, xi)
     th = tuple(scenario.theta_hat0[..., i] for i in range(7))
     return State(q=q0, dq=dq0, theta_hat=th, z=(z[0] + zero, z[1] + zero), dz=(zero, zero),
                  xi_o=(zero, zero), dxi_o=(zero, zero))
@@ -248,9 +250,11 @@ def filter_accels(P: Params, x: State, s_meas, f_img):
     return ddz, ddxo
 
 
-def control_law(P: Params, tr: Trig, x: State, xi, ddxo, ddz, t):
+def control_law(P: Params, tr: Trig, x: State, xi, ddxo, ddz, t, split=False):
     """Control law (eq. 11–17) on the measured image ``xi`` and adaptation (eq. 18); the IBVS
-    baseline when ``P.controller == "ibvs"`` (§12). Returns ``(tau, theta^', det J)``."""
+    baseline when ``P.controller == "ibvs"`` (§12). Returns ``(tau, theta^', det J)``; with
+    ``split``, ``(tau, Gamma Y^T nu', det J)``: the adaptation input without the leakage
+    ``-L theta^`` (for a controller that holds it over a tick, docs/model.md §11)."""
     th_hat = x.theta_hat
     if P.n_points:  # m feature points: the least-squares law (§10); xi a tuple of pairs
         e = tuple((d[0] + x.xi_o[0] - xj[0], d[1] + x.xi_o[1] - xj[1])
@@ -269,19 +273,30 @@ def control_law(P: Params, tr: Trig, x: State, xi, ddxo, ddz, t):
         return tau, [jnp.zeros_like(a) for a in th_hat], det
     tau, nu, rows = torque_terms(P.K, P.l1, P.gravity, tr, x.dq, dqr, ddqr, th_hat)
     tau, nu, rows = materialize((tau, nu, rows), t)
+    if split:
+        return tau, adaptation_input_terms(P.Gamma, rows, nu), det
     return tau, adaptation_terms(P.Gamma, P.L, rows, nu, th_hat), det
 
 
-def plant_accel(P: Params, tr: Trig, dq, tau, t):
-    """The true plant (eq. 2) under the applied torque: saturation (§11), joint friction and
-    the payload step act here only. Returns ``(applied tau, q'')``."""
+def plant_step(P: Params, t_step) -> Params:
+    """``P`` for the plant step that starts at ``t_step`` (s): with real hardware the true
+    parameters carry the payload step from the first step whose start is ``>= payload_time``
+    (docs/model.md §11: never inside an RK4 step, so that no stage sees a jump)."""
+    if not P.hardware:
+        return P
+    after = t_step >= P.payload_time
+    return P.replace(theta=tuple(jnp.where(after, b, a) for a, b in zip(P.theta, P.theta_step)))
+
+
+def plant_accel(P: Params, tr: Trig, dq, tau):
+    """The true plant (eq. 2) under the applied torque: saturation and joint friction (§11)
+    act here only; the payload step is in ``P.theta`` (:func:`plant_step`). Returns
+    ``(applied tau, q'')``."""
     if not P.hardware:  # the paper's ideal plant
         return tau, forward_dynamics_terms(P.theta, P.l1, P.gravity, tr, dq, tau)
     tau = saturate_terms(P.tau_max, tau)
     tau_f = friction_terms(P.friction_viscous, P.friction_coulomb, dq)
-    after = t >= P.payload_time
-    theta = tuple(jnp.where(after, b, a) for a, b in zip(P.theta, P.theta_step))
-    return tau, forward_dynamics_terms(theta, P.l1, P.gravity, tr, dq,
+    return tau, forward_dynamics_terms(P.theta, P.l1, P.gravity, tr, dq,
                                        (tau[0] - tau_f[0], tau[1] - tau_f[1]))
 
 
@@ -304,7 +319,7 @@ def rhs_points(P: Params, x: State, t, noise=(0.0, 0.0)):
     ddz, ddxo = filter_accels(P, x, s_meas, f_img)
     p, xts, xis, ddz, ddxo, dist = materialize((p, xts, xis, ddz, ddxo, dist), t)
     tau, dth, det = control_law(P, tr, x, xis, ddxo, ddz, t)
-    tau, ddq = plant_accel(P, tr, x.dq, tau, t)
+    tau, ddq = plant_accel(P, tr, x.dq, tau)
     dx = State(q=x.dq, dq=ddq, theta_hat=tuple(dth), z=x.dz, dz=ddz, xi_o=x.dxi_o,
                dxi_o=ddxo)
     dx = materialize(dx, t)
@@ -320,7 +335,8 @@ def rhs(params: Params, x: State, t, noise=(0.0, 0.0)):
     """Time derivative of the closed-loop state ``x`` (component view) at time ``t`` (s), the
     paper's continuous loop.
 
-    ``noise`` (px) is added to the measured image, held over the step. Returns
+    ``noise`` (px) is added to the measured image, held over the step; the true plant's
+    parameters are ``params.theta`` (those of the step, :func:`plant_step`). Returns
     ``(dx: State, Outputs)``.
     """
     P = params
@@ -345,7 +361,7 @@ def rhs(params: Params, x: State, t, noise=(0.0, 0.0)):
     tau, dth, det = control_law(P, tr, x, xi, ddxo, ddz, t)
 
     # Plant with the true parameters (eq. 2): q'' = H^-1 (tau - C q' - g).
-    tau, ddq = plant_accel(P, tr, x.dq, tau, t)
+    tau, ddq = plant_accel(P, tr, x.dq, tau)
 
     dx = State(q=x.dq, dq=ddq, theta_hat=tuple(dth), z=x.dz, dz=ddz, xi_o=x.dxi_o,
                dxi_o=ddxo)

@@ -2,16 +2,28 @@
 
 At each tick ``t_k = k Tc`` the controller reads the joints and the newest camera frame that
 has arrived, computes ``tau_k`` (§6) and holds it (zero-order hold) until the next tick; its
-own states ``z, z', xi_o, xi_o', theta^`` advance over ``[t_k, t_k + Tc]`` by one step of
-the scenario's integrator with the tick's inputs held. The plant integrates at ``dt`` under
-the held, saturated torque (``Tc / dt`` substeps).
+own states ``z, z', xi_o, xi_o', theta^`` advance over ``[t_k, t_k + Tc]`` with the tick's
+joints, frame and ``F_img`` held, in one of three forms (``Scenario.control_update``,
+:data:`CONTROL_UPDATES`):
+
+- ``"rk4"``: one RK4 step of the controller's equations, the law (``Y``, ``nu'``, the
+  adaptation input) re-evaluated at every stage from the stage's own controller states;
+- ``"rk4_held"``: one RK4 step with the adaptation input ``Gamma Y^T nu'`` held at its tick
+  value (only ``-L theta^`` and the filters' own dynamics evolve inside the step);
+- ``"euler"``: one forward-Euler step, every state advanced by ``Tc`` times its derivative
+  at the tick.
+
+The plant integrates at ``dt`` under the held, saturated torque (``Tc / dt`` substeps, with
+the scenario's integrator).
 
 Camera: a frame is captured every ``frame_ticks`` ticks (frame ``j`` at tick ``j
 frame_ticks``): the true image plus noise from ``fold_in(key, j)``, quantised if asked, with
-the joint angles at capture. It arrives ``latency_ticks`` ticks later; a ring buffer of
-``Scenario.frame_buffer`` frames holds those in flight. At start the frame of ``t = 0`` is
-held whatever the latency. The velocity filter is fed the object reconstructed with the
-frame's own joints; the control law uses the frame's image with the current joints.
+the joint angles at capture. It is checked against the field of view when it is taken (a
+frame outside it fails the run at its capture time) and arrives ``latency_ticks`` ticks
+later; a ring buffer of ``Scenario.frame_buffer`` frames holds those in flight. At start the
+frame of ``t = 0`` is held whatever the latency. The velocity filter is fed the object
+reconstructed with the frame's own joints; the control law uses the frame's image with the
+current joints.
 """
 
 from __future__ import annotations
@@ -26,12 +38,18 @@ from . import _fusion
 from ._fusion import materialize
 from ._guard import finite_cotangents
 from .actuator import saturate_terms
+from .adaptation import leakage_terms
 from .camera import project_terms, reconstruct_terms
 from .closed_loop import (Outputs, Params, State, control_law, filter_accels, measure,
-                          object_position, plant_accel, sense_obstacle)
+                          object_position, plant_accel, plant_step, sense_obstacle)
+from .integrators import euler, rk4
 from .kinematics import end_effector_terms, trig
 from .sensor import in_view_terms
 from .status import all_finite
+
+
+# How the controller's states advance over a tick (static ``Scenario.control_update``).
+CONTROL_UPDATES = ("rk4", "rk4_held", "euler")
 
 
 class Frame(NamedTuple):
@@ -73,14 +91,20 @@ def initial_buffer(P: Params, q0, n_slots, noise0) -> tuple:
     return (f,) * n_slots
 
 
-def controller_rhs(P: Params, tr, dq, c: State, frame: Frame, f_img, t):
+def frame_object(P: Params, frame: Frame):
+    """The object position (pair, m) reconstructed from a frame with its own joints."""
+    ftr = trig(*frame.q)
+    return reconstruct_terms(P.kc_hat, ftr, end_effector_terms(P.l1, P.l2, ftr), frame.xi)
+
+
+def controller_rhs(P: Params, tr, dq, c: State, frame: Frame, f_img, t, split=False):
     """Derivative of the controller's own states (``z, z', xi_o, xi_o', theta^``, in a
     :class:`State` whose ``q, dq`` are the held joint readings) with the tick's inputs held.
-    Returns ``(dc, tau, det J)``."""
-    ftr = trig(*frame.q)
-    s_meas = reconstruct_terms(P.kc_hat, ftr, end_effector_terms(P.l1, P.l2, ftr), frame.xi)
+    Returns ``(dc, tau, det J)``; with ``split`` (the ``"rk4_held"`` form) ``dc.theta_hat``
+    is the adaptation input ``Gamma Y^T nu'`` alone (:func:`jaxvs.closed_loop.control_law`)."""
+    s_meas = frame_object(P, frame)
     ddz, ddxo = filter_accels(P, c, s_meas, f_img)
-    tau, dth, det = control_law(P, tr, c, frame.xi, ddxo, ddz, t)
+    tau, dth, det = control_law(P, tr, c, frame.xi, ddxo, ddz, t, split=split)
     if _fusion.FORM != "cond":  # (the benchmark's previous form has no such point)
         # The stage's derivative is a fusion point (one kernel, ``jaxvs._fusion``), as the
         # continuous loop's ``dx`` is; without it the realistic preset ran 2.7x slower, its
@@ -94,8 +118,44 @@ def controller_rhs(P: Params, tr, dq, c: State, frame: Frame, f_img, t):
 # The controller's and the plant's right-hand sides, traced once for the integrator's stages
 # (a nested ``jit``: XLA inlines it, the program is the same).
 # Their inputs' cotangents are kept finite (``jaxvs._guard``).
-_controller_rhs = jax.jit(lambda P, tr, dq, c, frame, f_img, t: controller_rhs(
-    *finite_cotangents((P, tr, dq, c, frame, f_img)), t))
+_controller_rhs = jax.jit(lambda P, tr, dq, c, frame, f_img, t, split=False: controller_rhs(
+    *finite_cotangents((P, tr, dq, c, frame, f_img)), t, split), static_argnums=7)
+
+
+def held_rhs(P: Params, c: State, s_meas, f_img, u):
+    """Derivative of the controller's states in the ``"rk4_held"`` form: the filters' own
+    dynamics (eq. 13, eq. 10, fed the tick's ``s_meas`` and ``F_img``) and ``theta^' = u -
+    L theta^`` with the tick's adaptation input ``u = Gamma Y^T nu'`` (7 components)."""
+    ddz, ddxo = filter_accels(P, c, s_meas, f_img)
+    leak = leakage_terms(P.L, c.theta_hat)
+    zero = (jnp.zeros_like(c.dq[0]), jnp.zeros_like(c.dq[1]))
+    return State(q=zero, dq=zero, theta_hat=tuple(a - b for a, b in zip(u, leak)), z=c.dz,
+                 dz=ddz, xi_o=c.dxi_o, dxi_o=ddxo)
+
+
+_held_rhs = jax.jit(lambda P, c, s_meas, f_img, u: held_rhs(
+    *finite_cotangents((P, c, s_meas, f_img, u))))
+
+
+def advance_controller(P: Params, update: str, tr, x: State, frame: Frame, f_img, t, tc):
+    """The controller's states after the tick ``[t, t + tc]`` in the form ``update``
+    (:data:`CONTROL_UPDATES`), and the tick's ``(tau, det J)``."""
+
+    def f(c, s):
+        dc, tau, det = _controller_rhs(P, tr, x.dq, c, frame, f_img, s)
+        return dc, (tau, det)
+
+    if update == "rk4":
+        return rk4(f, x, t, tc)
+    if update == "euler":
+        return euler(f, x, t, tc)
+    if update != "rk4_held":
+        raise ValueError(f"control_update must be one of {CONTROL_UPDATES}, got {update!r}")
+    du, tau, det = _controller_rhs(P, tr, x.dq, x, frame, f_img, t, True)
+    s_meas = frame_object(P, frame)
+    c_next, _ = rk4(lambda c, s: (_held_rhs(P, c, s_meas, f_img, du.theta_hat), None), x, t,
+                    tc)
+    return c_next, (tau, det)
 
 
 class PlantState(NamedTuple):
@@ -122,20 +182,23 @@ def observe_plant(P: Params, y: PlantState, xi_o, tau_a, t) -> Outputs:
 
 
 @jax.jit
-def _plant_ddq(P: Params, y: PlantState, tau_a, t):
+def _plant_ddq(P: Params, y: PlantState, tau_a):
     P, y, tau_a = finite_cotangents((P, y, tau_a))
-    return plant_accel(P, trig(*y.q), y.dq, tau_a, t)[1]
+    return plant_accel(P, trig(*y.q), y.dq, tau_a)[1]
 
 
-def tick(P: Params, integrate, tc, dt, substeps, x: State, buf, k, noise_of, fold, acc):
+def tick(P: Params, integrate, update, tc, dt, substeps, x: State, buf, k, noise_of, fold,
+         acc):
     """One control tick from state ``x`` (component view) and frame buffer ``buf`` at tick
-    index ``k`` (int32). ``noise_of(j)`` is the noise pair of frame ``j`` (``None``: no
-    noise); ``fold(acc, out, t, ok=True)`` folds a plant step's observation into the metrics
-    ``acc`` (weighted zero where not ``ok``).
+    index ``k`` (int32). ``integrate`` is the plant's integrator, ``update`` the controller's
+    form (:data:`CONTROL_UPDATES`). ``noise_of(j)`` is the noise pair of frame ``j``
+    (``None``: no noise); ``fold(acc, out, t, ok=True)`` folds a plant step's observation
+    into the metrics ``acc`` (weighted zero where not ``ok``).
 
-    Returns ``(x_next, buf_next, acc, det_rel, in_view, t_capture)``: the singularity measure
-    of the tick's Jacobian, whether the delivered frame shows the object, and its capture
-    time (s).
+    Returns ``(x_next, buf_next, acc, det_rel, in_view)``: the singularity measure of the
+    tick's Jacobian and whether the frame taken at this tick (if one is) shows the object;
+    when it does not, the run fails at this tick (its capture time) and the metrics cover
+    the plant steps up to it, the tick's own start included.
     """
     t = k.astype(jnp.result_type(tc, x.q[0])) * tc
     n_slots = len(buf)
@@ -154,27 +217,21 @@ def tick(P: Params, integrate, tc, dt, substeps, x: State, buf, k, noise_of, fol
         # The noise pair is a fusion point (one kernel, ``jaxvs._fusion``): without it a
         # batch with per-run frame rates ran 1.5x slower (``benchmarks/README.md``).
         noise = materialize(noise, t)
-    buf = _write(buf, j_now % n_slots, capture(P, x.q, t, noise), phase == 0)
+    taken = capture(P, x.q, t, noise)
+    buf = _write(buf, j_now % n_slots, taken, phase == 0)
     j_del = jnp.maximum(k - P.latency_ticks, 0) // P.frame_ticks
     frame = _read(buf, j_del % n_slots)
-    t_cap = (j_del * P.frame_ticks).astype(t.dtype) * tc
-    in_view = in_view_terms(P.half_view[0], P.half_view[1], frame.xi) if P.hardware else True
+    # The field of view is checked on the frame as delivered, when it is taken (§11).
+    in_view = ((phase != 0) | in_view_terms(P.half_view[0], P.half_view[1], taken.xi)
+               if P.hardware else True)
 
-    # Controller: tau_k from the tick's readings; its states advance one step of size tc.
+    # Controller: tau_k from the tick's readings; its states advance over [t, t + tc].
     tr = trig(*x.q)
     _, f_img = sense_obstacle(P, tr, end_effector_terms(P.l1, P.l2, tr))
-
-    def f(c, s):
-        dc, tau, det = _controller_rhs(P, tr, x.dq, c, frame, f_img, s)
-        return dc, (tau, det)
-
-    c_next, (tau, det) = integrate(f, x, t, tc)
+    c_next, (tau, det) = advance_controller(P, update, tr, x, frame, f_img, t, tc)
     tau_a = saturate_terms(P.tau_max, tau) if P.hardware else tau
 
     # Plant: substeps at dt under the held torque, each step observed for the metrics.
-    def plant_f(y, s):
-        return PlantState(y.dq, _plant_ddq(P, y, tau_a, s)), None
-
     y0 = PlantState(x.q, x.dq)
 
     def sub(carry, i, first=False):
@@ -186,10 +243,14 @@ def tick(P: Params, integrate, tc, dt, substeps, x: State, buf, k, noise_of, fol
             # A substep after the plant overflowed inside the tick is not observed (the run
             # fails at the tick's end): its observation is taken at the tick's start state and
             # weighted zero, so that neither the metrics nor their gradients see the overflow.
+            # Nor is one after a frame taken at this tick lost the object (the run fails at
+            # the tick's start, the capture time).
             ok = all_finite(y)
             y_obs = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), y, y0)
-            acc = fold(acc, observe_plant(P, y_obs, x.xi_o, tau_a, s), s, ok)
-        y, _ = integrate(plant_f, y, s, dt)
+            acc = fold(acc, observe_plant(P, y_obs, x.xi_o, tau_a, s), s, ok & in_view)
+        Ps = plant_step(P, s)  # the payload step acts from a step's start (§11)
+        y, _ = integrate(lambda y, _s: (PlantState(y.dq, _plant_ddq(Ps, y, tau_a)), None),
+                         y, s, dt)
         return (y, acc), None
 
     carry = sub((y0, acc), jnp.int32(0), first=True)[0]
@@ -203,4 +264,4 @@ def tick(P: Params, integrate, tc, dt, substeps, x: State, buf, k, noise_of, fol
         # (``benchmarks/README.md``, "what was tried").
         y = materialize(y, t)
     x_next = c_next.replace(q=y.q, dq=y.dq)
-    return x_next, buf, acc, det / (P.kc_hat ** 2 * P.l1 * P.l2), in_view, t_cap
+    return x_next, buf, acc, det / (P.kc_hat ** 2 * P.l1 * P.l2), in_view

@@ -24,7 +24,7 @@ from ._guard import finite_cotangents
 from ._pytree import pytree_dataclass
 from .actuator import saturate_terms
 from .batching import pad
-from .closed_loop import State, derive, initial_state, rhs, sense_obstacle
+from .closed_loop import State, derive, initial_state, plant_step, rhs, sense_obstacle
 from .digital import PlantState, controller_rhs, initial_buffer, observe_plant, tick
 from .kinematics import end_effector_terms, trig
 from .sensor import in_view_terms
@@ -306,15 +306,16 @@ def _continuous(sc, params, key, dtype, x0):
     def advance(x, i, acc, alive):
         t = i.astype(dtype) * dt
         noise = None if key is None else noise_at(i)
-        xn, out = integrate(lambda y, s: _rhs_stage(params, y, s, noise), x, t, dt)
+        P = plant_step(params, t)  # the true plant of the step that starts at t
+        xn, out = integrate(lambda y, s: _rhs_stage(P, y, s, noise), x, t, dt)
         acc = _accumulate(acc, out, t, dt, alive, sc)
         view = (in_view_terms(params.half_view[0], params.half_view[1], out.xi_meas)
                 if params.hardware else True)
-        return xn, acc, out.det_rel, view, t, t
+        return xn, acc, out.det_rel, view, t
 
     def observe(x, i):
         t = i.astype(dtype) * dt
-        return rhs(params, x, t, noise_at(i))[1], t
+        return rhs(plant_step(params, t), x, t, noise_at(i))[1], t
 
     return dict(x0=x0, n=sc.n_steps, advance=advance, observe=observe, state=lambda x: x)
 
@@ -343,11 +344,11 @@ def _digital(sc, params, key, dtype, x0):
     def advance(xb, k, acc, alive):
         x, buf = xb
         fold = lambda a, out, t, ok=True: _accumulate(a, out, t, dt, alive & ok, sc)  # noqa
-        xn, buf, acc, det_rel, view, t_cap = tick(params, integrate, tc, dt, m, x, buf, k,
-                                                   None if key is None else noise_of, fold,
-                                                   acc)
+        xn, buf, acc, det_rel, view = tick(params, integrate, sc.control_update, tc, dt, m, x,
+                                           buf, k, None if key is None else noise_of, fold,
+                                           acc)
         t = k.astype(dtype) * tc
-        return (xn, buf), acc, det_rel, view, t, t_cap
+        return (xn, buf), acc, det_rel, view, t
 
     def observe(xb, k):
         x, buf = xb
@@ -396,7 +397,7 @@ def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Roll
         x, acc = carry
         alive = acc["status"] == 0
         x_in = jax.tree_util.tree_map(lambda a, b: jnp.where(alive, a, b), x, x0)
-        xn, acc, det_rel, in_view, t, t_code = advance(x_in, i, acc, alive)
+        xn, acc, det_rel, in_view, t = advance(x_in, i, acc, alive)
         st = state_of(xn)
         code = (jnp.where(all_finite(st), 0, NONFINITE)
                 | jnp.where(jnp.maximum(jnp.abs(st.dq[0]), jnp.abs(st.dq[1]))
@@ -411,8 +412,7 @@ def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Roll
         ok = alive & (code == 0)
         x = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), xn, x)
         acc["status"] = jnp.where(alive, code, acc["status"]).astype(jnp.int32)
-        t_fail = jnp.where(code & OUT_OF_VIEW, t_code, t)
-        acc["t_fail"] = jnp.where(alive & (code != 0), t_fail, acc["t_fail"])
+        acc["t_fail"] = jnp.where(alive & (code != 0), t, acc["t_fail"])
         return (x, acc), None
 
     def sample(x, out, alive, t):

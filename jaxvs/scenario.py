@@ -46,7 +46,10 @@ class Scenario:
     mode, drawn when :func:`jaxvs.simulate` is given a key), quantisation, field of view;
     ``actuator`` (:class:`~jaxvs.actuator.Actuator`): torque limits. ``control_period``
     (static, s; 0 = the paper's continuous loop): a digital controller ticking every
-    ``control_period`` with a zero-order hold (docs/model.md §11); ``frame_buffer`` (static):
+    ``control_period`` with a zero-order hold (docs/model.md §11); ``control_update``
+    (static): how its states advance over a tick, ``"rk4"`` (the law re-evaluated at every
+    RK4 stage), ``"rk4_held"`` (the adaptation input held at its tick value) or ``"euler"``
+    (one forward-Euler step), docs/model.md §11; ``frame_buffer`` (static):
     frames the latency buffer holds. ``pattern`` (:class:`~jaxvs.features.Pattern`, default
     None: the paper's single point): ``m`` feature points and the least-squares law of
     docs/model.md §10. ``hardware`` (static): model image quantisation and field
@@ -80,6 +83,7 @@ class Scenario:
     dtype: str = static_field(default="float32")
     controller: str = static_field(default="adaptive")
     control_period: float = static_field(default=0.0)
+    control_update: str = static_field(default="rk4")
     frame_buffer: int = static_field(default=4)
     hardware: bool = static_field(default=False)
 

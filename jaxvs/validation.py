@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .controller import CONTROLLERS
+from .digital import CONTROL_UPDATES
 from .errors import ScenarioError
 from .filters import velocity_filter_poles
 from .impedance import FORCE_MODES, OBSTACLE_KINDS, impedance_poles
@@ -96,6 +97,10 @@ def validate_static(sc: Scenario) -> Scenario:
     if sc.integrator not in INTEGRATORS:
         raise ScenarioError(f"integrator must be one of {tuple(INTEGRATORS)}, "
                             f"got {sc.integrator!r}")
+    if sc.control_update not in CONTROL_UPDATES:
+        raise ScenarioError(f"control_update is static: one of {CONTROL_UPDATES} (how a "
+                            f"digital controller's states advance over a tick, docs/model.md "
+                            f"§11), got {sc.control_update!r}")
     for name in ("dt", "duration"):
         v = getattr(sc, name)
         if not _real_number(v):
@@ -248,15 +253,16 @@ def validate(sc: Scenario) -> Scenario:
 
     # The filters' step (dt, or control_period for a digital controller, whose states step
     # once per tick) must be inside the integrator's stability region for their poles.
-    stable = _STABLE[sc.integrator]
+    method = _filter_method(sc)
+    stable = _STABLE[method]
     h, what = _filter_step(sc)
     for name, poles in _filter_poles(vals, np):
         if not np.all(stable(h * poles)):
             fast = np.abs(poles).max()
             raise ScenarioError(
                 f"{what}={h} s is too large for the filter poles of {name} (fastest |pole| "
-                f"{fast:.4g} rad/s): {what} * pole must lie in the {sc.integrator} stability "
-                f"region (for real poles {what} < {2.785 if sc.integrator == 'rk4' else 2.0} / "
+                f"{fast:.4g} rad/s): {what} * pole must lie in the {method} stability "
+                f"region (for real poles {what} < {2.785 if method == 'rk4' else 2.0} / "
                 f"|pole|)")
 
     # The image Jacobian must be invertible at the start (Assumption 4.2).
@@ -273,6 +279,14 @@ def validate(sc: Scenario) -> Scenario:
 def _filter_step(sc):
     """The step the filters are integrated with, and its field name."""
     return (sc.control_period, "control_period") if sc.control_period else (sc.dt, "dt")
+
+
+def _filter_method(sc):
+    """The method the filters are integrated with: the scenario's integrator in the continuous
+    loop, the controller's update form (RK4 or Euler) with a digital controller."""
+    if not sc.control_period:
+        return sc.integrator
+    return "euler" if sc.control_update == "euler" else "rk4"
 
 
 def _filter_poles(v, xp):
@@ -344,7 +358,7 @@ def traced_validity(sc: Scenario):
         ok &= jnp.all(v["obstacle.radius"] == 0)
     for name in _POS_DEF + _POS_SEMIDEF:
         ok &= jnp.all(_definite(v[name], strict=name in _POS_DEF))
-    stable = _STABLE[sc.integrator]
+    stable = _STABLE[_filter_method(sc)]
     for _, poles in _filter_poles(v, jnp):
         ok &= jnp.all(stable(_filter_step(sc)[0] * poles, jnp))
     det = jax.lax.stop_gradient(start_det_rel(sc))

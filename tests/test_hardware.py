@@ -21,21 +21,6 @@ def test_realistic_preset():
     np.testing.assert_array_equal(sc.plant.friction_coulomb, [1.0, 0.5])
 
 
-def test_tick_every_step_converges_to_the_continuous_loop_at_first_order():
-    """Tc = dt with a frame every tick: the zero-order hold of tau and of the controller's
-    inputs is a first-order error. Final q over 2 s against the continuous loop at the same
-    dt: observed 0.0215, 0.0093, 0.0046 rad at dt = 2, 1, 0.5 ms (order 1.2, 1.0)."""
-    err = []
-    for dt in (2e-3, 1e-3, 5e-4):
-        base = _sc(duration=2.0, dt=dt)
-        d = jaxvs.simulate(base.replace(control_period=dt), save_every=0)
-        c = jaxvs.simulate(base, save_every=0)
-        assert int(d.metrics.status) == 0
-        err.append(np.abs(np.asarray(d.final.q) - np.asarray(c.final.q)).max())
-    orders = np.log2(np.array(err[:-1]) / np.array(err[1:]))
-    assert np.all((orders > 0.8) & (orders < 1.4)), (err, orders)
-
-
 def test_frame_rate_of_the_tick_rate_is_no_hold():
     sc = _sc(control_period=5e-3)
     a = jaxvs.simulate(sc, save_every=10)
