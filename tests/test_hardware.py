@@ -133,7 +133,8 @@ def test_rounding_passes_the_gradient_straight_through():
 
 def test_friction_and_payload_step_act_on_the_true_plant_only():
     """At a state: the controller's torque and adaptation are unchanged; q'' is the plant's
-    forward dynamics with tau - tau_f and, after payload_time, the heavier link 2."""
+    forward dynamics with tau - tau_f and, on a plant step that starts after payload_time
+    (``closed_loop.plant_step``), the heavier link 2."""
     plant = jaxvs.Plant(friction_viscous=np.array([0.5, 0.2]),
                         friction_coulomb=np.array([1.0, 0.5]), payload_step=0.8,
                         payload_time=1.0)
@@ -146,7 +147,7 @@ def test_friction_and_payload_step_act_on_the_true_plant_only():
                           xi_o=np.zeros(2), dxi_o=np.zeros(2)).unstacked()
     for t in (0.5, 1.5):
         dxi, oi = closed_loop.rhs(closed_loop.derive(ideal), x, t)
-        dxr, orl = closed_loop.rhs(closed_loop.derive(real), x, t)
+        dxr, orl = closed_loop.rhs(closed_loop.plant_step(closed_loop.derive(real), t), x, t)
         np.testing.assert_array_equal(np.stack(orl.tau), np.stack(oi.tau))
         np.testing.assert_array_equal(np.stack(dxr.theta_hat), np.stack(dxi.theta_hat))
         tau = np.stack(oi.tau)
