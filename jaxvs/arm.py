@@ -502,9 +502,9 @@ def forward_dynamics_terms(th, l, g, tr: ArmTrig, dq, tau, mo: Moments | None = 
 
 def regressor_terms(l, g, tr: ArmTrig, dq, qa, qb):
     """Rows of ``Y(q, q', q_a, q_b)`` with ``Y theta = H q_a + C(q, q') q_b + g`` (Property
-    3.2; docs/model.md §14): an n-tuple of rows, each a 3n-tuple whose structural zeros are
-    ``None`` (row ``i`` only has the columns of links ``j >= i``; column ``theta_13 = m_1`` is
-    ``None`` in every row). Only the known ``l`` and ``g`` are used.
+    3.2, eq. 4; docs/model.md §14): an n-tuple of rows, each a 3n-tuple whose structural
+    zeros are ``None`` (row ``i`` only has the columns of links ``j >= i``; column
+    ``theta_13 = m_1`` is ``None`` in every row). Only the known ``l`` and ``g`` are used.
 
     In the absolute angles (``A = S q_a``, ``B = S q_b``, ``Omega = S q'``,
     ``E_kj = cos(phi_k - phi_j) A_j + sin(phi_k - phi_j) Omega_j B_j``,
@@ -654,8 +654,8 @@ def inertia(arm: PlanarArm, q):
 
 
 def coriolis(arm: PlanarArm, q, dq):
-    """Coriolis/centripetal matrix ``C(q, q')`` in Christoffel form (``H' - 2C`` skew),
-    ``(..., n, n)`` (kg m²/s)."""
+    """Coriolis/centripetal matrix ``C(q, q')`` in Christoffel form (``H' - 2C`` skew:
+    Property 3.1, eq. 3), ``(..., n, n)`` (kg m²/s)."""
     th, l, tr = _setup(arm, q)
     return _mat(coriolis_terms(th, l, tr, _parts(dq)))
 
@@ -675,7 +675,7 @@ def inverse_dynamics(arm: PlanarArm, q, dq, ddq):
 
 def regressor(arm: PlanarArm, q, dq, qa, qb):
     """Regressor ``Y(q, q', q_a, q_b)``, shape ``(..., n, 3n)``, ``Y theta = H q_a +
-    C(q, q') q_b + g`` (Property 3.2); only the known ``l`` and gravity are used."""
+    C(q, q') q_b + g`` (Property 3.2, eq. 4); only the known ``l`` and gravity are used."""
     _, l, tr = _setup(arm, q)
     rows = regressor_terms(l, arm.gravity, tr, _parts(dq), _parts(qa), _parts(qb))
     ref = jnp.zeros(jnp.broadcast_shapes(*(jnp.shape(y) for r in rows for y in r
@@ -742,6 +742,14 @@ def object_jacobian(camera, q):
     s, c = sincos(jnp.sum(jnp.asarray(q), -1))
     kc = camera.kc
     return _mat([[kc * c, kc * s], [-kc * s, kc * c]])
+
+
+def object_jacobian_rate(camera, q, dq):
+    """``J_o'`` along ``q'`` (px/m/s), ``(..., 2, 2)``: ``k_c phi' dR(phi)^T/dphi`` with
+    ``phi' = q1' + ... + qn'``; ``J_o' v = phi' (J_o v)_perp``, ``(a, b)_perp = (b, -a)``."""
+    s, c = sincos(jnp.sum(jnp.asarray(q), -1))
+    w = camera.kc * jnp.sum(jnp.asarray(dq), -1)
+    return _mat([[-w * s, w * c], [-w * c, -w * s]])
 
 
 def image_jacobian_rate(arm: PlanarArm, camera, q, dq, s_o, v_o):
@@ -892,6 +900,7 @@ __all__ = [
     "project_terms", "reconstruct_terms", "image_jacobian_terms", "image_jacobian_rate_terms",
     "inertia", "coriolis", "gravity", "inverse_dynamics", "regressor", "forward_dynamics",
     "friction", "kinetic_energy", "potential_energy", "end_effector", "tip_jacobian",
-    "project", "image_jacobian", "object_jacobian", "image_jacobian_rate", "hcg",
+    "project", "image_jacobian", "object_jacobian", "object_jacobian_rate",
+    "image_jacobian_rate", "hcg",
     "InertiaExtremes", "default_grid_points", "inertia_extremes", "sup_inertia_eig",
 ]

@@ -240,7 +240,7 @@ def test_energy_is_conserved_to_rk4_order():
         assert 14.0 < e1 / e2 < 18.0, errs
 
 
-# --- payload --------------------------------------------------------------------------------------
+# --- payload -------------------------------------------------------------------------------------
 
 def test_payload_is_a_change_of_link_n():
     """A tip payload m_p is link n with mass m + m_p, centre of mass (m lc + m_p l)/(m + m_p)
@@ -294,6 +294,8 @@ def test_image_jacobian_against_autodiff_and_finite_differences(n):
     dq, v = rng.normal(size=n), rng.normal(size=2) * 0.2
     _, jdot = jax.jvp(lambda x, y: arm.image_jacobian(a, cam, x, y), (q, so), (dq, v))
     close(arm.image_jacobian_rate(a, cam, q, dq, so, v), jdot)
+    _, jodot = jax.jvp(lambda x: arm.object_jacobian(cam, x), (q,), (dq,))
+    close(arm.object_jacobian_rate(cam, q, dq), jodot)
     # Reconstruction inverts the projection.
     tr = arm.arm_trig(tuple(q))
     pt = arm.end_effector_terms(tuple(np.asarray(a.l)), tr)
@@ -311,6 +313,8 @@ def test_image_jacobian_two_links_equals_the_paper_camera():
     close(arm.image_jacobian(a, cam, q, so), camera.image_jacobian(p, cam, q, so))
     close(arm.image_jacobian_rate(a, cam, q, dq, so, v),
           camera.image_jacobian_rate(p, cam, q, dq, so, v))
+    close(arm.object_jacobian(cam, q), camera.object_jacobian(cam, q))
+    close(arm.object_jacobian_rate(cam, q, dq), camera.object_jacobian_rate(cam, q, dq))
     # And the component forms, entry by entry (camera.image_jacobian_terms: J11, J12, J21, J22).
     tr = arm.arm_trig(tuple(q))
     xi = camera.project(p, cam, q, so)
@@ -319,7 +323,7 @@ def test_image_jacobian_two_links_equals_the_paper_camera():
     close(np.array([J[0][0], J[0][1], J[1][0], J[1][1]]), np.array(ref))
 
 
-# --- Section 5 constants --------------------------------------------------------------------------
+# --- Section 5 constants -------------------------------------------------------------------------
 
 def test_inertia_extremes_two_links_equal_the_closed_form():
     """For n = 2 the extremes lie at q2 = 0, pi (jaxvs.theory.inertia_extremes)."""
@@ -356,7 +360,7 @@ def test_inertia_extremes_bound_every_sample_and_are_attained(n):
         assert np.abs(grad).max() < 1e-6 * lam, grad  # curvature * 1e-4² is ~1e-8 lam
 
 
-# --- batching -------------------------------------------------------------------------------------
+# --- batching ------------------------------------------------------------------------------------
 
 def test_jit_and_vmap_equal_single_evaluations():
     rng = np.random.default_rng(12)
@@ -384,7 +388,7 @@ def test_jit_and_vmap_equal_single_evaluations():
     assert batch.n == n
 
 
-# --- validation -----------------------------------------------------------------------------------
+# --- validation ----------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("change, field", [
     (dict(m=np.array([1.0, -2.0, 3.0])), "plant.m"),
@@ -407,6 +411,7 @@ def test_planar_arm_fills_friction_for_any_n():
     a = arm.planar_arm(l=[0.3] * 4, m=[2.0] * 4, lc=[0.1] * 4, I=[0.05] * 4)
     assert a.n == 4 and np.shape(a.friction_viscous) == (4,)
     np.testing.assert_array_equal(arm.friction(a, jnp.ones(4)), 0.0)
-    fv, fc, dq = np.array([0.1, 0.2, 0.3, 0.4]), np.array([1.0, 0.5, 0.2, 0.1]), np.linspace(-1, 1, 4)
+    fv, fc = np.array([0.1, 0.2, 0.3, 0.4]), np.array([1.0, 0.5, 0.2, 0.1])
+    dq = np.linspace(-1, 1, 4)
     close(arm.friction(a.replace(friction_viscous=fv, friction_coulomb=fc), dq),
           fv * dq + fc * np.tanh(dq / 0.01))
