@@ -103,7 +103,7 @@ def forward_fn(devices=None):
         mesh = Mesh(np.array(devices), ("batch",))
         f = jax.shard_map(f, mesh=mesh, in_specs=P("batch"), out_specs=P("batch"),
                           check_vma=False)
-    return jax.jit(f, compiler_options={} if _FORM["previous"] else jaxvs.compiler_options())
+    return jax.jit(f, compiler_options=jaxvs.compiler_options())
 
 
 def compile_timed(f, *args):
@@ -136,7 +136,7 @@ def rel_err(a, b):
 
 _JAXVS_FINAL = {}   # (dtype, n_steps) -> final flat state (19,) of one paper run
 _FINALS = {}        # (dtype, batch, n_steps) -> final states (B, 19) of the timed jaxvs runs
-_COMPILED = {}      # (dtype, batch, n_steps, form) -> (compiled forward, compile seconds)
+_COMPILED = {}      # (dtype, batch, n_steps, devices) -> (compiled forward, compile seconds)
 
 
 def compiled_forward(dtype, b, n, devices=None):
@@ -481,78 +481,6 @@ def scaling(quick, reps):
     return out
 
 
-# --- this form against the previous one ------------------------------------------------------
-
-PREVIOUS_FORM = ("fusion points as conditionals, jnp.sin/cos in float32, no batch tiles, "
-                 "XLA's default vector width")
-_FORM = {"previous": False}
-
-
-def use_form(previous):
-    """Switch jaxvs between this form of the compiled step and the previous one (the same
-    equations; ``benchmarks/README.md``, "what was tried"), and drop compiled programs."""
-    _FORM["previous"] = previous
-    _rollout.set_forms(*((1 << 62, "cond", "jnp") if previous else _THIS_FORM))
-    _COMPILED.clear()
-
-
-from jaxvs import rollout as _rollout  # noqa: E402
-
-_THIS_FORM = (_rollout.TILE, "reduce", "poly")
-
-
-def form_comparison(quick, reps, host_devices):
-    """Forward run-steps/s and the gradient's cost of this form beside the previous form's,
-    timed alternately (previous, this, previous, ...) on the same compiled programs."""
-    b, n = (256, 100) if quick else (4096, 2000)
-    configs = [("float32", "1 device", None)]
-    if host_devices and len(host_devices) > 1 and not quick:  # quick: the throughput rows
-        configs.append(("float32", f"sharded x{len(host_devices)}", host_devices))
-    if not quick:
-        configs.append(("float64", "1 device", None))
-    rows, out = [], []
-    for dtype, form, devs in configs:
-        sc = batched(scenario(dtype, n), b)
-        progs, finals = {}, {}
-        for prev in (True, False):
-            use_form(prev)
-            progs[prev] = compile_timed(forward_fn(devs), sc)
-        use_form(False)
-        # this form's program is the throughput row's of the same configuration
-        _COMPILED[(dtype, b, n, len(devs) if devs else 1)] = progs[False]
-        best = {True: float("inf"), False: float("inf")}
-        pairs = []
-        for _ in range(reps):
-            pair = {}
-            for prev in (True, False):
-                c = progs[prev][0]
-                jax.block_until_ready(c(sc))
-                t0 = time.perf_counter()
-                flat, _ = jax.block_until_ready(c(sc))
-                pair[prev] = time.perf_counter() - t0
-                best[prev] = min(best[prev], pair[prev])
-                finals[prev] = final_np(flat)
-            pairs.append([b * n / pair[True], b * n / pair[False]])
-        err = rel_err(finals[False], finals[True])
-        tol = 1e-4 if dtype == "float32" else 1e-12
-        rec = dict(dtype=dtype, batch=b, n_steps=n, form=form,
-                   previous_compile_s=progs[True][1], compile_s=progs[False][1],
-                   previous_run_steps_per_s=b * n / best[True],
-                   run_steps_per_s=b * n / best[False], speedup=best[True] / best[False],
-                   pairs_run_steps_per_s=pairs, max_rel_diff=err, tol=tol, agree=err <= tol)
-        out.append(rec)
-        rows.append([dtype, b, n, form, g(rec["previous_compile_s"]), g(rec["compile_s"]),
-                     f"{rec['previous_run_steps_per_s']:.3e}", f"{rec['run_steps_per_s']:.3e}",
-                     g(rec["speedup"]), g(err), rec["agree"]])
-        print(f"  ... {dtype} {form}: previous {rec['previous_run_steps_per_s']:.3e}, "
-              f"this {rec['run_steps_per_s']:.3e} run-steps/s", flush=True)
-    table(f"This form against the previous one ({PREVIOUS_FORM}); best of {reps} "
-          "alternate calls", ["dtype", "batch", "steps", "form", "prev compile s",
-                              "compile s", "prev run-steps/s", "run-steps/s", "speedup",
-                              "max rel diff", "agree"], rows)
-    return out
-
-
 def main():
     args = ARGS
     reps = args.reps or (2 if args.quick else 3)
@@ -570,7 +498,6 @@ def main():
           f"XLA_FLAGS='{info['xla_flags']}', load average {info['load_average']}")
     res = dict(info=info)
     res["correctness"] = check_correctness(args.quick)
-    res["forms"] = form_comparison(args.quick, reps, host)
     res["forward"] = forward_throughput(args.quick, reps, args.max_batch, host)
     res["numpy"] = numpy_baseline(args.quick, reps, res["forward"])
     res["scipy"] = scipy_baseline(args.quick, res["forward"])
@@ -580,7 +507,6 @@ def main():
     res["all_agree"] = bool(
         all(v["agree"] for v in res["correctness"].values())
         and all(r["batch_agrees_with_single_run"] for r in res["forward"])
-        and all(r["agree"] for r in res["forms"])
         and all(r["agree"] for r in res["numpy"]) and all(r["agree"] for r in res["scipy"])
         and res["gradient"]["gradients_agree"]
         and all(r["finite"] for r in res["realistic"]["gradient"]))

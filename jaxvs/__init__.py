@@ -4,58 +4,83 @@ Mut, Nasisi, Carelli, Kuchen, "Tracking adaptive impedance robot control with vi
 feedback". The whole closed loop is one pure step under ``lax.scan``: jit-compiled,
 vmap-able over any array leaf of a :class:`Scenario`, and differentiable.
 
-Importing ``jaxvs`` has no side effects (no matplotlib, optax or tqdm): :mod:`jaxvs.studies`,
-:mod:`jaxvs.tuning`, :mod:`jaxvs.study_plots` and the names re-exported from them load on
-first use.
+The package, by concept (docs/model.md gives the equations):
+
+- :mod:`jaxvs.model`: one module per stage of the loop: the arm (``dynamics``, ``arm``,
+  ``kinematics``), ``camera``, the object's ``target`` path, the velocity ``filters``,
+  ``impedance`` (obstacle, fictitious force, impedance filter), ``controller``,
+  ``adaptation``, ``features``, ``sensor``, ``actuator`` and the compared ``baselines``;
+- :mod:`jaxvs.sim`: the ``scenario`` and its ``validation``, the ``closed_loop`` right-hand
+  side, the ``digital`` controller, the ``integrators``, the ``rollout`` and its ``status``
+  codes, batches of scenarios (``batch``);
+- :mod:`jaxvs.studies`: Monte Carlo and grid studies streamed over devices, uncertainty
+  models and study axes; :mod:`jaxvs.tuning`: gradient-based tuning with optax;
+  :mod:`jaxvs.analysis`: the Section 5 checks and the sensitivity analysis;
+  :mod:`jaxvs.plots`: the figures; :mod:`jaxvs.cli`: the ``jaxvs`` command;
+- ``jaxvs._speed``: the speed devices (fusion points, the reverse-mode guard, a fast float32
+  sine, batch tiles), none of them part of the model.
+
+Importing ``jaxvs`` has no side effects (no matplotlib, optax, scipy or tqdm):
+:mod:`jaxvs.studies`, :mod:`jaxvs.tuning`, :mod:`jaxvs.analysis`, :mod:`jaxvs.plots` and the
+names re-exported from them load on first use.
 """
 
 import importlib as _importlib
 
-from . import camera as camera
-from . import dynamics as dynamics
-from .camera import Camera as Camera
-from .closed_loop import State as State
-from .controller import Gains as Gains
-from .dynamics import Plant as Plant
-from .dynamics import theta_from_plant as theta_from_plant
-from .impedance import Obstacle as Obstacle
-from .rollout import Metrics as Metrics
-from .rollout import Rollout as Rollout
-from .status import Status as Status
-from .status import describe_status as describe_status
-from .rollout import simulate as simulate
-from ._fusion import compiler_options as compiler_options
-from .scenario import Scenario as Scenario
+from . import model as model
+from . import sim as sim
+from ._speed import compiler_options as compiler_options
 from .errors import JaxvsError as JaxvsError
 from .errors import ScenarioError as ScenarioError
 from .errors import StudyError as StudyError
+from .errors import TheoryError as TheoryError
 from .errors import TuningError as TuningError
-from .scenario import paper_scenario as paper_scenario
-from .scenario import realistic_scenario as realistic_scenario
-from .scenario import contour_scenario as contour_scenario
-from .scenario import wall_scenario as wall_scenario
-from .features import Pattern as Pattern
-from .features import square_pattern as square_pattern
-from .sensor import Sensor as Sensor
-from .actuator import Actuator as Actuator
-from . import baselines as baselines
-from .scenario import validate as validate
-from .target import CirclePath as CirclePath
-from .target import line_path as line_path
-from .uncertainty import Fixed as Fixed
-from .uncertainty import LogNormal as LogNormal
-from .uncertainty import Normal as Normal
-from .uncertainty import UncertaintyError as UncertaintyError
-from .uncertainty import UncertaintyModel as UncertaintyModel
-from .uncertainty import Uniform as Uniform
+from .errors import UncertaintyError as UncertaintyError
+from .model import adaptation as adaptation
+from .model import arm as arm
+from .model import baselines as baselines
+from .model import camera as camera
+from .model import controller as controller
+from .model import dynamics as dynamics
+from .model import impedance as impedance
+from .model.actuator import Actuator as Actuator
+from .model.camera import Camera as Camera
+from .model.controller import Gains as Gains
+from .model.dynamics import Plant as Plant
+from .model.dynamics import theta_from_plant as theta_from_plant
+from .model.features import Pattern as Pattern
+from .model.features import square_pattern as square_pattern
+from .model.impedance import Obstacle as Obstacle
+from .model.sensor import Sensor as Sensor
+from .model.target import CirclePath as CirclePath
+from .model.target import line_path as line_path
+from .sim.closed_loop import State as State
+from .sim.rollout import Metrics as Metrics
+from .sim.rollout import Rollout as Rollout
+from .sim.rollout import simulate as simulate
+from .sim.scenario import Scenario as Scenario
+from .sim.scenario import contour_scenario as contour_scenario
+from .sim.scenario import paper_scenario as paper_scenario
+from .sim.scenario import realistic_scenario as realistic_scenario
+from .sim.scenario import validate as validate
+from .sim.scenario import wall_scenario as wall_scenario
+from .sim.status import Status as Status
+from .sim.status import describe_status as describe_status
 
 __version__ = "0.1.0"
 
-_LAZY_MODULES = ("studies", "study_plots", "theory", "tuning")
+_LAZY_MODULES = {"analysis": "analysis", "cli": "cli", "plots": "plots", "studies": "studies",
+                 "study_plots": "plots.studies", "theory": "analysis.theory",
+                 "tuning": "tuning"}
 _LAZY_NAMES = {
+    "Fixed": "studies.uncertainty",
+    "LogNormal": "studies.uncertainty",
+    "Normal": "studies.uncertainty",
     "Objective": "tuning",
     "StudyResult": "studies",
     "TuneResult": "tuning",
+    "UncertaintyModel": "studies.uncertainty",
+    "Uniform": "studies.uncertainty",
     "best_point": "studies",
     "evaluate": "tuning",
     "gain_grid": "studies",
@@ -74,7 +99,7 @@ _LAZY_NAMES = {
 
 def __getattr__(name):
     if name in _LAZY_MODULES:
-        return _importlib.import_module(f".{name}", __name__)
+        return _importlib.import_module(f".{_LAZY_MODULES[name]}", __name__)
     if name in _LAZY_NAMES:
         return getattr(_importlib.import_module(f".{_LAZY_NAMES[name]}", __name__), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

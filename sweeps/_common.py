@@ -118,7 +118,7 @@ def check_args(parser, args, extra=()):
     ``(bad, message)`` pairs of the script, then the distributed options. The rest of the
     scenario (e.g. a ``--dt`` too large for the filter poles) is :func:`scenario`'s."""
     import jaxvs
-    from jaxvs.validation import validate_static
+    from jaxvs.sim.validation import validate_static
 
     try:
         validate_static(jaxvs.Scenario(duration=args.duration, dt=args.dt, dtype=args.dtype))

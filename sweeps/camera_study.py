@@ -152,7 +152,7 @@ def check_timing(frame_rates, latencies_ms, tc):
 
 def load_gains(path, base_gains):
     """Gains from a JSON file ``{name: value or diagonal}`` (or ``{"tuned": {...}}``)."""
-    from jaxvs.gains import GAIN_SHAPES, set_diagonal
+    from jaxvs.studies.axes import GAIN_SHAPES, set_diagonal
 
     try:
         data = json.loads(Path(path).read_text())
@@ -197,7 +197,7 @@ def build_base(args, frame_buffer):
 
 def sample_model(kind, spread):
     from jaxvs.studies import default_model
-    from jaxvs.uncertainty import Uniform, UncertaintyModel
+    from jaxvs.studies.uncertainty import Uniform, UncertaintyModel
 
     if kind == "default":
         return default_model(spread)
@@ -281,7 +281,7 @@ def sweeps_of(rows, latency_rate):
 def figure(rows, latency_rate, title):
     """Median/p95 ISE, median/max max error and failure rate against the frame rate (at
     zero latency) and the latency (at ``latency_rate`` Hz)."""
-    from jaxvs.study_plots import _figure
+    from jaxvs.plots.studies import _figure
 
     fr, lat = sweeps_of(rows, latency_rate)
     fig = _figure(figsize=(10, 8.5), layout="constrained")
@@ -341,7 +341,7 @@ def _log_if_positive(ax, *values):
 
 def heatmap(rows, title):
     """Failure rate and median ISE over a product grid of frame rate x latency."""
-    from jaxvs.study_plots import _figure
+    from jaxvs.plots.studies import _figure
 
     fs = sorted({r["frame_rate_hz"] for r in rows})
     ls = sorted({r["latency_ms"] for r in rows})

@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Compare the paper's adaptive law with the controllers of docs/model.md §12 (jaxvs.baselines).
+"""Compare the paper's adaptive law with the controllers of docs/model.md §12 (jaxvs.model.baselines).
 
 Every controller (adaptive, known_dynamics, fixed_model, no_sigma_mod, ibvs) runs at every
 object speed (path.omega, --speeds) in two settings, the paper's ideal loop
@@ -72,7 +72,7 @@ DEFAULT_DURATION = 30.0  # s: the slowest default speed (0.25 rad/s) meets the o
 
 def plant_model():
     """The plant-only uncertainty model (module docstring)."""
-    from jaxvs.uncertainty import Uniform, UncertaintyModel
+    from jaxvs.studies.uncertainty import Uniform, UncertaintyModel
 
     d = {f: Uniform(20) for f in PLANT_FIELDS[:-1]}
     d["plant.payload"] = Uniform(low=0.0, high=1.0)
@@ -110,7 +110,7 @@ class Comparison:
     def build(self, indices):
         import jax
 
-        from jaxvs import baselines
+        from jaxvs.model import baselines
 
         c, s, j = self.decode(indices)
         batch = plant_model().sample(self.base, jax.random.PRNGKey(self.seed), j)
@@ -125,7 +125,7 @@ class Comparison:
             *variants)
 
     def config(self):
-        from jaxvs.scenario import scenario_to_dict
+        from jaxvs.sim.scenario import scenario_to_dict
 
         return {"study": "compare_controllers", "setting": self.setting,
                 "family": self.family, "controllers": list(self.controllers),
@@ -199,7 +199,7 @@ def _speeds(text):
 
 def _override(text, settings):
     """``(settings it applies to, field, value)`` from ``[SETTING:]FIELD=VALUE``."""
-    from jaxvs.scenario import FIELD_SHAPES
+    from jaxvs.sim.scenario import FIELD_SHAPES
 
     head, eq, value = text.partition("=")
     setting, colon, field = head.rpartition(":")
@@ -250,7 +250,7 @@ def check_options(args):
 def base_scenario(setting, args):
     """The nominal scenario of a setting with the ``--set`` overrides."""
     import jaxvs
-    from jaxvs.uncertainty import set_field
+    from jaxvs.studies.uncertainty import set_field
 
     make = jaxvs.paper_scenario if setting == "ideal" else jaxvs.realistic_scenario
     sc = make(duration=args.duration, dt=args.dt, dtype=args.dtype)
@@ -289,7 +289,7 @@ def check_before_running(args, plan):
     folders on process 0 (told to every process), before any simulation; a bad one raises
     with the reason (exit 2)."""
     from jaxvs._io import _jsonable, check_out_dir
-    from jaxvs.batching import validate_batch
+    from jaxvs.sim.batch import validate_batch
     from jaxvs.errors import StudyError
     from jaxvs.studies import numerics, on_main
 
@@ -348,7 +348,7 @@ def _stat(v, p):
 
 def entry(metrics, failures, sel, zone_margin):
     """The figures of the runs ``sel`` (bool mask) of one controller, setting and speed."""
-    from jaxvs.status import describe_status
+    from jaxvs.sim.status import describe_status
     from jaxvs.studies import FAILURE_CLASSES, zone_entered
 
     status = np.asarray(metrics["status"])[sel]
@@ -373,7 +373,7 @@ def entry(metrics, failures, sel, zone_margin):
 
 
 def _description(name):
-    from jaxvs import baselines
+    from jaxvs.model import baselines
 
     return " ".join(baselines.CONTROLLER_PRESETS[name].__doc__.split())
 
@@ -408,10 +408,10 @@ def main(argv=None):
     import jaxvs
     from jaxvs import studies
     from jaxvs._io import run_info, savefig, write_json, write_text
-    from jaxvs.rollout import METRIC_NAMES
-    from jaxvs.scenario import scenario_to_dict
-    from jaxvs.status import describe_status
-    from jaxvs.uncertainty import get_field
+    from jaxvs.sim.rollout import METRIC_NAMES
+    from jaxvs.sim.scenario import scenario_to_dict
+    from jaxvs.sim.status import describe_status
+    from jaxvs.studies.uncertainty import get_field
 
     t0 = time.perf_counter()
     with script_errors(args):
@@ -481,7 +481,7 @@ def main(argv=None):
 
     files = ["summary.json", "runs.csv"] + [f"{name}/" for name, _ in plan]
     if not args.no_plots:
-        from jaxvs.compare_plots import comparison_figure
+        from jaxvs.plots.compare import comparison_figure
 
         fig = comparison_figure(controllers, args.speed_list, args.setting_list,
                                 title=f"{args.runs} plants per point, {args.duration:g} s runs"

@@ -138,7 +138,8 @@ def main(argv=None):
 
 
 def _write(args, out, axes, grid, res, failures, table, best, check, t0):
-    from jaxvs import studies, study_plots
+    from jaxvs import studies
+    from jaxvs.plots import studies as study_plots
     from jaxvs._io import run_info, savefig, write_json, write_text
 
     criterion = (f"lowest mean {args.metric} over the point's runs among points with no "

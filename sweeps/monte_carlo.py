@@ -118,7 +118,8 @@ def _write(args, out, base, model, mc, res, failures, summary, worst, replay, bo
     import jax
 
     import jaxvs
-    from jaxvs import studies, study_plots
+    from jaxvs import studies
+    from jaxvs.plots import studies as study_plots
     from jaxvs._io import run_info, savefig, write_json, write_npz, write_text
 
     m = res.metrics

@@ -1,6 +1,6 @@
 #!/usr/bin/env python
 """Which uncertainty matters: global Sobol' indices and exact local sensitivities of the
-study metrics (jaxvs.studies.sensitivity), on the paper scenario and on the realistic preset.
+study metrics (jaxvs.analysis.sensitivity), on the paper scenario and on the realistic preset.
 
 For each preset: the Sobol' first-order and total indices (scipy.stats.sobol_indices,
 Saltelli 2010, with BCa bootstrap intervals) of ise, effort, zone_penalty, max_err,
@@ -12,7 +12,7 @@ compared with the Sobol' ranking (Spearman); and the quantities that separate fa
 healthy runs (two-sample KS statistic, with the start clearance as a derived quantity).
 Metric values are censored to the range of the first Sobol' matrix's healthy runs, a failed
 run taking the worst end; starts are kept outside the obstacle's zone as in the Monte Carlo
-studies (--free-starts: as drawn); see jaxvs/studies/sensitivity.py.
+studies (--free-starts: as drawn); see jaxvs/analysis/sensitivity.py.
 
 Presets: "paper" is jaxvs.paper_scenario() under jaxvs.studies.default_model(); "realistic"
 is jaxvs.realistic_scenario() (1 kHz digital control, 50 Hz camera, 20 ms latency, 0.5 px
@@ -142,7 +142,7 @@ def setups(args):
     """``{preset: (base scenario, uncertainty model, description)}``."""
     import jaxvs
     from jaxvs import studies
-    from jaxvs.uncertainty import Uniform, UncertaintyModel
+    from jaxvs.studies.uncertainty import Uniform, UncertaintyModel
 
     common = dict(duration=args.duration, dt=args.dt, dtype=args.dtype)
     out = {}
@@ -180,7 +180,7 @@ def with_design(model, design, n):
 
 def analyse(name, base, model, args):
     """Both analyses of one preset; returns the summary block and the result objects."""
-    from jaxvs.studies import sensitivity as sens
+    from jaxvs.analysis import sensitivity as sens
 
     progress = not args.no_progress
     t0 = time.perf_counter()
@@ -193,7 +193,7 @@ def analyse(name, base, model, args):
                                    chunk=args.jac_chunk, progress=progress)
     t2 = time.perf_counter()
     from jaxvs.studies import MonteCarlo
-    from jaxvs.workspace import start_clearance
+    from jaxvs.model.workspace import start_clearance
 
     labels = sob.indices.inputs + ["start_clearance (derived, m)"]
     x_ab, clr_ab, met = sob.samples

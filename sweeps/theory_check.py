@@ -5,7 +5,7 @@ For every sweep point (one at a time around the paper's gains: K, Lambda, and th
 filter's bandwidth w with a double pole at -w, b0 = w², b1 = 2w) the same sample of true
 plants (m1, m2, lc1, lc2, I1, I2 uniform ±20 %, a tip payload uniform in [0, 1] kg; the
 controller's prior and everything else nominal) is simulated as one jax.vmap batch of
-simulate (float64, RK4 1 ms) and analysed with jaxvs.theory: late-time V and |e| against
+simulate (float64, RK4 1 ms) and analysed with jaxvs.analysis.theory: late-time V and |e| against
 the predicted bounds of eq. (30), envelope violations, eps against the paper's eps_paper,
 and how each moves with the gains, the filter and the inertia (Remark 2). Also measures how
 the eq. (21) residual along the saved run scales with dt (nominal plant, 3.5 s).
@@ -208,10 +208,11 @@ def main(argv=None):
     from tqdm.auto import tqdm
 
     import jaxvs
-    from jaxvs import theory, theory_plots
+    from jaxvs.analysis import theory
+    from jaxvs.plots import theory as theory_plots
     from jaxvs._io import run_info, savefig, write_json, write_npz
-    from jaxvs.scenario import scenario_to_dict
-    from jaxvs.uncertainty import UncertaintyModel, Uniform, validate_batch
+    from jaxvs.sim.scenario import scenario_to_dict
+    from jaxvs.studies.uncertainty import UncertaintyModel, Uniform, validate_batch
 
     model = UncertaintyModel({**{f"plant.{k}": Uniform(20) for k in
                                  ("m1", "m2", "lc1", "lc2", "I1", "I2")},
@@ -349,7 +350,7 @@ def main(argv=None):
         "delta_eta": "per run: minimise rho(T)/gamma; for gamma = g the smallest delta^2, "
                      "eta^2 are gamma_L/(2(mu - g beta_2)) and 1/(2(mu_K - g beta_1)), so the "
                      "bound is min_g N(g)/g, convex, solved by bisection "
-                     "(jaxvs.theory.tightest)",
+                     "(jaxvs.analysis.theory.tightest)",
         "constants_nominal_plant": {k: float(np.asarray(v)) for k, v in vars(
             theory.constants(base)).items()},
         "headline": headline,

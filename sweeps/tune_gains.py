@@ -116,7 +116,7 @@ def prepare(args):
     ``JaxvsError`` naming the option."""
     from jaxvs._io import check_out_dir
     from jaxvs.errors import JaxvsError, TuningError
-    from jaxvs.scenario import paper_scenario
+    from jaxvs.sim.scenario import paper_scenario
     from jaxvs.tuning import Objective, parametrize, plant_batch
     from jaxvs.tuning.objective import tuning_batch
 
@@ -154,7 +154,7 @@ def _na(v, spec):
 
 
 def _gains_json(gains):
-    from jaxvs.gains import GAIN_SHAPES
+    from jaxvs.studies.axes import GAIN_SHAPES
 
     return {k: np.asarray(getattr(gains, k), np.float64).tolist() for k in GAIN_SHAPES}
 
@@ -240,7 +240,7 @@ def _run(args, base, objective, parametrization, train, held, *, t_start, argv):
 
     from jaxvs import simulate
     from jaxvs._io import run_info, savefig, write_json, write_text
-    from jaxvs.rollout import METRIC_NAMES
+    from jaxvs.sim.rollout import METRIC_NAMES
     from jaxvs.tuning import evaluate, grid_search, tune
 
     print(f"tuning {parametrization.size} scalars ({args.tune}{', shared' if args.shared else ''}) on "

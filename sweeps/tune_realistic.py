@@ -170,19 +170,19 @@ def _table(objective, metrics, n_nominal=1):
 
 def _diagonals(gains, names):
     """``{name: diagonal (list) or value}`` of the named gains."""
-    from jaxvs.gains import diagonal
+    from jaxvs.studies.axes import diagonal
 
     return {k: np.asarray(diagonal(gains, k)).tolist() for k in names}
 
 
 def _gains_json(gains):
-    from jaxvs.gains import GAIN_SHAPES
+    from jaxvs.studies.axes import GAIN_SHAPES
 
     return {k: np.asarray(getattr(gains, k), np.float64).tolist() for k in GAIN_SHAPES}
 
 
 def _plot_before_after(runs, tau_max, title, path, savefig):
-    from jaxvs.study_plots import _figure
+    from jaxvs.plots.studies import _figure
 
     fig = _figure(figsize=(8.0, 7.5), layout="constrained")
     axes = fig.subplots(3, 1, sharex=True)
@@ -218,7 +218,7 @@ def _plot_before_after(runs, tau_max, title, path, savefig):
 
 
 def _plot_loss(stages, path, savefig):
-    from jaxvs.study_plots import _figure
+    from jaxvs.plots.studies import _figure
 
     fig = _figure(figsize=(6.4, 3.6), layout="constrained")
     ax = fig.subplots()
@@ -242,7 +242,7 @@ def _plot_loss(stages, path, savefig):
 def _diagnosis(base, paper, tuned, noise_seed):
     """Nominal runs of the paper's gains with one hardware effect off at a time, and the two
     gain sets with their filters swapped (metrics; one batch, one compiled program)."""
-    from jaxvs.batching import stack
+    from jaxvs.sim.batch import stack
     from jaxvs.studies import simulate_runs
 
     s, a, pl = base.sensor, base.actuator, base.plant
@@ -290,7 +290,7 @@ def main(argv=None):
 
     import jaxvs
     from jaxvs._io import check_out_dir, run_info, savefig, write_json, write_text
-    from jaxvs.batching import concat, take
+    from jaxvs.sim.batch import concat, take
     from jaxvs.errors import TuningError
     from jaxvs.studies import simulate_runs
     from jaxvs.tuning import Objective, parametrize, plant_batch, tune
@@ -369,7 +369,7 @@ def main(argv=None):
     # Held-out plants and the nominal plant, both gain sets on the same plants and noise:
     # run 0 is the nominal plant, run i >= 1 held-out plant i - 1 (noise keyed by the run).
     t_eval = time.perf_counter()
-    from jaxvs.batching import broadcast
+    from jaxvs.sim.batch import broadcast
 
     plants = concat(broadcast(evalb, 1), held)
     rollouts = {}

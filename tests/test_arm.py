@@ -2,7 +2,7 @@
 
 Tolerances (float64):
 - RTOL = 1e-12: two formulations of the same algebra (closed forms, a recursive Newton–Euler,
-  jaxvs.dynamics, autodiff) on O(1e-3)–O(1e3) quantities differ by rounding only.
+  jaxvs.model.dynamics, autodiff) on O(1e-3)–O(1e3) quantities differ by rounding only.
 - FD_RTOL = 1e-7: central differences with h = 1e-6 (truncation O(h²), rounding O(eps/h)), as
   in tests/test_camera.py.
 - BATCH_RTOL = 1e-13: a vmapped batch runs the same operations as single evaluations; XLA may
@@ -16,8 +16,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxvs import Camera, Plant, ScenarioError, arm, camera, dynamics, theory
-from jaxvs.integrators import rk4
+from jaxvs import Camera, Plant, ScenarioError
+
+from jaxvs.analysis import theory
+
+from jaxvs.model import arm, camera, dynamics
+from jaxvs.sim.integrators import rk4
 
 RTOL = 1e-12
 FD_RTOL = 1e-7
@@ -111,7 +115,7 @@ def random_plant(rng):
 
 @pytest.mark.parametrize("seed", range(3))
 def test_two_links_equal_the_paper_closed_forms(seed):
-    """arm_from_plant(plant) gives jaxvs.dynamics' H, C, g, q'', friction and (through the
+    """arm_from_plant(plant) gives jaxvs.model.dynamics' H, C, g, q'', friction and (through the
     theta maps and the equal columns of docs/model.md §2) its regressor."""
     rng = np.random.default_rng(seed)
     p = random_plant(rng)
@@ -326,7 +330,7 @@ def test_image_jacobian_two_links_equals_the_paper_camera():
 # --- Section 5 constants -------------------------------------------------------------------------
 
 def test_inertia_extremes_two_links_equal_the_closed_form():
-    """For n = 2 the extremes lie at q2 = 0, pi (jaxvs.theory.inertia_extremes)."""
+    """For n = 2 the extremes lie at q2 = 0, pi (jaxvs.analysis.theory.inertia_extremes)."""
     p = random_plant(np.random.default_rng(11))
     a = arm.arm_from_plant(p)
     ex = arm.inertia_extremes(arm.theta_from_arm(a), a.l)

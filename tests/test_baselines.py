@@ -1,11 +1,12 @@
-"""The comparison controllers (docs/model.md §12, jaxvs.baselines)."""
+"""The comparison controllers (docs/model.md §12, jaxvs.model.baselines)."""
 
 import jax
 import numpy as np
 import pytest
 
 import jaxvs
-from jaxvs import baselines, camera, closed_loop, controller, target
+from jaxvs.model import baselines, camera, controller, target
+from jaxvs.sim import closed_loop
 
 
 def _sc(**kw):

@@ -8,7 +8,9 @@ import jax
 import numpy as np
 import pytest
 
-from jaxvs import Camera, Plant, camera
+from jaxvs import Camera, Plant
+
+from jaxvs.model import camera
 
 FD_RTOL = 1e-7
 H = 1e-6

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 import jaxvs
-from jaxvs import rollout, studies
-from jaxvs.gains import axis_targets, parse_axis_name
+from jaxvs import studies
+from jaxvs.sim import rollout
+from jaxvs.studies.axes import axis_targets, parse_axis_name
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -7,9 +7,9 @@ import os
 import numpy as np
 import pytest
 
-import jaxvs.rollout
-from jaxvs import cli
-from jaxvs.cli import main
+import jaxvs.sim.rollout
+from jaxvs.cli import paper as cli
+from jaxvs.cli.paper import main
 
 FILES = {"fig2_path.png", "fig3_image_error.png", "fig4_parameters.png", "fig5_parameters.png",
          "torques.png", "metrics.json", "trajectory.npz"}
@@ -21,7 +21,7 @@ def no_simulation(monkeypatch):
     def simulate(*args, **kwargs):
         raise AssertionError("simulate was called")
 
-    monkeypatch.setattr(jaxvs.rollout, "simulate", simulate)
+    monkeypatch.setattr(jaxvs.sim.rollout, "simulate", simulate)
 
 
 def test_paper_command_writes_figures_and_metrics(tmp_path, capsys):

@@ -19,7 +19,7 @@ def test_attractive_force_holds_the_end_effector_near_the_contour():
         assert int(r.metrics.status) == 0
         d, t = np.asarray(r.clearance), np.asarray(r.t)
         np.testing.assert_allclose(d[t >= 2.0], want, atol=tol)
-    np.testing.assert_allclose(jaxvs.camera.end_effector(sc.plant, sc.q0), [0.72, -0.45],
+    np.testing.assert_allclose(jaxvs.model.camera.end_effector(sc.plant, sc.q0), [0.72, -0.45],
                                atol=1e-12)
 
 
@@ -32,9 +32,9 @@ def test_wall_distance_and_direction_against_hand_computation():
     at both. Eq. 1 with k = 300, r = 0.1: attractive F = 300 (0.34 - 0.1) d_hat = (-43.2,
     -57.6) and 300 (-0.22 - 0.1) d_hat = (57.6, 76.8) (back to the free side); refractory
     F = 0 at 0.34 m, (57.6, 76.8) behind the wall."""
-    from jaxvs import impedance
-    from jaxvs.closed_loop import derive, sense_obstacle
-    from jaxvs.kinematics import trig
+    from jaxvs.model import impedance
+    from jaxvs.sim.closed_loop import derive, sense_obstacle
+    from jaxvs.model.kinematics import trig
 
     wall = jaxvs.Obstacle(kind="wall", center=np.array([0.2, -0.5]), normal=np.array([3.0, 4.0]))
     p = np.array([[0.5, -0.3], [0.1, -0.7]])
@@ -48,7 +48,7 @@ def test_wall_distance_and_direction_against_hand_computation():
     # The closed loop's stage (sense_obstacle) reads the same wall from the scenario.
     sc = jaxvs.wall_scenario(obstacle=wall, dtype="float64")
     q = np.array([0.4, 1.3])
-    pe = jaxvs.camera.end_effector(sc.plant, q)
+    pe = jaxvs.model.camera.end_effector(sc.plant, q)
     d, _ = sense_obstacle(derive(sc), trig(*q), (pe[0], pe[1]))
     np.testing.assert_allclose(d, 0.6 * (pe[0] - 0.2) + 0.8 * (pe[1] + 0.5), rtol=1e-12)
     # Differentiable: d|d|/dp = n_hat, d|d|/d normal = (I - n n^T)(p - c) / |normal|.
@@ -66,7 +66,7 @@ def test_line_path_position_vmap_and_grad():
     """s_o(t) = c + a sin(omega t + phase) u, u = direction / |direction|."""
     import jax
 
-    from jaxvs import target
+    from jaxvs.model import target
 
     path = jaxvs.line_path((0.5, -0.45), (0.0, 2.0), 0.2, omega=1.05, phase=0.3)
     t = 1.7
@@ -89,7 +89,7 @@ def test_attractive_force_holds_the_end_effector_near_the_wall():
     the force the distance stays within 1.5 mm / 11 = 0.14 mm of 0.09818 m; the test allows
     0.2 mm (observed at most 0.087 mm, mean 0.037 mm) after the 2 s transient."""
     sc = jaxvs.wall_scenario(dtype="float64", duration=8.0)
-    p0 = jaxvs.camera.end_effector(sc.plant, sc.q0)
+    p0 = jaxvs.model.camera.end_effector(sc.plant, sc.q0)
     np.testing.assert_allclose(p0, [0.5, -0.43], atol=1e-12)  # on the contour, r from the wall
     assert sc.obstacle.kind == "wall" and sc.path.kind == "line"
     assert sc.force_mode == "attractive"

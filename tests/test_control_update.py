@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import jaxvs
-from jaxvs import adaptation, camera, controller, dynamics, impedance, kinematics, target
+from jaxvs.model import adaptation, camera, controller, dynamics, impedance, kinematics, target
 
 FORMS = ("rk4", "rk4_held", "euler")
 
@@ -155,7 +155,7 @@ def test_velocity_filter_starts_from_the_first_frame_as_delivered(period):
     q0 = jnp.asarray(sc.q0)
     xi = camera.project(sc.plant, sc.camera, q0, target.position(sc.path, 0.0))
     w = jax.random.normal(jax.random.fold_in(key, 0), (2,), jnp.float64) * 0.7
-    delivered = jaxvs.sensor.round_half_away(xi + w)
+    delivered = jaxvs.model.sensor.round_half_away(xi + w)
     want = camera.reconstruct_object(sc.plant, sc.camera_model, q0, delivered)
     np.testing.assert_allclose(r.z[0], want, rtol=0, atol=1e-14)
     unrounded = camera.reconstruct_object(sc.plant, sc.camera_model, q0, xi + w)

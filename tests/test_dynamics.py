@@ -9,7 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxvs import Plant, dynamics
+from jaxvs import Plant
+
+from jaxvs.model import dynamics
 
 RTOL = 1e-12
 

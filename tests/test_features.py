@@ -1,10 +1,11 @@
-"""More feature points than joints (docs/model.md §10, jaxvs.features)."""
+"""More feature points than joints (docs/model.md §10, jaxvs.model.features)."""
 
 import jax
 import numpy as np
 
 import jaxvs
-from jaxvs import camera, closed_loop, features
+from jaxvs.model import camera, features
+from jaxvs.sim import closed_loop
 
 
 def _state(sc):

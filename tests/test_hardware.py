@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 import jaxvs
-from jaxvs import closed_loop, dynamics, rollout, sensor
+from jaxvs.model import dynamics, sensor
+from jaxvs.sim import closed_loop, rollout
 
 
 def _sc(**kw):

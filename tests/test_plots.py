@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import jaxvs
-from jaxvs import plots, study_plots
-from jaxvs.closed_loop import State
+from jaxvs.plots import paper as plots, studies as study_plots
+from jaxvs.sim.closed_loop import State
 
 N = 41  # samples at 0, 0.05, ..., 2 s
 
@@ -126,7 +126,7 @@ def test_study_figures_with_diverged_runs():
 
 def test_import_leaves_matplotlib_alone():
     """Importing jaxvs (and its plot modules) selects no backend and loads no pyplot."""
-    code = ("import sys, jaxvs, jaxvs.plots, jaxvs.study_plots; "
+    code = ("import sys, jaxvs, jaxvs.plots.paper, jaxvs.plots.studies; "
             "print('matplotlib.pyplot' in sys.modules, 'matplotlib' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, timeout=120).stdout.split()

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 import jaxvs
-from jaxvs import rollout
-from jaxvs.gains import set_diagonal
-from jaxvs.scenario import validate
+from jaxvs.sim import rollout
+from jaxvs.studies.axes import set_diagonal
+from jaxvs.sim.scenario import validate
 from jaxvs.tuning import (TUNABLE, BatchObjective, Objective, TuningError, parametrize,
                           plant_batch, tune)
 from jaxvs.tuning.parametrization import filter_bounds
@@ -54,7 +54,7 @@ def test_filter_scalars_are_tunable_with_stable_bounds():
     lo_only = parametrize("b1", sc, bounds={"b1": (10.0, None)})
     assert (lo_only.specs[0].lower, lo_only.specs[0].upper) == (10.0, hi["b1"][1])
     # The grid-search baseline's (n, 1) form sets a scalar gain.
-    batched = jaxvs.batching.broadcast(sc.gains, 3)
+    batched = jaxvs.sim.batch.broadcast(sc.gains, 3)
     np.testing.assert_array_equal(set_diagonal(batched, "b0", [[1.0], [2.0], [3.0]]).b0,
                                   [1.0, 2.0, 3.0])
     # A noisy batch needs a noise seed (it would otherwise be masked as invalid input).

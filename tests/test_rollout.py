@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import jaxvs
-from jaxvs import rollout
+from jaxvs.sim import rollout
 
 
 @pytest.fixture(scope="module")
@@ -145,7 +145,7 @@ def test_a_failed_run_leaves_the_reverse_gradient_of_a_batch_finite(control_peri
     1e200 rad/s at the start, no speed limit), in the continuous loop with checkpoints and in
     the digital loop: the reverse-mode gradient of the batch's mean ISE is half the paper run's
     own (the failed run's only sample, at t = 0, does not depend on K). It was NaN: ``0 *
-    inf`` in the failing step's reverse pass (``jaxvs._guard``). Tolerance 1e-9 relative:
+    inf`` in the failing step's reverse pass (``jaxvs._speed.guard``). Tolerance 1e-9 relative:
     float64, the two batches' sums differ in their last bits only."""
     sc = jaxvs.paper_scenario(dtype="float64", duration=0.05, control_period=control_period)
     sc = sc.replace(max_joint_speed=1e300)

@@ -18,10 +18,10 @@ from pathlib import Path
 import pytest
 
 import jaxvs
-import jaxvs.rollout
+import jaxvs.sim.rollout
 import jaxvs.studies.engine as engine
 import jaxvs.tuning
-from jaxvs import cli
+from jaxvs.cli import paper as cli
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -54,7 +54,7 @@ def tripwire(monkeypatch):
 
     monkeypatch.setattr(engine, "_programs", boom)
     monkeypatch.setattr(engine, "_traj_fn", boom)
-    monkeypatch.setattr(jaxvs.rollout, "simulate", boom)
+    monkeypatch.setattr(jaxvs.sim.rollout, "simulate", boom)
     monkeypatch.setattr(jaxvs, "simulate", boom)
     for name in ("tune", "evaluate", "grid_search"):
         monkeypatch.setattr(jaxvs.tuning, name, boom)
@@ -317,7 +317,7 @@ CASES = [
      "error: --out FILE: exists and is not a folder"),
     ("tune_realistic out read-only", "tune_realistic", ["--out", "RO"],
      "error: --out RO: the folder is not writable (Permission denied)"),
-    # jaxvs paper (jaxvs/cli.py)
+    # jaxvs paper (jaxvs/cli/paper.py)
     ("paper dt 0", "jaxvs", ["paper", "--out", "OUT", "--dt", "0"],
      "jaxvs: error: --dt must be a positive finite number of seconds, got 0"),
     ("paper duration -1", "jaxvs", ["paper", "--out", "OUT", "--duration", "-1"],

@@ -1,5 +1,5 @@
-"""Sensitivity analyses (jaxvs.studies.sensitivity) and space-filling designs
-(jaxvs.uncertainty): Sobol' indices of a function with known indices, designs independent of
+"""Sensitivity analyses (jaxvs.analysis.sensitivity) and space-filling designs
+(jaxvs.studies.uncertainty): Sobol' indices of a function with known indices, designs independent of
 the chunking, exact per-run derivatives against central differences, the script.
 
 The gradient check and the script share one compiled forward program and one compiled
@@ -18,9 +18,9 @@ import pytest
 
 import jaxvs
 from jaxvs import studies
-from jaxvs.batching import concat, take
-from jaxvs.studies import sensitivity as sens
-from jaxvs.uncertainty import (Fixed, LogNormal, Normal, UncertaintyError, UncertaintyModel,
+from jaxvs.sim.batch import concat, take
+from jaxvs.analysis import sensitivity as sens
+from jaxvs.studies.uncertainty import (Fixed, LogNormal, Normal, UncertaintyError, UncertaintyModel,
                                Uniform, get_field, set_field)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -93,13 +93,13 @@ def test_designs_do_not_depend_on_the_chunking(design):
     a = dm.sample(base, 1, np.arange(n))
     b = concat(*(dm.sample(base, 1, np.arange(i, min(i + 9, n))) for i in range(0, n, 9)))
     np.testing.assert_array_equal(a.q0, b.q0)
-    from jaxvs.workspace import start_clearance
+    from jaxvs.model.workspace import start_clearance
     assert np.all(start_clearance(a) >= 0.1 + studies.START_MARGIN - 1e-12)
 
 
 def test_unit_points_with_a_key_keep_starts_outside_the_zone_deterministically():
     """The Sobol' study's start conditioning: a function of each point, not of its place."""
-    from jaxvs.workspace import start_clearance
+    from jaxvs.model.workspace import start_clearance
 
     base, dm = jaxvs.paper_scenario(), studies.default_model()
     u = np.random.default_rng(0).random((200, len(dm.dimensions())))

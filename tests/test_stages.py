@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 import jaxvs
-from jaxvs import adaptation, camera, closed_loop, controller, dynamics, filters, impedance, target
+from jaxvs.model import adaptation, camera, controller, dynamics, filters, impedance, target
+from jaxvs.sim import closed_loop
 
 RTOL = 1e-10
 
@@ -27,7 +28,7 @@ def state():
 
 def test_reference_rates_against_the_matrix_form(state):
     """qr' = J^-1 (xi_o' - J_o v + Lambda e) and qr'' = J^-1 (xi_o'' - J_o' v - J_o v' +
-    Lambda e'^ - J' qr') with J, J_o, J', J_o' from jaxvs.camera and a dense solve (eq. 14-17)."""
+    Lambda e'^ - J' qr') with J, J_o, J', J_o' from jaxvs.model.camera and a dense solve (eq. 14-17)."""
     pl, cam, g, s = jaxvs.Plant(), jaxvs.Camera(), jaxvs.Gains(), state
     lam = np.array([[15.0, 2.0], [1.0, 12.0]])
     g = g.replace(Lambda=lam)

@@ -1,4 +1,4 @@
-"""Batched studies (jaxvs.studies, jaxvs.uncertainty): keyed sampling, chunking, resume,
+"""Batched studies (jaxvs.studies, jaxvs.studies.uncertainty): keyed sampling, chunking, resume,
 corrupt chunk files, divergence handling, several devices, reports of missing values, and
 input errors before compilation.
 
@@ -19,8 +19,10 @@ import numpy as np
 import pytest
 
 import jaxvs
-from jaxvs import rollout, studies, workspace
-from jaxvs.uncertainty import (Fixed, LogNormal, Normal, Uniform, UncertaintyError,
+from jaxvs import studies
+from jaxvs.model import workspace
+from jaxvs.sim import rollout
+from jaxvs.studies.uncertainty import (Fixed, LogNormal, Normal, Uniform, UncertaintyError,
                                UncertaintyModel)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -67,7 +69,7 @@ def test_keyed_sampling_independent_of_batch():
     whole = m.sample(sc, 7, np.arange(12))
     part = m.sample(sc, 7, np.arange(5, 9))
     for name in ("plant.m1", "plant.payload", "q0", "theta_hat0", "camera.depth", "path.omega"):
-        from jaxvs.uncertainty import get_field
+        from jaxvs.studies.uncertainty import get_field
         np.testing.assert_array_equal(get_field(whole, name)[5:9], get_field(part, name))
     assert np.all(whole.path.omega == 1.2)
     assert np.ptp(whole.plant.m1) > 0 and np.all(np.abs(whole.plant.m1 / 23.9 - 1) <= 0.2)
@@ -269,7 +271,7 @@ def test_reports_say_na_for_missing_values(full, tmp_path):
     """0.5 s runs do not outlast the 2 s transient: max_err is NaN in every run. The report
     gives None ("n/a" in CSV, null in JSON), never NaN percentiles; t_fail of a run that did
     not fail is null; the plots skip the missing values."""
-    from jaxvs import study_plots
+    from jaxvs.plots import studies as study_plots
     from jaxvs._io import write_json
 
     m = full.metrics
@@ -364,7 +366,7 @@ def test_gain_addressing():
 
 
 def test_plots_smoke(full):
-    from jaxvs import study_plots
+    from jaxvs.plots import studies as study_plots
     nominal = {k: v[0] for k, v in full.metrics.items()}
     study_plots.metric_ecdfs(full.metrics, nominal)
     study_plots.metric_histograms(full.metrics, nominal)
@@ -479,7 +481,7 @@ def test_default_model_starts_every_run_outside_the_zone():
     assert 0.3 < moved.mean() < 0.5
     np.testing.assert_array_equal(batch.q0[~moved], free.q0[~moved])
     for name in ("plant.m1", "obstacle.center", "path.center"):  # only q0 is redrawn
-        from jaxvs.uncertainty import get_field
+        from jaxvs.studies.uncertainty import get_field
         np.testing.assert_array_equal(get_field(batch, name), get_field(free, name))
     # Keyed: a run's redraw does not depend on the batch it is drawn in.
     part = model.sample(base, 0, np.arange(1500, 1600))

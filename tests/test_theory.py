@@ -1,4 +1,4 @@
-"""Section 5 checks (jaxvs.theory, docs/model.md §13): the closed-loop identity of eq. (21), the exact
+"""Section 5 checks (jaxvs.analysis.theory, docs/model.md §13): the closed-loop identity of eq. (21), the exact
 eps against a finite difference, the constants and envelope of eq. (26)–(30), vmapping."""
 
 import jax
@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 import jaxvs
-from jaxvs import theory
-from jaxvs.uncertainty import UncertaintyModel, Uniform
+from jaxvs.analysis import theory
+from jaxvs.studies.uncertainty import UncertaintyModel, Uniform
 
 # The paper scenario before the first obstacle approach (the refractory force is off until
 # about 4 s, so the vector field is smooth on the window), float64, RK4.
@@ -49,15 +49,15 @@ def test_identity_eq21_exact(runs):
     dV, dV24 = np.asarray(tr.dV), np.asarray(tr.dV_eq24)
     assert np.abs(dV - dV24).max() < 1e-11 * np.abs(dV).max()
     # The chain rebuilt in theory.reference_at is the controller of closed_loop.rhs.
-    P = jaxvs.closed_loop.derive(sc)
+    P = jaxvs.sim.closed_loop.derive(sc)
     for i in (0, 1234, 3000):
         xv = jax.tree_util.tree_map(lambda a: a[i], r.states())
         x = xv.unstacked()
         dqr, ddqr, _ = theory.reference_at(P, x, r.t[i])
-        tau, _, _ = jaxvs.controller.torque_terms(P.K, P.l1, P.gravity,
-                                                  jaxvs.kinematics.trig(*x.q), x.dq, dqr,
+        tau, _, _ = jaxvs.model.controller.torque_terms(P.K, P.l1, P.gravity,
+                                                  jaxvs.model.kinematics.trig(*x.q), x.dq, dqr,
                                                   ddqr, x.theta_hat)
-        tau_rhs = jaxvs.closed_loop.rhs(P, x, r.t[i])[1].tau
+        tau_rhs = jaxvs.sim.closed_loop.rhs(P, x, r.t[i])[1].tau
         np.testing.assert_allclose(np.array(tau), np.array(tau_rhs), rtol=1e-12, atol=1e-10)
 
 
@@ -126,7 +126,7 @@ def test_constants_diagonal_gains():
     theta = np.asarray(jaxvs.theta_from_plant(sc.plant))
     assert float(c.theta_sq) == pytest.approx(theta @ theta)
     q2 = np.linspace(-np.pi, np.pi, 20001)
-    H = jaxvs.dynamics.inertia(sc.plant, np.stack([0 * q2, q2], -1))
+    H = jaxvs.model.dynamics.inertia(sc.plant, np.stack([0 * q2, q2], -1))
     ev = np.linalg.eigvalsh(np.asarray(H))
     assert float(c.beta_1) == pytest.approx(0.5 * ev[:, 1].max(), rel=1e-12)
     assert float(c.lam_H) == pytest.approx(ev[:, 0].min(), rel=1e-12)

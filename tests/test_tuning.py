@@ -17,8 +17,8 @@ import jax
 import numpy as np
 import pytest
 
-from jaxvs import rollout
-from jaxvs.scenario import paper_scenario
+from jaxvs.sim import rollout
+from jaxvs.sim.scenario import paper_scenario
 from jaxvs.tuning import (BatchObjective, GainSpec, Objective, TuningError, evaluate,
                           grid_counts, grid_search, parametrize, tune)
 

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 import jaxvs
-from jaxvs import ScenarioError, rollout
+from jaxvs import ScenarioError
+from jaxvs.sim import rollout
 
 SC = jaxvs.paper_scenario()
 WALL = jaxvs.wall_scenario()
@@ -62,7 +63,7 @@ CASES = [
 def _singular_start():
     """A start where the object is centred in the image and q2 = 0: J is singular."""
     q0 = np.array([0.5, 0.0])
-    p = jaxvs.camera.end_effector(SC.plant, q0)
+    p = jaxvs.model.camera.end_effector(SC.plant, q0)
     return SC.replace(q0=q0, path=SC.path.replace(center=np.asarray(p) - [0.2, 0.0]))
 
 

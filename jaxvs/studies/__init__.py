@@ -5,16 +5,16 @@
 ``monte_carlo``: :class:`MonteCarlo`, :func:`monte_carlo` and the default uncertainty model;
 ``grid``: :class:`GainGrid`, :func:`gain_grid`; ``failures``: the step check and the failure
 classes; ``reports``: headline figures and tables. Gain names and ranges are
-:mod:`jaxvs.gains`, batch helpers :mod:`jaxvs.batching`.
+:mod:`jaxvs.studies.axes`, batch helpers :mod:`jaxvs.sim.batch`.
 """
 
-from ..batching import concat as concat_batches
+from ..sim.batch import concat as concat_batches
 from ..errors import StudyError as StudyError
-from ..gains import parse_gain_name as parse_gain_name
-from ..gains import parse_range as parse_range
-from ..gains import set_gain as set_gain
-from ..rollout import METRIC_NAMES as METRIC_NAMES
-from ..rollout import TRAJECTORY_FIELDS as TRAJECTORY_FIELDS
+from .axes import parse_gain_name as parse_gain_name
+from .axes import parse_range as parse_range
+from .axes import set_gain as set_gain
+from ..sim.rollout import METRIC_NAMES as METRIC_NAMES
+from ..sim.rollout import TRAJECTORY_FIELDS as TRAJECTORY_FIELDS
 from .engine import LANE as LANE
 from .engine import StudyResult as StudyResult
 from .engine import StudyWarning as StudyWarning

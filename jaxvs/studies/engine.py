@@ -3,7 +3,7 @@ device.
 
 A study is ``n_runs`` closed loops (docs/model.md §8), each a :class:`~jaxvs.Scenario` that is
 a pure function of its run index (``build(indices)``; keyed sampling,
-:mod:`jaxvs.uncertainty`). Runs are streamed in chunks of ``chunk`` scenarios. A chunk is
+:mod:`jaxvs.studies.uncertainty`). Runs are streamed in chunks of ``chunk`` scenarios. A chunk is
 split into equal slices, one per device of ``jax.devices()``; every slice holds a multiple of
 :data:`LANE` runs (the chunk is padded to ``n_devices * LANE * ceil(n / (n_devices * LANE))``
 runs, no more) and is placed on its device (:class:`jax.sharding.SingleDeviceSharding`) and
@@ -52,11 +52,11 @@ from jax.experimental import multihost_utils
 from jax.sharding import SingleDeviceSharding
 
 from .._io import _jsonable, check_out_dir, write_json, write_npz
-from ..batching import broadcast, pad, take, validate_batch
+from ..sim.batch import broadcast, pad, take, validate_batch
 from ..errors import StudyError
-from ..rollout import METRIC_NAMES
-from ..rollout import simulate
-from ..scenario import Scenario
+from ..sim.rollout import METRIC_NAMES
+from ..sim.rollout import simulate
+from ..sim.scenario import Scenario
 
 # Runs per device are padded to a multiple of LANE. On XLA:CPU (256-bit vectors: 8 float32
 # or 4 float64 lanes) a per-device batch that is not a multiple of 8 rounds some runs

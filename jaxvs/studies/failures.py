@@ -7,9 +7,9 @@ re-runs every failed run that way and gives each failed run one class, the first
 applies:
 
 * ``started_in_zone``: the run starts inside the obstacle's r-zone, ``|p(q0) - c| - rho < r``
-  from its own scenario (:func:`jaxvs.workspace.start_clearance`): another task.
+  from its own scenario (:func:`jaxvs.model.workspace.start_clearance`): another task.
 * ``unreachable``: the object path, moved out of the r-zone as the impedance filter moves the
-  end effector, leaves the arm's reach (:func:`jaxvs.workspace.reach_margin` ``< 0``).
+  end effector, leaves the arm's reach (:func:`jaxvs.model.workspace.reach_margin` ``< 0``).
 * ``not_checked``: no step check was made (``factor = 0``).
 * ``step_limited``: fails at ``dt``, runs at ``dt / F``: the integrator's limit.
 * ``controller_divergence``: still fails at ``dt / F``: the controller's limit. This is the
@@ -25,7 +25,7 @@ import dataclasses
 import numpy as np
 
 from ..errors import StudyError
-from ..workspace import reach_margin, start_clearance, started_in_zone
+from ..model.workspace import reach_margin, start_clearance, started_in_zone
 from .engine import run_study
 
 OK = "ok"

@@ -12,11 +12,11 @@ import dataclasses
 import jax
 import numpy as np
 
-from ..batching import broadcast, take
+from ..sim.batch import broadcast, take
 from ..errors import ScenarioError, StudyError
-from ..gains import axis_targets, set_axis
-from ..scenario import Scenario, scenario_to_dict, validate
-from ..uncertainty import UncertaintyModel
+from .axes import axis_targets, set_axis
+from ..sim.scenario import Scenario, scenario_to_dict, validate
+from .uncertainty import UncertaintyModel
 from .engine import StudyResult, check_chunk, constant_build, run_study
 
 
@@ -28,7 +28,7 @@ def grid_points(axes: dict, mode="product"):
     product of all axes (C order, last axis fastest); ``"one_at_a_time"``: each axis swept
     alone, the others at their base value (NaN in the table); ``"zip"``: the axes are
     already the points (equal lengths; NaN: the base value). Axis names as in
-    :func:`jaxvs.gains.parse_axis_name`."""
+    :func:`jaxvs.studies.axes.parse_axis_name`."""
     if not axes:
         raise StudyError("a grid needs at least one axis")
     if mode not in MODES:
@@ -166,7 +166,7 @@ def gain_grid(base: Scenario, axes: dict, *, mode="product", model=None, mc_runs
       base: the nominal scenario (unbatched); fields not on an axis keep its values.
       axes: ``{name: values}``: gains (``"K"``, ``"Lambda[1]"``, ``"b0"``) or dotted scenario
         fields (``"sensor.frame_rate"``, ``"sensor.latency"``, ``"actuator.tau_max[0]"``);
-        see :func:`jaxvs.gains.parse_axis_name`.
+        see :func:`jaxvs.studies.axes.parse_axis_name`.
       mode: ``"product"`` (every combination), ``"one_at_a_time"`` (each axis alone) or
         ``"zip"`` (the axes, of equal length, are the points).
       model: uncertainty model of the per-point sample (None: the nominal scenario).

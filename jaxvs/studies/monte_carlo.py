@@ -8,9 +8,9 @@ import dataclasses
 import jax
 import numpy as np
 
-from ..dynamics import Plant, theta_from_plant
-from ..scenario import Scenario, scenario_to_dict, validate
-from ..uncertainty import LogNormal, Normal, UncertaintyModel, Uniform
+from ..model.dynamics import Plant, theta_from_plant
+from ..sim.scenario import Scenario, scenario_to_dict, validate
+from .uncertainty import LogNormal, Normal, UncertaintyModel, Uniform
 from .engine import StudyResult, check_chunk, run_study
 
 START_MARGIN = 0.005  # m: default model, starts at least r + 5 mm from the obstacle surface
@@ -46,7 +46,7 @@ def monte_carlo(base: Scenario, model, n_runs, *, seed=0, chunk=256, out_dir=Non
 
     Args:
       base: the nominal scenario (unbatched).
-      model: an :class:`~jaxvs.uncertainty.UncertaintyModel` or its ``{field: distribution}``.
+      model: an :class:`~jaxvs.studies.uncertainty.UncertaintyModel` or its ``{field: distribution}``.
       n_runs: number of runs.
       seed: run ``i`` is sampled from ``fold_in(PRNGKey(seed), i)``; pixel noise, when the
         base has some, is keyed by run from ``seed + 1``.
@@ -104,7 +104,7 @@ def default_model(spread: float = 1.0, start_margin: float = START_MARGIN) -> Un
 def plant_batch(base: Scenario, seed: int, n: int, percent: float = 20.0) -> Scenario:
     """``n`` Monte Carlo plants around ``base``: ``m1, m2, lc1, lc2, I1, I2`` each scaled by
     ``1 + percent/100 · U[-1, 1]``, run ``i`` from ``fold_in(PRNGKey(seed), i)`` (via
-    :class:`~jaxvs.uncertainty.UncertaintyModel`); ``theta_hat0`` stays the controller's
+    :class:`~jaxvs.studies.uncertainty.UncertaintyModel`); ``theta_hat0`` stays the controller's
     nominal prior (docs/model.md §7)."""
     model = UncertaintyModel({f"plant.{k}": Uniform(percent)
                               for k in ("m1", "m2", "lc1", "lc2", "I1", "I2")})

@@ -17,8 +17,8 @@ import warnings
 import numpy as np
 
 from ..errors import StudyError
-from ..rollout import METRIC_NAMES
-from ..status import describe_status
+from ..sim.rollout import METRIC_NAMES
+from ..sim.status import describe_status
 from .failures import FAILURE_CLASSES
 
 # Metrics whose percentiles the report gives (status and t_fail are reported as failures).
@@ -186,7 +186,7 @@ def runs_table(result, batch_fields=None, build=None, failures=None) -> dict:
     m = result.metrics
     cols = {"run": np.arange(result.n_runs)}
     if batch_fields:
-        from ..uncertainty import get_field
+        from .uncertainty import get_field
 
         batch = build(np.arange(result.n_runs))
         for name in batch_fields:

@@ -7,7 +7,7 @@
 (:func:`grid_search`). Monte Carlo plants for robust tuning: :func:`plant_batch`.
 """
 
-from ..batching import batch_scenarios as batch_scenarios
+from ..sim.batch import batch_scenarios as batch_scenarios
 from ..errors import TuningError as TuningError
 from ..studies.monte_carlo import plant_batch as plant_batch
 from .baseline import grid_counts as grid_counts

@@ -10,9 +10,9 @@ import time
 import jax.numpy as jnp
 import numpy as np
 
-from ..batching import batch_size, take
+from ..sim.batch import batch_size, take
 from ..errors import TuningError
-from ..gains import set_diagonal
+from ..studies.axes import set_diagonal
 from ..studies.engine import run_study
 from .objective import Objective, batch_loss, tuning_batch
 from .parametrization import GainParametrization

@@ -61,11 +61,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from ..batching import batch_scenarios, batch_size, broadcast
-from ..controller import Gains
+from ..sim.batch import batch_scenarios, batch_size, broadcast
+from ..model.controller import Gains
 from ..errors import ScenarioError, TuningError
-from .._fusion import compiler_options
-from ..rollout import simulate
+from .._speed import compiler_options
+from ..sim.rollout import simulate
 from .parametrization import GainParametrization
 
 MODES = ("reverse", "forward", "auto")
@@ -149,7 +149,7 @@ class Objective:
 
 
 def tuning_batch(scenarios, horizon=None):
-    """:func:`jaxvs.batching.batch_scenarios`, its errors as :class:`TuningError`."""
+    """:func:`jaxvs.sim.batch.batch_scenarios`, its errors as :class:`TuningError`."""
     try:
         return batch_scenarios(scenarios, horizon)
     except ScenarioError as exc:

@@ -1,7 +1,7 @@
 """What the tuner varies: the tuned gains, each kept positive (and inside optional bounds) by
 a smooth map from an unconstrained parameter.
 
-Tunable gains (:data:`TUNABLE`, read off :data:`jaxvs.gains.GAIN_SHAPES`): the diagonals of
+Tunable gains (:data:`TUNABLE`, read off :data:`jaxvs.studies.axes.GAIN_SHAPES`): the diagonals of
 the matrices ``Lambda``, ``K`` (2), ``Gamma``, ``L`` (7), the impedance diagonals ``Mm``,
 ``Bb``, ``Kk`` (2) and the velocity-filter scalars ``b0``, ``b1`` (size 1); off-diagonal
 entries stay as in the scenario. Each is switched on by naming it, kept positive by a ``log``
@@ -25,11 +25,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..batching import take
-from ..controller import Gains
+from ..sim.batch import take
+from ..model.controller import Gains
 from ..errors import TuningError
-from ..gains import DIAGONAL_GAINS, GAIN_SHAPES, MATRIX_GAINS, diagonal, diagonal_size
-from ..scenario import Scenario
+from ..studies.axes import DIAGONAL_GAINS, GAIN_SHAPES, MATRIX_GAINS, diagonal, diagonal_size
+from ..sim.scenario import Scenario
 
 # name -> (kind, size): "matrix" gains are tuned on their diagonal, "vector" gains entirely,
 # "scalar" gains (the velocity filter's b0, b1) as one value (size 1).

@@ -11,9 +11,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..controller import Gains
+from ..model.controller import Gains
 from ..errors import TuningError
-from ..scenario import Scenario
+from ..sim.scenario import Scenario
 from .objective import MODES, BatchObjective, Objective, _renamed
 from .parametrization import GainParametrization, parametrize
 

@@ -1,0 +1,25 @@
+"""The speed devices: every trick that makes the closed loop fast, and nothing physical.
+
+The model (:mod:`jaxvs.model`) and the simulation (:mod:`jaxvs.sim`) use them through this
+interface only. Each is explained where it is defined, with what it bought
+(``benchmarks/README.md`` has the measurements) and how to delete it:
+
+- ``fusion``: :func:`materialize` and :func:`materialize_step`, fusion points (one XLA
+  kernel computes a set of values once), and :func:`compiler_options` (XLA options for a
+  CPU);
+- ``guard``: :func:`finite_cotangents`, which keeps a failed run's reverse pass from making
+  a batch's gradient NaN (this one is for correctness of gradients, not speed);
+- ``fastmath``: :func:`sincos`, a vectorisable float32 sine and cosine;
+- ``tiles``: :func:`tiled`, batches in cache-sized tiles under ``vmap`` on a CPU, and
+  :func:`spread`, per-run tangents and carries for shared inputs.
+"""
+
+from .fastmath import sincos as sincos
+from .fusion import NAME as NAME
+from .fusion import compiler_options as compiler_options
+from .fusion import materialize as materialize
+from .fusion import materialize_step as materialize_step
+from .guard import finite_cotangents as finite_cotangents
+from .tiles import TILE as TILE
+from .tiles import spread as spread
+from .tiles import tiled as tiled

@@ -1,0 +1,596 @@
+"""Section 5 of the paper, checked numerically along a run (docs/model.md §13; docs/model.md §9, §13).
+
+Along the saved states of ``simulate(sc, save_every=k)`` (:meth:`jaxvs.Rollout.states`) this
+module evaluates the closed-loop right-hand side :func:`jaxvs.sim.closed_loop.rhs` (vmapped over
+time) and rebuilds the controller's reference rates from the same stage functions, so that
+every time derivative below is exact (``jax.jvp`` along the true state derivative), not a
+finite difference:
+
+    nu'      = qr' - q'                                           (eq. 16)
+    V        = ½ nu'^T H(q) nu' + ½ theta~^T Gamma^-1 theta~      (eq. 22)
+                                        (theta~ = theta - theta^)
+    D qr'    = d/dt qr'(x(t), t)       (jvp along (x', 1): the true object velocity enters
+                                        through the image, the estimate v_o^ through z')
+    eps      = H (qr'' - D qr')        (exact gap between the controller's qr'' and D qr')
+    eps_p    = H J^-1 Lambda J_o (v_o - v_o^)                     (the paper's approximation)
+    residual = H nu'' + (K + C) nu' - Y(q, q', qr'', qr') theta~ + eps        (eq. 21)
+
+``qr'`` depends on the object through the image only (``xi``, hence ``J``, ``e``), so
+``D qr'`` holds the true object velocity (the time derivative of the circle path) and no
+acceleration; ``eps_p`` takes ``v_o`` from the same path. With an exact camera model the two
+``eps`` differ by one term the paper drops:
+``eps - eps_p = H J^-1 (qr1' + qr2') (w2, -w1)``, ``w = J_o (v_o - v_o^)`` (:attr:`Trace.
+eps_rotation`): the controller's ``J'`` is taken along the *estimated* image velocity, and
+``J`` depends on the image point through its rotation column. The residual of eq. (21) is an
+identity of the closed loop, so with jvp derivatives it vanishes to rounding;
+:func:`identity_residual_fd` evaluates it with a finite-difference ``nu''`` along the saved
+trajectory instead, where it measures integration and differencing error.
+
+Constants (eq. 26–30, as docs/model.md §13 writes them): ``mu_K = sigma_min(K)``, ``mu =
+sigma_min(Gamma^-1 L)``, ``gamma_L = sigma_max(Gamma^-1 L)``, ``beta_1 = ½ sup_q
+sigma_max(H)`` (closed form: ``lambda_max`` is convex in ``H`` and ``H`` is affine in
+``cos q2``, so the sup is at ``q2 = 0`` or ``pi``), ``beta_2 = ½ sigma_max(Gamma^-1)``,
+``alpha_1 = mu_K - 1/(2 eta²)``, ``alpha_2 = mu - gamma_L/(2 delta²)``, ``gamma =
+min(alpha_1/beta_1, alpha_2/beta_2)``, ``rho(t) = gamma_L delta²/2 |theta|² + eta²/2
+sup_{s<=t} |eps(s)|²``; envelope ``V(0) e^{-gamma t} + rho(t)/gamma (1 - e^{-gamma t})``
+and ultimate bound ``rho/gamma``.
+
+**Choice of delta, eta** (:func:`tightest`): for a target ``gamma = g`` the smallest
+``delta², eta²`` that keep ``alpha_1 >= g beta_1`` and ``alpha_2 >= g beta_2`` are
+``delta² = gamma_L / (2 (mu - g beta_2))`` and ``eta² = 1 / (2 (mu_K - g beta_1))``; since
+``rho`` grows with both, the tightest ultimate bound is ``min_g N(g)/g`` with ``N(g) = rho``
+at those values, over ``0 < g < min(mu/beta_2, mu_K/beta_1)``. Each term of ``N(g)/g`` is
+``c / (g (m - b g))``, the reciprocal of a positive concave function, so ``N(g)/g`` is convex
+and its minimiser is the one root of ``g N'(g) - N(g)``, found by bisection (exact to
+rounding; both alphas positive by construction). ``delta, eta`` are chosen per run for the
+``sup |eps|²`` of the whole window (the bound holds for any fixed choice, so choosing after
+the fact is legitimate).
+
+Everything is a pure JAX function of one run's :class:`~jaxvs.Rollout` and
+:class:`~jaxvs.Scenario`; ``jax.vmap`` both for a batch (:func:`analyze_batch` does, after
+checking the concrete scenarios). Only the adaptive controller with a symmetric positive
+definite ``Gamma`` is covered (:class:`TheoryError` otherwise); under tracing an invalid
+``Gamma`` gives NaN. A singular ``L`` (``mu = 0``, e.g. ``L = 0``) is outside the argument:
+the bound is then reported as absent (``bounded = False``, envelope and bound ``+inf``).
+The quantities are those of the noise-free loop; runs with image noise are refused.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from .._pytree import pytree_dataclass
+from ..model.camera import image_jacobian_terms, project_terms, reconstruct_terms, rotate_t
+from ..sim.closed_loop import State, derive, filter_accels, object_position, rhs, sense_obstacle
+from ..model.controller import reference_terms
+from ..model.dynamics import coriolis_h, inertia_terms, inverse2, regressor_apply, regressor_terms
+from ..errors import TheoryError
+from ..model.kinematics import end_effector_terms, trig
+from ..sim.scenario import Scenario
+from ..sim.validation import _definite, is_concrete, validate_static
+
+
+
+
+# --- checks -----------------------------------------------------------------------------------
+
+def check_scenario(scenario: Scenario) -> Scenario:
+    """Raise :class:`TheoryError` unless ``scenario`` is covered by Section 5: the adaptive
+    controller (static, always checked), and, for concrete values (leaves may carry batch
+    axes), ``Gamma`` symmetric positive definite and no image noise. Returns ``scenario``."""
+    validate_static(scenario)
+    if scenario.controller != "adaptive":
+        raise TheoryError(f"the Section 5 checks cover the adaptive controller only, got "
+                          f"controller={scenario.controller!r}")
+    if scenario.control_period or scenario.hardware or scenario.pattern is not None:
+        raise TheoryError("the Section 5 checks cover the paper's continuous, ideal, "
+                          "single-point loop (control_period=0, hardware=False, pattern=None)")
+    if not is_concrete(scenario):
+        return scenario
+    G = np.asarray(scenario.gains.Gamma, np.float64)
+    if G.shape[-2:] != (7, 7):
+        raise TheoryError(f"gains.Gamma must have shape (7, 7), got {G.shape}")
+    if not np.all(np.isfinite(G)):
+        raise TheoryError("gains.Gamma must be finite")
+    asym = np.abs(G - np.swapaxes(G, -1, -2)).max()
+    if asym > 1e-12 * max(np.abs(G).max(), 1e-300):
+        raise TheoryError(f"gains.Gamma must be symmetric for V (eq. 22), got an asymmetry of "
+                          f"{asym:g}")
+    ev = np.linalg.eigvalsh(G).min()
+    if not ev > 0:
+        raise TheoryError(f"gains.Gamma must be positive definite (V holds Gamma^-1, eq. 22), "
+                          f"got min eigenvalue {ev:g}; Gamma = 0 (no adaptation) is outside "
+                          f"Section 5")
+    if np.any(np.asarray(scenario.sensor.pixel_noise, np.float64) > 0):
+        raise TheoryError("sensor.pixel_noise must be 0: the saved states do not carry the "
+                          "image noise, and Section 5 is the noise-free loop")
+    return scenario
+
+
+def _gamma_ok(Gamma):
+    """Traced check: ``Gamma`` symmetric positive definite (NaN results otherwise)."""
+    G = jnp.asarray(Gamma)
+    sym = jnp.all(jnp.abs(G - G.T) <= 1e-12 * jnp.maximum(jnp.abs(G).max(), 1e-300))
+    return sym & _definite(G, strict=True)
+
+
+def _cast(sc: Scenario) -> Scenario:
+    dtype = jnp.dtype(sc.dtype)
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), sc)
+
+
+# --- constants of eq. 26-30 -------------------------------------------------------------------
+
+@pytree_dataclass
+class Constants:
+    """The constants of eq. (26)–(29) that do not depend on ``delta, eta`` (one run).
+
+    ``mu_K = sigma_min(K)``, ``mu = sigma_min(Gamma^-1 L)``, ``gamma_L = sigma_max(Gamma^-1
+    L)``, ``beta_1 = ½ sup_q sigma_max(H)`` (kg m²), ``beta_2 = ½ sigma_max(Gamma^-1)``,
+    ``theta_sq = |theta|²`` (true parameters); for the image-error bound ``lam_H = inf_q
+    lambda_min(H)`` and ``lam_Lambda = lambda_min(sym Lambda)``; ``ok``: ``Gamma`` symmetric
+    positive definite.
+
+    The steps ``nu'^T K nu' >= mu_K |nu'|²`` and ``theta~^T Gamma^-1 L theta~ >= mu
+    |theta~|²`` of eq. (26) need ``K`` and ``Gamma^-1 L`` symmetric (diagonal gains, or
+    ``Gamma`` and ``L`` commuting); otherwise the smallest eigenvalue of the symmetric part,
+    which may be below the smallest singular value, is the valid constant. The specification's
+    singular values are kept; :attr:`Summary.frac_eq30_violated` checks eq. (30) pointwise."""
+
+    mu_K: object
+    mu: object
+    gamma_L: object
+    beta_1: object
+    beta_2: object
+    theta_sq: object
+    lam_H: object
+    lam_Lambda: object
+    ok: object
+
+
+def inertia_extremes(theta, l1):
+    """``(sup_q lambda_max(H), inf_q lambda_min(H))`` of the 2 × 2 inertia (kg m²) for the
+    parameter vector ``theta`` (7 components) and ``l1``. ``H`` depends on ``q`` only
+    through ``cos q2`` and is affine in it; ``lambda_max`` is convex and ``lambda_min``
+    concave in a symmetric matrix, so both extremes lie at ``cos q2 = ±1``."""
+    lmax, lmin = [], []
+    for c in (1.0, -1.0):
+        h11, h12, h22 = inertia_terms(theta, l1, c)
+        m, r = 0.5 * (h11 + h22), jnp.sqrt(0.25 * (h11 - h22) ** 2 + h12 ** 2)
+        lmax.append(m + r)
+        lmin.append(m - r)
+    return jnp.maximum(*lmax), jnp.minimum(*lmin)
+
+
+def constants(scenario: Scenario) -> Constants:
+    """:class:`Constants` of one (unbatched or vmapped) scenario, in its dtype."""
+    sc = _cast(scenario)
+    g = sc.gains
+    K, Lam, G, L = (jnp.asarray(a) for a in (g.K, g.Lambda, g.Gamma, g.L))
+    ok = _gamma_ok(G)
+    Ginv = jnp.linalg.inv(jnp.where(ok, G, jnp.eye(7, dtype=G.dtype)))
+    sv = lambda A: jnp.linalg.svd(A, compute_uv=False)  # noqa: E731 (descending)
+    sK, sGL, sGi = sv(K), sv(Ginv @ L), sv(Ginv)
+    th = derive(sc).theta
+    hmax, hmin = inertia_extremes(th, sc.plant.l1)
+    nan = jnp.asarray(jnp.nan, G.dtype)
+    m = lambda v: jnp.where(ok, v, nan)  # noqa: E731
+    return Constants(mu_K=sK[-1], mu=m(sGL[-1]), gamma_L=m(sGL[0]), beta_1=0.5 * hmax,
+                     beta_2=m(0.5 * sGi[0]), theta_sq=sum(a * a for a in th), lam_H=hmin,
+                     lam_Lambda=jnp.linalg.eigvalsh(0.5 * (Lam + Lam.T))[0], ok=ok)
+
+
+def tightest(c: Constants, eps_sup_sq, iters: int = 200):
+    """``(delta, eta)`` minimising the ultimate bound ``rho / gamma`` for a given
+    ``sup |eps|²`` (module docstring: a convex problem in ``gamma``, solved by bisection on
+    the root of ``g N'(g) - N(g)``). NaN where the argument has no bound (``mu = 0``)."""
+    a_th = 0.5 * c.gamma_L * c.theta_sq           # rho = a_th delta² + a_eps eta²
+    a_eps = 0.5 * eps_sup_sq
+    gmax = jnp.minimum(c.mu / c.beta_2, c.mu_K / c.beta_1)
+
+    def d2(g):
+        return c.gamma_L / (2.0 * (c.mu - g * c.beta_2))
+
+    def e2(g):
+        return 1.0 / (2.0 * (c.mu_K - g * c.beta_1))
+
+    def slope_sign(g):  # g N'(g) - N(g), N(g) = a_th d2(g) + a_eps e2(g)
+        dn = a_th * 2.0 * c.beta_2 * d2(g) ** 2 / c.gamma_L + a_eps * 2.0 * c.beta_1 * e2(g) ** 2
+        return g * dn - (a_th * d2(g) + a_eps * e2(g))
+
+    def body(_, lohi):
+        lo, hi = lohi
+        u = 0.5 * (lo + hi)
+        pos = slope_sign(u * gmax) > 0
+        return jnp.where(pos, lo, u), jnp.where(pos, u, hi)
+
+    zero = jnp.zeros_like(gmax)
+    lo, hi = lax.fori_loop(0, iters, body, (zero, zero + 1.0))
+    g = 0.5 * (lo + hi) * gmax
+    bounded = c.ok & (c.mu > 0) & (gmax > 0)
+    nan = jnp.asarray(jnp.nan, g.dtype)
+    return (jnp.where(bounded, jnp.sqrt(d2(g)), nan), jnp.where(bounded, jnp.sqrt(e2(g)), nan))
+
+
+@pytree_dataclass
+class Bound:
+    """The bound of eq. (30) over a window ``t >= t0`` of one run.
+
+    ``delta, eta`` (chosen by :func:`tightest` unless given), ``alpha_1, alpha_2, gamma``
+    (1/s), ``rho`` (T,) ``= gamma_L delta²/2 |theta|² + eta²/2 sup_{t0<=s<=t} |eps(s)|²``,
+    ``envelope`` (T,) ``V(t0) e^{-gamma (t-t0)} + rho(t)/gamma (1 - e^{-gamma (t-t0)})``
+    (``+inf`` before ``t0``, after the last valid sample, or without a bound), ``ultimate``
+    ``rho(T)/gamma``, ``bounded`` (``mu > 0``, ``Gamma`` valid), ``t0``."""
+
+    t0: object
+    delta: object
+    eta: object
+    alpha_1: object
+    alpha_2: object
+    gamma: object
+    rho: object
+    envelope: object
+    ultimate: object
+    bounded: object
+
+
+def envelope(t, V, eps_sq, c: Constants, *, valid=None, t0=0.0, delta=None, eta=None) -> Bound:
+    """The comparison-lemma envelope of eq. (30) on the series ``V`` (T,) and ``|eps|²``
+    (T,) at times ``t`` (T,), restarted at ``t0`` (s; the first sample with ``t >= t0``
+    gives ``V(t0)``). ``valid`` (T,) masks samples out (a failed run's NaN tail); ``delta``
+    and ``eta`` default to the tightest choice for the window's ``sup |eps|²``."""
+    t, V, eps_sq = jnp.asarray(t), jnp.asarray(V), jnp.asarray(eps_sq)
+    valid = jnp.isfinite(V) & jnp.isfinite(eps_sq) if valid is None else jnp.asarray(valid)
+    win = valid & (t >= t0)
+    i0 = jnp.argmax(t >= t0)
+    t_start, V0 = t[i0], V[i0]
+    sup = lax.cummax(jnp.where(win, eps_sq, 0.0))
+    if delta is None or eta is None:
+        d, h = tightest(c, sup[-1])
+        delta = d if delta is None else jnp.asarray(delta, t.dtype)
+        eta = h if eta is None else jnp.asarray(eta, t.dtype)
+    a1 = c.mu_K - 1.0 / (2.0 * eta ** 2)
+    a2 = c.mu - c.gamma_L / (2.0 * delta ** 2)
+    gam = jnp.minimum(a1 / c.beta_1, a2 / c.beta_2)
+    bounded = c.ok & (c.mu > 0) & (a1 > 0) & (a2 > 0)
+    rho = 0.5 * c.gamma_L * delta ** 2 * c.theta_sq + 0.5 * eta ** 2 * sup
+    s = jnp.maximum(t - t_start, 0.0)
+    env = V0 * jnp.exp(-gam * s) - rho * jnp.expm1(-gam * s) / gam
+    inf = jnp.asarray(jnp.inf, t.dtype)
+    alive = jnp.cumprod(jnp.where(t >= t0, valid, True).astype(t.dtype)) > 0
+    env = jnp.where(win & alive & bounded & valid[i0], env, inf)
+    return Bound(t0=t_start, delta=delta, eta=eta, alpha_1=a1, alpha_2=a2, gamma=gam,
+                 rho=rho, envelope=env, ultimate=jnp.where(bounded, rho[-1] / gam, inf),
+                 bounded=bounded)
+
+
+def violations(V, env, *, valid=None, rtol=None):
+    """``(fraction of valid samples with V > env (1 + rtol), any)``; samples where ``env``
+    is ``+inf`` (no claim) never count as violations but do count in the fraction's
+    denominator. ``rtol`` defaults to ``1e4`` machine epsilons of the dtype (rounding of
+    the envelope's own arithmetic; 2e-12 in float64)."""
+    V, env = jnp.asarray(V), jnp.asarray(env)
+    if rtol is None:
+        rtol = 1e4 * jnp.finfo(V.dtype).eps
+    valid = jnp.isfinite(V) if valid is None else jnp.asarray(valid)
+    bad = valid & (V > env * (1.0 + rtol))
+    n = jnp.maximum(valid.sum(), 1)
+    return bad.sum() / n, bad.any()
+
+
+# --- along the run ----------------------------------------------------------------------------
+
+@pytree_dataclass
+class Trace:
+    """Section 5 quantities at the saved times of one run (leading axis T; NaN after a
+    failure, ``valid`` False there).
+
+    ``t`` (s); ``V``, ``V_nu = ½ nu'^T H nu'``, ``V_theta = ½ theta~^T Gamma^-1 theta~``;
+    ``nu`` = nu' (T, 2) rad/s; ``dqr`` qr', ``ddqr`` the controller's qr'', ``ddqr_true`` the
+    true d/dt qr' (rad/s²), ``ddq`` q'' (T, 2); ``H`` (T, 2, 2); ``KC_nu`` = (K + C) nu' and
+    ``Y_theta`` = Y(q, q', qr'', qr') theta~ (T, 2) N m; ``eps``, ``eps_paper``,
+    ``eps_rotation`` (T, 2) N m; ``eps_o = v_o - v_o^`` (T, 2) m/s; ``residual`` of eq. (21)
+    with jvp ``nu''`` (T, 2) N m; ``dV`` (jvp) and ``dV_eq24`` (eq. 24) (T,) W; ``e`` the
+    true image error (T, 2) px; ``sigma_J = sigma_max(J)`` (T,) px/rad; ``valid`` (T,)."""
+
+    t: object
+    V: object
+    V_nu: object
+    V_theta: object
+    nu: object
+    dqr: object
+    ddqr: object
+    ddqr_true: object
+    ddq: object
+    H: object
+    KC_nu: object
+    Y_theta: object
+    eps: object
+    eps_paper: object
+    eps_rotation: object
+    eps_o: object
+    residual: object
+    dV: object
+    dV_eq24: object
+    e: object
+    sigma_J: object
+    valid: object
+
+
+def reference_at(P, x: State, t):
+    """The controller's ``(qr', qr'', xi)`` (pairs) at the state ``x`` (component view) and
+    time ``t``: the stages of :func:`jaxvs.sim.closed_loop.rhs` up to the control law, noise-free
+    (the same functions, without the fusion boundaries)."""
+    tr = trig(*x.q)
+    p = end_effector_terms(P.l1, P.l2, tr)
+    xi = project_terms(P.kc, tr, p, object_position(P, t))
+    _, f_img = sense_obstacle(P, tr, p)
+    ddz, ddxo = filter_accels(P, x, reconstruct_terms(P.kc_hat, tr, p, xi), f_img)
+    e = tuple(P.xi_d[i] + x.xi_o[i] - xi[i] for i in range(2))
+    dqr, ddqr, _ = reference_terms(P.Lambda, P.kc_hat, P.l1, P.l2, tr, x.dq, xi, e, x.dxi_o,
+                                   ddxo, x.dz, ddz)
+    return dqr, ddqr, xi
+
+
+def _mv(A, v):
+    return jnp.einsum("...ij,...j->...i", A, v)
+
+
+def _point(P, mats, xv: State, t):
+    """All Section 5 quantities at one saved state ``xv`` (vector view, unbatched)."""
+    K, Lam, Ginv, GinvL = mats
+    x = xv.unstacked()
+    dx, out = rhs(P, x, t)
+    one = jnp.ones_like(t)
+
+    def qr1(x, t):
+        return jnp.stack(reference_at(P, x, t)[0])
+
+    dqr, D = jax.jvp(qr1, (x, t), (dx, one))
+    _, ddqr, xi = reference_at(P, x, t)
+    ddqr = jnp.stack(ddqr)
+    q, dq, th_hat = xv.q, xv.dq, xv.theta_hat
+    ddq = jnp.stack(dx.dq)
+    theta = jnp.stack(P.theta)
+    tt = theta - th_hat
+    tr = trig(q[0], q[1])
+    h11, h12, h22 = inertia_terms(P.theta, P.l1, tr.c2)
+    H = jnp.stack([jnp.stack([h11, h12]), jnp.stack([h12, h22])])
+    h = coriolis_h(P.theta, P.l1, tr.s2)
+    C = jnp.stack([jnp.stack([-h * dq[1], -h * (dq[0] + dq[1])]),
+                   jnp.stack([h * dq[0], jnp.zeros_like(h)])])
+    rows = regressor_terms(P.l1, P.gravity, tr.s1, tr.c2, tr.s2, tr.s12, dq[0], dq[1],
+                           ddqr[0], ddqr[1], dqr[0], dqr[1])
+    Ytt = jnp.stack(regressor_apply(*rows, [tt[i] for i in range(7)]))
+    nu = dqr - dq
+    dnu = D - ddq
+    eps = _mv(H, ddqr - D)
+    KC_nu = _mv(K + C, nu)
+    residual = _mv(H, dnu) + KC_nu - Ytt + eps
+
+    # The paper's eps and the rotation term it drops (controller's J, J_o; true v_o).
+    v_o = jnp.stack(jax.jvp(lambda s: object_position(P, s), (t,), (one,))[1])
+    eps_o = v_o - xv.dz
+    j11, j12, j21, j22 = image_jacobian_terms(P.kc_hat, P.l1, P.l2, tr.c2, tr.s2, *xi)
+    i11, i12, i21, i22, _ = inverse2(j11, j12, j21, j22)
+    Jinv = jnp.stack([jnp.stack([i11, i12]), jnp.stack([i21, i22])])
+    w = jnp.stack(rotate_t(tr.c12, tr.s12, P.kc_hat * eps_o[0], P.kc_hat * eps_o[1]))
+    eps_paper = _mv(H, _mv(Jinv, _mv(Lam, w)))
+    eps_rot = _mv(H, _mv(Jinv, (dqr[0] + dqr[1]) * jnp.stack([w[1], -w[0]])))
+    fro2 = j11 ** 2 + j12 ** 2 + j21 ** 2 + j22 ** 2
+    det = j11 * j22 - j12 * j21
+    sigma_J = jnp.sqrt(0.5 * (fro2 + jnp.sqrt(jnp.maximum(fro2 ** 2 - 4.0 * det ** 2, 0.0))))
+
+    def lyap(x, t):
+        n = jnp.stack(reference_at(P, x, t)[0]) - jnp.stack(x.dq)
+        tq = jnp.stack(x.q)
+        a11, a12, a22 = inertia_terms(P.theta, P.l1, jnp.cos(tq[1]))
+        dth = theta - jnp.stack(x.theta_hat)
+        vn = 0.5 * (a11 * n[0] ** 2 + 2.0 * a12 * n[0] * n[1] + a22 * n[1] ** 2)
+        return vn, 0.5 * dth @ (Ginv @ dth)
+
+    (V_nu, V_th), (dVn, dVt) = jax.jvp(lyap, (x, t), (dx, one))
+    dV_eq24 = -nu @ (K @ nu) - tt @ (GinvL @ tt) - nu @ eps + tt @ (GinvL @ theta)
+    return dict(V=V_nu + V_th, V_nu=V_nu, V_theta=V_th, nu=nu, dqr=dqr, ddqr=ddqr,
+                ddqr_true=D, ddq=ddq, H=H, KC_nu=KC_nu, Y_theta=Ytt, eps=eps,
+                eps_paper=eps_paper, eps_rotation=eps_rot, eps_o=eps_o, residual=residual,
+                dV=dVn + dVt, dV_eq24=dV_eq24, e=jnp.stack(out.e), sigma_J=sigma_J)
+
+
+def trace(rollout, scenario: Scenario) -> Trace:
+    """:class:`Trace` of one run: ``rollout`` from ``simulate(scenario, save_every=k)`` with
+    ``k >= 1`` (vmappable over both)."""
+    _check(rollout, scenario)
+    return _trace_jit(rollout, _cast(scenario))  # cast first: one compilation per dtype
+
+
+def _check(rollout, scenario):
+    check_scenario(scenario)
+    if np.shape(rollout.t)[-1:] == (0,):
+        raise TheoryError("the rollout holds no trajectory: simulate with save_every >= 1")
+
+
+def _trace(rollout, scenario: Scenario) -> Trace:
+    sc = _cast(scenario)
+    P = derive(sc)
+    g = sc.gains
+    ok = _gamma_ok(g.Gamma)
+    G = jnp.where(ok, jnp.asarray(g.Gamma), jnp.eye(7, dtype=jnp.dtype(sc.dtype)))
+    Ginv = jnp.where(ok, jnp.linalg.inv(G), jnp.nan)
+    mats = (jnp.asarray(g.K), jnp.asarray(g.Lambda), Ginv, Ginv @ jnp.asarray(g.L))
+    dtype = jnp.dtype(sc.dtype)
+    xs = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), rollout.states())
+    t = jnp.asarray(rollout.t, dtype)
+    d = jax.vmap(lambda xv, ti: _point(P, mats, xv, ti))(xs, t)
+    valid = jnp.isfinite(t)
+    for v in d.values():
+        valid = valid & jnp.all(jnp.isfinite(v.reshape(v.shape[0], -1)), -1)
+    return Trace(t=t, valid=valid, **d)
+
+
+_trace_jit = jax.jit(_trace)
+
+
+def fd_derivative(y, h):
+    """Time derivative of the series ``y`` (T, ...) sampled every ``h`` s by the 5-point
+    central difference (error ``h⁴/30 y^(5)``); the two samples at each end are NaN."""
+    y = jnp.asarray(y)
+    d = (y[:-4] - 8.0 * y[1:-3] + 8.0 * y[3:-1] - y[4:]) / (12.0 * h)
+    pad = jnp.full((2, *y.shape[1:]), jnp.nan, y.dtype)
+    return jnp.concatenate([pad, d, pad])
+
+
+def identity_residual_fd(tr: Trace):
+    """Residual of eq. (21) with ``nu''`` from :func:`fd_derivative` of ``nu'`` along the
+    saved trajectory (uniform spacing), ``H nu''_fd + (K + C) nu' - Y theta~ + eps`` (T, 2)
+    N m: zero up to the integration error of the run and the differencing error."""
+    h = tr.t[1] - tr.t[0]
+    return _mv(tr.H, fd_derivative(tr.nu, h)) + tr.KC_nu - tr.Y_theta + tr.eps
+
+
+# --- summary ----------------------------------------------------------------------------------
+
+@pytree_dataclass
+class Summary:
+    """Scalars of one run (NaN where undefined). Late window: ``t >= late_start``.
+
+    Lyapunov function: ``V0``; ``V_late`` = max V, ``V_nu_late`` = max ½ nu'^T H nu' over the
+    late window; ``envelope_late`` = max of the envelope there; ``ultimate`` = rho/gamma;
+    ``frac_violated`` (fraction of the run's valid samples with V above its envelope) and
+    ``violated``; ``frac_eq30_violated``: samples where ``V' > -gamma V + rho_inst`` (eq. 30
+    pointwise, ``rho_inst`` with the instantaneous ``|eps|²``). The same for the envelope
+    restarted at ``t_restart`` (``*_restart``). Joint rates: ``nu_late`` = max |nu'| and
+    ``nu_bound`` = ``sqrt(2 env_late / lam_H)`` (``V >= ½ lam_H |nu'|²``). Image error:
+    ``e_late`` = max |e| (px) and ``e_bound = (sup sigma_J nu_bound + kc^ sup |eps_o|) /
+    lam_Lambda``, sups over the late window (from ``nu = e' + Lambda e = J nu' - J_o eps_o``
+    (eq. 31): ``|e|`` is ultimately below ``sup |nu| / lambda_min(Lambda)``; ``J`` and
+    ``eps_o`` are taken from the run, a posteriori).
+    ``eps_sup`` = sup |eps| over the run, ``eps_late``, ``eps_paper_late`` = max
+    over the late window, ``eps_gap_late`` = max |eps - eps_paper| / max |eps| there.
+    ``residual_rel`` = max |eq. 21 residual| / max of the largest term; ``dV_rel`` = max
+    |V' - eq. 24| / max |V'|. ``delta, eta, gamma`` of the envelope from t = 0; ``failed``."""
+
+    V0: object
+    V_late: object
+    V_nu_late: object
+    envelope_late: object
+    ultimate: object
+    frac_violated: object
+    violated: object
+    frac_eq30_violated: object
+    envelope_late_restart: object
+    ultimate_restart: object
+    frac_violated_restart: object
+    nu_late: object
+    nu_bound: object
+    nu_bound_restart: object
+    e_late: object
+    e_bound: object
+    e_bound_restart: object
+    eps_sup: object
+    eps_late: object
+    eps_paper_late: object
+    eps_gap_late: object
+    residual_rel: object
+    dV_rel: object
+    delta: object
+    eta: object
+    gamma: object
+    failed: object
+
+
+@pytree_dataclass
+class Analysis:
+    """:func:`analyze` of one run: the :class:`Trace`, the :class:`Constants`, the
+    envelope ``bound`` (from ``t = 0``), the envelope restarted at ``t_restart``
+    (``bound_restart``) and the :class:`Summary`."""
+
+    trace: Trace
+    constants: Constants
+    bound: Bound
+    bound_restart: Bound
+    summary: Summary
+
+
+def _norm(v):
+    return jnp.sqrt(jnp.sum(v * v, -1))
+
+
+def _wmax(x, mask):
+    m = jnp.where(mask, x, -jnp.inf).max()
+    return jnp.where(jnp.isfinite(m), m, jnp.nan)
+
+
+def analyze(rollout, scenario: Scenario, *, late_start=None, t_restart=None,
+            rtol=None) -> Analysis:
+    """Section 5 along one run (vmappable over ``rollout`` and ``scenario``).
+
+    ``late_start`` (s; default the last quarter of the saved times) starts the late window;
+    ``t_restart`` (s; default ``scenario.transient``) restarts the second envelope, with its
+    own ``delta, eta`` and ``sup |eps|`` over ``[t_restart, t]`` (the start-up transient of
+    the velocity filter dominates ``sup |eps|``); ``rtol`` as in
+    :func:`violations`. Jitted (one compilation per trajectory length and options)."""
+    _check(rollout, scenario)
+    return _analyze_jit(rollout, _cast(scenario), late_start, t_restart, rtol)
+
+
+def _analyze(rollout, scenario, late_start, t_restart, rtol) -> Analysis:
+    tr = _trace(rollout, scenario)
+    c = constants(scenario)
+    t, valid = tr.t, tr.valid
+    late_start = 0.75 * t[-1] if late_start is None else late_start
+    t_restart = scenario.transient if t_restart is None else t_restart
+    eps_sq = jnp.sum(tr.eps ** 2, -1)
+    b = envelope(t, tr.V, eps_sq, c, valid=valid)
+    br = envelope(t, tr.V, eps_sq, c, valid=valid, t0=t_restart)
+    late = valid & (t >= late_start)
+    fv, anyv = violations(tr.V, b.envelope, valid=valid, rtol=rtol)
+    fvr, _ = violations(tr.V, br.envelope, valid=valid & (t >= br.t0), rtol=rtol)
+    rho_inst = 0.5 * c.gamma_L * b.delta ** 2 * c.theta_sq + 0.5 * b.eta ** 2 * eps_sq
+    f30, _ = violations(tr.dV, -b.gamma * tr.V + rho_inst,
+                        valid=valid & b.bounded, rtol=rtol)
+    env_late, env_late_r = _wmax(b.envelope, late), _wmax(br.envelope, late)
+    nu_b, nu_br = jnp.sqrt(2.0 * env_late / c.lam_H), jnp.sqrt(2.0 * env_late_r / c.lam_H)
+    eps_o_late = _wmax(_norm(tr.eps_o), late)
+    sJ = _wmax(tr.sigma_J, late)
+    kc_hat = jnp.asarray(scenario.camera_model.kc, t.dtype)
+    e_b, e_br = ((sJ * n + kc_hat * eps_o_late) / c.lam_Lambda for n in (nu_b, nu_br))
+    eps_n, epsp_n = _norm(tr.eps), _norm(tr.eps_paper)
+    eps_late = _wmax(eps_n, late)
+    terms = jnp.stack([_norm(_mv(tr.H, tr.ddqr_true - tr.ddq)), _norm(tr.KC_nu),
+                       _norm(tr.Y_theta), eps_n])
+    scale = _wmax(terms.max(0), valid)
+    s = Summary(
+        V0=tr.V[0], V_late=_wmax(tr.V, late), V_nu_late=_wmax(tr.V_nu, late),
+        envelope_late=env_late, ultimate=b.ultimate, frac_violated=fv, violated=anyv,
+        frac_eq30_violated=f30, envelope_late_restart=env_late_r,
+        ultimate_restart=br.ultimate, frac_violated_restart=fvr,
+        nu_late=_wmax(_norm(tr.nu), late), nu_bound=nu_b, nu_bound_restart=nu_br,
+        e_late=_wmax(_norm(tr.e), late), e_bound=e_b, e_bound_restart=e_br,
+        eps_sup=jnp.sqrt(_wmax(eps_sq, valid)), eps_late=eps_late,
+        eps_paper_late=_wmax(epsp_n, late),
+        eps_gap_late=_wmax(_norm(tr.eps - tr.eps_paper), late) / eps_late,
+        residual_rel=_wmax(_norm(tr.residual), valid) / scale,
+        dV_rel=_wmax(jnp.abs(tr.dV - tr.dV_eq24), valid) / _wmax(jnp.abs(tr.dV), valid),
+        delta=b.delta, eta=b.eta, gamma=b.gamma, failed=~valid.all())
+    return Analysis(trace=tr, constants=c, bound=b, bound_restart=br, summary=s)
+
+
+_analyze_jit = jax.jit(_analyze)
+
+
+def analyze_batch(rollouts, scenarios: Scenario, *, late_start=None, t_restart=None,
+                  rtol=None) -> Analysis:
+    """:func:`analyze` over a batch (a leading axis on every leaf of both; one compiled
+    ``jit(vmap)``), after checking the concrete scenarios (:func:`check_scenario`)."""
+    _check(rollouts, scenarios)
+    return _analyze_batch(rollouts, _cast(scenarios), late_start, t_restart, rtol)
+
+
+@jax.jit
+def _analyze_batch(rollouts, scenarios, late_start, t_restart, rtol):
+    return jax.vmap(lambda r, s: _analyze(r, s, late_start, t_restart, rtol))(rollouts,
+                                                                             scenarios)

@@ -1,0 +1,21 @@
+"""Actuator limits (docs/model.md §11): the applied torque is ``clip(tau, -tau_max, tau_max)``;
+the adaptation law sees the commanded torque's terms unchanged. ``jnp.clip`` passes the true
+(zero) gradient where it saturates."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from .._pytree import array_field, pytree_dataclass
+
+
+@pytree_dataclass
+class Actuator:
+    """``tau_max`` (2,) N m per joint (default +inf: no limit)."""
+
+    tau_max: object = array_field((float("inf"), float("inf")))
+
+
+def saturate_terms(tau_max, tau):
+    """The applied torque pair: each joint clipped to ``[-tau_max_i, tau_max_i]``."""
+    return tuple(jnp.clip(tau[i], -tau_max[i], tau_max[i]) for i in range(2))

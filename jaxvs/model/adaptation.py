@@ -1,0 +1,47 @@
+"""Sigma-modification parameter update law (paper eq. 18; docs/model.md §7).
+
+    theta^' = Gamma Y^T nu' - L theta^
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from .._pytree import components
+from .dynamics import regressor_terms, regressor_transpose_apply
+from .kinematics import trig
+
+
+def adaptation_terms(Gamma, L, rows, nu, theta_hat):
+    """``theta^'`` (7 components) from the sparse regressor ``rows``
+    (:func:`jaxvs.model.dynamics.regressor_terms`), the pair ``nu'`` (rad/s) and the 7 components of
+    ``theta^``; ``Gamma`` and ``L`` are the nested 7-tuples of their entries (1/s)."""
+    ytn = regressor_transpose_apply(*rows, nu[0], nu[1])
+    return [sum(Gamma[i][j] * ytn[j] - L[i][j] * theta_hat[j] for j in range(7))
+            for i in range(7)]
+
+
+def adaptation_input_terms(Gamma, rows, nu):
+    """``Gamma Y^T nu'`` (7 components), the part of eq. (18) driven by the tracking error
+    (what a digital controller may hold over a tick, docs/model.md §11)."""
+    ytn = regressor_transpose_apply(*rows, nu[0], nu[1])
+    return [sum(Gamma[i][j] * ytn[j] for j in range(7)) for i in range(7)]
+
+
+def leakage_terms(L, theta_hat):
+    """``L theta^`` (7 components), the sigma-modification's leakage of eq. (18)."""
+    return [sum(L[i][j] * theta_hat[j] for j in range(7)) for i in range(7)]
+
+
+def adaptation_rate(gains, plant, q, dq, dqr, ddqr, theta_hat):
+    """``theta^' = Gamma Y(q, q', qr'', qr')^T (qr' - q') - L theta^`` (eq. 18), ``(..., 7)``,
+    with ``q, q', qr', qr''`` ``(..., 2)`` and ``theta^`` ``(..., 7)``."""
+    p = lambda v: (v[..., 0], v[..., 1])  # noqa: E731
+    tr = trig(q[..., 0], q[..., 1])
+    (dq1, dq2), (a1, a2), (b1, b2) = p(dq), p(ddqr), p(dqr)
+    rows = regressor_terms(plant.l1, plant.gravity, tr.s1, tr.c2, tr.s2, tr.s12, dq1, dq2,
+                           a1, a2, b1, b2)
+    out = adaptation_terms(components(jnp.asarray(gains.Gamma), 2),
+                           components(jnp.asarray(gains.L), 2), rows, (b1 - dq1, b2 - dq2),
+                           tuple(theta_hat[..., i] for i in range(7)))
+    return jnp.stack(jnp.broadcast_arrays(*out), -1)

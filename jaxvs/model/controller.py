@@ -1,0 +1,165 @@
+"""Adaptive impedance control law with visual feedback (paper eq. 12–17; docs/model.md §6).
+
+    xi_r  = xi_d + xi_o,      e = xi_r - xi                                  (eq. 11)
+    e'^   = xi_o' - J q' - J_o v_o^                                          (eq. 14)
+    qr'   = J^-1 (xi_o' - J_o v_o^ + Lambda e)
+    nu'   = qr' - q'                                                         (eq. 16)
+    qr''  = J^-1 (xi_o'' - J_o' v_o^ - J_o dv_o^/dt + Lambda e'^ - J' qr')
+    tau   = K nu' + Y(q, q', qr'', qr') theta^                               (eq. 15, 17)
+
+``C^`` inside ``Y`` is evaluated at the measured ``q'`` and multiplied by ``qr'``.
+
+The stages (``*_terms``) work on scalar components: a matrix gain is passed as the nested
+tuple of its entries (``Lambda[i][j]``, see :func:`jaxvs._pytree.components`), a vector as a
+pair. The public functions take arrays and wrap the same stages.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+
+from .._pytree import array_field, components, pytree_dataclass
+from .camera import image_jacobian_rate_terms, image_jacobian_terms, rotate_t
+from .dynamics import gravity_terms, inverse2, regressor_apply, regressor_terms
+from .kinematics import Trig, trig
+
+
+@pytree_dataclass
+class Gains:
+    """Controller, impedance and filter gains (paper Sec. 6).
+
+    ``Lambda`` (2, 2) 1/s and ``K`` (2, 2) N m s/rad: positive definite (paper: ``15 I``,
+    ``100 I``). ``Gamma`` (7, 7) and ``L`` (7, 7) 1/s: adaptation gains, positive definite and
+    positive semidefinite (``0.9 I``, ``0.00025 I``). ``Mm``, ``Bb``, ``Kk`` (2,): diagonals
+    of the impedance matrices (0.01, 1, 30). ``b0`` 1/s², ``b1`` 1/s: velocity filter (4e4,
+    400).
+    """
+
+    Lambda: object = array_field(15.0 * np.eye(2))
+    K: object = array_field(100.0 * np.eye(2))
+    Gamma: object = array_field(0.9 * np.eye(7))
+    L: object = array_field(0.00025 * np.eye(7))
+    Mm: object = array_field((0.01, 0.01))
+    Bb: object = array_field((1.0, 1.0))
+    Kk: object = array_field((30.0, 30.0))
+    b0: object = 4.0e4
+    b1: object = 400.0
+
+
+# Control laws (static: ``Scenario.controller``): the paper's adaptive law, and kinematic
+# image-based visual servoing with gravity compensation from the controller's model
+# (docs/model.md §12).
+CONTROLLERS = ("adaptive", "ibvs")
+
+# The one table of gain shapes, read off the dataclass defaults: {name: shape}.
+GAIN_SHAPES = {f.name: np.shape(f.default_factory() if f.default is dataclasses.MISSING
+                                else f.default) for f in dataclasses.fields(Gains)}
+
+
+# --- stages of the closed loop (scalar form) --------------------------------------------------
+
+def matvec2(A, x1, x2):
+    """``A (x1, x2)`` for the nested 2-tuple ``A`` of a (2, 2) matrix's entries."""
+    return A[0][0] * x1 + A[0][1] * x2, A[1][0] * x1 + A[1][1] * x2
+
+
+def reference_terms(Lambda, kc, l1, l2, tr: Trig, dq, xi, e, dxo, ddxo, v, dv):
+    """Reference joint rates ``qr'`` and ``qr''`` (eq. 14, 16, 17).
+
+    ``Lambda``: nested tuple of entries (1/s); ``kc`` the controller's camera gain (px/m);
+    ``tr`` the :class:`~jaxvs.model.kinematics.Trig` of ``q``; pairs: ``dq`` joint rates (rad/s),
+    ``xi`` measured image (px), ``e`` image error (px), ``dxo``, ``ddxo`` impedance-filter
+    rates (px/s, px/s²), ``v``, ``dv`` estimated object velocity and acceleration (m/s, m/s²).
+
+    Returns ``(qr', qr'', det J)``.
+    """
+    c2, s2, s12, c12 = tr.c2, tr.s2, tr.s12, tr.c12
+    dq1, dq2 = dq
+    j11, j12, j21, j22 = image_jacobian_terms(kc, l1, l2, c2, s2, xi[0], xi[1])
+    i11, i12, i21, i22, det = inverse2(j11, j12, j21, j22)
+    jov1, jov2 = rotate_t(c12, s12, kc * v[0], kc * v[1])           # J_o v_o^
+    jodv1, jodv2 = rotate_t(c12, s12, kc * dv[0], kc * dv[1])       # J_o dv_o^/dt
+    jdq1, jdq2 = j11 * dq1 + j12 * dq2, j21 * dq1 + j22 * dq2        # J q'
+    le1, le2 = matvec2(Lambda, e[0], e[1])
+    a1, a2 = dxo[0] - jov1 + le1, dxo[1] - jov2 + le2
+    dqr1, dqr2 = i11 * a1 + i12 * a2, i21 * a1 + i22 * a2           # qr'
+    # J' along (q', v_o^): xi'^ = J q' + J_o v_o^;  J_o' v_o^ = phi' (J_o v_o^)_perp.
+    dj11, dj12, dj21, dj22 = image_jacobian_rate_terms(kc, l1, c2, s2, dq2, jdq1 + jov1,
+                                                       jdq2 + jov2)
+    dphi = dq1 + dq2
+    lde1, lde2 = matvec2(Lambda, dxo[0] - jdq1 - jov1, dxo[1] - jdq2 - jov2)
+    b1 = ddxo[0] - dphi * jov2 - jodv1 + lde1 - (dj11 * dqr1 + dj12 * dqr2)
+    b2 = ddxo[1] + dphi * jov1 - jodv2 + lde2 - (dj21 * dqr1 + dj22 * dqr2)
+    ddqr1, ddqr2 = i11 * b1 + i12 * b2, i21 * b1 + i22 * b2         # qr''
+    return (dqr1, dqr2), (ddqr1, ddqr2), det
+
+
+def torque_terms(K, l1, gravity, tr: Trig, dq, dqr, ddqr, theta_hat):
+    """Joint torque of eq. (15), ``tau = K nu' + Y(q, q', qr'', qr') theta^`` (N m).
+
+    ``K``: nested tuple of entries; ``theta_hat``: 7 components. Returns ``(tau, nu,
+    (row1, row2))`` with ``nu = nu' = qr' - q'`` (eq. 16, rad/s) and the sparse regressor rows
+    of :func:`jaxvs.model.dynamics.regressor_terms` for the adaptation law.
+    """
+    dq1, dq2 = dq
+    nu1, nu2 = dqr[0] - dq1, dqr[1] - dq2                            # nu' (eq. 16)
+    rows = regressor_terms(l1, gravity, tr.s1, tr.c2, tr.s2, tr.s12, dq1, dq2, ddqr[0],
+                           ddqr[1], dqr[0], dqr[1])
+    y1, y2 = regressor_apply(*rows, theta_hat)
+    k1, k2 = matvec2(K, nu1, nu2)
+    return (k1 + y1, k2 + y2), (nu1, nu2), rows
+
+
+def ibvs_torque_terms(K, l1, gravity, tr: Trig, dq, dqr, theta_hat):
+    """Kinematic IBVS with a joint velocity loop (docs/model.md §12): ``tau = K (qr' - q') +
+    g(q; theta^)``, no ``qr''`` feed-forward (``theta^`` stays ``theta^(0)``: no adaptation).
+    Returns ``(tau, nu)``."""
+    nu1, nu2 = dqr[0] - dq[0], dqr[1] - dq[1]
+    g1, g2 = gravity_terms(theta_hat, l1, gravity, tr.s1, tr.s12)
+    k1, k2 = matvec2(K, nu1, nu2)
+    return (k1 + g1, k2 + g2), (nu1, nu2)
+
+
+# --- public vector functions (trailing axes as documented, any leading batch axes) -----------
+
+def _pair(v):
+    return v[..., 0], v[..., 1]
+
+
+def _stack(*parts):
+    return jnp.stack(jnp.broadcast_arrays(*parts), -1)
+
+
+def reference_rates(gains: Gains, plant, camera, q, dq, xi, xi_o, dxi_o, ddxi_o, v_hat,
+                    dv_hat, xi_d=(0.0, 0.0)):
+    """``(qr', qr'')`` (rad/s, rad/s²; each ``(..., 2)``) of eq. (14)–(17) for the measured
+    image ``xi`` (px), the impedance output ``xi_o`` and its rates (px, px/s, px/s²), and the
+    estimated object velocity ``v_hat`` and acceleration ``dv_hat`` (m/s, m/s²); ``camera``
+    is the controller's camera model."""
+    xi_d = jnp.asarray(xi_d)
+    e = xi_d + jnp.asarray(xi_o) - jnp.asarray(xi)
+    dqr, ddqr, _ = reference_terms(components(jnp.asarray(gains.Lambda), 2), camera.kc,
+                                   plant.l1, plant.l2, trig(q[..., 0], q[..., 1]), _pair(dq),
+                                   _pair(xi), _pair(e), _pair(dxi_o), _pair(ddxi_o),
+                                   _pair(v_hat), _pair(dv_hat))
+    return _stack(*dqr), _stack(*ddqr)
+
+
+def torque(gains: Gains, plant, q, dq, dqr, ddqr, theta_hat):
+    """Joint torque ``K (qr' - q') + Y(q, q', qr'', qr') theta^`` (eq. 15), ``(..., 2)`` N m;
+    ``theta_hat`` (..., 7); only the known ``l1`` and gravity of ``plant`` are used."""
+    th = tuple(theta_hat[..., i] for i in range(7))
+    tau, _, _ = torque_terms(components(jnp.asarray(gains.K), 2), plant.l1, plant.gravity,
+                             trig(q[..., 0], q[..., 1]), _pair(dq), _pair(dqr), _pair(ddqr), th)
+    return _stack(*tau)
+
+
+def ibvs_torque(gains: Gains, plant, q, dq, dqr, theta_hat):
+    """IBVS torque ``K (qr' - q') + g(q; theta^)`` (docs/model.md §12), ``(..., 2)`` N m."""
+    th = tuple(theta_hat[..., i] for i in range(7))
+    tau, _ = ibvs_torque_terms(components(jnp.asarray(gains.K), 2), plant.l1, plant.gravity,
+                               trig(q[..., 0], q[..., 1]), _pair(dq), _pair(dqr), th)
+    return _stack(*tau)

@@ -1,0 +1,101 @@
+"""Where a run's task lies in the arm's workspace (NumPy, batched scenarios or single ones).
+
+:func:`start_clearance` is the obstacle distance ``|d|`` of eq. (1) at ``t = 0``, from the
+forward kinematics ``p(q0) = (l1 sin q1 + l2 sin(q1+q2), -l1 cos q1 - l2 cos(q1+q2))`` (docs/model.md §1)
+of the true plant: a run starts inside the r-zone when it is below ``obstacle.r``.
+
+:func:`reach_margin` is how far inside the arm's reach ``l1 + l2`` the end effector must stay
+to do the task: the object path over the run's duration, with every point moved to the static
+equilibrium of the impedance filter (eq. 10–11) under the fictitious force of eq. (1). With
+the object at distance ``a`` from the obstacle surface (``a < r`` for the refractory force,
+any ``a`` for the attractive one), the filter holds the end effector on the same ray from the
+obstacle centre at ``a' = a + (r - a) k / (k + K_k)`` (``k`` the force stiffness, ``K_k`` the
+mean of the impedance stiffness diagonal): ``K_k (a' - a) = k (r - a')``. A negative margin
+means the task asks the end effector to leave the workspace.
+
+A wall (``obstacle.kind = "wall"``, docs/model.md §5) has the signed distance
+``n_hat . (p - center)`` and moves the point along ``n_hat``; a line path (``path.kind =
+"line"``, §4) is sampled like the circle, over the same phase span.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .kinematics import end_effector_terms, trig
+
+PATH_SAMPLES = 721  # points on the traversed arc (at most one full circle: 0.5 degree apart)
+
+
+def _f64(x):
+    return np.asarray(x, np.float64)
+
+
+def end_effector(plant, q):
+    """``p(q)`` (..., 2) in m, float64 NumPy (:func:`jaxvs.model.kinematics.end_effector_terms`)."""
+    q = _f64(q)
+    tr = trig(q[..., 0], q[..., 1], np)
+    return np.stack(end_effector_terms(_f64(plant.l1), _f64(plant.l2), tr), -1)
+
+
+def _unit(v):
+    v = _f64(v)
+    return v / np.hypot(v[..., :1], v[..., 1:])
+
+
+def start_clearance(sc):
+    """``|p(q0) - obstacle.center| - obstacle.radius`` (m), shape of the run axes; for a wall
+    the signed distance ``n_hat . (p(q0) - obstacle.center)``."""
+    p = end_effector(sc.plant, sc.q0)
+    if sc.obstacle.kind == "wall":
+        return np.sum(_unit(sc.obstacle.normal) * (p - _f64(sc.obstacle.center)), -1)
+    return (np.linalg.norm(p - _f64(sc.obstacle.center), axis=-1) - _f64(sc.obstacle.radius))
+
+
+def started_in_zone(sc):
+    """True where the run starts inside the obstacle's r-zone (``start_clearance < r``)."""
+    return start_clearance(sc) < _f64(sc.obstacle.r)
+
+
+def reach_margin(sc, block=4096):
+    """``l1 + l2 - max_t |p_eq(t)|`` (m) per run (see the module docstring); ``block`` runs
+    are evaluated at a time to bound memory."""
+    batched = np.ndim(sc.q0) == 2
+    n = np.shape(sc.q0)[0] if batched else 1
+    out = np.empty(n)
+    for start in range(0, n, block):
+        sl = slice(start, min(start + block, n))
+        pick = (lambda a: _f64(a)[sl]) if batched else (lambda a: _f64(a)[None])
+        out[sl] = _reach_margin(sc, pick)
+    return out if batched else out[0]
+
+
+def _reach_margin(sc, pick):
+    c = pick(sc.path.center)
+    radius, omega, phase = pick(sc.path.radius), pick(sc.path.omega), pick(sc.path.phase)
+    o, rho = pick(sc.obstacle.center), pick(sc.obstacle.radius)
+    r, k = pick(sc.obstacle.r), pick(sc.obstacle.stiffness)
+    kk = pick(sc.gains.Kk).mean(-1)
+    span = np.sign(omega) * np.minimum(np.abs(omega) * sc.duration, 2 * np.pi)
+    ang = phase[:, None] + span[:, None] * np.linspace(0.0, 1.0, PATH_SAMPLES)[None]
+    if sc.path.kind == "line":
+        u = _unit(pick(sc.path.direction))
+        s = c[:, None, :] + (radius[:, None] * np.sin(ang))[..., None] * u[:, None, :]
+    else:
+        s = c[:, None, :] + radius[:, None, None] * np.stack([np.cos(ang), np.sin(ang)], -1)
+    wall = sc.obstacle.kind == "wall"
+    if sc.force_mode != "off" and wall:
+        n = _unit(pick(sc.obstacle.normal))[:, None, :]
+        a = np.sum(n * (s - o[:, None, :]), -1)
+        eq = a + (r[:, None] - a) * (k / (k + kk))[:, None]
+        moved = np.where(a < r[:, None], eq, a) if sc.force_mode == "refractory" else eq
+        s = s + (moved - a)[..., None] * n
+    elif sc.force_mode != "off":
+        d = s - o[:, None, :]
+        dn = np.maximum(np.linalg.norm(d, axis=-1), 1e-12)
+        a = dn - rho[:, None]
+        eq = a + (r[:, None] - a) * (k / (k + kk))[:, None]
+        moved = np.where(a < r[:, None], eq, a) if sc.force_mode == "refractory" else eq
+        s = o[:, None, :] + ((rho[:, None] + moved) / dn)[..., None] * d
+    reach = pick(sc.plant.l1) + pick(sc.plant.l2)
+    return reach - np.linalg.norm(s, axis=-1).max(-1)

@@ -1,0 +1,247 @@
+"""Figures of one run: the paper's Fig. 2–5 and the joint torques.
+
+The functions draw on ``matplotlib.figure.Figure`` objects, so they need no pyplot state and
+no backend choice (importing this module changes nothing in matplotlib). They cope with
+diverged runs, whose trajectory samples after the failure are NaN (docs/model.md §8.5): what
+is finite is drawn and the failure time is marked.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .._io import savefig
+from ..model.dynamics import theta_from_plant
+
+THETA_LABELS = (r"$m_1 l_{c1}^2$", r"$m_1 l_{c1}$", r"$m_2 l_{c2}^2$", r"$m_2 l_{c2}$", r"$m_2$",
+                r"$I_1$", r"$I_2$")
+FIGSIZE = {"path": (5.5, 5), "time": (6, 3.5)}
+
+
+def new_axes(figsize):
+    """A fresh ``Figure`` with one ``Axes`` (no pyplot, no backend); returns the axes."""
+    from matplotlib.figure import Figure
+
+    return Figure(figsize=figsize).subplots()
+
+
+def _finite_rows(a):
+    """Boolean mask of the rows of ``a`` (n, ...) whose entries are all finite."""
+    a = np.asarray(a, np.float64)
+    return np.isfinite(a.reshape(a.shape[0], -1)).all(axis=1) if a.size else np.zeros(0, bool)
+
+
+def _t_fail(rollout):
+    """The failure time of ``rollout`` (s), or None when it did not fail."""
+    try:
+        t = float(np.asarray(rollout.metrics.t_fail))
+    except (AttributeError, TypeError):
+        return None
+    return t if np.isfinite(t) else None
+
+
+def _series(ax, t, y, **kwargs):
+    """``ax.plot(t, y)`` plus a dot at every finite sample with no finite neighbour (a line
+    through one sample is invisible, as before a failure with a coarse ``save_every``)."""
+    (line,) = ax.plot(t, y, **kwargs)
+    ok = np.isfinite(np.asarray(y, np.float64))
+    if ok.any():
+        pad = np.concatenate([[False], ok, [False]])
+        alone = ok & ~pad[:-2] & ~pad[2:]
+        if alone.any():
+            ax.plot(np.asarray(t)[alone], np.asarray(y)[alone], "o", ms=3,
+                    color=line.get_color())
+    return line
+
+
+def _time_axis(ax, t):
+    """The time axis spans the whole run, also the NaN tail of a diverged one."""
+    t = np.asarray(t, np.float64)
+    if len(t) > 1 and np.isfinite(t[[0, -1]]).all():
+        ax.set_xlim(t[0], t[-1])
+
+
+def _mark_failure(ax, rollout):
+    """A vertical red line at the failure time, when the run diverged."""
+    t = _t_fail(rollout)
+    if t is not None:
+        ax.axvline(t, color="C3", ls="-.", lw=1, label=f"diverged at t = {t:.3g} s")
+
+
+def _draw_wall(ax, obstacle, points):
+    """The wall (``obstacle.kind == "wall"``) as a line and its r-zone as a strip, over the
+    stretch of the wall that the finite ``points`` (n, 2) project onto, plus 10 cm each side."""
+    from matplotlib.patches import Polygon
+
+    c = np.asarray(obstacle.center, np.float64)
+    n = np.asarray(obstacle.normal, np.float64)
+    n = n / np.hypot(*n)
+    u = np.array([-n[1], n[0]])  # along the wall
+    pts = points[_finite_rows(points)] if len(points) else np.zeros((0, 2))
+    s = (pts - c) @ u if len(pts) else np.zeros(1)
+    a, b = s.min() - 0.1, s.max() + 0.1
+    r = float(obstacle.r)
+    ax.add_patch(Polygon([c + a * u, c + b * u, c + b * u + r * n, c + a * u + r * n],
+                         color="C3", alpha=0.12, zorder=1, label=f"r-zone (r = {r:g} m)"))
+    ax.plot(*np.stack([c + a * u, c + b * u]).T, color="C3", lw=3, zorder=1, label="wall")
+    w = 0.03  # m: the solid side, hatched
+    ax.add_patch(Polygon([c + a * u, c + b * u, c + b * u - w * n, c + a * u - w * n],
+                         fill=False, hatch="///", color="C3", lw=0, zorder=1))
+
+
+def _at_least_square(ax, ratio=0.6):
+    """Widen the shorter axis range to ``ratio`` times the longer one (equal aspect keeps a
+    long straight wall from flattening the plot into a strip)."""
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    span = ratio * max(x1 - x0, y1 - y0)
+    if x1 - x0 < span:
+        m = 0.5 * (x0 + x1)
+        ax.set_xlim(m - span / 2, m + span / 2)
+    if y1 - y0 < span:
+        m = 0.5 * (y0 + y1)
+        ax.set_ylim(m - span / 2, m + span / 2)
+
+
+def plot_path(rollout, scenario, ax=None):
+    """Fig. 2: end-effector and object paths in the work plane, the obstacle (a circle, or a
+    wall drawn as a line), its r-zone and the start point. The object path is drawn dashed on
+    top of the end-effector line so that it stays visible where the two coincide."""
+    from matplotlib.patches import Circle
+
+    ax = ax or new_axes(FIGSIZE["path"])
+    ee, tg = np.asarray(rollout.ee, np.float64), np.asarray(rollout.target, np.float64)
+    ax.plot(ee[:, 0], ee[:, 1], color="C0", lw=2.2, alpha=0.55, label="end effector", zorder=2)
+    ax.plot(tg[:, 0], tg[:, 1], ls=(0, (4, 3)), color="k", lw=1.0, label="object path",
+            zorder=3)
+    ok = _finite_rows(ee)
+    if ok.any():
+        i0 = int(np.argmax(ok))
+        ax.plot(ee[i0, 0], ee[i0, 1], "o", color="C0", mec="k", ms=6, zorder=4,
+                label="start (end effector)")
+        i1 = len(ok) - 1 - int(np.argmax(ok[::-1]))
+        if _t_fail(rollout) is not None and i1 > i0:
+            ax.plot(ee[i1, 0], ee[i1, 1], "X", color="C3", mec="k", ms=7, zorder=4,
+                    label="last sample before divergence")
+    wall = getattr(scenario.obstacle, "kind", "circle") == "wall"
+    if wall:
+        _draw_wall(ax, scenario.obstacle, np.concatenate([ee, tg]))
+    else:
+        c = np.asarray(scenario.obstacle.center, np.float64)
+        rho, r = float(scenario.obstacle.radius), float(scenario.obstacle.r)
+        ax.add_patch(Circle(c, rho + r, color="C3", alpha=0.12, zorder=1,
+                            label=f"r-zone (r = {r:g} m)"))
+        ax.add_patch(Circle(c, max(rho, 0.004), color="C3", zorder=1,
+                            label="obstacle" + (f" (radius {rho:g} m)" if rho > 0
+                                                else " (a point)")))
+    ax.set_aspect("equal")
+    ax.autoscale_view()
+    if wall:
+        _at_least_square(ax)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title("End-effector trajectory in the work plane")
+    if wall:  # the free side above the data is empty; two columns keep the legend short
+        ax.legend(loc="upper center", fontsize=8, ncol=2)
+    else:
+        ax.legend(loc="best", fontsize=8)
+    return ax
+
+
+def _time_pair(ax, t, y, labels, ylabel, title):
+    """Two components of ``y`` (n, 2) against time ``t`` (s) on ``ax`` (or a new one)."""
+    ax = ax or new_axes(FIGSIZE["time"])
+    for k in range(2):
+        _series(ax, t, y[:, k], label=labels[k])
+    _time_axis(ax, t)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    return ax
+
+
+def _finite_absmax(a):
+    """Largest finite ``|a|``, or None when no entry is finite."""
+    a = np.abs(np.asarray(a, np.float64))
+    a = a[np.isfinite(a)]
+    return float(a.max()) if a.size else None
+
+
+def plot_image_error(rollout, ax=None, *, transient=2.0):
+    """Fig. 3: image error components ``xi_r - xi`` (px) against time. The vertical range is
+    set by the error after ``transient`` (s), so the initial transient is clipped."""
+    t, e = np.asarray(rollout.t, np.float64), np.asarray(rollout.xi_err, np.float64)
+    clip = len(t) > 0 and t[-1] > transient
+    title = ("Evolution of the control error"
+             + (f" (range set by t >= {transient:g} s)" if clip else ""))
+    ax = _time_pair(ax, t, e, (r"$\tilde\xi_x$", r"$\tilde\xi_y$"), "image error [px]", title)
+    lim = (_finite_absmax(e[t >= transient]) if clip else None) or _finite_absmax(e)
+    if lim:
+        ax.set_ylim(-1.5 * lim, 1.5 * lim)
+    _mark_failure(ax, rollout)
+    ax.legend(fontsize=8)
+    return ax
+
+
+def plot_parameters(rollout, scenario, indices, ax=None):
+    """Fig. 4–5: parameter estimates against time, true values dashed."""
+    ax = ax or new_axes(FIGSIZE["time"])
+    t, th = np.asarray(rollout.t), np.asarray(rollout.theta_hat)
+    true = np.asarray(theta_from_plant(scenario.plant))
+    for k, i in enumerate(indices):
+        _series(ax, t, th[:, i], color=f"C{k}", label=THETA_LABELS[i])
+        ax.axhline(true[i], color=f"C{k}", ls="--", lw=0.8)
+    _time_axis(ax, t)
+    _mark_failure(ax, rollout)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("estimate")
+    ax.set_title("Evolution of the parameters (true values dashed)")
+    ax.legend(fontsize=8, ncol=2)
+    ax.grid(alpha=0.3)
+    return ax
+
+
+def plot_torques(rollout, ax=None):
+    """Joint torques (N m) against time, at the saved samples. The true peak over every step
+    (``metrics.max_tau``) is marked by dotted lines at ``±max |tau|``: with ``save_every > 1``
+    the saved samples can miss it."""
+    t, tau = np.asarray(rollout.t, np.float64), np.asarray(rollout.tau, np.float64)
+    title = "Joint torques"
+    if len(t) > 1:
+        title += f" (samples every {1000 * (t[1] - t[0]):.3g} ms)"
+    ax = _time_pair(ax, t, tau, (r"$\tau_1$", r"$\tau_2$"), "torque [N m]", title)
+    peak = None
+    try:
+        peak = float(np.asarray(rollout.metrics.max_tau))
+    except (AttributeError, TypeError):
+        pass
+    if peak is not None and np.isfinite(peak) and peak > 0:
+        ax.axhline(peak, color="0.3", ls=":", lw=1,
+                   label=f"±max |τ| over all steps = {peak:.1f} N m")
+        ax.axhline(-peak, color="0.3", ls=":", lw=1)
+        ax.set_ylim(-1.1 * peak, 1.1 * peak)  # every saved |tau| is <= peak
+    _mark_failure(ax, rollout)
+    ax.legend(fontsize=8)
+    return ax
+
+
+def paper_figures(rollout, scenario, out_dir) -> list[Path]:
+    """Write Fig. 2–5 and the torques as PNG files into ``out_dir``; returns their paths."""
+    out_dir = Path(out_dir)
+    transient = float(np.asarray(getattr(scenario, "transient", 2.0)))
+    figs = {
+        "fig2_path.png": lambda ax: plot_path(rollout, scenario, ax),
+        "fig3_image_error.png": lambda ax: plot_image_error(rollout, ax, transient=transient),
+        "fig4_parameters.png": lambda ax: plot_parameters(rollout, scenario, (0, 1, 2, 3), ax),
+        "fig5_parameters.png": lambda ax: plot_parameters(rollout, scenario, (4, 5, 6), ax),
+        "torques.png": lambda ax: plot_torques(rollout, ax),
+    }
+    paths = []
+    for name, draw in figs.items():
+        ax = new_axes(FIGSIZE["path"] if name.startswith("fig2") else FIGSIZE["time"])
+        draw(ax)
+        ax.figure.tight_layout()
+        paths.append(savefig(ax.figure, out_dir / name, dpi=120))
+    return paths

@@ -1,0 +1,261 @@
+"""A digital controller with a real camera (docs/model.md §11): one control tick.
+
+At each tick ``t_k = k Tc`` the controller reads the joints and the newest camera frame that
+has arrived, computes ``tau_k`` (§6) and holds it (zero-order hold) until the next tick; its
+own states ``z, z', xi_o, xi_o', theta^`` advance over ``[t_k, t_k + Tc]`` with the tick's
+joints, frame and ``F_img`` held, in one of three forms (``Scenario.control_update``,
+:data:`CONTROL_UPDATES`):
+
+- ``"rk4"``: one RK4 step of the controller's equations, the law (``Y``, ``nu'``, the
+  adaptation input) re-evaluated at every stage from the stage's own controller states;
+- ``"rk4_held"``: one RK4 step with the adaptation input ``Gamma Y^T nu'`` held at its tick
+  value (only ``-L theta^`` and the filters' own dynamics evolve inside the step);
+- ``"euler"``: one forward-Euler step, every state advanced by ``Tc`` times its derivative
+  at the tick.
+
+The plant integrates at ``dt`` under the held, saturated torque (``Tc / dt`` substeps, with
+the scenario's integrator).
+
+Camera: a frame is captured every ``frame_ticks`` ticks (frame ``j`` at tick ``j
+frame_ticks``): the true image plus noise from ``fold_in(key, j)``, quantised if asked, with
+the joint angles at capture. It is checked against the field of view when it is taken (a
+frame outside it fails the run at its capture time) and arrives ``latency_ticks`` ticks
+later; a ring buffer of ``Scenario.frame_buffer`` frames holds those in flight. At start the
+frame of ``t = 0`` is held whatever the latency. The velocity filter is fed the object
+reconstructed with the frame's own joints; the control law uses the frame's image with the
+current joints.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from .._speed import finite_cotangents, materialize
+from ..model.actuator import saturate_terms
+from ..model.adaptation import leakage_terms
+from ..model.camera import project_terms, reconstruct_terms
+from .closed_loop import (Outputs, Params, State, control_law, filter_accels, measure,
+                          object_position, plant_accel, plant_step, sense_obstacle)
+from .integrators import euler, rk4
+from ..model.kinematics import end_effector_terms, trig
+from ..model.sensor import in_view_terms
+from .status import all_finite
+
+
+# How the controller's states advance over a tick (static ``Scenario.control_update``).
+CONTROL_UPDATES = ("rk4", "rk4_held", "euler")
+
+
+class Frame(NamedTuple):
+    """A camera frame: the measured image ``xi`` (pair, px) and the joints ``q`` (pair, rad)
+    at its capture time."""
+
+    xi: tuple
+    q: tuple
+
+
+def capture(P: Params, q, t, noise) -> Frame:
+    """The frame taken at time ``t`` with the arm at ``q`` (true camera, ``noise`` px)."""
+    tr = trig(*q)
+    p = end_effector_terms(P.l1, P.l2, tr)
+    xt = project_terms(P.kc, tr, p, object_position(P, t))
+    return Frame(measure(P, (xt[0] + noise[0], xt[1] + noise[1])), tuple(q))
+
+
+def _select(mask, a, b):
+    return jax.tree_util.tree_map(lambda u, v: jnp.where(mask, u, v), a, b)
+
+
+def read_frame(buf, slot):
+    """The frame in ring-buffer slot ``slot`` (int)."""
+    out = buf[0]
+    for s in range(1, len(buf)):
+        out = _select(slot == s, buf[s], out)
+    return out
+
+
+def _write(buf, slot, frame, on):
+    """``buf`` with ``frame`` written into slot ``slot`` where ``on``."""
+    return tuple(_select(on & (slot == s), frame, b) for s, b in enumerate(buf))
+
+
+def initial_buffer(P: Params, q0, n_slots, noise0) -> tuple:
+    """The buffer at start: the frame of ``t = 0`` in every slot."""
+    f = capture(P, q0, jnp.zeros_like(q0[0]), noise0)
+    return (f,) * n_slots
+
+
+def frame_object(P: Params, frame: Frame):
+    """The object position (pair, m) reconstructed from a frame with its own joints."""
+    ftr = trig(*frame.q)
+    return reconstruct_terms(P.kc_hat, ftr, end_effector_terms(P.l1, P.l2, ftr), frame.xi)
+
+
+def controller_rhs(P: Params, tr, dq, c: State, frame: Frame, f_img, split=False):
+    """Derivative of the controller's own states (``z, z', xi_o, xi_o', theta^``, in a
+    :class:`State` whose ``q, dq`` are the held joint readings) with the tick's inputs held.
+    Returns ``(dc, tau, det J)``; with ``split`` (the ``"rk4_held"`` form) ``dc.theta_hat``
+    is the adaptation input ``Gamma Y^T nu'`` alone (:func:`jaxvs.sim.closed_loop.control_law`)."""
+    s_meas = frame_object(P, frame)
+    ddz, ddxo = filter_accels(P, c, s_meas, f_img)
+    tau, dth, det = control_law(P, tr, c, frame.xi, ddxo, ddz, split=split)
+    # The stage's derivative is a fusion point (one kernel, ``jaxvs._speed.fusion``), as the
+    # continuous loop's ``dx`` is; without it the realistic preset ran 2.7x slower, its four
+    # largest kernels 2-3x longer (``benchmarks/README.md``).
+    dth, ddz, ddxo = materialize((tuple(dth), ddz, ddxo))
+    zero = (jnp.zeros_like(dq[0]), jnp.zeros_like(dq[1]))
+    dc = State(q=zero, dq=zero, theta_hat=tuple(dth), z=c.dz, dz=ddz, xi_o=c.dxi_o, dxi_o=ddxo)
+    return dc, tau, det
+
+
+# The controller's and the plant's right-hand sides, traced once for the integrator's stages
+# (a nested ``jit``: XLA inlines it, the program is the same).
+# Their inputs' cotangents are kept finite (``jaxvs._speed.guard``).
+_controller_rhs = jax.jit(lambda P, tr, dq, c, frame, f_img, split=False: controller_rhs(
+    *finite_cotangents((P, tr, dq, c, frame, f_img)), split), static_argnums=6)
+
+
+def held_rhs(P: Params, c: State, s_meas, f_img, u):
+    """Derivative of the controller's states in the ``"rk4_held"`` form: the filters' own
+    dynamics (eq. 13, eq. 10, fed the tick's ``s_meas`` and ``F_img``) and ``theta^' = u -
+    L theta^`` with the tick's adaptation input ``u = Gamma Y^T nu'`` (7 components)."""
+    ddz, ddxo = filter_accels(P, c, s_meas, f_img)
+    leak = leakage_terms(P.L, c.theta_hat)
+    zero = (jnp.zeros_like(c.dq[0]), jnp.zeros_like(c.dq[1]))
+    return State(q=zero, dq=zero, theta_hat=tuple(a - b for a, b in zip(u, leak)), z=c.dz,
+                 dz=ddz, xi_o=c.dxi_o, dxi_o=ddxo)
+
+
+_held_rhs = jax.jit(lambda P, c, s_meas, f_img, u: held_rhs(
+    *finite_cotangents((P, c, s_meas, f_img, u))))
+
+
+def advance_controller(P: Params, update: str, tr, x: State, frame: Frame, f_img, t, tc):
+    """The controller's states after the tick ``[t, t + tc]`` in the form ``update``
+    (:data:`CONTROL_UPDATES`), and the tick's ``(tau, det J)``."""
+
+    def f(c, s):
+        dc, tau, det = _controller_rhs(P, tr, x.dq, c, frame, f_img)
+        return dc, (tau, det)
+
+    if update == "rk4":
+        return rk4(f, x, t, tc)
+    if update == "euler":
+        return euler(f, x, t, tc)
+    if update != "rk4_held":
+        raise ValueError(f"control_update must be one of {CONTROL_UPDATES}, got {update!r}")
+    du, tau, det = _controller_rhs(P, tr, x.dq, x, frame, f_img, True)
+    s_meas = frame_object(P, frame)
+    c_next, _ = rk4(lambda c, s: (_held_rhs(P, c, s_meas, f_img, du.theta_hat), None), x, t,
+                    tc)
+    return c_next, (tau, det)
+
+
+class PlantState(NamedTuple):
+    """The plant's part of the state during the substeps (pairs)."""
+
+    q: tuple
+    dq: tuple
+
+
+def observe_plant(P: Params, y: PlantState, xi_o, tau_a, t) -> Outputs:
+    """What a plant step shows: the true image and error (with the tick's ``xi_o``), the
+    applied torque ``tau_a``, end effector, object and clearance (``det_rel``, ``xi_meas``:
+    NaN, they belong to the tick)."""
+    tr = trig(*y.q)
+    p = end_effector_terms(P.l1, P.l2, tr)
+    s_o = object_position(P, t)
+    xt = project_terms(P.kc, tr, p, s_o)
+    dist, _ = sense_obstacle(P, tr, p)
+    xd1, xd2 = P.xi_d
+    e = (xd1 + xi_o[0] - xt[0], xd2 + xi_o[1] - xt[1])
+    nan = jnp.full_like(dist, jnp.nan)
+    return Outputs(xi=xt, e=e, tau=tau_a, ee=p, target=s_o, clearance=dist, det_rel=nan,
+                   xi_meas=(nan, nan))
+
+
+@jax.jit
+def _plant_ddq(P: Params, y: PlantState, tau_a):
+    P, y, tau_a = finite_cotangents((P, y, tau_a))
+    return plant_accel(P, trig(*y.q), y.dq, tau_a)[1]
+
+
+def tick(P: Params, integrate, update, tc, dt, substeps, x: State, buf, k, noise_of, fold,
+         acc):
+    """One control tick from state ``x`` (component view) and frame buffer ``buf`` at tick
+    index ``k`` (int32). ``integrate`` is the plant's integrator, ``update`` the controller's
+    form (:data:`CONTROL_UPDATES`). ``noise_of(j)`` is the noise pair of frame ``j``
+    (``None``: no noise); ``fold(acc, out, t, ok=True)`` folds a plant step's observation
+    into the metrics ``acc`` (weighted zero where not ``ok``).
+
+    Returns ``(x_next, buf_next, acc, det_rel, in_view)``: the singularity measure of the
+    tick's Jacobian and whether the frame taken at this tick (if one is) shows the object;
+    when it does not, the run fails at this tick (its capture time) and the metrics cover
+    the plant steps up to it, the tick's own start included.
+    """
+    t = k.astype(jnp.result_type(tc, x.q[0])) * tc
+    n_slots = len(buf)
+    # Camera: capture every frame_ticks ticks, deliver the newest frame that has arrived.
+    j_now, phase = jnp.divmod(k, P.frame_ticks)
+    if noise_of is None:
+        noise = (0.0, 0.0)
+    else:
+        # The frame's noise is drawn at capture ticks only: a conditional wherever the frame
+        # rate is the same for all runs of a batch (under ``vmap`` with per-run frame rates
+        # both branches run and one is selected, as before).
+        zero = jnp.zeros((), x.q[0].dtype)
+        noise = lax.cond(phase == 0, noise_of, lambda j: (zero, zero), j_now)
+        # The noise pair is a fusion point (one kernel, ``jaxvs._speed.fusion``): without it
+        # a batch with per-run frame rates ran 1.5x slower (``benchmarks/README.md``).
+        noise = materialize(noise)
+    taken = capture(P, x.q, t, noise)
+    buf = _write(buf, j_now % n_slots, taken, phase == 0)
+    j_del = jnp.maximum(k - P.latency_ticks, 0) // P.frame_ticks
+    frame = read_frame(buf, j_del % n_slots)
+    # The field of view is checked on the frame as delivered, when it is taken (§11).
+    in_view = ((phase != 0) | in_view_terms(P.half_view[0], P.half_view[1], taken.xi)
+               if P.hardware else True)
+
+    # Controller: tau_k from the tick's readings; its states advance over [t, t + tc].
+    tr = trig(*x.q)
+    _, f_img = sense_obstacle(P, tr, end_effector_terms(P.l1, P.l2, tr))
+    c_next, (tau, det) = advance_controller(P, update, tr, x, frame, f_img, t, tc)
+    tau_a = saturate_terms(P.tau_max, tau) if P.hardware else tau
+
+    # Plant: substeps at dt under the held torque, each step observed for the metrics.
+    y0 = PlantState(x.q, x.dq)
+
+    def sub(carry, i, first=False):
+        y, acc = carry
+        s = t + i.astype(t.dtype) * dt
+        if first:  # the tick's start: the state the step began from
+            acc = fold(acc, observe_plant(P, y, x.xi_o, tau_a, s), s)
+        else:
+            # A substep after the plant overflowed inside the tick is not observed (the run
+            # fails at the tick's end): its observation is taken at the tick's start state and
+            # weighted zero, so that neither the metrics nor their gradients see the overflow.
+            # Nor is one after a frame taken at this tick lost the object (the run fails at
+            # the tick's start, the capture time).
+            ok = all_finite(y)
+            y_obs = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), y, y0)
+            acc = fold(acc, observe_plant(P, y_obs, x.xi_o, tau_a, s), s, ok & in_view)
+        Ps = plant_step(P, s)  # the payload step acts from a step's start (§11)
+        y, _ = integrate(lambda y, _s: (PlantState(y.dq, _plant_ddq(Ps, y, tau_a)), None),
+                         y, s, dt)
+        return (y, acc), None
+
+    carry = sub((y0, acc), jnp.int32(0), first=True)[0]
+    if substeps > 1:
+        carry, _ = lax.scan(sub, carry, jnp.arange(1, substeps, dtype=jnp.int32))
+    y, acc = carry
+    # The plant's state after the substeps is a fusion point of its own (one kernel,
+    # ``jaxvs._speed.fusion``); left to XLA, the substeps' RK4 landed in the step's last
+    # kernel beside the controller's update, and the realistic preset ran 2.4x slower
+    # (``benchmarks/README.md``).
+    y = materialize(y)
+    x_next = c_next.replace(q=y.q, dq=y.dq)
+    return x_next, buf, acc, det / (P.kc_hat ** 2 * P.l1 * P.l2), in_view

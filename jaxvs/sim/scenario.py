@@ -1,0 +1,223 @@
+"""Everything one closed-loop run needs, as one pytree, and its validation (docs/model.md).
+
+Array leaves (vmappable, differentiable): the plant, the true camera and the controller's
+camera model, the object path, the obstacle, the gains, ``theta_hat0``, the initial joint
+state, the desired image point, the pixel-noise level and the metric settings. Static
+(part of the compiled program): ``dt``, ``duration``, ``force_mode``, ``integrator``,
+``controller``, ``dtype``, and the shapes ``obstacle.kind`` (circle or wall) and ``path.kind``
+(circle or line).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from .._pytree import array_field, pytree_dataclass, static_field
+from ..model.actuator import Actuator
+from ..model.camera import Camera
+from ..model.controller import Gains
+from ..model.dynamics import Plant, theta_components
+from ..errors import ScenarioError  # noqa: F401 (re-exported)
+from ..model.features import Pattern
+from ..model.impedance import Obstacle
+from ..model.sensor import Sensor
+from ..model.target import CirclePath, line_path
+
+DTYPES = ("float32", "float64")
+
+
+def _default_theta_hat0():
+    # [chosen] all seven parameters 40 % low (the paper: "uncertainties of about 40 %").
+    return 0.6 * np.array(theta_components(Plant()), dtype=np.float64)
+
+
+@pytree_dataclass
+class Scenario:
+    """One run of the closed loop. Defaults are the paper's Section 6 simulation.
+
+    ``theta_hat0`` (7,) is the controller's initial estimate; it is stored here, not derived
+    from ``plant``, so replacing the true plant (a Monte Carlo) keeps the controller's prior.
+    ``camera`` is the true camera, ``camera_model`` the one the controller assumes
+    (calibration error when they differ). ``sensor`` (:class:`~jaxvs.model.sensor.Sensor`): frame
+    rate, latency, pixel noise (px std; per step in the continuous loop, per frame in sampled
+    mode, drawn when :func:`jaxvs.simulate` is given a key), quantisation, field of view;
+    ``actuator`` (:class:`~jaxvs.model.actuator.Actuator`): torque limits. ``control_period``
+    (static, s; 0 = the paper's continuous loop): a digital controller ticking every
+    ``control_period`` with a zero-order hold (docs/model.md §11); ``control_update``
+    (static): how its states advance over a tick, ``"rk4"`` (the law re-evaluated at every
+    RK4 stage), ``"rk4_held"`` (the adaptation input held at its tick value) or ``"euler"``
+    (one forward-Euler step), docs/model.md §11; ``frame_buffer`` (static):
+    frames the latency buffer holds. ``pattern`` (:class:`~jaxvs.model.features.Pattern`, default
+    None: the paper's single point): ``m`` feature points and the least-squares law of
+    docs/model.md §10. ``hardware`` (static): model image quantisation and field
+    of view, torque limits, friction and the payload step (off: the paper's ideal loop, and
+    those fields must keep their defaults). ``controller`` (static): ``"adaptive"`` or ``"ibvs"``.
+    ``transient`` (s) starts the window of the ``max_err`` metric. A run is flagged diverged
+    when ``|q'|`` exceeds ``max_joint_speed`` (rad/s), ``|det J| / (k_c² l1 l2)`` falls below
+    ``min_det_rel``, or the state stops being finite.
+    """
+
+    plant: Plant = dataclasses.field(default_factory=Plant)
+    camera: Camera = dataclasses.field(default_factory=Camera)
+    camera_model: Camera = dataclasses.field(default_factory=Camera)
+    path: CirclePath = dataclasses.field(default_factory=CirclePath)
+    obstacle: Obstacle = dataclasses.field(default_factory=Obstacle)
+    gains: Gains = dataclasses.field(default_factory=Gains)
+    theta_hat0: object = dataclasses.field(default_factory=_default_theta_hat0)
+    q0: object = array_field(np.radians([30.0, 45.0]))
+    dq0: object = array_field((0.0, 0.0))
+    xi_d: object = array_field((0.0, 0.0))
+    pattern: Pattern | None = None
+    sensor: Sensor = dataclasses.field(default_factory=Sensor)
+    actuator: Actuator = dataclasses.field(default_factory=Actuator)
+    transient: object = 2.0
+    max_joint_speed: object = 100.0
+    min_det_rel: object = 1e-3
+    dt: float = static_field(default=1e-3)
+    duration: float = static_field(default=20.0)
+    force_mode: str = static_field(default="refractory")
+    integrator: str = static_field(default="rk4")
+    dtype: str = static_field(default="float32")
+    controller: str = static_field(default="adaptive")
+    control_period: float = static_field(default=0.0)
+    control_update: str = static_field(default="rk4")
+    frame_buffer: int = static_field(default=4)
+    hardware: bool = static_field(default=False)
+
+    @property
+    def n_steps(self) -> int:
+        """Number of integration steps, ``duration / dt``."""
+        return int(round(self.duration / self.dt))
+
+    @property
+    def substeps(self) -> int:
+        """Plant steps per control tick (``control_period / dt``; 1 when continuous)."""
+        return int(round(self.control_period / self.dt)) if self.control_period else 1
+
+
+def paper_scenario(**changes) -> Scenario:
+    """The Section 6 simulation of the paper (docs/model.md defaults), optionally with fields changed.
+
+    Values the paper leaves open are the **[chosen]** ones of docs/model.md: object-circle centre
+    (0.5, -0.45) m, camera depth 0.5 m, obstacle radius 0 and force stiffness 300,
+    ``theta_hat0 = 0.6 theta``, ``dt = 1 ms`` RK4, 20 s.
+    """
+    sc = Scenario(**changes)
+    validate(sc)
+    return sc
+
+
+def contour_scenario(**changes) -> Scenario:
+    """Contour tracking with the attractive force (the paper's second use case, docs/model.md
+    §5): a circular obstacle of radius 0.12 m at the centre of the object's circle (radius
+    0.2 m), so the object moves 8 cm from the surface while the attractive force pulls the end
+    effector to the activation distance r = 0.1 m everywhere: the impedance filter then holds
+    it near the contour, not on the object (equilibrium a' = a + (r - a) k / (k + K_k) = 9.8 cm
+    from the surface). The arm starts on the contour (distance r from the surface, where the
+    force is zero) next to the object's start point, elbow up. Every other value as
+    :func:`paper_scenario`."""
+    base = Scenario()
+    start = np.asarray(base.path.center) + [0.12 + float(base.obstacle.r), 0.0]
+    sc = base.replace(force_mode="attractive", q0=_inverse_kinematics(base.plant, start),
+                      obstacle=base.obstacle.replace(center=np.asarray(base.path.center,
+                                                                       np.float64).copy(),
+                                                     radius=0.12))
+    sc = sc.replace(**changes)
+    validate(sc)
+    return sc
+
+
+def wall_scenario(**changes) -> Scenario:
+    """Contour tracking along a straight wall with the attractive force (docs/model.md §5)
+    **[chosen]**: the object moves back and forth along the horizontal line y = -0.45 m,
+    ``s_o(t) = (0.5 + 0.2 sin(1.05 t), -0.45)`` m (the default circle's centre, radius and
+    speed as the stroke's centre, amplitude and angular rate), and the wall is the line
+    y = -0.53 m with its normal (0, 1) pointing up to the free side, so the object moves 8 cm
+    from the surface, as in :func:`contour_scenario`. The attractive force pulls the end
+    effector to r = 0.1 m and the impedance filter holds it near the contour, at the
+    equilibrium a' = a + (r - a) k / (k + K_k) = 9.82 cm from the wall. The arm starts on the
+    contour (distance r from the wall, force zero) 2 cm above the object's start point,
+    elbow up. Every other value as :func:`paper_scenario`."""
+    base = Scenario()
+    c, u, n = np.asarray(base.path.center, np.float64), (1.0, 0.0), np.array([0.0, 1.0])
+    gap = 0.08  # m, object to wall
+    wall = c - gap * n
+    start = wall + float(base.obstacle.r) * n
+    sc = base.replace(force_mode="attractive", q0=_inverse_kinematics(base.plant, start),
+                      path=line_path(c, u, base.path.radius, base.path.omega,
+                                     base.path.phase),
+                      obstacle=base.obstacle.replace(kind="wall", center=wall, normal=n))
+    sc = sc.replace(**changes)
+    validate(sc)
+    return sc
+
+
+def _inverse_kinematics(plant, p):
+    """Joint angles (rad, q2 > 0) that put the end effector at ``p`` (m), float64."""
+    l1, l2 = float(plant.l1), float(plant.l2)
+    r2 = float(p[0] ** 2 + p[1] ** 2)
+    q2 = math.acos((r2 - l1 * l1 - l2 * l2) / (2 * l1 * l2))
+    q1 = math.atan2(p[0], -p[1]) - math.atan2(l2 * math.sin(q2), l1 + l2 * math.cos(q2))
+    return np.array([q1, q2])
+
+
+def realistic_scenario(**changes) -> Scenario:
+    """The paper scenario on real hardware, the **[chosen]** preset of docs/model.md §11: a
+    1 kHz digital controller (``control_period = 1 ms``), a 50 Hz camera with 20 ms latency,
+    0.5 px noise, quantised to whole pixels, 640 × 480 px, torque limits (250, 100) N m,
+    joint friction ``F_v = (0.5, 0.2)`` N m s/rad, ``F_c = (1.0, 0.5)`` N m; every other value
+    as :func:`paper_scenario`. ``changes`` replace top-level fields afterwards."""
+    base = Scenario()
+    sc = base.replace(
+        control_period=1e-3, hardware=True,
+        sensor=Sensor(frame_rate=50.0, latency=0.02, pixel_noise=0.5, quantize=1.0,
+                      image_size=np.array([640.0, 480.0])),
+        actuator=Actuator(tau_max=np.array([250.0, 100.0])),
+        plant=base.plant.replace(friction_viscous=np.array([0.5, 0.2]),
+                                 friction_coulomb=np.array([1.0, 0.5])))
+    sc = sc.replace(**changes)
+    validate(sc)
+    return sc
+
+
+def _field_values(sc):
+    """``(dotted field name, value)`` for every array leaf of the scenario."""
+    out = []
+    for f in dataclasses.fields(sc):
+        if f.metadata.get("static"):
+            continue
+        v = getattr(sc, f.name)
+        if v is None:  # an optional group that is absent (pattern)
+            continue
+        if dataclasses.is_dataclass(v):
+            out.extend((f"{f.name}.{g.name}", getattr(v, g.name)) for g in dataclasses.fields(v)
+                       if not g.metadata.get("static"))
+        else:
+            out.append((f.name, v))
+    return out
+
+
+# The shape of every array leaf, read off the defaults (one table: gains, centres, q0, ...).
+FIELD_DEFAULTS = {name: np.asarray(v, np.float64) for name, v in _field_values(Scenario())}
+FIELD_SHAPES = {name: v.shape for name, v in FIELD_DEFAULTS.items()}
+def scenario_to_dict(sc: Scenario) -> dict:
+    """A JSON-able record of a scenario (for the files beside results): every array leaf under
+    its dotted field name (``"plant.m1"``) as nested lists, and every static field (those of
+    a group under their dotted name: ``"obstacle.kind"``)."""
+    out = {name: np.asarray(v, np.float64).tolist() for name, v in _field_values(sc)}
+    for f in dataclasses.fields(sc):
+        v = getattr(sc, f.name)
+        if f.metadata.get("static"):
+            out[f.name] = v
+        elif dataclasses.is_dataclass(v):
+            out.update((f"{f.name}.{g.name}", getattr(v, g.name))
+                       for g in dataclasses.fields(v) if g.metadata.get("static"))
+    return out
+
+
+# Validation lives in jaxvs.sim.validation; the names stay importable from here.
+from .validation import (check_unbatched, is_concrete, start_det_rel,  # noqa: E402,F401
+                         traced_validity, validate, validate_static)

@@ -1,0 +1,368 @@
+"""Validation of scenarios (docs/model.md §8): every bad value is refused with a message that
+names the field and its valid range, before anything is traced or compiled; under ``jit`` /
+``vmap``, where values cannot raise, :func:`traced_validity` gives the same checks as one
+boolean (the rollout then flags the run ``Status.INVALID_INPUT``). Static fields are always
+checked (:func:`validate_static`)."""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..model.controller import CONTROLLERS
+from .digital import CONTROL_UPDATES
+from ..errors import ScenarioError
+from ..model.filters import velocity_filter_poles
+from ..model.impedance import FORCE_MODES, OBSTACLE_KINDS, impedance_poles
+from .integrators import INTEGRATORS
+from .scenario import DTYPES, FIELD_DEFAULTS, FIELD_SHAPES, Scenario, _field_values
+from ..model.target import PATH_KINDS
+
+# Effects of real hardware (docs/model.md §11), modelled only when Scenario.hardware is on.
+_HARDWARE = ("sensor.quantize", "sensor.image_size", "actuator.tau_max",
+             "plant.friction_viscous", "plant.friction_coulomb", "plant.payload_step")
+_POSITIVE = ("plant.m1", "plant.m2", "plant.lc1", "plant.lc2", "plant.I1", "plant.I2",
+             "plant.l1", "plant.l2", "camera.focal", "camera.scale", "camera.depth",
+             "camera_model.focal", "camera_model.scale", "camera_model.depth", "obstacle.r",
+             "gains.Mm", "gains.Bb", "gains.Kk", "gains.b0", "gains.b1", "max_joint_speed",
+             "sensor.image_size", "actuator.tau_max")
+_NONNEGATIVE = ("plant.gravity", "plant.payload", "plant.payload_step", "plant.payload_time",
+                "plant.friction_viscous", "plant.friction_coulomb", "path.radius",
+                "obstacle.radius", "obstacle.stiffness", "sensor.frame_rate", "sensor.latency",
+                "sensor.pixel_noise", "transient", "min_det_rel")
+_MAY_BE_INF = ("sensor.image_size", "actuator.tau_max")  # +inf: unbounded
+_POS_DEF = ("gains.Lambda", "gains.K")
+_POS_SEMIDEF = ("gains.Gamma", "gains.L")  # Gamma = 0: no adaptation (jaxvs.model.baselines)
+MIN_DIRECTION = 1e-6  # smallest |obstacle.normal| of a wall, |path.direction| of a line path
+
+
+def _directions(sc):
+    """``[(field, what)]`` of the direction vectors the scenario's shapes use (normalised in
+    the loop, so they must not vanish)."""
+    out = []
+    if sc.obstacle.kind == "wall":
+        out.append(("obstacle.normal", "the wall's normal (obstacle.kind='wall')"))
+    if sc.path.kind == "line":
+        out.append(("path.direction", "the line path's direction (path.kind='line')"))
+    return out
+
+
+def _unused(sc):
+    """Leaves the scenario's static shapes do not read (a circle's ``obstacle.normal``, a
+    circle path's ``path.direction``): their values are not checked, so the default
+    program is the one without them."""
+    return ({"obstacle.normal"} if sc.obstacle.kind != "wall" else set()) | (
+        {"path.direction"} if sc.path.kind != "line" else set())
+
+
+def is_concrete(tree) -> bool:
+    """True when no leaf of ``tree`` is a JAX tracer (so values can be checked)."""
+    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
+
+
+def _rk4_stable(z, xp=np):
+    return xp.abs(1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24) <= 1.0
+
+
+def _euler_stable(z, xp=np):
+    return xp.abs(1 + z) <= 1.0
+
+
+_STABLE = {"rk4": _rk4_stable, "euler": _euler_stable}
+
+
+def _real_number(v):
+    return (isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+            and math.isfinite(float(v)))
+
+
+def validate_static(sc: Scenario) -> Scenario:
+    """Check the static fields (always possible, also under ``jit``/``vmap``); raise
+    :class:`ScenarioError` naming the field. Returns ``sc``."""
+    if sc.dtype not in DTYPES:
+        raise ScenarioError(f"dtype must be one of {DTYPES}, got {sc.dtype!r}")
+    if sc.force_mode not in FORCE_MODES:
+        raise ScenarioError(f"force_mode must be one of {FORCE_MODES}, got {sc.force_mode!r}")
+    if sc.obstacle.kind not in OBSTACLE_KINDS:
+        raise ScenarioError(f"obstacle.kind is static: one of {OBSTACLE_KINDS}, "
+                            f"got {sc.obstacle.kind!r}")
+    if sc.path.kind not in PATH_KINDS:
+        raise ScenarioError(f"path.kind is static: one of {PATH_KINDS}, got {sc.path.kind!r}")
+    if sc.controller not in CONTROLLERS:
+        raise ScenarioError(f"controller must be one of {CONTROLLERS}, got {sc.controller!r}")
+    if sc.integrator not in INTEGRATORS:
+        raise ScenarioError(f"integrator must be one of {tuple(INTEGRATORS)}, "
+                            f"got {sc.integrator!r}")
+    if sc.control_update not in CONTROL_UPDATES:
+        raise ScenarioError(f"control_update is static: one of {CONTROL_UPDATES} (how a "
+                            f"digital controller's states advance over a tick, docs/model.md "
+                            f"§11), got {sc.control_update!r}")
+    for name in ("dt", "duration"):
+        v = getattr(sc, name)
+        if not _real_number(v):
+            raise ScenarioError(f"{name} is static: it must be a finite Python number (s), "
+                                f"not {type(v).__name__} {v!r}")
+        if v <= 0:
+            raise ScenarioError(f"{name} must be a positive finite number (s), got {v!r}")
+    if sc.n_steps < 1 or abs(sc.n_steps * sc.dt - sc.duration) > 1e-9 * max(sc.duration, 1):
+        raise ScenarioError(f"duration must be a whole number of steps (>= 1) of dt={sc.dt}, "
+                            f"got duration={sc.duration}")
+    tc = sc.control_period
+    if not _real_number(tc) or tc < 0:
+        raise ScenarioError(f"control_period is static: a finite Python number >= 0 (s; 0 = "
+                            f"continuous), got {tc!r}")
+    if tc > 0 and not (_whole(tc, sc.dt) and _whole(sc.duration, tc)):
+        raise ScenarioError(f"control_period={tc} s must be a whole multiple of dt={sc.dt} s "
+                            f"and divide duration={sc.duration} s")
+    if not isinstance(sc.hardware, bool):
+        raise ScenarioError(f"hardware is static: True or False, got {sc.hardware!r}")
+    if sc.pattern is not None:
+        m = sc.pattern.m
+        if isinstance(m, bool) or not isinstance(m, (int, np.integer)) or m < 1:
+            raise ScenarioError(f"pattern.m is static: an integer >= 1 (points), got {m!r}")
+        if tc > 0:
+            raise ScenarioError("a pattern of feature points runs in the continuous loop only "
+                                "(control_period = 0)")
+        if sc.controller != "adaptive":
+            raise ScenarioError("a pattern of feature points needs controller='adaptive'")
+    fb = sc.frame_buffer
+    if isinstance(fb, bool) or not isinstance(fb, (int, np.integer)) or fb < 1:
+        raise ScenarioError(f"frame_buffer is static: an integer >= 1 (frames), got {fb!r}")
+    return sc
+
+
+def _whole(a, b, tol=1e-9):
+    """True when ``a`` is a whole multiple (>= 1) of ``b`` (relative tolerance)."""
+    k = round(a / b)
+    return k >= 1 and abs(k * b - a) <= tol * max(abs(a), abs(b))
+
+
+def _frames(sc, v, xp):
+    """``(ticks per frame, latency in ticks, frames buffered)`` as floats (unrounded)."""
+    tc = sc.control_period
+    f, lat = v["sensor.frame_rate"], v["sensor.latency"]
+    per = xp.where(f > 0, 1.0 / (xp.where(f > 0, f, 1.0) * tc), 1.0)
+    lag = lat / tc
+    return per, lag, xp.ceil(lag / per - 1e-9) + 1
+
+
+def _check_timing(sc, v):
+    """Frame timing needs a digital controller and whole multiples of its period."""
+    f, lat = v["sensor.frame_rate"], v["sensor.latency"]
+    if sc.control_period == 0:
+        if np.any(f > 0) or np.any(lat > 0):
+            raise ScenarioError("sensor.frame_rate and sensor.latency need a digital controller:"
+                                " set control_period > 0 (s), a multiple of dt")
+        return
+    per, lag, need = _frames(sc, v, np)
+    if np.any(np.abs(per - np.round(per)) > 1e-6 * per) or np.any(np.round(per) < 1):
+        raise ScenarioError(f"1 / sensor.frame_rate must be a whole multiple of control_period="
+                            f"{sc.control_period} s, got frame_rate {np.unique(f)} Hz")
+    if np.any(np.abs(lag - np.round(lag)) > 1e-6 * np.maximum(lag, 1)):
+        raise ScenarioError(f"sensor.latency must be a whole multiple of control_period="
+                            f"{sc.control_period} s, got {np.unique(lat)} s")
+    if np.any(need > sc.frame_buffer):
+        raise ScenarioError(f"sensor.latency {np.max(lat):g} s spans {int(np.max(need))} frames at "
+                            f"the frame rate, more than frame_buffer={sc.frame_buffer}: raise "
+                            f"Scenario.frame_buffer (static) or lower the latency")
+
+
+def _timing_ok(sc, v):
+    f, lat = v["sensor.frame_rate"], v["sensor.latency"]
+    if sc.control_period == 0:
+        return jnp.all(f <= 0) & jnp.all(lat <= 0)
+    per, lag, need = _frames(sc, v, jnp)
+    return (jnp.all(jnp.abs(per - jnp.round(per)) <= 1e-4 * per) & jnp.all(jnp.round(per) >= 1)
+            & jnp.all(jnp.abs(lag - jnp.round(lag)) <= 1e-4 * jnp.maximum(lag, 1))
+            & jnp.all(need <= sc.frame_buffer))
+
+
+def _shape(sc, name):
+    """The shape of one run's leaf ``name`` (the pattern's (m, 2) from its static ``m``)."""
+    if name.startswith("pattern."):
+        return (sc.pattern.m, 2)
+    return FIELD_SHAPES[name]
+
+
+def check_unbatched(sc: Scenario) -> Scenario:
+    """Raise when a leaf carries a batch axis: one run takes unbatched leaves (use
+    ``jax.vmap`` or :mod:`jaxvs.studies` for a batch)."""
+    for name, v in _field_values(sc):
+        shape = _shape(sc, name)
+        if np.ndim(v) > len(shape):
+            raise ScenarioError(
+                f"{name} has shape {np.shape(v)}, but one run takes shape {shape}: a batch of "
+                f"scenarios runs under jax.vmap (or through jaxvs.studies)")
+    return sc
+
+
+def validate(sc: Scenario) -> Scenario:
+    """Check a concrete scenario (leaves may carry leading batch axes); raise
+    :class:`ScenarioError` naming the first bad field and its valid range. Returns ``sc``."""
+    validate_static(sc)
+    vals, skip = {}, _unused(sc)
+    for name, v in _field_values(sc):
+        try:
+            a = np.asarray(v, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ScenarioError(f"{name} must be a real number or array, got {v!r}") from exc
+        shape = _shape(sc, name)
+        if a.ndim < len(shape) or a.shape[a.ndim - len(shape):] != shape:
+            raise ScenarioError(f"{name} must have shape {shape} (plus leading batch axes), "
+                                f"got shape {a.shape}")
+        finite = np.isfinite(a) | ((a == np.inf) & (name in _MAY_BE_INF))
+        if name not in skip and not np.all(finite):
+            raise ScenarioError(f"{name} must be finite{' or +inf' if name in _MAY_BE_INF else ''}"
+                                f", got {a}")
+        vals[name] = a
+    if np.any((vals["sensor.quantize"] != 0) & (vals["sensor.quantize"] != 1)):
+        raise ScenarioError(f"sensor.quantize must be 0 or 1, got {vals['sensor.quantize']}")
+    _check_timing(sc, vals)
+    if not sc.hardware:
+        for name in _HARDWARE:
+            if np.any(vals[name] != FIELD_DEFAULTS[name]):
+                raise ScenarioError(f"{name} needs Scenario.hardware=True (static; the ideal "
+                                    f"loop keeps {FIELD_DEFAULTS[name].tolist()}), got "
+                                    f"{np.unique(vals[name]).tolist()}")
+    for name in _POSITIVE:
+        if np.any(vals[name] <= 0):
+            raise ScenarioError(f"{name} must be > 0, got min {vals[name].min():g}")
+    for name in _NONNEGATIVE:
+        if np.any(vals[name] < 0):
+            raise ScenarioError(f"{name} must be >= 0, got min {vals[name].min():g}")
+    for name, what in _directions(sc):
+        n = np.hypot(vals[name][..., 0], vals[name][..., 1])
+        if np.any(n < MIN_DIRECTION):
+            raise ScenarioError(f"{name} ({what}) must be a non-zero vector, |{name}| >= "
+                                f"{MIN_DIRECTION:g} (it is normalised), got min length {n.min():g}")
+    if sc.obstacle.kind == "wall" and np.any(vals["obstacle.radius"] != 0):
+        raise ScenarioError(f"obstacle.radius must be 0 for a wall (obstacle.kind='wall' is the "
+                            f"line through obstacle.center), got "
+                            f"{np.unique(vals['obstacle.radius']).tolist()}")
+    for name in _POS_DEF + _POS_SEMIDEF:
+        a = vals[name]
+        ev = np.linalg.eigvalsh(0.5 * (a + np.swapaxes(a, -1, -2))).min()
+        if (ev <= 0) if name in _POS_DEF else (ev < 0):
+            kind = "positive definite" if name in _POS_DEF else "positive semidefinite"
+            raise ScenarioError(f"{name} must be {kind} (eigenvalues of its symmetric part "
+                                f"{'>' if name in _POS_DEF else '>='} 0), got min eigenvalue {ev:g}")
+
+    # The filters' step (dt, or control_period for a digital controller, whose states step
+    # once per tick) must be inside the integrator's stability region for their poles.
+    method = _filter_method(sc)
+    stable = _STABLE[method]
+    h, what = _filter_step(sc)
+    for name, poles in _filter_poles(vals, np):
+        if not np.all(stable(h * poles)):
+            fast = np.abs(poles).max()
+            raise ScenarioError(
+                f"{what}={h} s is too large for the filter poles of {name} (fastest |pole| "
+                f"{fast:.4g} rad/s): {what} * pole must lie in the {method} stability "
+                f"region (for real poles {what} < {2.785 if method == 'rk4' else 2.0} / "
+                f"|pole|)")
+
+    # The image Jacobian must be invertible at the start (Assumption 4.2).
+    with jax.ensure_compile_time_eval():  # concrete values, also inside a caller's jit
+        det = np.asarray(start_det_rel(sc))
+    if np.any(np.abs(det) < max(1e-3, float(vals["min_det_rel"].max()))):
+        raise ScenarioError(
+            f"q0 starts at a singular image Jacobian: |det J| / (k_c^2 l1 l2) = "
+            f"{np.abs(det).min():.3g}; it must be >= max(1e-3, min_det_rel) "
+            f"(J is singular at q2 = 0 or ±pi when the object is centred)")
+    return sc
+
+
+def _filter_step(sc):
+    """The step the filters are integrated with, and its field name."""
+    return (sc.control_period, "control_period") if sc.control_period else (sc.dt, "dt")
+
+
+def _filter_method(sc):
+    """The method the filters are integrated with: the scenario's integrator in the continuous
+    loop, the controller's update form (RK4 or Euler) with a digital controller."""
+    if not sc.control_period:
+        return sc.integrator
+    return "euler" if sc.control_update == "euler" else "rk4"
+
+
+def _filter_poles(v, xp):
+    """``[(name, poles)]`` of the velocity filter and the impedance filter (complex)."""
+    return [("gains.b0/gains.b1", velocity_filter_poles(v["gains.b0"], v["gains.b1"], xp)),
+            ("gains.Mm/gains.Bb/gains.Kk",
+             impedance_poles(v["gains.Mm"], v["gains.Bb"], v["gains.Kk"], xp))]
+
+
+def start_det_rel(sc: Scenario):
+    """``det J / (k_c² l1 l2)`` at the initial state (the controller's camera model, the true
+    image; leaves may carry batch axes)."""
+    from ..model.camera import image_jacobian_terms, project
+    from ..model.target import position
+
+    q0 = jnp.asarray(sc.q0)
+    xi = project(sc.plant, sc.camera, q0, position(sc.path, 0.0))
+    kh, l1, l2 = sc.camera_model.kc, sc.plant.l1, sc.plant.l2
+    j11, j12, j21, j22 = image_jacobian_terms(kh, l1, l2, jnp.cos(q0[..., 1]),
+                                              jnp.sin(q0[..., 1]), xi[..., 0], xi[..., 1])
+    return (j11 * j22 - j12 * j21) / (kh**2 * l1 * l2)
+
+
+def _definite(a, strict):
+    """Whether the symmetric part of ``a`` (..., n, n) is positive definite (``strict``) or
+    semidefinite, by an LDL^T factorisation written out in elementwise operations. (A LAPACK
+    eigenvalue call here deadlocked XLA's CPU thread pool when a batch was split over several
+    host devices.) Tolerances are relative to the largest entry."""
+    n = a.shape[-1]
+    S = [[0.5 * (a[..., i, j] + a[..., j, i]) for j in range(n)] for i in range(n)]
+    tol = 1e-10 * functools.reduce(jnp.maximum, [jnp.abs(S[i][j]) for i in range(n)
+                                                 for j in range(n)])
+    ok = jnp.asarray(True)
+    L, D = [[None] * n for _ in range(n)], [None] * n
+    for k in range(n):
+        d = S[k][k] - sum((L[k][p] * L[k][p] * D[p] for p in range(k)), 0.0)
+        ok &= (d > tol) if strict else (d >= -tol)
+        D[k] = d
+        zero = d <= tol
+        for i in range(k + 1, n):
+            r = S[i][k] - sum((L[i][p] * L[k][p] * D[p] for p in range(k)), 0.0)
+            ok &= ~zero | (jnp.abs(r) <= tol)  # a zero pivot needs a zero column
+            L[i][k] = jnp.where(zero, 0.0, r / jnp.where(zero, 1.0, d))
+    return ok
+
+
+def traced_validity(sc: Scenario):
+    """The value checks of :func:`validate` as one traced boolean (True: valid), for use
+    under ``jit``/``vmap`` where values cannot raise; inputs are not differentiated."""
+    v = jax.tree_util.tree_map(jax.lax.stop_gradient, dict(_field_values(sc)))
+    ok = jnp.asarray(True)
+    for name, a in v.items():
+        if name in _unused(sc):
+            continue
+        ok &= jnp.all(jnp.isfinite(a) | ((a == jnp.inf) & (name in _MAY_BE_INF)))
+    q = v["sensor.quantize"]
+    ok &= jnp.all((q == 0) | (q == 1))
+    ok &= _timing_ok(sc, v)
+    if not sc.hardware:
+        for name in _HARDWARE:
+            ok &= jnp.all(v[name] == FIELD_DEFAULTS[name])
+    for name in _POSITIVE:
+        ok &= jnp.all(v[name] > 0)
+    for name in _NONNEGATIVE:
+        ok &= jnp.all(v[name] >= 0)
+    for name, _ in _directions(sc):
+        ok &= jnp.all(jnp.hypot(v[name][..., 0], v[name][..., 1]) >= MIN_DIRECTION)
+    if sc.obstacle.kind == "wall":
+        ok &= jnp.all(v["obstacle.radius"] == 0)
+    for name in _POS_DEF + _POS_SEMIDEF:
+        ok &= jnp.all(_definite(v[name], strict=name in _POS_DEF))
+    stable = _STABLE[_filter_method(sc)]
+    for _, poles in _filter_poles(v, jnp):
+        ok &= jnp.all(stable(_filter_step(sc)[0] * poles, jnp))
+    det = jax.lax.stop_gradient(start_det_rel(sc))
+    ok &= jnp.abs(det) >= jnp.maximum(1e-3, v["min_det_rel"])
+    return ok
+
+

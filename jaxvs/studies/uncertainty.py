@@ -1,0 +1,491 @@
+"""Uncertainty model for Monte Carlo studies: distributions over scenario quantities.
+
+A model maps dotted scenario names to distributions, e.g. ::
+
+    model = UncertaintyModel({
+        "plant.m1": Uniform(20),                      # ±20 % around the nominal value
+        "plant.payload": Uniform(low=0.0, high=1.0),  # kg, absolute bounds
+        "q0": Normal(np.radians(3)),                  # rad, per joint
+        "camera.depth": LogNormal(0.1),               # median = nominal
+        "path.omega": Fixed(1.2),
+    })
+    batch = model.sample(paper_scenario(), key, np.arange(1000))
+
+Every distribution is stated relative to the *nominal* value of its field in the base
+scenario (except the absolute forms ``Uniform(low=, high=)``, ``Normal(std, mean=)`` and
+``Fixed``). Vector fields (``q0`` (2,), ``path.center`` (2,), ``obstacle.center`` (2,),
+``theta_hat0`` (7,)) get independent draws per component; parameters broadcast to the field
+shape. ``camera.*`` is the *true* camera; the controller's ``camera_model`` stays nominal, so
+sampling it is a calibration error (docs/model.md §3). Sampling ``plant.*`` changes the true plant
+only; ``theta_hat0`` is the controller's prior and is sampled on its own (docs/model.md §7).
+
+Keyed sampling: the draw for run ``i`` and field ``name`` comes from
+``fold_in(fold_in(key, i), crc32(name))``, so a run's sample does not depend on the batch,
+the chunk, the device count, or which other fields are sampled. The standard draws
+(``U[-1, 1]``, ``N(0, 1)``) are float32 whatever ``jax_enable_x64`` says; the transform to
+field values is float64 NumPy.
+
+Starts outside the r-zone: with ``start_margin`` set, a run whose start end effector lies
+closer than ``obstacle.r + start_margin`` to the obstacle surface (computed from that run's
+sampled plant, obstacle and ``q0``, :func:`jaxvs.model.workspace.start_clearance`) draws ``q0``
+again, attempt ``a = 1, 2, …`` from ``fold_in(k, a)`` where ``k`` is the run's ``q0`` key
+(attempt 0), until it starts outside; the first accepted attempt is kept. So ``q0`` follows
+its distribution conditioned on the start lying outside the zone, the runs that started
+outside anyway keep their draw, and the result is still a pure function of the run index.
+
+Space-filling designs: ``UncertaintyModel(dists, design="lhs" | "sobol", n_design=N)``
+replaces the independent draws by a Latin hypercube (``scipy.stats.qmc.LatinHypercube``) or a
+scrambled Sobol' sequence (``scipy.stats.qmc.Sobol(scramble=True)``) of ``N`` points in the
+unit hypercube, one dimension per scalar component of every sampled (non-``Fixed``) field, in
+the order of :meth:`UncertaintyModel.dimensions` (fields sorted by name, components in C
+order). The design of the whole study is generated once from the key (its key data seed a
+``numpy.random.SeedSequence``; an integer seed ``s`` is ``PRNGKey(s)``) and run ``i`` takes row
+``i``, so a run's sample again does not depend on the batch, the chunk or the device count
+(but, unlike random sampling, on ``N`` and on which fields are sampled). A row's uniforms ``u``
+are mapped through each distribution by :meth:`UncertaintyModel.from_unit`: uniform
+distributions take ``2u - 1``, normal and log-normal ones the inverse normal CDF
+``scipy.special.ndtri(u)`` (``u`` clipped to ``[2**-53, 1 - 2**-53]``), then the transforms
+above, in float64. Starts inside the zone redraw ``q0`` by the keyed random redraws above, so
+the few redrawn runs leave the design. The default ``design="random"`` is the keyed sampling
+above, unchanged.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import zlib
+from typing import Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._io import _jsonable
+from ..sim.batch import broadcast, validate_batch  # noqa: F401 (validate_batch re-exported)
+from ..errors import UncertaintyError
+from ..sim.scenario import FIELD_SHAPES, Scenario, _field_values
+from ..model.workspace import start_clearance
+
+# The documented quantities; any other array leaf of Scenario may be sampled as well.
+COMMON_FIELDS = ("plant.m1", "plant.m2", "plant.lc1", "plant.lc2", "plant.I1", "plant.I2",
+                 "plant.payload", "theta_hat0", "q0", "path.center", "path.radius",
+                 "path.omega", "obstacle.center", "camera.depth", "camera.scale")
+
+
+DESIGNS = ("random", "lhs", "sobol")
+
+MAX_START_ATTEMPTS = 256  # q0 draws per run before a start outside the zone is given up
+_ATTEMPT_BLOCK = 32       # q0 redraws drawn at once for every run of a batch
+
+
+def _arr(x, what):
+    try:
+        a = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise UncertaintyError(f"{what} must be a real number or array, got {x!r}") from exc
+    if not np.all(np.isfinite(a)):
+        raise UncertaintyError(f"{what} must be finite, got {x!r}")
+    return a
+
+
+@dataclasses.dataclass(frozen=True)
+class Uniform:
+    """Uniform: ``nominal (1 + percent/100 · u)``, ``u ~ U[-1, 1]`` (``Uniform(20)`` is ±20 %),
+    or, with ``low``/``high`` instead, ``U[low, high]`` in the field's units."""
+
+    percent: object = None
+    low: object = None
+    high: object = None
+
+    def check(self, what):
+        if (self.percent is None) == (self.low is None and self.high is None):
+            raise UncertaintyError(f"{what}: Uniform takes either percent or low and high")
+        if self.percent is not None:
+            if np.any(_arr(self.percent, f"{what}: Uniform percent") < 0):
+                raise UncertaintyError(f"{what}: Uniform percent must be >= 0, "
+                                       f"got {self.percent!r}")
+            return
+        if self.low is None or self.high is None:
+            raise UncertaintyError(f"{what}: Uniform needs both low and high")
+        if np.any(_arr(self.low, f"{what}: low") > _arr(self.high, f"{what}: high")):
+            raise UncertaintyError(f"{what}: Uniform low must be <= high, got low={self.low!r},"
+                                   f" high={self.high!r}")
+
+    standard = "uniform"
+
+    def transform(self, u, nominal):
+        """From ``u ~ U[-1, 1]`` (float64 NumPy, field shape) to the field's value."""
+        if self.percent is not None:
+            return nominal * (1.0 + np.asarray(self.percent) / 100.0 * u)
+        lo, hi = np.asarray(self.low), np.asarray(self.high)
+        return 0.5 * (lo + hi) + 0.5 * (hi - lo) * u
+
+
+@dataclasses.dataclass(frozen=True)
+class Normal:
+    """Normal: ``mean + std · n``, ``n ~ N(0, 1)``; ``mean`` defaults to the nominal value;
+    ``std`` (>= 0) is in the field's units."""
+
+    std: object
+    mean: object = None
+
+    def check(self, what):
+        if np.any(_arr(self.std, f"{what}: Normal std") < 0):
+            raise UncertaintyError(f"{what}: Normal std must be >= 0, got {self.std!r}")
+        if self.mean is not None:
+            _arr(self.mean, f"{what}: Normal mean")
+
+    standard = "normal"
+
+    def transform(self, n, nominal):
+        mean = nominal if self.mean is None else np.asarray(self.mean)
+        return mean + np.asarray(self.std) * n
+
+
+@dataclasses.dataclass(frozen=True)
+class LogNormal:
+    """Log-normal: ``nominal · exp(sigma · n)``, ``n ~ N(0, 1)``; the median is the nominal
+    value and the sign is kept (the natural choice for masses, lengths and depths)."""
+
+    sigma: object
+
+    def check(self, what):
+        if np.any(_arr(self.sigma, f"{what}: LogNormal sigma") < 0):
+            raise UncertaintyError(f"{what}: LogNormal sigma must be >= 0, got {self.sigma!r}")
+
+    standard = "normal"
+
+    def transform(self, n, nominal):
+        return nominal * np.exp(np.asarray(self.sigma) * n)
+
+
+@dataclasses.dataclass(frozen=True)
+class Fixed:
+    """The same ``value`` in every run (overrides the nominal value; set exactly, in
+    float64, without drawing)."""
+
+    value: object
+
+    def check(self, what):
+        _arr(self.value, f"{what}: Fixed value")
+
+
+
+DISTRIBUTIONS = (Uniform, Normal, LogNormal, Fixed)
+
+
+def field_names(sc: Scenario):
+    """Dotted names of every array leaf of a scenario (``"plant.m1"``, ``"q0"``, …)."""
+    return [name for name, _ in _field_values(sc)]
+
+
+def get_field(sc: Scenario, name: str):
+    """The value of the dotted field ``name`` of ``sc``."""
+    obj = sc
+    for part in name.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def set_field(sc: Scenario, name: str, value) -> Scenario:
+    """A copy of ``sc`` with the dotted field ``name`` replaced by ``value``."""
+    head, _, rest = name.partition(".")
+    if not rest:
+        return sc.replace(**{head: value})
+    return sc.replace(**{head: set_field(getattr(sc, head), rest, value)})
+
+
+def _seed_key(key):
+    """A typed-or-raw PRNG key from a key or an integer seed."""
+    if isinstance(key, (int, np.integer)):
+        return jax.random.PRNGKey(int(key))
+    return key
+
+
+@dataclasses.dataclass(frozen=True)
+class UncertaintyModel:
+    """Distributions over scenario fields: ``{dotted name: Uniform | Normal | LogNormal |
+    Fixed}``. Checked on construction (unknown names, negative spreads, bad bounds).
+
+    ``start_margin`` (m, optional): keep every start outside the obstacle's r-zone by at
+    least this much, redrawing ``q0`` (module docstring); needs a random ``q0``
+    distribution.
+
+    ``design``: ``"random"`` (independent keyed draws, the default), ``"lhs"`` (Latin
+    hypercube) or ``"sobol"`` (scrambled Sobol'); the last two need ``n_design``, the number
+    of runs of the study (run indices must lie below it; module docstring).
+    """
+
+    dists: Mapping[str, object]
+    start_margin: float | None = None
+    design: str = "random"
+    n_design: int | None = None
+
+    def __post_init__(self):
+        known = set(field_names(Scenario()))
+        for name, d in self.dists.items():
+            if name not in known:
+                raise UncertaintyError(
+                    f"unknown scenario field {name!r} in the uncertainty model; valid names "
+                    f"include {', '.join(COMMON_FIELDS)} (any array leaf of Scenario)")
+            if not isinstance(d, DISTRIBUTIONS):
+                raise UncertaintyError(f"{name}: expected one of Uniform, Normal, LogNormal, "
+                                       f"Fixed, got {d!r}")
+            d.check(name)
+        m = self.start_margin
+        if m is not None:
+            if isinstance(m, bool) or not isinstance(m, (int, float)) or not (
+                    math.isfinite(m) and m >= 0):
+                raise UncertaintyError(f"start_margin must be a finite number >= 0 (m) or "
+                                       f"None, got {m!r}")
+            if not isinstance(self.dists.get("q0"), (Uniform, Normal, LogNormal)):
+                raise UncertaintyError("start_margin redraws q0: the model needs a random q0 "
+                                       "distribution (Uniform, Normal or LogNormal)")
+        if self.design not in DESIGNS:
+            raise UncertaintyError(f"design must be one of {DESIGNS}, got {self.design!r}")
+        nd = self.n_design
+        if self.design == "random":
+            if nd is not None:
+                raise UncertaintyError("n_design is for design='lhs' or 'sobol' (random "
+                                       "sampling needs no study size)")
+        elif isinstance(nd, bool) or not isinstance(nd, (int, np.integer)) or not (
+                1 <= nd < 2**31):
+            raise UncertaintyError(f"design={self.design!r} needs n_design, the number of runs "
+                                   f"of the study (an integer in [1, 2**31)), got {nd!r}")
+
+    def dimensions(self):
+        """``[(name, component index)]``, one entry per dimension of a design: every scalar
+        component of every sampled (non-``Fixed``) field, fields sorted by name, components
+        in C order (``index`` is a tuple, ``()`` for a scalar field)."""
+        out = []
+        for name in sorted(k for k, d in self.dists.items() if not isinstance(d, Fixed)):
+            out.extend((name, ix) for ix in np.ndindex(*FIELD_SHAPES[name]))
+        return out
+
+    def dimension_labels(self):
+        """Names of the dimensions: ``"plant.m1"``, ``"q0[0]"``, ``"gains.K[0,1]"``."""
+        return [name + (f"[{','.join(map(str, ix))}]" if ix else "")
+                for name, ix in self.dimensions()]
+
+    def from_unit(self, base: Scenario, u, key=None) -> Scenario:
+        """Scenarios from points ``u`` (n, D) of the unit hypercube (columns in the order of
+        :meth:`dimensions`): each column is mapped through its distribution (uniform: ``2u -
+        1``; normal, log-normal: ``ndtri(u)``; then the transform). ``Fixed`` fields are set,
+        unsampled leaves are copies of ``base``. NumPy leaves with a leading axis ``n``.
+
+        Start conditioning only with ``key`` (and the model's ``start_margin``): a point whose
+        start lies too near the obstacle redraws ``q0`` as :meth:`sample` does, the redraws
+        keyed by ``key`` and a 31-bit hash of the point's own ``q0`` uniforms (instead of a
+        run index), so the scenario is a deterministic function of the point: points with the
+        same ``q0`` uniforms and the same other values give the same run."""
+        self.check_shapes(base)
+        u = np.asarray(u, np.float64)
+        dims = self.dimensions()
+        if u.ndim != 2 or u.shape[1] != len(dims):
+            raise UncertaintyError(f"unit-hypercube points must have shape (n, {len(dims)}) "
+                                   f"(one column per dimension), got {u.shape}")
+        if not np.all((u >= 0) & (u <= 1)):
+            raise UncertaintyError("unit-hypercube points must lie in [0, 1]")
+        n = u.shape[0]
+        batch = broadcast(base, n)
+        col = 0
+        for k in sorted(self.dists):
+            d, shape = self.dists[k], np.shape(get_field(base, k))
+            if isinstance(d, Fixed):
+                v = np.broadcast_to(np.asarray(d.value, np.float64), (n, *shape)).copy()
+            else:
+                size = int(np.prod(shape, dtype=np.int64))
+                std = _unit_to_standard(u[:, col:col + size].reshape(n, *shape), d.standard)
+                col += size
+                v = d.transform(std, np.asarray(get_field(base, k), np.float64))
+            batch = set_field(batch, k, v)
+        if key is not None and self.start_margin is not None:
+            cols = [j for j, (name, _) in enumerate(dims) if name == "q0"]
+            ids = np.array([zlib.crc32(np.ascontiguousarray(r).tobytes()) & 0x7FFFFFFF
+                            for r in u[:, cols]], np.int64)
+            batch = self._start_outside_zone(batch, base, _seed_key(key), ids)
+        return batch
+
+    def design_points(self, key, indices=None):
+        """Rows ``indices`` (default: all) of the design (``(n_design, D)`` points of the
+        unit hypercube) generated from ``key`` (a PRNG key or an integer seed); ``"lhs"`` or
+        ``"sobol"`` only."""
+        if self.design == "random":
+            raise UncertaintyError("design='random' has no design matrix (keyed draws)")
+        pts = _design(self.design, int(self.n_design), len(self.dimensions()),
+                      _key_entropy(_seed_key(key)))
+        return pts if indices is None else pts[np.asarray(indices, np.int64)]
+
+    def check_shapes(self, base: Scenario):
+        """Raise if a distribution's parameters do not broadcast to their field's shape."""
+        for name, d in self.dists.items():
+            shape = np.shape(get_field(base, name))
+            for f in dataclasses.fields(d):
+                p = getattr(d, f.name)
+                if p is not None and np.broadcast_shapes(np.shape(p), shape) != shape:
+                    raise UncertaintyError(f"{name}: {type(d).__name__} {f.name} of shape "
+                                           f"{np.shape(p)} does not fit the field shape {shape}")
+
+    def sample(self, base: Scenario, key, indices) -> Scenario:
+        """Scenarios for runs ``indices`` (int array (n,)): every array leaf gets a leading
+        axis ``n`` (NumPy arrays; unsampled leaves are copies of ``base``). Run ``i`` draws
+        from ``fold_in(key, i)``; ``key`` may be an integer seed."""
+        self.check_shapes(base)
+        indices = np.asarray(indices, dtype=np.int64).reshape(-1)
+        if indices.size and (indices.min() < 0 or indices.max() >= 2**31):
+            raise UncertaintyError("run indices must lie in [0, 2**31)")
+        n = indices.size
+        if self.design != "random" and indices.size and indices.max() >= self.n_design:
+            raise UncertaintyError(f"run index {int(indices.max())} is outside the design of "
+                                   f"n_design={self.n_design} runs")
+        batch = broadcast(base, n)
+        if not self.dists or n == 0:
+            return batch
+        key = _seed_key(key)
+        if self.design != "random":
+            batch = self.from_unit(base, self.design_points(key, indices))
+            if self.start_margin is not None:
+                batch = self._start_outside_zone(batch, base, key, indices)
+            return batch
+        names = sorted(k for k, d in self.dists.items() if not isinstance(d, Fixed))
+        shapes = {k: np.shape(get_field(base, k)) for k in self.dists}
+        std = (_sampler(tuple((k, self.dists[k].standard, shapes[k]) for k in names))(
+            key, indices.astype(np.uint32)) if names else {})
+        for k, d in self.dists.items():
+            if isinstance(d, Fixed):
+                v = np.broadcast_to(np.asarray(d.value, np.float64), (n, *shapes[k])).copy()
+            else:
+                v = d.transform(np.asarray(std[k], np.float64),
+                                np.asarray(get_field(base, k), np.float64))
+            batch = set_field(batch, k, v)
+        if self.start_margin is not None:
+            batch = self._start_outside_zone(batch, base, key, indices)
+        return batch
+
+    def _start_outside_zone(self, batch, base, key, indices):
+        """Redraw ``q0`` of the runs that start too near the obstacle (module docstring)."""
+        d = self.dists["q0"]
+        limit = np.asarray(batch.obstacle.r, np.float64) + self.start_margin
+        bad = start_clearance(batch) < limit
+        q0 = np.array(batch.q0)
+        nominal = np.asarray(base.q0, np.float64)
+        redraw = _redraw_sampler(d.standard, np.shape(nominal), _ATTEMPT_BLOCK)
+        first = 1
+        while bad.any():
+            if first > MAX_START_ATTEMPTS:
+                run = int(indices[np.flatnonzero(bad)[0]])
+                raise UncertaintyError(
+                    f"run {run}: no q0 draw in {MAX_START_ATTEMPTS} attempts starts at least "
+                    f"{self.start_margin} m outside the obstacle's r-zone; lower the q0 or "
+                    f"obstacle spread or start_margin")
+            std = np.asarray(redraw(key, indices.astype(np.uint32), np.uint32(first)),
+                             np.float64)                              # (n, attempts, 2)
+            cand = d.transform(std, nominal)
+            trial = batch.replace(q0=cand.transpose(1, 0, 2))         # (attempts, n, 2)
+            ok = (start_clearance(trial) >= limit).T & bad[:, None]   # (n, attempts)
+            hit = ok.any(1)
+            j = np.argmax(ok, 1)
+            rows = np.flatnonzero(hit)
+            q0[rows] = cand[rows, j[rows]]
+            bad &= ~hit
+            first += _ATTEMPT_BLOCK
+        return batch.replace(q0=q0)
+
+    def describe(self):
+        """A JSON-able description (for configs and resume checks)."""
+        out = {k: {"dist": type(d).__name__, **{f.name: _jsonable(getattr(d, f.name))
+                                                for f in dataclasses.fields(d)}}
+               for k, d in sorted(self.dists.items())}
+        if self.start_margin is not None:
+            out["start_outside_zone"] = {"margin_m": float(self.start_margin), "redraws": "q0",
+                                         "max_attempts": MAX_START_ATTEMPTS}
+        if self.design != "random":
+            out["design"] = {"kind": self.design, "n_design": int(self.n_design),
+                             "dimensions": self.dimension_labels(),
+                             "generator": ("scipy.stats.qmc.LatinHypercube" if self.design ==
+                                           "lhs" else "scipy.stats.qmc.Sobol(scramble=True)")}
+        return out
+
+
+_U_EPS = 2.0**-53  # normal quantiles of design points are taken on [eps, 1 - eps]
+
+
+def _unit_to_standard(u, kind):
+    """Uniforms on [0, 1] to the standard draws of :meth:`UncertaintyModel.sample`."""
+    if kind == "uniform":
+        return 2.0 * u - 1.0
+    from scipy.special import ndtri
+
+    return ndtri(np.clip(u, _U_EPS, 1.0 - _U_EPS))
+
+
+def _key_entropy(key):
+    """The key data of a PRNG key as a tuple of ints (the entropy of a design's generator)."""
+    if jax.dtypes.issubdtype(getattr(key, "dtype", None), jax.dtypes.prng_key):
+        key = jax.random.key_data(key)
+    return tuple(int(v) for v in np.asarray(key, np.uint32).ravel())
+
+
+def qmc_rng_kwarg(rng):
+    """``{"rng": rng}`` or, for SciPy < 1.15, ``{"seed": rng}`` (the keyword of the qmc
+    engines and of ``scipy.stats.sobol_indices`` was renamed)."""
+    import inspect
+
+    from scipy.stats import qmc
+
+    return {"rng" if "rng" in inspect.signature(qmc.Sobol).parameters else "seed": rng}
+
+
+@functools.lru_cache(maxsize=8)
+def _design(kind, n, d, entropy):
+    """The ``(n, d)`` design of a study (cached: built once, whatever the chunking)."""
+    from scipy.stats import qmc
+
+    rng = np.random.default_rng(np.random.SeedSequence(entropy))
+    if d == 0:
+        pts = np.zeros((n, 0))
+    elif kind == "lhs":
+        pts = qmc.LatinHypercube(d=d, scramble=True, **qmc_rng_kwarg(rng)).random(n)
+    else:  # a prefix of the 2**m points: balanced when n is a power of two
+        m = max(0, int(math.ceil(math.log2(n))))
+        pts = qmc.Sobol(d=d, scramble=True, **qmc_rng_kwarg(rng)).random_base2(m)[:n]
+    pts = np.ascontiguousarray(pts, np.float64)
+    pts.setflags(write=False)
+    return pts
+
+
+def _crc(name):
+    return zlib.crc32(name.encode()) & 0x7FFFFFFF
+
+
+@functools.lru_cache(maxsize=None)
+def _sampler(spec):
+    """``(key, indices (n,)) -> {name: (n, *shape)}`` standard float32 draws (``U[-1, 1]`` or
+    ``N(0, 1)``) for ``spec = ((name, "uniform" | "normal", shape), ...)``: one jitted vmap
+    over run indices, cached per spec. The draws do not depend on ``jax_enable_x64``; the
+    transform to field values is done afterwards in float64 NumPy."""
+    def one(key, i):
+        k_run = jax.random.fold_in(key, i)
+        return {name: _standard(jax.random.fold_in(k_run, _crc(name)), kind, shape)
+                for name, kind, shape in spec}
+
+    return jax.jit(jax.vmap(one, in_axes=(None, 0)))
+
+
+def _standard(key, kind, shape):
+    return (jax.random.uniform(key, shape, jnp.float32, -1.0, 1.0) if kind == "uniform"
+            else jax.random.normal(key, shape, jnp.float32))
+
+
+@functools.lru_cache(maxsize=None)
+def _redraw_sampler(kind, shape, n_attempts):
+    """``(key, indices (n,), first) -> (n, n_attempts, *shape)``: the ``q0`` redraws
+    ``a = first, …, first + n_attempts - 1`` of each run, from ``fold_in(k_q0, a)``."""
+    def one(key, i, first):
+        k = jax.random.fold_in(jax.random.fold_in(key, i), _crc("q0"))
+        return jax.vmap(lambda a: _standard(jax.random.fold_in(k, a), kind, shape))(
+            first + jnp.arange(n_attempts, dtype=jnp.uint32))
+
+    return jax.jit(jax.vmap(one, in_axes=(None, 0, None)))
