@@ -1,7 +1,19 @@
-"""Atomic result files and the run facts written beside them."""
+"""Atomic result files, the output folder's checks and lock, and the run facts written
+beside them.
+
+An output folder (``--out``, ``run_study(out_dir=...)``) is checked before any work
+(:func:`check_out_dir`: a folder of its own, creatable, writable) and locked while a command
+writes to it (:func:`lock_folder`): an exclusive ``fcntl.flock`` on ``OUT/.jaxvs-lock``,
+which names its holder (pid, host, start time, command). The kernel drops the lock when its
+process ends, however it ends; a holder that ended without clearing the file (a crash, a
+kill) leaves a stale lock, which is reported, never silently broken (docs/bad_inputs.md).
+"""
 
 from __future__ import annotations
 
+import atexit
+import contextlib
+import fcntl
 import json
 import os
 import platform
@@ -9,6 +21,7 @@ import socket
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -49,12 +62,48 @@ def _jsonable(obj):
     return obj
 
 
-def check_out_dir(out, what="--out") -> Path:
+# What a jaxvs command writes into its output folder: a folder holding anything else (the
+# current directory of a project, a home folder) is refused, so that results never mix with
+# other files. A folder that holds the lock file was an output folder before.
+LOCK_NAME = ".jaxvs-lock"
+OUTPUT_SUFFIXES = (".json", ".csv", ".npz", ".png")
+OUTPUT_FOLDERS = ("chunks",)
+
+
+def _foreign(path, depth=1):
+    """The entries of the folder ``path`` that no jaxvs command writes (sorted names; a
+    sub-folder counts as jaxvs's if its own entries do, ``depth`` levels down)."""
+    if (path / LOCK_NAME).exists():
+        return []
+    bad = []
+    for entry in sorted(path.iterdir()):
+        name = entry.name
+        if entry.is_dir() and not entry.is_symlink():
+            if name in OUTPUT_FOLDERS or (depth > 0 and not _foreign(entry, depth - 1)):
+                continue
+        elif entry.is_file() and (name.endswith(OUTPUT_SUFFIXES) or (
+                name.startswith(".") and name.endswith(".tmp"))):  # left by an atomic write
+            continue
+        bad.append(name + ("/" if entry.is_dir() else ""))
+    return bad
+
+
+def check_out_dir(out, what="--out", *, own=True) -> Path:
     """Make sure ``out`` is (or can be made) a writable folder: create it, then create and
-    remove a temporary file in it. Raises :class:`~jaxvs.errors.StudyError` naming ``what``
+    remove a temporary file in it. With ``own`` (an output folder of its own: results,
+    chunks) it must be new, empty or hold only what jaxvs writes (``.json``, ``.csv``,
+    ``.npz``, ``.png`` files, ``chunks/``, study sub-folders, or the lock file of an earlier
+    command), never an empty path. Raises :class:`~jaxvs.errors.StudyError` naming ``what``
     (the option or argument) and the reason; returns the path."""
     from .errors import StudyError
 
+    if isinstance(out, bytes) or not isinstance(out, (str, os.PathLike)):
+        raise StudyError(f"{what} must be a folder path (str or pathlib.Path), got "
+                         f"{type(out).__name__} {out!r}")
+    if not str(os.fspath(out)).strip():
+        raise StudyError(f"{what} {os.fspath(out)!r}: an empty path; give the folder for the "
+                         f"results (an empty path would write them into the current "
+                         f"directory)")
     path = Path(out)
     if path.exists() and not path.is_dir():
         raise StudyError(f"{what} {out}: exists and is not a folder")
@@ -70,7 +119,154 @@ def check_out_dir(out, what="--out") -> Path:
     except OSError as exc:
         raise StudyError(f"{what} {out}: the folder is not writable "
                          f"({exc.strerror or exc})") from exc
+    if own:
+        try:
+            bad = _foreign(path)
+        except OSError as exc:
+            raise StudyError(f"{what} {out}: cannot list the folder "
+                             f"({exc.strerror or exc})") from exc
+        if bad:
+            here = " (the current directory)" if path.resolve() == Path.cwd() else ""
+            shown = ", ".join(bad[:5]) + (f", ... ({len(bad)} entries)" if len(bad) > 5 else "")
+            raise StudyError(f"{what} {out}{here}: holds files that no jaxvs command writes "
+                             f"({shown}); results go into a folder of their own: give a new "
+                             f"or empty folder")
     return path
+
+
+# --- the folder lock --------------------------------------------------------------------------
+
+_HELD = {}  # real path of a locked folder -> [file descriptor, count]
+
+
+def _holder(fd):
+    """The holder record of a lock file (``{}`` when empty or unreadable)."""
+    try:
+        raw = os.pread(fd, 4096, 0)
+        rec = json.loads(raw.decode()) if raw.strip() else {}
+    except (OSError, ValueError):
+        return {}
+    return rec if isinstance(rec, dict) else {}
+
+
+def _describe(rec):
+    cmd = f", command {rec['command']}" if rec.get("command") else ""
+    return (f"pid {rec.get('pid', '?')} on host {rec.get('host', '?')}, started "
+            f"{rec.get('started', '?')}{cmd}")
+
+
+def _pid_alive(pid):
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, ValueError, TypeError, OverflowError):
+        return True  # exists (another user's), or not a pid we can check
+    return True
+
+
+def _acquire(folder, what, take_over):
+    from .errors import StudyError, StudyWarning
+
+    path = Path(folder) / LOCK_NAME
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+    except OSError as exc:
+        raise StudyError(f"{what} {folder}: cannot create the lock file {LOCK_NAME} "
+                         f"({exc.strerror or exc})") from exc
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            rec = {}
+            for _ in range(20):  # a holder that has just locked writes its record at once
+                rec = _holder(fd)
+                if rec:
+                    break
+                time.sleep(0.05)
+            who = _describe(rec) if rec else "a process that is just starting"
+            raise StudyError(f"{what} {folder}: another command is writing to this folder "
+                             f"({who}); wait for it to end, or give another {what}") from None
+        except OSError as exc:
+            raise StudyError(f"{what} {folder}: cannot lock the folder (its file system "
+                             f"does not support file locks: {exc.strerror or exc})") from exc
+        old = _holder(fd)
+        if old:  # no process holds the lock, yet a holder did not clear it: it crashed
+            same = old.get("host") == socket.gethostname()
+            gone = ("that process no longer runs" if same and not _pid_alive(old.get("pid"))
+                    else "no process holds its lock now")
+            msg = (f"{what} {folder}: a command ({_describe(old)}) ended without releasing "
+                   f"the folder's lock ({gone}: it crashed or was killed)")
+            if not take_over:
+                raise StudyError(f"{msg}; what it finished is kept: rerun with --resume "
+                                 f"(resume=True), which checks every chunk file and "
+                                 f"continues, or with --overwrite (overwrite=True) to start "
+                                 f"over")
+            warnings.warn(f"{msg}; taking the lock over", StudyWarning, stacklevel=4)
+        rec = {"pid": os.getpid(), "host": socket.gethostname(),
+               "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+               "command": " ".join(sys.argv)[:500]}
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, (json.dumps(rec) + "\n").encode(), 0)
+        os.fsync(fd)
+    except BaseException:
+        os.close(fd)  # also drops the flock
+        raise
+    return fd
+
+
+def _release(key):
+    fd, count = _HELD[key]
+    if count > 1:
+        _HELD[key][1] -= 1
+        return
+    del _HELD[key]
+    try:
+        os.ftruncate(fd, 0)  # a cleared file: the next holder sees a clean release
+    finally:
+        os.close(fd)
+
+
+def acquire_lock(folder, what="--out", *, take_over=False):
+    """Lock the output folder ``folder`` (exclusive, for this process; re-entrant): returns
+    the key to :func:`release_lock`. A folder locked by another process raises
+    :class:`~jaxvs.errors.StudyError` naming the holder (pid, host, start time, command). A
+    stale lock (its holder ended without releasing it: a crash or a kill) raises, saying
+    how to go on, unless ``take_over`` (a resume or an overwrite: then a
+    :class:`~jaxvs.errors.StudyWarning` names the old holder)."""
+    key = os.path.realpath(folder)
+    if key in _HELD:
+        _HELD[key][1] += 1
+    else:
+        _HELD[key] = [_acquire(folder, what, take_over), 1]
+    return key
+
+
+def release_lock(key):
+    """Release one :func:`acquire_lock` of this process (the last one clears the lock)."""
+    if key in _HELD:
+        _release(key)
+
+
+@contextlib.contextmanager
+def lock_folder(folder, what="--out", *, take_over=False):
+    """:func:`acquire_lock` for the block."""
+    key = acquire_lock(folder, what, take_over=take_over)
+    try:
+        yield Path(folder)
+    finally:
+        release_lock(key)
+
+
+@atexit.register
+def release_all_locks():
+    """Release every lock this process holds (at exit, and before a forced exit)."""
+    for key in list(_HELD):
+        _HELD[key][1] = 1
+        try:
+            _release(key)
+        except OSError:
+            pass
 
 
 def write_json(path, obj):

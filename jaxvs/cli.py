@@ -9,9 +9,7 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -22,23 +20,25 @@ class UsageError(Exception):
 
 
 def _check_out_dir(out) -> Path:
-    """Make sure ``out`` is (or can be made) a writable folder: create it, create and remove
-    a temporary file in it. Raises :class:`UsageError` naming ``--out``."""
-    path = Path(out)
-    if path.exists() and not path.is_dir():
-        raise UsageError(f"--out {out}: exists and is not a folder")
+    """Make sure ``out`` is (or can be made) a writable folder of its own
+    (:func:`jaxvs._io.check_out_dir`: not an empty path, nor a folder holding other files),
+    and lock it until the command ends (:func:`jaxvs._io.acquire_lock`; a stale lock left by
+    a crashed run is taken over with a warning). Raises :class:`UsageError` naming
+    ``--out``."""
+    import warnings
+
+    from ._io import acquire_lock, check_out_dir
+    from .errors import StudyError, StudyWarning
+
     try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UsageError(f"--out {out}: cannot create the folder ({exc.strerror or exc})") \
-            from exc
-    try:
-        fd, tmp = tempfile.mkstemp(dir=path, prefix=".jaxvs-write-check-")
-        os.close(fd)
-        os.unlink(tmp)
-    except OSError as exc:
-        raise UsageError(f"--out {out}: the folder is not writable ({exc.strerror or exc})") \
-            from exc
+        path = check_out_dir(out, "--out")
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", StudyWarning)
+            acquire_lock(path, "--out", take_over=True)
+    except StudyError as exc:
+        raise UsageError(str(exc)) from exc
+    for w in caught:
+        print(f"jaxvs: warning: {w.message}", file=sys.stderr)
     return path
 
 
@@ -190,7 +190,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "trajectory.npz into --out. Exit 0 ok, 1 the run diverged (results are "
                     "still written), 2 bad input (nothing simulated).")
     p.add_argument("--out", default="out/paper",
-                   help="output folder, created if needed; must be writable (default out/paper)")
+                   help="output folder of its own (new, empty or an earlier run's), created if "
+                        "needed; must be writable; locked while the command runs (default "
+                        "out/paper)")
     p.add_argument("--dtype", default="float64", choices=("float32", "float64"),
                    help="floating-point precision (default float64)")
     p.add_argument("--duration", type=float, default=20.0,

@@ -28,3 +28,8 @@ class TuningError(JaxvsError):
 class TheoryError(JaxvsError):
     """A scenario outside the Section 5 argument (not the adaptive controller, ``Gamma`` not
     symmetric positive definite, image noise), or bad arguments to the theory checks."""
+
+
+class StudyWarning(UserWarning):
+    """Something a study did on its own and says: a chunk file set aside and recomputed, a
+    stale lock of its output folder taken over."""

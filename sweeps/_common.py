@@ -67,7 +67,8 @@ seed = integer(0, SEED_MAX)
 
 def add_common_args(p: argparse.ArgumentParser, default_out: str, default_chunk: int):
     p.add_argument("--out", default=default_out,
-                   help="output folder, created if needed; must be writable "
+                   help="output folder of its own (new, empty or an earlier run's), created "
+                        "if needed; must be writable; locked while the command runs "
                         "(default: %(default)s)")
     p.add_argument("--seed", type=seed, default=0,
                    help=f"PRNG seed of the study, 0 to {SEED_MAX} (default: %(default)s)")
@@ -205,15 +206,37 @@ def _format_study_warnings():
 
 
 def prepare_out(args):
-    """Check ``--out`` (a folder, created if needed, writable) on process 0 and tell every
-    process; raises ``StudyError`` (exit 2 under :func:`script_errors`)."""
+    """Check ``--out`` (a folder of its own, created if needed, writable) and lock it until
+    the script ends (a second command writing to it is refused, naming this one) on process
+    0, and tell every process; raises ``StudyError`` (exit 2 under :func:`script_errors`).
+    A stale lock (a crashed command's) is taken over with ``--resume`` or ``--overwrite``
+    and refused otherwise, saying so."""
     from pathlib import Path
 
-    from jaxvs._io import check_out_dir
+    from jaxvs._io import acquire_lock, check_out_dir
     from jaxvs.studies import on_main
 
-    on_main(lambda: (str(check_out_dir(args.out, "--out")), {}))
+    take_over = bool(getattr(args, "resume", False) or getattr(args, "overwrite", False))
+
+    def check():
+        out = check_out_dir(args.out, "--out")
+        acquire_lock(out, "--out", take_over=take_over)
+        return str(out), {}
+
+    on_main(check)
     return Path(args.out)
+
+
+def own_out(args, what="--out"):
+    """For a script of one process without resumable state: check ``--out`` (as
+    :func:`prepare_out`) and lock it until the script ends (a stale lock is taken over with
+    a warning: there is nothing to resume)."""
+    from jaxvs._io import acquire_lock, check_out_dir
+
+    _format_study_warnings()
+    out = check_out_dir(getattr(args, what.lstrip("-").replace("-", "_")), what)
+    acquire_lock(out, what, take_over=True)
+    return out
 
 
 def scenario(args):

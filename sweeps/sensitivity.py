@@ -59,7 +59,8 @@ def build_parser():
                                 epilog=__doc__.split("\n\n", 1)[1],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="results/sensitivity",
-                   help="output folder, created if needed; must be writable "
+                   help="output folder of its own (new, empty or an earlier run's), created "
+                        "if needed; must be writable; locked while the command runs "
                         "(default: %(default)s)")
     p.add_argument("--seed", type=seed, default=0,
                    help=f"seed of the Sobol' design, the bootstrap, the Monte Carlo sample and "

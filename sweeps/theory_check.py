@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import SEED_MAX, fail, integer, number, seed  # noqa: E402
+from _common import SEED_MAX, fail, integer, number, own_out, seed  # noqa: E402
 
 DT = 1e-3
 K_VALUES = (50.0, 100.0, 200.0, 400.0)          # N m s/rad, K = k I (paper: 100)
@@ -49,7 +49,8 @@ def build_parser():
                                 epilog=__doc__.split("\n\n", 1)[1],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="results/theory_check",
-                   help="output folder, created if needed; must be writable "
+                   help="output folder of its own (new, empty or an earlier run's), created "
+                        "if needed; must be writable; locked while the command runs "
                         "(default: %(default)s)")
     p.add_argument("--seed", type=seed, default=0,
                    help=f"PRNG seed of the plant sample, 0 to {SEED_MAX} (default: %(default)s)")
@@ -82,11 +83,10 @@ def parse(argv=None):
 
 def check_out(a):
     """The output folder (created, writable), before anything is simulated."""
-    from jaxvs._io import check_out_dir
     from jaxvs.errors import StudyError
 
     try:
-        return check_out_dir(a.out, "--out")
+        return own_out(a)
     except StudyError as exc:
         fail(str(exc))
 

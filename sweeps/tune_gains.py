@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import fail, integer, nonnegative, number, positive  # noqa: E402
+from _common import fail, integer, nonnegative, number, own_out, positive  # noqa: E402
 
 SEED_MAX = 2**31 - 1
 
@@ -39,8 +39,9 @@ def build_parser():
     p = argparse.ArgumentParser(prog="tune_gains.py", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     seed = integer(0, SEED_MAX)
-    p.add_argument("--out", type=Path, default=Path("results/tune_gains"),
-                   help="output folder, created if needed; must be writable "
+    p.add_argument("--out", default="results/tune_gains",
+                   help="output folder of its own (new, empty or an earlier run's), created "
+                        "if needed; must be writable; locked while the command runs "
                         "(default: %(default)s)")
     p.add_argument("--seed", type=seed, default=0,
                    help="seed of the training plants (default: %(default)s)")
@@ -92,7 +93,7 @@ def build_parser():
     p.add_argument("--plot-duration", type=positive, default=20.0,
                    help="seconds of the nominal before/after simulation, a whole number of "
                         "1 ms steps (default: %(default)g)")
-    p.add_argument("--docs", type=Path, default=None, help="also save the plots here")
+    p.add_argument("--docs", default=None, help="also save the plots here")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -120,9 +121,9 @@ def prepare(args):
     from jaxvs.tuning import Objective, parametrize, plant_batch
     from jaxvs.tuning.objective import tuning_batch
 
-    check_out_dir(args.out, "--out")
-    if args.docs is not None:
-        check_out_dir(args.docs, "--docs")
+    args.out = own_out(args)
+    if args.docs is not None:  # a folder of figures beside others (the README's docs/)
+        args.docs = check_out_dir(args.docs, "--docs", own=False)
     base = paper_scenario()
     for opt, v in (("--horizon", args.horizon), ("--plot-duration", args.plot_duration)):
         try:

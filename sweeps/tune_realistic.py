@@ -39,7 +39,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import SEED_MAX, integer, nonnegative, number, positive, seed  # noqa: E402
+from _common import (SEED_MAX, integer, nonnegative, number, own_out, positive,  # noqa: E402
+                     seed)
 
 DIAGNOSES = ("realistic (reference)", "camera every tick (1 kHz, latency 20 ms)",
              "latency 0 (50 Hz)", "no pixel noise, no quantisation", "no torque limits",
@@ -61,8 +62,9 @@ def build_parser():
     p = argparse.ArgumentParser(prog="tune_realistic.py", description=__doc__.split("\n\n")[0],
                                 epilog=__doc__.split("\n\n", 1)[1],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", type=Path, default=Path("results/tune_realistic"),
-                   help="output folder, created if needed; must be writable "
+    p.add_argument("--out", default="results/tune_realistic",
+                   help="output folder of its own (new, empty or an earlier run's), created "
+                        "if needed; must be writable; locked while the command runs "
                         "(default: %(default)s)")
     p.add_argument("--seed", type=seed, default=0,
                    help=f"seed of the training plants, 0 to {SEED_MAX}; their noise uses seed "
@@ -289,7 +291,7 @@ def main(argv=None):
     from tqdm.auto import tqdm
 
     import jaxvs
-    from jaxvs._io import check_out_dir, run_info, savefig, write_json, write_text
+    from jaxvs._io import run_info, savefig, write_json, write_text
     from jaxvs.batching import concat, take
     from jaxvs.errors import TuningError
     from jaxvs.studies import simulate_runs
@@ -299,7 +301,7 @@ def main(argv=None):
     # Everything is checked before anything compiles: the stage and evaluation scenarios,
     # the parametrisation (bounds, starting values) and the objectives.
     try:
-        check_out_dir(args.out, "--out")
+        args.out = own_out(args)
         base = jaxvs.realistic_scenario(dtype=args.dtype)
         for opt, hs in (("--horizons", args.horizon_list), ("--eval-duration",
                                                             [args.eval_duration])):

@@ -10,6 +10,9 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import re
+import socket
+import subprocess
 import sys
 import tempfile
 import warnings
@@ -62,7 +65,8 @@ def tripwire(monkeypatch):
 
 def _paths(tmp_path):
     """Placeholders of the cases: FILE a regular file, OUT a fresh folder, RO a folder that
-    cannot be written (a chmod 555 folder, or /sys when running as root)."""
+    cannot be written (a chmod 555 folder, or /sys when running as root), OTHER a folder
+    holding a file of its own."""
     f = tmp_path / "file"
     f.write_text("x")
     ro = tmp_path / "ro"
@@ -72,7 +76,11 @@ def _paths(tmp_path):
         ro = Path("/sys")
         if not ro.is_dir() or _writable(ro):
             ro = None
-    return {"FILE": str(f), "OUT": str(tmp_path / "out"), "RO": None if ro is None else str(ro)}
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "notes.txt").write_text("not a jaxvs file")
+    return {"FILE": str(f), "OUT": str(tmp_path / "out"), "RO": None if ro is None else str(ro),
+            "OTHER": str(other)}
 
 
 def _writable(folder):
@@ -162,6 +170,12 @@ CASES = [
      "error: --out FILE/sub: cannot create the folder (Not a directory)"),
     ("mc out read-only", "monte_carlo", ["--host-devices", "1", "--out", "RO"],
      "error: --out RO: the folder is not writable (Permission denied)"),
+    ("mc out empty", "monte_carlo", ["--host-devices", "1", "--out", ""],
+     "error: --out '': an empty path; give the folder for the results (an empty path "
+     "would write them into the current directory)"),
+    ("mc out holds other files", "monte_carlo", ["--host-devices", "1", "--out", "OTHER"],
+     "error: --out OTHER: holds files that no jaxvs command writes (notes.txt); results "
+     "go into a folder of their own: give a new or empty folder"),
     # gain grid
     ("grid unknown gain", "gain_grid", GG + ["--axis", "Kp=1,2"],
      "gain_grid.py: error: argument --axis: unknown gain name 'Kp'; valid: Lambda, K, Gamma, "
@@ -250,6 +264,12 @@ CASES = [
      "error: --out FILE/sub: cannot create the folder (Not a directory)"),
     ("tune out read-only", "tune_gains", ["--out", "RO"],
      "error: --out RO: the folder is not writable (Permission denied)"),
+    ("tune out empty", "tune_gains", ["--out", ""],
+     "error: --out '': an empty path; give the folder for the results (an empty path "
+     "would write them into the current directory)"),
+    ("tune out holds other files", "tune_gains", ["--out", "OTHER"],
+     "error: --out OTHER: holds files that no jaxvs command writes (notes.txt); results "
+     "go into a folder of their own: give a new or empty folder"),
     ("tune docs is a file", "tune_gains", TG + ["--docs", "FILE"],
      "error: --docs FILE: exists and is not a folder"),
     # the other sweep scripts: the shared option types and checks, --out before any study
@@ -292,6 +312,12 @@ CASES = [
      "at least 40 are needed (a late window of >= 10)"),
     ("theory out is a file", "theory_check", ["--out", "FILE"],
      "error: --out FILE: exists and is not a folder"),
+    ("theory out empty", "theory_check", ["--out", ""],
+     "error: --out '': an empty path; give the folder for the results (an empty path "
+     "would write them into the current directory)"),
+    ("theory out holds other files", "theory_check", ["--out", "OTHER"],
+     "error: --out OTHER: holds files that no jaxvs command writes (notes.txt); results "
+     "go into a folder of their own: give a new or empty folder"),
     ("sensitivity runs 3", "sensitivity", MC + ["--runs", "3"],
      "sensitivity.py: error: argument --runs: must be a power of two >= 2 (Sobol' balance), "
      "got 3"),
@@ -346,6 +372,12 @@ CASES = [
      "jaxvs: error: --out FILE: exists and is not a folder"),
     ("paper out read-only", "jaxvs", ["paper", "--out", "RO"],
      "jaxvs: error: --out RO: the folder is not writable (Permission denied)"),
+    ("paper out empty", "jaxvs", ["paper", "--out", ""],
+     "jaxvs: error: --out '': an empty path; give the folder for the results (an empty path "
+     "would write them into the current directory)"),
+    ("paper out holds other files", "jaxvs", ["paper", "--out", "OTHER"],
+     "jaxvs: error: --out OTHER: holds files that no jaxvs command writes (notes.txt); results "
+     "go into a folder of their own: give a new or empty folder"),
 ]
 
 
@@ -367,6 +399,52 @@ def test_bad_input_is_refused_before_simulating(case, tmp_path, capsys, tripwire
     assert err and err[-1] == sub(message)
     out = Path(paths["OUT"])
     assert not (out / "chunks").exists() and not (out / "summary.json").exists()
+
+
+@pytest.mark.parametrize("script", ["monte_carlo", "jaxvs"])
+def test_the_current_directory_with_other_files_is_refused(tmp_path, capsys, tripwire,
+                                                           monkeypatch, script):
+    paths = _paths(tmp_path)
+    monkeypatch.chdir(paths["OTHER"])
+    argv = ["paper", "--out", "."] if script == "jaxvs" else ["--host-devices", "1", "--out", "."]
+    assert _run(script, argv) == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        ("jaxvs: " if script == "jaxvs" else "") + "error: --out . (the current directory): "
+        "holds files that no jaxvs command writes (notes.txt); results go into a folder of "
+        "their own: give a new or empty folder")
+    assert sorted(p.name for p in Path(paths["OTHER"]).iterdir()) == ["notes.txt"]
+
+
+HOLD = ("import sys, time\n"
+        "from jaxvs._io import acquire_lock\n"
+        "acquire_lock(sys.argv[1])\n"
+        "print('locked', flush=True)\n"
+        "time.sleep(600)\n")
+
+
+@pytest.mark.parametrize("script", ["monte_carlo", "jaxvs"])
+def test_a_folder_another_command_writes_to_is_refused(tmp_path, capsys, tripwire, script):
+    """Two commands into one --out: the second is refused at once (exit 2), naming the
+    first (pid, host, start time, command), and writes nothing."""
+    out = tmp_path / "out"
+    out.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", HOLD, str(out)], cwd=ROOT,
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        argv = (["paper", "--out", str(out)] if script == "jaxvs"
+                else MC[:-1] + [str(out)])
+        assert _run(script, argv) == 2
+    finally:
+        holder.kill()
+        holder.wait()
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    prefix = "jaxvs: " if script == "jaxvs" else ""
+    assert re.fullmatch(rf"{prefix}error: --out {re.escape(str(out))}: another command is "
+                        rf"writing to this folder \(pid {holder.pid} on host "
+                        rf"{re.escape(socket.gethostname())}, started [\dT:Z-]+, command .*"
+                        rf"\); wait for it to end, or give another --out", err), err
+    assert sorted(p.name for p in out.iterdir()) == [".jaxvs-lock"]
 
 
 SMALL = ["--host-devices", "1", "--runs", "10", "--chunk", "5", "--duration", "0.05",

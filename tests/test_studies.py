@@ -9,6 +9,8 @@ run, which the report tests use) and small chunks, so they share few compiled ex
 
 import json
 import os
+import re
+import socket
 import subprocess
 import sys
 import textwrap
@@ -191,16 +193,207 @@ def test_corrupt_config_is_named_and_nothing_is_lost(tmp_path):
                             resume=True, progress=False)
 
 
-@pytest.mark.parametrize("kind", ["a file", "under a file"])
-def test_bad_out_dir_is_named_before_compiling(tmp_path, kind):
+@pytest.mark.parametrize("kind", ["a file", "under a file", "empty path", "other files",
+                                  "the current directory"])
+def test_bad_out_dir_is_named_before_compiling(tmp_path, kind, monkeypatch):
     traces = rollout.TRACE_COUNT[0]
     f = tmp_path / "f"
     f.write_text("x")
-    out = f if kind == "a file" else f / "sub"
-    msg = "exists and is not a folder" if kind == "a file" else "cannot create the folder"
-    with pytest.raises(studies.StudyError, match=f"out_dir {out}: {msg}"):
+    out, msg = {
+        "a file": (f, f"out_dir {f}: exists and is not a folder"),
+        "under a file": (f / "sub", f"out_dir {f / 'sub'}: cannot create the folder"),
+        "empty path": ("", "out_dir '': an empty path; give the folder for the results (an "
+                           "empty path would write them into the current directory)"),
+        "other files": (tmp_path, f"out_dir {tmp_path}: holds files that no jaxvs command "
+                                  f"writes (f); results go into a folder of their own"),
+        "the current directory": (".", "out_dir . (the current directory): holds files that "
+                                       "no jaxvs command writes (f)")}[kind]
+    monkeypatch.chdir(tmp_path if kind == "the current directory" else ROOT)
+    with pytest.raises(studies.StudyError, match=re.escape(msg)):
         studies.monte_carlo(base(), model(), N, seed=SEED, chunk=CHUNK, out_dir=out)
     assert rollout.TRACE_COUNT[0] == traces
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f"]  # nothing written
+
+
+def test_out_dir_of_an_earlier_study_is_accepted(tmp_path):
+    """A folder holding only what jaxvs writes (reports, figures, chunks, study folders) is
+    an output folder; so is any folder with the lock file of an earlier command."""
+    from jaxvs._io import LOCK_NAME, check_out_dir
+
+    old = tmp_path / "old"
+    (old / "chunks").mkdir(parents=True)
+    (old / "ideal" / "chunks").mkdir(parents=True)
+    for name in ("summary.json", "runs.csv", "monte_carlo_ecdf.png", "trajectories.npz",
+                 ".runs.csv.x1y2.tmp", "ideal/study_config.json"):
+        (old / name).write_text("")
+    assert check_out_dir(old, "out_dir") == old
+    (old / "notes.txt").write_text("mine")
+    with pytest.raises(studies.StudyError, match=r"holds files that no jaxvs command writes "
+                                                 r"\(notes\.txt\)"):
+        check_out_dir(old, "out_dir")
+    (old / LOCK_NAME).write_text("")
+    assert check_out_dir(old, "out_dir") == old
+
+
+HOLD = ("import sys, time\n"
+        "from jaxvs._io import acquire_lock\n"
+        "acquire_lock(sys.argv[1], 'out_dir')\n"
+        "print('locked', flush=True)\n"
+        "time.sleep(600)\n")
+
+
+def hold_lock(folder):
+    """A process holding the lock of ``folder`` (its pid once it holds it)."""
+    p = subprocess.Popen([sys.executable, "-c", HOLD, str(folder)], cwd=ROOT,
+                         stdout=subprocess.PIPE, text=True)
+    assert p.stdout.readline().strip() == "locked"
+    return p
+
+
+def test_a_second_writer_is_refused_and_a_stale_lock_is_reported(full, tmp_path):
+    """Two studies into one folder: the second is refused at once, naming the holder. The
+    holder killed (a crash): its lock is stale; a new study says so and how to go on, and a
+    resume takes the lock over with a warning and completes the study."""
+    out = tmp_path / "mc"
+    studies.monte_carlo(base(), model(), N, seed=SEED, chunk=CHUNK, out_dir=out,
+                        max_chunks=1, progress=False)
+    saved = (out / "chunks" / "chunk_000000.npz").read_bytes()
+    holder = hold_lock(out)
+    try:
+        with pytest.raises(studies.StudyError,
+                           match=rf"out_dir {re.escape(str(out))}: another command is writing "
+                                 rf"to this folder \(pid {holder.pid} on host "
+                                 rf"{re.escape(socket.gethostname())}, started "
+                                 rf"\d{{4}}-\d\d-\d\dT[\d:]+Z, command .*\); wait for it "
+                                 rf"to end, or give another out_dir"):
+            studies.monte_carlo(base(), model(), N, seed=SEED + 1, chunk=CHUNK, out_dir=out,
+                                overwrite=True, progress=False)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert (out / "chunks" / "chunk_000000.npz").read_bytes() == saved  # untouched
+    with pytest.raises(studies.StudyError,
+                       match=rf"ended without releasing the folder's lock \(that process no "
+                             rf"longer runs: it crashed or was killed\); what it finished is "
+                             rf"kept: rerun with --resume"):
+        studies.monte_carlo(base(), model(), N, seed=SEED, chunk=CHUNK, out_dir=out,
+                            progress=False)
+    with pytest.warns(studies.StudyWarning, match=rf"pid {holder.pid} .*ended without "
+                                                  rf"releasing .*taking the lock over"):
+        done = studies.monte_carlo(base(), model(), N, seed=SEED, chunk=CHUNK, out_dir=out,
+                                   resume=True, progress=False)[1]
+    assert done.complete and done.chunks_loaded == 1
+    assert_same(full.metrics, done.metrics)
+    from jaxvs._io import LOCK_NAME
+    assert (out / LOCK_NAME).read_text() == ""  # released
+
+
+def _alter(kind, out):
+    """Chunk file 1 of the study in ``out``, changed as ``kind`` says."""
+    path = out / "chunks" / "chunk_000001.npz"
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    if kind == "ise doubled":
+        arrays["ise"] = 2 * arrays["ise"]
+    elif kind == "no checksum":  # as written before chunk files had one
+        del arrays["checksum"], arrays["config_checksum"]
+    else:  # another study's chunk 1 (seed + 1), with its own valid checksum
+        other = out.parent / "other"
+        studies.monte_carlo(base(), model(), N, seed=SEED + 1, chunk=CHUNK, out_dir=other,
+                            max_chunks=2, progress=False)
+        with np.load(other / "chunks" / "chunk_000001.npz") as z:
+            arrays = {k: z[k] for k in z.files}
+    np.savez(path, **arrays)
+
+
+@pytest.mark.parametrize("kind", ["ise doubled", "another study", "no checksum"])
+def test_a_chunk_that_fails_its_checksum_is_recomputed(full, tmp_path, kind):
+    """A chunk file of valid format whose values changed, another study's chunk, or one
+    without checksums: set aside with a warning naming it and why, and computed again."""
+    out = tmp_path / "mc"
+    studies.monte_carlo(base(), model(), N, seed=SEED, chunk=CHUNK, out_dir=out,
+                        max_chunks=2, progress=False)
+    _alter(kind, out)
+    why = {"ise doubled": "its values do not match its checksum (the file was changed after "
+                          "it was written)",
+           "another study": "belongs to another study: its config checksum is not that of "
+                            "study_config.json",
+           "no checksum": "carries no checksum (written before chunk files had one), so its "
+                          "values cannot be checked"}[kind]
+    with pytest.warns(studies.StudyWarning,
+                      match=rf"chunk file .*chunk_000001\.npz cannot be used \({re.escape(why)}"
+                            rf"\); moved it to chunk_000001\.npz\.corrupt and computing its "
+                            rf"runs 4-7 again"):
+        done = studies.monte_carlo(base(), model(), N, seed=SEED, chunk=CHUNK, out_dir=out,
+                                   resume=True, progress=False)[1]
+    assert done.chunks_loaded == 1 and done.chunks_run == 2
+    assert_same(full.metrics, done.metrics)
+    assert (out / "chunks" / "chunk_000001.npz.corrupt").exists()
+
+
+def test_a_large_study_builds_only_the_chunks_it_runs():
+    """10 million runs in chunks of 8: sampling and validation are streamed with the
+    simulation, so two chunks run after building chunks 0 and 1 only (before, all 1.25
+    million chunks were built and validated first)."""
+    sc = jaxvs.paper_scenario(duration=0.05)
+    built = []
+
+    def build(idx):
+        built.append((int(idx[0]), int(idx[-1])))
+        assert len(built) <= 3, "built a chunk that does not run"
+        return studies.constant_build(sc)(idx)
+
+    res = studies.run_study(build, 10**7, chunk=8, max_chunks=2, progress=False)
+    assert built == [(0, 7), (8, 15)]
+    assert not res.complete and res.chunks_run == 2 and res.timings["runs_computed"] == 16
+
+
+def test_a_bad_sample_fails_when_its_chunk_comes_up_and_finished_chunks_are_kept(full,
+                                                                                  tmp_path):
+    """Run 9 (chunk 2) is not a valid scenario: the study stops with its message when chunk 2
+    comes up, after writing chunks 0 and 1; a resume with a valid run 9 completes it."""
+    out = tmp_path / "mc"
+    mc = studies.MonteCarlo(base(), model(), SEED)
+
+    def build(idx):
+        b = mc.build(idx)
+        return b.replace(plant=b.plant.replace(m1=np.where(idx == 9, -1.0, b.plant.m1)))
+
+    kw = dict(chunk=CHUNK, config=mc.config(), out_dir=out, noise_seed=SEED + 1,
+              progress=False)
+    with pytest.raises(jaxvs.ScenarioError, match=r"^run 9: plant\.m1 must be > 0, got min -1$"):
+        studies.run_study(build, N, **kw)
+    assert sorted(p.name for p in (out / "chunks").iterdir()) == ["chunk_000000.npz",
+                                                                   "chunk_000001.npz"]
+    done = studies.run_study(mc.build, N, resume=True, **kw)
+    assert done.chunks_loaded == 2 and done.chunks_run == 1
+    assert_same(full.metrics, done.metrics)
+
+
+def test_noise_is_decided_without_building_every_chunk():
+    """Whether runs draw pixel noise (the compiled program takes keys) is the study's
+    structure (MonteCarlo.noisy, GainGrid.noisy), or the first chunk's when run_study is not
+    told: a later run with noise in a study set up without is refused, naming it."""
+    sc = jaxvs.paper_scenario(duration=0.05)
+    loud = sc.replace(sensor=sc.sensor.replace(pixel_noise=0.5))
+    assert not studies.MonteCarlo(sc, model(), 0).noisy
+    assert studies.MonteCarlo(loud, model(), 0).noisy
+    assert not studies.MonteCarlo(loud, {"sensor.pixel_noise": Fixed(0.0)}, 0).noisy
+    assert studies.MonteCarlo(sc, {"sensor.pixel_noise": Uniform(low=0.1, high=1.0)}, 0).noisy
+    assert studies.GainGrid(sc, {"sensor.pixel_noise": [0.0, 0.5]}).noisy
+    assert not studies.GainGrid(loud, {"sensor.pixel_noise": [0.0, 0.0]}).noisy
+    assert not studies.GainGrid(sc, {"K": [50.0, 100.0]}).noisy
+
+    def build(idx):  # runs 8 and later have noise
+        b = studies.constant_build(sc)(idx)
+        return b.replace(sensor=b.sensor.replace(pixel_noise=np.where(idx >= 8, 0.5, 0.0)))
+
+    with pytest.raises(studies.StudyError, match=r"^run 8: sensor\.pixel_noise > 0 in a study "
+                                                 r"set up without pixel noise \(its first "
+                                                 r"chunk has none\); pass noisy=True"):
+        studies.run_study(build, 16, chunk=8, noise_seed=1, progress=False)
+    with pytest.raises(studies.StudyError, match=r"run 8: .*\(noisy=False\)"):
+        studies.run_study(build, 16, chunk=8, noise_seed=1, noisy=False, progress=False)
 
 
 def test_diverging_run_is_flagged_and_isolated(full):

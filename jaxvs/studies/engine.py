@@ -18,13 +18,19 @@ or the process count, on the same platform and jaxlib (checked by tests/test_stu
 tests/test_distributed.py). The config saved beside the chunks records the platform, device
 kind and jaxlib (``numerics``) and a resume refuses to mix them.
 
-With ``out_dir``, each finished chunk is written atomically to ``out_dir/chunks/`` (npz) next
-to ``out_dir/study_config.json``; ``resume=True`` loads the finished chunks (after checking
-that the saved config equals the current one) and runs only the rest, so an interrupted
-study (Ctrl-C, crash, ``max_chunks``) completes to the same result as an uninterrupted one. A
-chunk file that cannot be read, or does not hold its runs, is set aside (renamed
-``*.corrupt``, never deleted) with a :class:`StudyWarning` naming it, and its runs are
-computed again.
+Chunks are built and validated as they come up (sampling streamed with the simulation): a
+study of any size starts at once and holds one chunk's scenarios at a time.
+
+With ``out_dir`` (a folder of its own, locked while the study runs: a second writer is
+refused, naming the holder; :func:`jaxvs._io.acquire_lock`), each finished chunk is written
+atomically to ``out_dir/chunks/`` (npz) next to ``out_dir/study_config.json``, with the
+SHA-256 checksum of the study config and of its own contents; ``resume=True`` loads the
+finished chunks (after checking that the saved config equals the current one) and runs only
+the rest, so an interrupted study (Ctrl-C, crash, ``max_chunks``) completes to the same
+result as an uninterrupted one. A chunk file that cannot be read, does not hold its runs or
+fails its checksums (values changed after it was written, another study's chunk) is set
+aside (renamed ``*.corrupt``, never deleted) with a :class:`StudyWarning` naming it, and its
+runs are computed again.
 
 Multi-process (``jax.distributed``): call :func:`init_distributed` first in every process and
 make the same calls in every process. ``jax.devices()`` is then the global device list; each
@@ -38,9 +44,11 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import io
 import json
 import os
+import re
 import time
 import warnings
 from concurrent.futures import ThreadPoolExecutor
@@ -51,9 +59,11 @@ import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import SingleDeviceSharding
 
-from .._io import _jsonable, check_out_dir, write_json, write_npz
+from .._checks import is_integer
+from .._io import (_jsonable, acquire_lock, check_out_dir, release_lock, write_json,
+                   write_npz)
 from ..batching import broadcast, pad, take, validate_batch
-from ..errors import StudyError
+from ..errors import StudyError, StudyWarning
 from ..rollout import METRIC_NAMES
 from ..rollout import simulate
 from ..scenario import Scenario
@@ -65,16 +75,11 @@ from ..scenario import Scenario
 LANE = 8
 
 
-class StudyWarning(UserWarning):
-    """Something a study did on its own and says: a chunk file set aside and recomputed."""
-
-
 def init_distributed(**kwargs):
     """``jax.distributed.initialize(**kwargs)`` (coordinator address, process count and id;
-    on SLURM / cloud TPU they are detected) before any JAX work; returns ``(process index,
-    process count)``. Once started, a second call only checks ``num_processes`` and
-    ``process_id`` against the running setup (so that several studies can run in one
-    process)."""
+    on SLURM / cloud TPU they are detected) before any JAX work; returns ``(process index, process
+    count)``. Once started, a second call only checks ``num_processes`` and ``process_id``
+    against the running setup (so that several studies can run in one process)."""
     if jax.distributed.is_initialized():
         now = {"num_processes": jax.process_count(), "process_id": jax.process_index()}
         bad = {k: v for k, v in kwargs.items() if k in now and v is not None and v != now[k]}
@@ -244,7 +249,7 @@ def per_device_batch(n, n_devices):
 # --- chunk files -----------------------------------------------------------------------------
 
 def check_chunk(chunk):
-    if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
+    if not is_integer(chunk) or chunk < 1:
         raise StudyError(f"chunk (runs per chunk) must be an integer >= 1, got {chunk!r}")
 
 
@@ -252,7 +257,36 @@ def _chunk_path(out_dir, c):
     return Path(out_dir) / "chunks" / f"chunk_{c:06d}.npz"
 
 
-def _read_chunk(path, idx):
+_CHUNK_NAME = re.compile(r"chunk_(\d{6,})\.npz")
+
+
+def config_checksum(config) -> str:
+    """SHA-256 (hex) of a study config as it is saved (canonical JSON: sorted keys, no
+    spaces); every chunk file records it."""
+    text = json.dumps(config, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def chunk_checksum(config_sum, arrays) -> str:
+    """SHA-256 (hex) of a chunk's arrays (``{name: array}``: each name, dtype, shape and the
+    bytes, in name order) after the config checksum ``config_sum``."""
+    h = hashlib.sha256(config_sum.encode())
+    for k in sorted(arrays):
+        a = np.ascontiguousarray(arrays[k])
+        h.update(f"\0{k}\0{a.dtype.str}\0{a.shape}\0".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _write_chunk(path, idx, res, config_sum):
+    """A chunk file: ``indices``, the metrics, ``config_checksum`` (the study's) and
+    ``checksum`` (of the rest, :func:`chunk_checksum`)."""
+    arrays = {"indices": idx, **res}
+    write_npz(path, **arrays, config_checksum=np.array(config_sum),
+              checksum=np.array(chunk_checksum(config_sum, arrays)))
+
+
+def _read_chunk(path, idx, config_sum):
     """The metrics of a chunk file, or raise ``ValueError`` saying why it cannot be used."""
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -264,11 +298,22 @@ def _read_chunk(path, idx):
     missing = sorted({"indices", "obstacle_r", *METRIC_NAMES} - files)
     if missing:
         raise ValueError(f"lacks {', '.join(missing)}")
-    if not np.array_equal(res.pop("indices"), idx):
+    if not np.array_equal(res["indices"], idx):
         raise ValueError(f"does not hold runs {idx[0]}-{idx[-1]}")
+    if "checksum" not in res or "config_checksum" not in res:
+        raise ValueError("carries no checksum (written before chunk files had one), so its "
+                         "values cannot be checked")
+    stored, cfg = str(res.pop("checksum")), str(res.pop("config_checksum"))
+    if cfg != config_sum:
+        raise ValueError("belongs to another study: its config checksum is not that of "
+                         "study_config.json")
     bad = sorted(k for k, v in res.items() if v.shape != idx.shape)
     if bad:
         raise ValueError(f"{', '.join(bad)} not of shape {idx.shape}")
+    if chunk_checksum(config_sum, res) != stored:
+        raise ValueError("its values do not match its checksum (the file was changed after "
+                         "it was written)")
+    del res["indices"]
     return res
 
 
@@ -287,14 +332,17 @@ def _config_diff(saved, config):
     return sorted(k for k in set(saved) | set(config) if saved.get(k) != config.get(k))
 
 
-def _prepare_out_dir(out_dir, config, ranges, resume, overwrite):
-    """Process 0: check the folder, write or check ``study_config.json``, load the finished
-    chunks. Returns ``(info, arrays)``: ``info = {"done": [chunk, ...], "set_aside": [...]}``
-    and ``arrays = {"<chunk>/<metric>": values}``."""
+def _prepare_out_dir(out_dir, config, n_runs, chunk, resume, overwrite, held):
+    """Process 0: check and lock the folder (the lock's key is appended to ``held``), write
+    or check ``study_config.json``, load the finished chunks. Returns ``(info, arrays)``:
+    ``info = {"done": [chunk, ...], "set_aside": [...]}`` and ``arrays = {"<chunk>/<metric>":
+    values}``."""
     out_dir = check_out_dir(out_dir, "out_dir")
+    held.append(acquire_lock(out_dir, "out_dir", take_over=resume or overwrite))
     cfg_path = out_dir / "study_config.json"
     existing = sorted((out_dir / "chunks").glob("chunk_*.npz"))
     done, set_aside, arrays = [], [], {}
+    n_chunks = -(-n_runs // chunk)
     if resume and cfg_path.exists():
         try:
             saved = json.loads(cfg_path.read_text())
@@ -309,20 +357,27 @@ def _prepare_out_dir(out_dir, config, ranges, resume, overwrite):
                     if diff == ["numerics"] else "")
             raise StudyError(f"cannot resume in {out_dir}: the saved study config differs "
                              f"in {diff}{hint}; use the same settings or another --out")
-        for c, idx in enumerate(ranges):
-            path = _chunk_path(out_dir, c)
-            if not path.exists():
-                continue
+        config_sum = config_checksum(config)
+        for path in existing:
+            m = _CHUNK_NAME.fullmatch(path.name)
+            if m is None or not (path.is_file() or path.is_symlink()):
+                continue  # not a chunk file's name (or a folder): not ours to read or move
+            c = int(m.group(1))
+            idx = np.arange(c * chunk, min((c + 1) * chunk, n_runs))
             try:
-                res = _read_chunk(path, idx)
+                if c >= n_chunks:
+                    raise ValueError(f"is not a chunk of this study (it has {n_chunks})")
+                res = _read_chunk(path, idx, config_sum)
             except ValueError as exc:
                 moved = _set_aside(path)
+                runs = [int(idx[0]), int(idx[-1])] if idx.size else None
                 note = {"file": str(path), "moved_to": str(moved), "reason": str(exc),
-                        "runs": [int(idx[0]), int(idx[-1])]}
+                        "runs": runs}
                 set_aside.append(note)
+                again = (f"computing its runs {idx[0]}-{idx[-1]} again" if idx.size
+                         else "it holds no run of this study")
                 warnings.warn(f"chunk file {path} cannot be used ({exc}); moved it to "
-                              f"{moved.name} and computing its runs {idx[0]}-{idx[-1]} again",
-                              StudyWarning, stacklevel=4)
+                              f"{moved.name} and {again}", StudyWarning, stacklevel=4)
                 continue
             done.append(c)
             arrays.update({f"{c}/{k}": v for k, v in res.items()})
@@ -345,12 +400,23 @@ def _host(tree):
     return jax.tree_util.tree_map(np.asarray, tree)
 
 
+def _has_noise(batch):
+    """(n,) whether each run of a batch draws pixel noise."""
+    return np.asarray(batch.sensor.pixel_noise) > 0
+
+
 def run_study(build, n_runs, *, chunk=256, config=None, out_dir=None, resume=False,
               overwrite=False, max_chunks=None, noise_seed=None, noise_index=None,
-              progress=True, desc="runs") -> StudyResult:
+              noisy=None, progress=True, desc="runs") -> StudyResult:
     """Stream runs ``0 … n_runs-1`` through the vmapped simulator on every device.
 
-    Every chunk is built and validated, and ``out_dir`` checked, before anything is compiled.
+    Sampling and validation are streamed with the simulation: each chunk is built and
+    validated as it comes up (while the previous chunk runs), so a study of any size starts
+    at once and holds one chunk's scenarios at a time. The first chunk to run, and
+    ``out_dir``, are checked before anything is compiled; a bad sample in a later chunk
+    raises :class:`~jaxvs.ScenarioError` naming the run and the field when its chunk comes
+    up, after the chunk before it is finished (and written to ``out_dir``): the finished
+    chunks are kept.
 
     Args:
       build: ``build(indices) -> Scenario``, the batched scenario (NumPy leaves, leading axis
@@ -358,8 +424,10 @@ def run_study(build, n_runs, *, chunk=256, config=None, out_dir=None, resume=Fal
       n_runs: number of runs (>= 1).
       chunk: runs per chunk file; a chunk is one call per device, so it bounds memory.
       config: JSON-able description of the study, saved and compared on resume.
-      out_dir: folder for ``study_config.json`` and ``chunks/`` (None: keep nothing).
-      resume: load the chunks finished in ``out_dir`` (same config) and run the rest.
+      out_dir: folder for ``study_config.json`` and ``chunks/`` (None: keep nothing); a
+        folder of its own (:func:`jaxvs._io.check_out_dir`), locked while the study runs.
+      resume: load the chunks finished in ``out_dir`` (same config, each file's checksums
+        checked) and run the rest.
       overwrite: discard chunk files of an earlier study in ``out_dir``.
       max_chunks: stop after running this many new chunks (an interruption, for tests).
       noise_seed: run ``i`` draws pixel noise from ``fold_in(PRNGKey(noise_seed), i)``;
@@ -368,6 +436,11 @@ def run_study(build, n_runs, *, chunk=256, config=None, out_dir=None, resume=Fal
         ``fold_in(PRNGKey(noise_seed), noise_index[i])`` instead (a re-run of chosen runs of
         a study with the study's own noise: ``build(idx)`` builds study runs
         ``noise_index[idx]``).
+      noisy: whether runs may draw pixel noise (the compiled program takes noise keys):
+        ``True``/``False`` as the study's structure says (:attr:`MonteCarlo.noisy`,
+        :attr:`GainGrid.noisy`), or None: as the first chunk (runs ``0 …``) says. A run
+        with ``sensor.pixel_noise > 0`` in a study set up without noise is refused when its
+        chunk comes up.
       progress: show a progress bar (process 0 only).
       desc: label of the progress bar.
 
@@ -375,14 +448,21 @@ def run_study(build, n_runs, *, chunk=256, config=None, out_dir=None, resume=Fal
       A :class:`StudyResult` with the metrics of every run (``None`` while incomplete).
     """
     check_chunk(chunk)
-    if isinstance(n_runs, bool) or not isinstance(n_runs, (int, np.integer)) or n_runs < 1:
+    if not is_integer(n_runs) or n_runs < 1:
         raise StudyError(f"n_runs must be an integer >= 1, got {n_runs!r}")
-    if max_chunks is not None and (isinstance(max_chunks, bool) or not isinstance(
-            max_chunks, (int, np.integer)) or max_chunks < 0):
+    if max_chunks is not None and (not is_integer(max_chunks) or max_chunks < 0):
         raise StudyError(f"max_chunks must be an integer >= 0, got {max_chunks!r}")
     if resume and overwrite:
         raise StudyError("resume and overwrite exclude each other: resume continues the study "
                          "in out_dir, overwrite discards it")
+    if noisy is not None and not isinstance(noisy, (bool, np.bool_)):
+        raise StudyError(f"noisy must be True, False or None (decided by the first chunk), "
+                         f"got {noisy!r}")
+    if noise_seed is not None and (not is_integer(noise_seed) or not
+                                   0 <= noise_seed < 2**32):
+        raise StudyError(f"noise_seed must be an integer in [0, 2**32) or None, got "
+                         f"{noise_seed!r}")
+    n_runs, chunk = int(n_runs), int(chunk)
     if noise_index is not None:
         noise_index = np.asarray(noise_index)
         if noise_index.shape != (n_runs,) or not np.issubdtype(noise_index.dtype, np.integer):
@@ -392,40 +472,98 @@ def run_study(build, n_runs, *, chunk=256, config=None, out_dir=None, resume=Fal
     devices, local = _slots()
     n_dev = len(devices)
     n_chunks = -(-n_runs // chunk)
-    ranges = [np.arange(c * chunk, min((c + 1) * chunk, n_runs)) for c in range(n_chunks)]
 
-    # Validate everything first: a bad sample fails here, not after hours (and before jit).
-    noisy = False
-    for idx in ranges:
-        b = validate_batch(build(idx), idx)
-        noisy |= bool(np.any(np.asarray(b.sensor.pixel_noise) > 0))
+    def runs_of(c):
+        return np.arange(c * chunk, min((c + 1) * chunk, n_runs))
+
+    t_validate = [0.0]
+    why = "noisy=False" if noisy is False else "its first chunk has none"
+
+    def prepared(c):
+        """Chunk ``c`` built and validated (a bad sample names its run and field)."""
+        t0 = time.perf_counter()
+        idx = runs_of(c)
+        batch = validate_batch(build(idx), idx)
+        loud = _has_noise(batch)
+        if not noisy and loud.any():
+            raise StudyError(f"run {int(idx[np.argmax(loud)])}: sensor.pixel_noise > 0 in a "
+                             f"study set up without pixel noise ({why}); pass noisy=True "
+                             f"(and a noise_seed)")
+        t_validate[0] += time.perf_counter() - t0
+        return batch
+
+    first = None  # the first chunk decides whether runs draw noise, unless the caller says
+    if noisy is None:
+        noisy = True
+        first = prepared(0)
+        noisy = bool(_has_noise(first).any())
     if noisy and noise_seed is None:
         raise StudyError("pixel_noise > 0 needs a noise_seed")
-    t_validate = time.perf_counter() - t_start
 
     # As write_json stores it, so that a saved config compares equal on resume.
-    config = _jsonable({**(config or {}), "n_runs": int(n_runs), "chunk": int(chunk),
+    config = _jsonable({**(config or {}), "n_runs": n_runs, "chunk": chunk,
                         "numerics": numerics()})
+    config_sum = config_checksum(config)
     main = jax.process_index() == 0
-    results = [None] * n_chunks
-    set_aside = []
-    if out_dir is not None:
-        info, arrays = on_main(lambda: _prepare_out_dir(out_dir, config, ranges, resume,
-                                                        overwrite))
-        set_aside = info["set_aside"]
-        for c in info["done"]:
-            results[c] = {k.split("/", 1)[1]: v for k, v in arrays.items()
-                          if k.split("/", 1)[0] == str(c)}
-    done = np.array([r is not None for r in results])
-    todo = [c for c in range(n_chunks) if not done[c]]
-    if max_chunks is not None:
-        todo = todo[:max_chunks]
-    base_key = jax.random.PRNGKey(int(noise_seed)) if noisy else None
+    metrics = {}  # {name: (n_runs,)}, filled chunk by chunk
+    done = np.zeros(n_chunks, bool)
 
-    def launch(c):
-        idx = ranges[c]
+    def store(c, res):
+        lo = c * chunk
+        for k, v in res.items():
+            if k not in metrics:
+                metrics[k] = np.empty(n_runs, np.asarray(v).dtype)
+            metrics[k][lo:lo + np.size(v)] = v
+        done[c] = True
+
+    set_aside, held = [], []
+    try:
+        if out_dir is not None:
+            info, arrays = on_main(lambda: _prepare_out_dir(out_dir, config, n_runs, chunk,
+                                                            resume, overwrite, held))
+            set_aside = info["set_aside"]
+            by_chunk = {}
+            for key, v in arrays.items():
+                c, k = key.split("/", 1)
+                by_chunk.setdefault(int(c), {})[k] = v
+            for c in info["done"]:
+                store(c, by_chunk[c])
+        n_loaded = int(done.sum())
+        todo = np.flatnonzero(~done)
+        if max_chunks is not None:
+            todo = todo[:max_chunks]
+        base_key = jax.random.PRNGKey(int(noise_seed)) if noisy else None
+        n_done = int(np.minimum(chunk, n_runs - np.flatnonzero(done) * chunk).sum())
+        res_run = _stream(todo, first, prepared, runs_of, local, n_dev, noisy, noise_index,
+                          base_key, out_dir, config_sum, store, progress and main, desc,
+                          n_runs, n_done)
+    finally:
+        for key in held:
+            release_lock(key)
+    t_compile, t_run, simulated = res_run
+
+    complete = bool(done.all())
+    n_new = int(np.minimum(chunk, n_runs - todo * chunk).sum())
+    timings = dict(validate_s=t_validate[0], compile_s=t_compile, run_s=t_run,
+                   runs_computed=int(n_new), runs_simulated=int(simulated),
+                   runs_per_s=n_new / t_run if t_run > 0 else None,
+                   devices=n_dev, processes=jax.process_count(),
+                   per_device_batch=per_device_batch(min(chunk, n_runs), n_dev),
+                   total_s=time.perf_counter() - t_start)
+    return StudyResult(metrics=metrics if complete else None, complete=complete,
+                       n_runs=n_runs, config=config, timings=timings, chunks_loaded=n_loaded,
+                       chunks_run=len(todo), set_aside=set_aside)
+
+
+def _stream(todo, first, prepared, runs_of, local, n_dev, noisy, noise_index, base_key,
+            out_dir, config_sum, store, show, desc, n_runs, n_done):
+    """Run the chunks ``todo`` in order, each launched (asynchronously) before the previous
+    one is collected; returns ``(compile s, run s, runs simulated)``."""
+
+    def launch(c, batch):
+        idx = runs_of(c)
         per = per_device_batch(idx.size, n_dev)
-        batch = pad(build(idx), per * n_dev)
+        batch = pad(batch, per * n_dev)
         keys = None
         if noisy:
             pidx = np.concatenate([idx, np.repeat(idx[:1], per * n_dev - idx.size)])
@@ -457,53 +595,46 @@ def run_study(build, n_runs, *, chunk=256, config=None, out_dir=None, resume=Fal
         m = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *parts)
         if jax.process_count() > 1:
             m = multihost_utils.process_allgather(m, tiled=True)
-        n = ranges[c].size
-        res = {k: np.asarray(getattr(m, k))[:n] for k in METRIC_NAMES}
+        idx = runs_of(c)
+        res = {k: np.asarray(getattr(m, k))[:idx.size] for k in METRIC_NAMES}
         res["obstacle_r"] = r
         if out_dir is not None:
             def write():
-                write_npz(_chunk_path(out_dir, c), indices=ranges[c], **res)
+                _write_chunk(_chunk_path(out_dir, c), idx, res, config_sum)
                 return None, {}
             on_main(write)  # a write error stops every process
-        results[c] = res
+        store(c, res)
+        bar.update(idx.size)
 
     from tqdm.auto import tqdm
 
     t_compile = 0.0
     simulated = 0  # runs simulated, padding included (devices with real runs only)
     t_run0 = time.perf_counter()
-    bar = tqdm(total=n_runs, initial=sum(r.size for r, d in zip(ranges, done) if d),
-               unit="run", desc=desc, disable=not (progress and main), smoothing=0.05)
+    bar = tqdm(total=n_runs, initial=n_done, unit="run", desc=desc, disable=not show,
+               smoothing=0.05)
     try:
         pending = None  # dispatch chunk k+1 before waiting on chunk k (async dispatch)
         for c in todo:
-            out, t_c, n_sim = launch(c)
+            c = int(c)
+            try:
+                batch = first if (c == 0 and first is not None) else prepared(c)
+            except ValueError:  # a bad sample: keep the chunk that runs, then say so
+                if pending is not None:
+                    finish(*pending)
+                raise
+            out, t_c, n_sim = launch(c, batch)
+            del batch
             t_compile += t_c
             simulated += n_sim
             if pending is not None:
                 finish(*pending)
-                bar.update(ranges[pending[0]].size)
             pending = (c, out)
         if pending is not None:
             finish(*pending)
-            bar.update(ranges[pending[0]].size)
     finally:
         bar.close()
-    t_run = time.perf_counter() - t_run0 - t_compile
-
-    complete = all(r is not None for r in results)
-    metrics = ({k: np.concatenate([r[k] for r in results]) for k in results[0]}
-               if complete else None)
-    n_new = sum(ranges[c].size for c in todo)
-    timings = dict(validate_s=t_validate, compile_s=t_compile, run_s=t_run,
-                   runs_computed=int(n_new), runs_simulated=int(simulated),
-                   runs_per_s=n_new / t_run if t_run > 0 else None,
-                   devices=n_dev, processes=jax.process_count(),
-                   per_device_batch=per_device_batch(min(chunk, n_runs), n_dev),
-                   total_s=time.perf_counter() - t_start)
-    return StudyResult(metrics=metrics, complete=complete, n_runs=int(n_runs), config=config,
-                       timings=timings, chunks_loaded=int(done.sum()), chunks_run=len(todo),
-                       set_aside=set_aside)
+    return t_compile, time.perf_counter() - t_run0 - t_compile, simulated
 
 
 def constant_build(sc: Scenario):
@@ -520,8 +651,9 @@ def simulate_runs(build, indices, *, save_every=20, noise_seed=None):
     :func:`run_study`, and run on the default device of this process (no collective: every
     process may call it, or one alone).
     """
-    if isinstance(save_every, bool) or not isinstance(save_every, int) or save_every < 1:
+    if not is_integer(save_every) or save_every < 1:
         raise StudyError(f"save_every must be an integer >= 1, got {save_every!r}")
+    save_every = int(save_every)
     idx = np.asarray(indices, dtype=np.int64).reshape(-1)
     if idx.size == 0:
         raise StudyError("simulate_runs needs at least one run index")

@@ -49,7 +49,8 @@ def step_check(study, runs, *, factor=4, chunk=256, progress=False):
     fine = dataclasses.replace(study, base=study.base.replace(dt=study.base.dt / factor))
     res = run_study(lambda idx: fine.build(runs[np.asarray(idx)]), runs.size, chunk=chunk,
                     config={"step_check": factor}, noise_seed=study.seed + 1,
-                    noise_index=runs, progress=progress, desc=f"step check dt/{factor}")
+                    noise_index=runs, noisy=getattr(study, "noisy", None), progress=progress,
+                    desc=f"step check dt/{factor}")
     return res.metrics
 
 

@@ -18,6 +18,7 @@ from ..gains import axis_targets, set_axis
 from ..scenario import Scenario, scenario_to_dict, validate
 from ..uncertainty import UncertaintyModel
 from .engine import StudyResult, check_chunk, constant_build, run_study
+from .monte_carlo import may_draw_noise
 
 
 MODES = ("product", "one_at_a_time", "zip")
@@ -132,6 +133,17 @@ class GainGrid:
             batch = set_axis(batch, name, vals, keep)
         return batch
 
+    @property
+    def noisy(self) -> bool:
+        """Whether runs may draw pixel noise: a point's ``sensor.pixel_noise`` axis value,
+        or the base and model where no axis sets it (decided without building the runs)."""
+        vals = self.points.get("sensor.pixel_noise")
+        rest = may_draw_noise(self.base, self.model)
+        if vals is None:
+            return rest
+        keep = np.isnan(vals)
+        return bool(np.any(vals[~keep] > 0)) or bool(keep.any() and rest)
+
     def point_scenario(self, p: int) -> Scenario:
         """The base scenario with the values of grid point ``p`` (unbatched)."""
         return take(self._apply(broadcast(self.base, 1), np.array([int(p)])), 0)
@@ -188,6 +200,6 @@ def gain_grid(base: Scenario, axes: dict, *, mode="product", model=None, mc_runs
     grid = GainGrid(base, dict(axes), mode, model, mc_runs, seed)
     res = run_study(grid.build, grid.n_runs, chunk=chunk, config=grid.config(),
                     out_dir=out_dir, resume=resume, overwrite=overwrite,
-                    max_chunks=max_chunks, noise_seed=seed + 1, progress=progress,
-                    desc="gain grid")
+                    max_chunks=max_chunks, noise_seed=seed + 1, noisy=grid.noisy,
+                    progress=progress, desc="gain grid")
     return grid, res

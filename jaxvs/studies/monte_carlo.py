@@ -10,7 +10,7 @@ import numpy as np
 
 from ..dynamics import Plant, theta_from_plant
 from ..scenario import Scenario, scenario_to_dict, validate
-from ..uncertainty import LogNormal, Normal, UncertaintyModel, Uniform
+from ..uncertainty import Fixed, LogNormal, Normal, UncertaintyModel, Uniform
 from .engine import StudyResult, check_chunk, run_study
 
 START_MARGIN = 0.005  # m: default model, starts at least r + 5 mm from the obstacle surface
@@ -34,9 +34,25 @@ class MonteCarlo:
     def build(self, indices):
         return self.model.sample(self.base, jax.random.PRNGKey(self.seed), indices)
 
+    @property
+    def noisy(self) -> bool:
+        """Whether runs may draw pixel noise (decided without sampling, for
+        :func:`~jaxvs.studies.run_study`'s ``noisy``)."""
+        return may_draw_noise(self.base, self.model)
+
     def config(self):
         return {"study": "monte_carlo", "seed": int(self.seed),
                 "base": scenario_to_dict(self.base), "uncertainty": self.model.describe()}
+
+
+def may_draw_noise(base: Scenario, model: UncertaintyModel | None) -> bool:
+    """Whether runs of ``base`` sampled by ``model`` may have ``sensor.pixel_noise > 0``: as
+    the model's ``Fixed`` value says, True for any other distribution of the field, and as the
+    base says when the model leaves the field alone."""
+    d = None if model is None else model.dists.get("sensor.pixel_noise")
+    if isinstance(d, Fixed):
+        return bool(np.any(np.asarray(d.value, np.float64) > 0))
+    return d is not None or bool(np.any(np.asarray(base.sensor.pixel_noise) > 0))
 
 
 def monte_carlo(base: Scenario, model, n_runs, *, seed=0, chunk=256, out_dir=None,
@@ -64,7 +80,8 @@ def monte_carlo(base: Scenario, model, n_runs, *, seed=0, chunk=256, out_dir=Non
     mc = MonteCarlo(base, model, seed)
     res = run_study(mc.build, n_runs, chunk=chunk, config=mc.config(), out_dir=out_dir,
                     resume=resume, overwrite=overwrite, max_chunks=max_chunks,
-                    noise_seed=seed + 1, progress=progress, desc="monte carlo")
+                    noise_seed=seed + 1, noisy=mc.noisy, progress=progress,
+                    desc="monte carlo")
     return mc, res
 
 

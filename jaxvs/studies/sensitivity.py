@@ -245,7 +245,9 @@ def sobol_study(base: Scenario, model: UncertaintyModel, n, *, seed=0,
         batch = model.from_unit(base, np.asarray(u, np.float64).T, key=key)
         m = u.shape[1]
         res = run_study(lambda idx: take(batch, np.asarray(idx)), m, chunk=chunk,
-                        noise_seed=noise_seed, progress=progress, desc=desc)
+                        noise_seed=noise_seed, noisy=bool(np.any(
+                            np.asarray(batch.sensor.pixel_noise) > 0)),
+                        progress=progress, desc=desc)
         return batch, res.metrics
 
     def func(u):
