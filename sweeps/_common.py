@@ -183,10 +183,12 @@ def _same_options(args):
     import numpy as np
     from jax.experimental import multihost_utils
 
+    from jaxvs.studies.watchdog import collective
+
     local = ("process_id", "host_devices", "no_progress")
     opts = {k: v for k, v in sorted(vars(args).items()) if k not in local}
     crc = np.array([zlib.crc32(repr(opts).encode()) & 0x7FFFFFFF], np.int32)
-    all_crc = np.asarray(multihost_utils.process_allgather(crc, tiled=True))
+    all_crc = np.asarray(collective(multihost_utils.process_allgather, crc, tiled=True))
     if len(set(all_crc.tolist())) > 1:
         fail("the processes were started with different options; give every process the "
              "same options (only --process-id differs)")
@@ -214,7 +216,7 @@ def prepare_out(args):
     from pathlib import Path
 
     from jaxvs._io import acquire_lock, check_out_dir
-    from jaxvs.studies import on_main
+    from jaxvs.studies import on_main, watchdog
 
     take_over = bool(getattr(args, "resume", False) or getattr(args, "overwrite", False))
 
@@ -224,6 +226,7 @@ def prepare_out(args):
         return str(out), {}
 
     on_main(check)
+    watchdog.set_out(args.out)
     return Path(args.out)
 
 

@@ -19,6 +19,7 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -141,3 +142,59 @@ def test_a_bad_input_stops_both_processes_with_one_message(tmp_path, case):
     for p, o in zip(procs, outs):
         assert p.returncode == 2, o[-3000:]
         assert message in o and "Traceback" not in o
+
+
+@pytest.mark.slow
+def test_a_lost_process_stops_the_other_with_one_message(tmp_path):
+    """Process 1 is killed (SIGKILL) once chunk 1 is written: process 0 stops with one
+    message naming process 1 and saying that the finished chunks are kept and --resume
+    continues, exit 1 (before: a Gloo traceback, then jax's shutdown barrier gave up with a
+    C++ fatal error after 83 s, exit 134); it releases the folder's lock, and a resume in one
+    process completes the study from the chunks kept."""
+    from jaxvs._io import LOCK_NAME
+    from jaxvs.studies import watchdog
+
+    env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu",
+               JAX_COMPILATION_CACHE_DIR=str(tmp_path / "cache"),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    env.pop("XLA_FLAGS", None)
+    out = tmp_path / "mc"
+    argv = [sys.executable, str(ROOT / "sweeps" / "monte_carlo.py"), "--runs", "64", "--chunk",
+            "8", "--duration", "1", "--check-step", "0", "--worst", "0", *COMMON, "--out",
+            str(out)]
+    port = _free_port()
+    procs = [subprocess.Popen(argv + ["--distributed", "--coordinator", f"127.0.0.1:{port}",
+                                      "--num-processes", "2", "--process-id", str(i)],
+                              cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True, start_new_session=True)
+             for i in range(2)]
+    try:
+        t0 = time.monotonic()
+        while not (out / "chunks" / "chunk_000001.npz").exists():
+            assert procs[0].poll() is None and time.monotonic() - t0 < TIMEOUT, \
+                procs[0].communicate()[0][-3000:]
+            time.sleep(0.1)
+        os.killpg(procs[1].pid, signal.SIGKILL)
+        text = procs[0].communicate(timeout=TIMEOUT)[0]
+    except subprocess.TimeoutExpired:
+        pytest.fail("process 0 did not stop after process 1 was killed (a hang)")
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+    assert procs[0].returncode == watchdog.EXIT_LOST, text[-3000:]
+    lines = [ln for ln in text.splitlines() if "error" in ln.lower()]
+    assert lines == [f"error: process 1 of 2 is lost (no heartbeat for {watchdog.TIMEOUT_S:g} "
+                     f"s: it crashed, was killed, or its host or network failed); process 0 "
+                     f"stops too. The finished chunks are kept in {out}: start every process "
+                     f"again with --resume to continue"], text[-3000:]
+    assert "Traceback" not in text and "Terminating process" not in text
+    kept = sorted(p.name for p in (out / "chunks").glob("chunk_*.npz"))
+    assert len(kept) >= 2 and (out / LOCK_NAME).read_text() == ""  # lock released
+    done = subprocess.run(argv + ["--resume"], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=TIMEOUT)
+    assert done.returncode == 0, done.stderr[-3000:]
+    info = json.loads((out / "summary.json").read_text())["run_info"]["timings"]
+    assert info["chunks_loaded"] == len(kept) and info["chunks_run"] == 8 - len(kept)

@@ -37,7 +37,8 @@ make the same calls in every process. ``jax.devices()`` is then the global devic
 process builds the whole chunk (cheap and deterministic), runs the slices of its own devices,
 and the slices are gathered on every process (``multihost_utils.process_allgather``). Process
 0 alone reads and writes files and shows progress; what it finds (resume state, a file error)
-is broadcast (:func:`on_main`), so an error stops every process with the same message.
+is broadcast (:func:`on_main`), so an error stops every process with the same message. A lost
+process stops the others within seconds with one message (:mod:`jaxvs.studies.watchdog`).
 """
 
 from __future__ import annotations
@@ -67,6 +68,8 @@ from ..errors import StudyError, StudyWarning
 from ..rollout import METRIC_NAMES
 from ..rollout import simulate
 from ..scenario import Scenario
+from . import watchdog
+from .watchdog import collective
 
 # Runs per device are padded to a multiple of LANE. On XLA:CPU (256-bit vectors: 8 float32
 # or 4 float64 lanes) a per-device batch that is not a multiple of 8 rounds some runs
@@ -77,7 +80,8 @@ LANE = 8
 
 def init_distributed(**kwargs):
     """``jax.distributed.initialize(**kwargs)`` (coordinator address, process count and id;
-    on SLURM / cloud TPU they are detected) before any JAX work; returns ``(process index, process
+    on SLURM / cloud TPU they are detected) before any JAX work, and this process's watchdog
+    of lost processes (:mod:`jaxvs.studies.watchdog`); returns ``(process index, process
     count)``. Once started, a second call only checks ``num_processes`` and ``process_id``
     against the running setup (so that several studies can run in one process)."""
     if jax.distributed.is_initialized():
@@ -87,6 +91,7 @@ def init_distributed(**kwargs):
             raise StudyError(f"jax.distributed already runs with {now}, not {bad}")
     else:
         jax.distributed.initialize(**kwargs)
+    watchdog.ensure_started()
     return jax.process_index(), jax.process_count()
 
 
@@ -123,6 +128,7 @@ def on_main(fn):
     """
     if jax.process_count() == 1:
         return fn()
+    watchdog.ensure_started()
     main = jax.process_index() == 0
     data = b""
     error = None
@@ -137,12 +143,13 @@ def on_main(fn):
         buf = io.BytesIO()
         np.savez(buf, __meta__=np.frombuffer(meta, np.uint8), **arrays)
         data = buf.getvalue()
-    n = int(multihost_utils.broadcast_one_to_all(np.array([len(data)], np.int32))[0])
+    n = int(collective(multihost_utils.broadcast_one_to_all,
+                       np.array([len(data)], np.int32))[0])
     size = 1 << max(10, (n - 1).bit_length())  # few distinct shapes: few compiled broadcasts
     raw = np.zeros(size, np.uint8)
     if main:
         raw[:n] = np.frombuffer(data, np.uint8)
-    raw = np.asarray(multihost_utils.broadcast_one_to_all(raw), np.uint8)
+    raw = np.asarray(collective(multihost_utils.broadcast_one_to_all, raw), np.uint8)
     if main:
         if error is not None:
             raise error
@@ -517,8 +524,10 @@ def run_study(build, n_runs, *, chunk=256, config=None, out_dir=None, resume=Fal
         done[c] = True
 
     set_aside, held = [], []
+    named = watchdog._OUT[0]
     try:
         if out_dir is not None:
+            watchdog.set_out(out_dir)  # a lost process: these chunks are kept
             info, arrays = on_main(lambda: _prepare_out_dir(out_dir, config, n_runs, chunk,
                                                             resume, overwrite, held))
             set_aside = info["set_aside"]
@@ -540,6 +549,7 @@ def run_study(build, n_runs, *, chunk=256, config=None, out_dir=None, resume=Fal
     finally:
         for key in held:
             release_lock(key)
+        watchdog.set_out(named)
     t_compile, t_run, simulated = res_run
 
     complete = bool(done.all())
@@ -594,7 +604,7 @@ def _stream(todo, first, prepared, runs_of, local, n_dev, noisy, noise_index, ba
                                                     shapes))
         m = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *parts)
         if jax.process_count() > 1:
-            m = multihost_utils.process_allgather(m, tiled=True)
+            m = collective(multihost_utils.process_allgather, m, tiled=True)
         idx = runs_of(c)
         res = {k: np.asarray(getattr(m, k))[:idx.size] for k in METRIC_NAMES}
         res["obstacle_r"] = r
