@@ -29,6 +29,8 @@ from .scenario import Scenario as Scenario
 from .errors import JaxvsError as JaxvsError
 from .errors import ScenarioError as ScenarioError
 from .errors import StudyError as StudyError
+from .errors import StatusError as StatusError
+from .errors import TheoryError as TheoryError
 from .errors import TuningError as TuningError
 from .scenario import paper_scenario as paper_scenario
 from .scenario import realistic_scenario as realistic_scenario

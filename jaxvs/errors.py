@@ -25,6 +25,10 @@ class TuningError(JaxvsError):
     """A badly stated tuning problem; the message names the field and what is allowed."""
 
 
+class StatusError(JaxvsError):
+    """A value that is not one run's status code (a :class:`jaxvs.Status` bit mask)."""
+
+
 class TheoryError(JaxvsError):
     """A scenario outside the Section 5 argument (not the adaptive controller, ``Gamma`` not
     symmetric positive definite, image noise), or bad arguments to the theory checks."""

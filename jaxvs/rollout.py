@@ -31,8 +31,9 @@ from .sensor import in_view_terms
 from .errors import ScenarioError
 from .integrators import INTEGRATORS
 from .scenario import Scenario
-from .validation import check_unbatched, is_concrete, traced_validity, validate, \
-    validate_static
+from .validation import check_simulate_args, check_unbatched, is_concrete, traced_validity, \
+    validate, validate_static
+from ._checks import is_integer
 from .status import Status, all_finite, describe_status  # noqa: F401 (re-exported)
 
 # Failure reasons (bit flags of ``Metrics.status``), kept under their old names.
@@ -133,12 +134,17 @@ def simulate(scenario: Scenario, *, save_every: int = 1, key=None, checkpoint_ev
     ``jax.jit``. Static fields are always checked; concrete array values are validated
     first (:class:`~jaxvs.ScenarioError`), traced ones give ``Status.INVALID_INPUT``.
     """
-    if isinstance(save_every, bool) or not isinstance(save_every, int) or save_every < 0:
-        raise ValueError(f"save_every must be an integer >= 0, got {save_every!r}")
-    if (isinstance(checkpoint_every, bool) or not isinstance(checkpoint_every, int)
-            or checkpoint_every < 0):
-        raise ValueError(f"checkpoint_every must be an integer >= 0, got {checkpoint_every!r}")
+    if not isinstance(scenario, Scenario):
+        raise ScenarioError(f"scenario must be a jaxvs.Scenario (e.g. jaxvs.paper_scenario()), "
+                            f"got {type(scenario).__name__} {scenario!r:.80}")
+    if not is_integer(save_every) or save_every < 0:
+        raise ScenarioError(f"save_every must be an integer >= 0, got {save_every!r}")
+    if not is_integer(checkpoint_every) or checkpoint_every < 0:
+        raise ScenarioError(f"checkpoint_every must be an integer >= 0, got "
+                            f"{checkpoint_every!r}")
+    save_every, checkpoint_every = int(save_every), int(checkpoint_every)
     validate_static(scenario)
+    check_simulate_args(scenario, save_every, key)
     if is_concrete(scenario):
         check_unbatched(scenario)
         validate(scenario)

@@ -9,6 +9,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 class Status(enum.IntFlag):
@@ -34,9 +35,28 @@ _MESSAGES = {
 }
 
 
+ALL = functools.reduce(lambda a, b: a | b, Status)  # every defined bit
+
+
 def describe_status(code: int) -> str:
-    """Human-readable reasons for a status bit mask (``"ok"`` for 0)."""
-    code = int(code)
+    """Human-readable reasons for one run's status bit mask (``"ok"`` for 0): an integer
+    (Python, NumPy or a 0-d array) in ``[0, 31]`` made of :class:`Status` bits; anything else
+    raises :class:`~jaxvs.errors.StatusError`. For a batch, describe each run:
+    ``[describe_status(s) for s in metrics.status]``."""
+    from .errors import StatusError
+
+    a = np.asarray(code)
+    if a.ndim:
+        raise StatusError(f"describe_status takes one run's status code, got an array of "
+                          f"shape {a.shape}; for a batch: [describe_status(s) for s in status]")
+    if a.dtype.kind not in "iu" or isinstance(code, (bool, np.bool_)):
+        raise StatusError(f"a status code is an integer (a jaxvs.Status bit mask), got "
+                          f"{type(code).__name__} {code!r}")
+    code = int(a)
+    if code < 0 or code & ~int(ALL):
+        raise StatusError(f"status code {code} is not a jaxvs.Status bit mask: valid codes lie "
+                          f"in [0, {int(ALL)}], made of "
+                          + ", ".join(f"{s.name}={int(s)}" for s in Status))
     if code == 0:
         return "ok"
     return "; ".join(s.message for s in Status if code & s)

@@ -62,6 +62,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._checks import is_finite_number, is_integer
 from ._io import _jsonable
 from .batching import broadcast, validate_batch  # noqa: F401 (validate_batch re-exported)
 from .errors import UncertaintyError
@@ -81,10 +82,17 @@ _ATTEMPT_BLOCK = 32       # q0 redraws drawn at once for every run of a batch
 
 
 def _arr(x, what):
+    """A distribution parameter as float64: a real number or an array of them (NumPy
+    scalars too), never a string or a bool (``Uniform(True)`` is not ±1 %)."""
     try:
+        raw = np.asarray(x)
         a = np.asarray(x, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise UncertaintyError(f"{what} must be a real number or array, got {x!r}") from exc
+    if raw.dtype.kind not in "iuf":
+        kind = "a bool" if raw.dtype.kind == "b" else f"of type {type(x).__name__}"
+        raise UncertaintyError(f"{what} must be a real number or array of real numbers, got "
+                               f"{x!r} ({kind})")
     if not np.all(np.isfinite(a)):
         raise UncertaintyError(f"{what} must be finite, got {x!r}")
     return a
@@ -224,8 +232,15 @@ class UncertaintyModel:
     n_design: int | None = None
 
     def __post_init__(self):
+        if not isinstance(self.dists, Mapping):
+            raise UncertaintyError(f"dists must be a mapping {{dotted field name: "
+                                   f"distribution}}, e.g. {{'plant.m1': Uniform(20)}}, got "
+                                   f"{type(self.dists).__name__} {self.dists!r:.80}")
         known = set(field_names(Scenario()))
         for name, d in self.dists.items():
+            if not isinstance(name, str):
+                raise UncertaintyError(f"the uncertainty model's field names must be dotted "
+                                       f"names (str) such as 'plant.m1', got {name!r}")
             if name not in known:
                 raise UncertaintyError(
                     f"unknown scenario field {name!r} in the uncertainty model; valid names "
@@ -236,8 +251,7 @@ class UncertaintyModel:
             d.check(name)
         m = self.start_margin
         if m is not None:
-            if isinstance(m, bool) or not isinstance(m, (int, float)) or not (
-                    math.isfinite(m) and m >= 0):
+            if not is_finite_number(m) or m < 0:
                 raise UncertaintyError(f"start_margin must be a finite number >= 0 (m) or "
                                        f"None, got {m!r}")
             if not isinstance(self.dists.get("q0"), (Uniform, Normal, LogNormal)):
@@ -250,8 +264,7 @@ class UncertaintyModel:
             if nd is not None:
                 raise UncertaintyError("n_design is for design='lhs' or 'sobol' (random "
                                        "sampling needs no study size)")
-        elif isinstance(nd, bool) or not isinstance(nd, (int, np.integer)) or not (
-                1 <= nd < 2**31):
+        elif not is_integer(nd) or not 1 <= nd < 2**31:
             raise UncertaintyError(f"design={self.design!r} needs n_design, the number of runs "
                                    f"of the study (an integer in [1, 2**31)), got {nd!r}")
 
@@ -324,9 +337,16 @@ class UncertaintyModel:
             shape = np.shape(get_field(base, name))
             for f in dataclasses.fields(d):
                 p = getattr(d, f.name)
-                if p is not None and np.broadcast_shapes(np.shape(p), shape) != shape:
+                if p is None:
+                    continue
+                try:
+                    fits = np.broadcast_shapes(np.shape(p), shape) == shape
+                except ValueError:  # not broadcastable at all
+                    fits = False
+                if not fits:
                     raise UncertaintyError(f"{name}: {type(d).__name__} {f.name} of shape "
-                                           f"{np.shape(p)} does not fit the field shape {shape}")
+                                           f"{np.shape(p)} does not fit the field shape {shape}"
+                                           f" (a scalar, or an array that broadcasts to it)")
 
     def sample(self, base: Scenario, key, indices) -> Scenario:
         """Scenarios for runs ``indices`` (int array (n,)): every array leaf gets a leading

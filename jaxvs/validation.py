@@ -183,6 +183,48 @@ def _shape(sc, name):
     return FIELD_SHAPES[name]
 
 
+@functools.lru_cache(maxsize=None)
+def _raw_key_shape():
+    """The shape of a raw key of the default PRNG implementation ((2,) for threefry)."""
+    return tuple(jax.eval_shape(lambda: jax.random.key_data(jax.random.key(0))).shape)
+
+
+def check_key(key, what="key"):
+    """Raise :class:`ScenarioError` unless ``key`` is one PRNG key: a typed key of shape ``()``
+    (``jax.random.key(seed)``) or a raw key (``jax.random.PRNGKey(seed)``: uint32 of shape
+    (2,)); tracers are checked by shape and dtype."""
+    dtype = getattr(key, "dtype", None)
+    shape = tuple(np.shape(key)) if dtype is not None else None
+    if dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key):
+        if shape != ():
+            raise ScenarioError(f"{what} must be one PRNG key (shape ()), got a key array of "
+                                f"shape {shape}: a batch of runs takes one key each under "
+                                f"jax.vmap")
+        return key
+    want = _raw_key_shape()
+    if dtype is None or isinstance(key, (int, float, np.generic)) or np.dtype(dtype) != np.uint32 \
+            or shape != want:
+        got = (f"{type(key).__name__} {key!r:.60}" if dtype is None or np.ndim(key) == 0
+               else f"an array of shape {shape} and dtype {np.dtype(dtype)}")
+        raise ScenarioError(f"{what} must be a PRNG key: jax.random.key(seed), or "
+                            f"jax.random.PRNGKey(seed) (uint32 of shape {want}), got {got}")
+    return key
+
+
+def check_simulate_args(sc: Scenario, save_every: int, key) -> None:
+    """The arguments of :func:`jaxvs.simulate` beside the scenario (static, so also under
+    ``jit``/``vmap``): ``save_every`` at most the run's samples (steps, or control ticks with a
+    digital controller), ``key`` None or one PRNG key (:func:`check_key`)."""
+    digital = bool(sc.control_period)
+    n = sc.n_steps // sc.substeps
+    if save_every > n:
+        unit, per = ("control ticks", "control_period") if digital else ("steps", "dt")
+        raise ScenarioError(f"save_every must be at most the number of {unit} of the run "
+                            f"(duration / {per} = {n}), got {save_every}")
+    if key is not None:
+        check_key(key)
+
+
 def check_unbatched(sc: Scenario) -> Scenario:
     """Raise when a leaf carries a batch axis: one run takes unbatched leaves (use
     ``jax.vmap`` or :mod:`jaxvs.studies` for a batch)."""
@@ -200,6 +242,7 @@ def validate(sc: Scenario) -> Scenario:
     :class:`ScenarioError` naming the first bad field and its valid range. Returns ``sc``."""
     validate_static(sc)
     vals, skip = {}, _unused(sc)
+    limit = float(np.finfo(sc.dtype).max)  # a value the run casts to +-inf is refused here
     for name, v in _field_values(sc):
         try:
             a = np.asarray(v, dtype=np.float64)
@@ -213,6 +256,11 @@ def validate(sc: Scenario) -> Scenario:
         if name not in skip and not np.all(finite):
             raise ScenarioError(f"{name} must be finite{' or +inf' if name in _MAY_BE_INF else ''}"
                                 f", got {a}")
+        big = np.isfinite(a) & (np.abs(a) > limit)
+        if name not in skip and np.any(big):
+            raise ScenarioError(f"{name} = {np.abs(a[big]).max():g} overflows {sc.dtype}, the "
+                                f"scenario's dtype (largest finite value {limit:.4g}): give a "
+                                f"smaller value or dtype='float64'")
         vals[name] = a
     if np.any((vals["sensor.quantize"] != 0) & (vals["sensor.quantize"] != 1)):
         raise ScenarioError(f"sensor.quantize must be 0 or 1, got {vals['sensor.quantize']}")

@@ -103,8 +103,26 @@ def build_parser():
 def parse(argv=None):
     p = build_parser()
     args = p.parse_args(argv)
-    check_args(p, args)  # --duration/--dt, the distributed options
+    check_args(p, args, [period_problem(args)])  # --duration/--dt, the distributed options
     return args
+
+
+def period_problem(args):
+    """``(bad, message)``: ``--control-period`` must be a whole multiple of ``--dt`` and
+    divide ``--duration`` (the controller ticks every ``control_period / dt`` plant steps)."""
+    from jaxvs.validation import _whole
+
+    tc, dt = args.control_period, args.dt
+    if not _whole(tc, dt):
+        k = tc / dt
+        near = sorted({max(1, math.floor(k)), max(1, math.ceil(k))})
+        return True, (f"argument --control-period: {tc:g} s ({tc * 1e3:g} ms) is not a whole "
+                      f"multiple of --dt ({dt:g} s = {dt * 1e3:g} ms); give a multiple of --dt "
+                      f"(e.g. {' or '.join(f'{n * dt:g}' for n in near)}) or another --dt")
+    if not _whole(args.duration, tc):
+        return True, (f"argument --control-period: {tc:g} s does not divide --duration "
+                      f"({args.duration:g} s) into whole control periods")
+    return False, ""
 
 
 def grid_points(frame_rates, latencies, grid, latency_rate):

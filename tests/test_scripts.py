@@ -281,6 +281,11 @@ CASES = [
      "camera_study.py: error: argument --control-period: must be a finite number, got 'nan'"),
     ("camera latency-rate 0", "camera_study", MC + ["--latency-rate", "0"],
      "camera_study.py: error: argument --latency-rate: must be a number > 0, got '0'"),
+    ("camera control-period not a multiple of dt", "camera_study",
+     MC + ["--control-period", "0.0015"],
+     "camera_study.py: error: argument --control-period: 0.0015 s (1.5 ms) is not a whole "
+     "multiple of --dt (0.001 s = 1 ms); give a multiple of --dt (e.g. 0.001 or 0.002) or "
+     "another --dt"),
     ("camera 30 Hz frames", "camera_study", MC + ["--frame-rates", "50,30"],
      "error: frame rate 30 Hz: its period 1/30 s = 33.33 ms is not a whole number of control "
      "periods (1 ms); use 30.303 Hz (33 ms frames), or a --control-period that divides it"),

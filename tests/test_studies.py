@@ -539,6 +539,49 @@ def test_bad_input_raises_before_compiling():
     assert rollout.TRACE_COUNT[0] == traces
 
 
+def test_model_and_study_inputs_name_what_is_wrong():
+    """The raw errors of the issue, now named before anything is sampled or compiled: a
+    model given a list, parameters that are strings or bools, a std of the wrong shape, a
+    seed that is a string or negative, a batched base scenario, an empty plant batch; and
+    NumPy scalars accepted where a number or an integer is asked."""
+    traces = rollout.TRACE_COUNT[0]
+    sc = base()
+    with pytest.raises(UncertaintyError, match=r"^dists must be a mapping \{dotted field name: "
+                                               r"distribution\}, .*got list \["):
+        UncertaintyModel([("plant.m1", Uniform(20))])
+    with pytest.raises(UncertaintyError, match=r"^plant\.m1: Uniform percent must be a real "
+                                               r"number or array of real numbers, got '20' "
+                                               r"\(of type str\)$"):
+        UncertaintyModel({"plant.m1": Uniform("20")})
+    with pytest.raises(UncertaintyError, match=r"Uniform percent .*got True \(a bool\)$"):
+        UncertaintyModel({"plant.m1": Uniform(True)})
+    with pytest.raises(UncertaintyError, match=r"^q0: Normal std of shape \(3,\) does not fit "
+                                               r"the field shape \(2,\)"):
+        studies.monte_carlo(sc, {"q0": Normal(np.ones(3))}, 4)
+    for seed in ("0", -1, 2**31):
+        with pytest.raises(studies.StudyError, match=r"^seed must be an integer in \[0, "
+                                                     r"2147483646\] \(the study also draws "
+                                                     rf"pixel noise from seed \+ 1\), got "
+                                                     rf"{re.escape(repr(seed))}$"):
+            studies.monte_carlo(sc, model(), 4, seed=seed)
+    batched = studies.plant_batch(sc, 0, 2)
+    with pytest.raises(jaxvs.ScenarioError, match=r"^base must be one run, the study samples "
+                                                  r"the batch: plant\.m1 has shape \(2,\)"):
+        studies.monte_carlo(batched, model(), 4)
+    with pytest.raises(jaxvs.ScenarioError, match=r"^base must be one run"):
+        studies.gain_grid(batched, {"K": [50.0, 100.0]})
+    for n in (0, -1):
+        with pytest.raises(studies.StudyError, match=rf"^n \(plants\) must be an integer >= 1, "
+                                                     rf"got {n}$"):
+            studies.plant_batch(sc, 0, n)
+    plants = studies.plant_batch(sc, np.int64(1), np.int64(3), np.float32(20.0))
+    assert plants.plant.m1.shape == (3,)
+    UncertaintyModel(model().dists, start_margin=np.float32(0.005))
+    studies.summarize({k: np.zeros(2) for k in (*studies.METRIC_NAMES, "obstacle_r")},
+                      zone_margin=np.float32(0.01))
+    assert rollout.TRACE_COUNT[0] == traces
+
+
 def test_gain_addressing():
     g = jaxvs.Gains()
     batched = jax.tree_util.tree_map(lambda a: np.broadcast_to(a, (2, *np.shape(a))), g)

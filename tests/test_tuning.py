@@ -12,6 +12,7 @@ program with the obstacle out of reach, and ``force_mode="off"``.
 """
 
 import functools
+import re
 
 import jax
 import numpy as np
@@ -184,6 +185,35 @@ def test_bad_inputs_raise_before_compiling():
         tune(sc, "Lambda", Objective(w_zone=-1.0), iters=1, progress=False)
     with pytest.raises(TuningError, match="mode"):
         tune(sc, "Lambda", iters=1, mode="sideways", progress=False)
+    assert rollout.TRACE_COUNT[0] == n0
+
+
+def test_tuning_inputs_name_what_is_wrong_and_accept_numpy_scalars():
+    """tune([]) and tune("paper") name the argument (they were an IndexError and an
+    AttributeError); evaluate refuses invalid gains (K = -I, NaN) instead of reporting the
+    runs as diverged; NumPy scalars are numbers and integers like Python's."""
+    import jaxvs
+    from jaxvs.tuning import make_optimizer
+
+    n0 = rollout.TRACE_COUNT[0]
+    sc = paper_scenario(duration=HORIZON)
+    for bad, got in (([], "list []"), ("paper", "str 'paper'")):
+        with pytest.raises(TuningError, match=r"^scenarios must be a Scenario \(one run or a "
+                                              r"batch\) or a non-empty sequence of Scenarios, "
+                                              rf".*, got {re.escape(got)}$"):
+            tune(bad, "Lambda", iters=1, progress=False)
+    with pytest.raises(TuningError, match=r"^evaluate: invalid gains: gains\.K must be positive "
+                                          r"definite .*got min eigenvalue -1$"):
+        evaluate(jaxvs.Gains(K=-np.eye(2)), sc, OBJ)
+    with pytest.raises(TuningError, match=r"^evaluate: invalid gains: gains\.K must be finite"):
+        evaluate(jaxvs.Gains(K=np.full((2, 2), np.nan)), sc, OBJ)
+    Objective(w_ise=np.float32(1e-3), horizon=np.float64(0.6), checkpoint_every=np.int64(100),
+              save_every=np.int32(0), noise_seed=np.int64(3),
+              extra=((np.float32(1.0), len),)).check()
+    make_optimizer(np.float32(0.1), np.int64(5), clip=np.float32(1.0))
+    parametrize([GainSpec("Kk", lower=np.float32(5.0), upper=np.float64(100.0))])
+    with pytest.raises(TuningError, match="iters must be an integer >= 1, got True"):
+        make_optimizer(0.1, True)
     assert rollout.TRACE_COUNT[0] == n0
 
 

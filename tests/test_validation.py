@@ -1,6 +1,8 @@
 """Invalid scenarios are refused with a message naming the field and the valid range, before
 anything is traced or compiled."""
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -172,3 +174,85 @@ def test_a_scenario_closed_over_by_a_jit_is_checked_and_runs():
     bad = _singular_start()
     with pytest.raises(ScenarioError, match=r"q0 starts at a singular image Jacobian"):
         jax.jit(lambda: jaxvs.simulate(bad, save_every=0).metrics.ise)()
+
+
+@pytest.mark.parametrize("scenario,got", [(None, "NoneType None"), ("paper", "str 'paper'"),
+                                          ({}, "dict {}")])
+def test_simulate_refuses_what_is_not_a_scenario(scenario, got):
+    with pytest.raises(ScenarioError, match=re.escape(
+            f"scenario must be a jaxvs.Scenario (e.g. jaxvs.paper_scenario()), got {got}")):
+        jaxvs.simulate(scenario)
+
+
+KEY = r"key must be a PRNG key: jax\.random\.key\(seed\), or jax\.random\.PRNGKey\(seed\) " \
+      r"\(uint32 of shape \(2,\)\), got "
+
+
+@pytest.mark.parametrize("key,pattern", [
+    (42, KEY + "int 42"),
+    (np.zeros(3, np.uint32), KEY + r"an array of shape \(3,\) and dtype uint32"),
+    (np.zeros(2), KEY + r"an array of shape \(2,\) and dtype float64"),
+    (jax.random.split(jax.random.key(0), 2),
+     r"key must be one PRNG key \(shape \(\)\), got a key array of shape \(2,\): a batch of runs "
+     r"takes one key each under jax\.vmap"),
+])
+def test_a_bad_key_is_named_before_compiling(key, pattern):
+    before = rollout.TRACE_COUNT[0]
+    sc = SC.replace(sensor=SC.sensor.replace(pixel_noise=0.5), duration=0.01)
+    with pytest.raises(ScenarioError, match=f"^{pattern}$"):
+        jaxvs.simulate(sc, key=key)
+    assert rollout.TRACE_COUNT[0] == before
+
+
+def test_save_every_beyond_the_run_and_numpy_integers():
+    """save_every larger than the run's samples is refused as the command line refuses it
+    (it kept the t = 0 sample only); NumPy integers are integers."""
+    before = rollout.TRACE_COUNT[0]
+    with pytest.raises(ScenarioError, match=r"^save_every must be at most the number of steps "
+                                            r"of the run \(duration / dt = 10\), got 50$"):
+        jaxvs.simulate(SC.replace(duration=0.01), save_every=50)
+    digital = SC.replace(duration=0.01, control_period=0.002)
+    with pytest.raises(ScenarioError, match=r"control ticks of the run \(duration / "
+                                            r"control_period = 5\), got 6$"):
+        jaxvs.simulate(digital, save_every=6)
+    with pytest.raises(ScenarioError, match="save_every must be an integer >= 0, got True"):
+        jaxvs.simulate(SC, save_every=True)
+    assert rollout.TRACE_COUNT[0] == before
+    out = jax.eval_shape(lambda: jaxvs.simulate(SC.replace(duration=0.01),
+                                                save_every=np.int64(5),
+                                                checkpoint_every=np.int32(0)))
+    assert out.t.shape == (3,)
+
+
+def test_a_value_that_overflows_the_dtype_is_refused_before_compiling():
+    """m1 = 1e300 is finite in float64 but +inf in the float32 run: refused by validate
+    (it compiled and gave INVALID_INPUT); the float64 scenario takes it."""
+    before = rollout.TRACE_COUNT[0]
+    big = SC.replace(plant=SC.plant.replace(m1=1e300))
+    msg = (r"^plant\.m1 = 1e\+300 overflows float32, the scenario's dtype \(largest finite "
+           r"value 3\.403e\+38\): give a smaller value or dtype='float64'$")
+    with pytest.raises(ScenarioError, match=msg):
+        jaxvs.validate(big)
+    with pytest.raises(ScenarioError, match=msg):
+        jaxvs.simulate(big)
+    jaxvs.validate(big.replace(dtype="float64"))
+    assert rollout.TRACE_COUNT[0] == before
+
+
+def test_describe_status_takes_one_code_and_names_a_bad_one():
+    assert jaxvs.describe_status(np.int32(2)) == "joint speed above max_joint_speed"
+    assert jaxvs.describe_status(np.array(0)) == "ok"
+    assert jaxvs.describe_status(3) == "non-finite state; joint speed above max_joint_speed"
+    with pytest.raises(jaxvs.StatusError, match=r"^status code 1024 is not a jaxvs\.Status bit "
+                                                r"mask: valid codes lie in \[0, 31\], made of "
+                                                r"NONFINITE=1, OVERSPEED=2, "):
+        jaxvs.describe_status(1024)
+    with pytest.raises(jaxvs.StatusError, match="status code -1 is not"):
+        jaxvs.describe_status(-1)
+    with pytest.raises(jaxvs.StatusError, match=r"one run's status code, got an array of shape "
+                                                r"\(2,\); for a batch: \[describe_status\(s\) "
+                                                r"for s in status\]"):
+        jaxvs.describe_status(np.array([0, 2]))
+    for bad in (1.5, True, "2"):
+        with pytest.raises(jaxvs.StatusError, match="a status code is an integer"):
+            jaxvs.describe_status(bad)

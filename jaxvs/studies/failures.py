@@ -24,6 +24,7 @@ import dataclasses
 
 import numpy as np
 
+from .._checks import is_integer
 from ..errors import StudyError
 from ..workspace import reach_margin, start_clearance, started_in_zone
 from .engine import run_study
@@ -55,7 +56,7 @@ def step_check(study, runs, *, factor=4, chunk=256, progress=False):
 
 
 def _check_factor(factor, allow_zero=False):
-    if isinstance(factor, bool) or not isinstance(factor, int) or not (
+    if not is_integer(factor) or not (
             factor >= 2 or (allow_zero and factor == 0)):
         raise StudyError(f"factor must be an integer >= 2{' or 0' if allow_zero else ''}, "
                          f"got {factor!r}")

@@ -18,7 +18,8 @@ from ..gains import axis_targets, set_axis
 from ..scenario import Scenario, scenario_to_dict, validate
 from ..uncertainty import UncertaintyModel
 from .engine import StudyResult, check_chunk, constant_build, run_study
-from .monte_carlo import may_draw_noise
+from .._checks import is_integer
+from .monte_carlo import check_base, check_seed, may_draw_noise
 
 
 MODES = ("product", "one_at_a_time", "zip")
@@ -82,12 +83,16 @@ class GainGrid:
     seed: int = 0
 
     def __post_init__(self):
+        check_base(self.base)
+        check_seed(self.seed)
+        if not is_integer(self.mc_runs):
+            raise StudyError(f"mc_runs must be an integer >= 0, got {self.mc_runs!r}")
         self.points = grid_points(self.axes, self.mode)
         self.n_points = next(iter(self.points.values())).size
         if self.mc_runs < 0 or (self.mc_runs > 0) != (self.model is not None):
             raise StudyError("give both an uncertainty model and mc_runs >= 1, or neither")
         if self.model is not None and not isinstance(self.model, UncertaintyModel):
-            self.model = UncertaintyModel(dict(self.model))
+            self.model = UncertaintyModel(self.model)
         if self.model is not None:
             self.model.check_shapes(self.base)
             for name in self.axes:

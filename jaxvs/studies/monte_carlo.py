@@ -8,8 +8,10 @@ import dataclasses
 import jax
 import numpy as np
 
+from .._checks import is_finite_number, is_integer
 from ..dynamics import Plant, theta_from_plant
-from ..scenario import Scenario, scenario_to_dict, validate
+from ..errors import ScenarioError, StudyError
+from ..scenario import Scenario, check_unbatched, scenario_to_dict, validate
 from ..uncertainty import Fixed, LogNormal, Normal, UncertaintyModel, Uniform
 from .engine import StudyResult, check_chunk, run_study
 
@@ -26,8 +28,10 @@ class MonteCarlo:
     seed: int = 0
 
     def __post_init__(self):
+        check_base(self.base)
+        check_seed(self.seed)
         if not isinstance(self.model, UncertaintyModel):
-            self.model = UncertaintyModel(dict(self.model))
+            self.model = UncertaintyModel(self.model)
         self.model.check_shapes(self.base)
         validate(self.base)
 
@@ -43,6 +47,32 @@ class MonteCarlo:
     def config(self):
         return {"study": "monte_carlo", "seed": int(self.seed),
                 "base": scenario_to_dict(self.base), "uncertainty": self.model.describe()}
+
+
+SEED_MAX = 2**31 - 2  # seeds are uint32 PRNG keys; a study also uses seed + 1 (pixel noise)
+
+
+def check_seed(seed, what="seed"):
+    """A study's seed: an integer (NumPy too) in ``[0, SEED_MAX]`` (as the scripts'
+    ``--seed``); raises :class:`~jaxvs.errors.StudyError`."""
+    if not is_integer(seed) or not 0 <= seed <= SEED_MAX:
+        raise StudyError(f"{what} must be an integer in [0, {SEED_MAX}] (the study also draws "
+                         f"pixel noise from {what} + 1), got {seed!r}")
+    return int(seed)
+
+
+def check_base(base, what="base"):
+    """A study's base scenario: one run (a :class:`~jaxvs.Scenario` with unbatched leaves),
+    checked before any sampling; raises :class:`~jaxvs.ScenarioError`."""
+    if not isinstance(base, Scenario):
+        raise ScenarioError(f"{what} must be a jaxvs.Scenario (e.g. jaxvs.paper_scenario()), "
+                            f"got {type(base).__name__} {base!r:.80}")
+    try:
+        check_unbatched(base)
+    except ScenarioError as exc:
+        raise ScenarioError(f"{what} must be one run, the study samples the batch: "
+                            f"{exc}") from exc
+    return base
 
 
 def may_draw_noise(base: Scenario, model: UncertaintyModel | None) -> bool:
@@ -123,6 +153,13 @@ def plant_batch(base: Scenario, seed: int, n: int, percent: float = 20.0) -> Sce
     ``1 + percent/100 · U[-1, 1]``, run ``i`` from ``fold_in(PRNGKey(seed), i)`` (via
     :class:`~jaxvs.uncertainty.UncertaintyModel`); ``theta_hat0`` stays the controller's
     nominal prior (docs/model.md §7)."""
-    model = UncertaintyModel({f"plant.{k}": Uniform(percent)
+    check_base(base)
+    seed = check_seed(seed)
+    if not is_integer(n) or n < 1:
+        raise StudyError(f"n (plants) must be an integer >= 1, got {n!r}")
+    if not is_finite_number(percent) or not 0 <= percent < 100:
+        raise StudyError(f"percent must be a number in [0, 100) (the masses and lengths stay "
+                         f"positive), got {percent!r}")
+    model = UncertaintyModel({f"plant.{k}": Uniform(float(percent))
                               for k in ("m1", "m2", "lc1", "lc2", "I1", "I2")})
-    return model.sample(base, int(seed), np.arange(n))
+    return model.sample(base, seed, np.arange(int(n)))

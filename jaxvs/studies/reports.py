@@ -16,6 +16,7 @@ import warnings
 
 import numpy as np
 
+from .._checks import is_finite_number
 from ..errors import StudyError
 from ..rollout import METRIC_NAMES
 from ..status import describe_status
@@ -30,8 +31,7 @@ PERCENTILES = (0, 1, 5, 25, 50, 75, 95, 99, 100)
 
 def check_zone_margin(margin):
     """Raise :class:`StudyError` unless ``margin`` is a finite number >= 0 (m)."""
-    if isinstance(margin, bool) or not isinstance(margin, (int, float, np.floating)) or not (
-            math.isfinite(margin) and margin >= 0):
+    if not is_finite_number(margin) or margin < 0:
         raise StudyError(f"zone margin must be a finite number >= 0 (m), got {margin!r}")
     return float(margin)
 

@@ -54,7 +54,7 @@ from ..scenario import Scenario, validate
 from ..uncertainty import UncertaintyModel, get_field, set_field
 from ..workspace import start_clearance
 from .engine import check_chunk, run_study
-from .monte_carlo import MonteCarlo
+from .monte_carlo import MonteCarlo, check_base, check_seed
 
 # Continuous metrics of a run (jaxvs.Metrics) used by the analyses; "failed" is status != 0.
 GRADIENT_METRICS = ("ise", "effort", "zone_penalty", "max_err", "min_clearance", "max_tau",
@@ -224,8 +224,10 @@ def sobol_study(base: Scenario, model: UncertaintyModel, n, *, seed=0,
     on some healthy run of A is dropped.
     """
     check_chunk(chunk)
+    check_base(base)
+    check_seed(seed)
     if not isinstance(model, UncertaintyModel):
-        model = UncertaintyModel(dict(model))
+        model = UncertaintyModel(model)
     model.check_shapes(base)
     validate(base)
     labels = model.dimension_labels()

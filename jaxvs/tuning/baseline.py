@@ -10,6 +10,7 @@ import time
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import is_finite_number, is_integer
 from ..batching import batch_size, take
 from ..errors import TuningError
 from ..gains import set_diagonal
@@ -92,9 +93,9 @@ def grid_search(parametrization: GainParametrization, scenarios,
         raise TuningError("grid_search computes each run's objective from its metrics (ise, "
                           "effort, zone_penalty); Objective.extra trajectory terms need the "
                           "rollout: evaluate them with tune/evaluate, or leave extra empty")
-    if not (isinstance(span, (int, float)) and not isinstance(span, bool) and span > 1):
+    if not (is_finite_number(span) and span > 1):
         raise TuningError(f"span must be a number > 1, got {span!r}")
-    if isinstance(budget, bool) or not isinstance(budget, (int, np.integer)) or budget < 1:
+    if not is_integer(budget) or budget < 1:
         raise TuningError(f"budget must be an integer >= 1, got {budget!r}")
     batch = tuning_batch(scenarios, objective.horizon)
     n = batch_size(batch)

@@ -53,7 +53,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 import warnings
 
 import jax
@@ -62,10 +61,12 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from ..batching import batch_scenarios, batch_size, broadcast
+from .._checks import is_finite_number, is_integer
 from ..controller import Gains
 from ..errors import ScenarioError, TuningError
 from .._fusion import compiler_options
 from ..rollout import simulate
+from ..scenario import validate
 from .parametrization import GainParametrization
 
 MODES = ("reverse", "forward", "auto")
@@ -108,23 +109,22 @@ class Objective:
     def check(self):
         for name in ("w_ise", "w_effort", "w_zone", "diverged_loss"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            if not (is_finite_number(v) and v >= 0):
                 raise TuningError(f"Objective.{name} must be a finite number >= 0, got {v!r}")
-        if self.horizon is not None and not (isinstance(self.horizon, (int, float))
-                                             and math.isfinite(self.horizon)
+        if self.horizon is not None and not (is_finite_number(self.horizon)
                                              and self.horizon > 0):
             raise TuningError(f"Objective.horizon must be a positive number of seconds, "
                               f"got {self.horizon!r}")
         for name in ("checkpoint_every", "save_every"):
             v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+            if not is_integer(v) or v < 0:
                 raise TuningError(f"Objective.{name} must be an integer >= 0, got {v!r}")
         ns = self.noise_seed
-        if ns is not None and (isinstance(ns, bool) or not isinstance(ns, int) or ns < 0):
+        if ns is not None and (not is_integer(ns) or ns < 0):
             raise TuningError(f"Objective.noise_seed must be None or an integer >= 0, got {ns!r}")
         for k, item in enumerate(self.extra):
             if not (isinstance(item, tuple) and len(item) == 2 and callable(item[1])
-                    and isinstance(item[0], (int, float))):
+                    and is_finite_number(item[0])):
                 raise TuningError(f"Objective.extra[{k}] must be a pair (weight, fn(rollout)),"
                                   f" got {item!r}")
         return self
@@ -300,6 +300,10 @@ def evaluate(gains_or_params, scenarios, objective: Objective | None = None,
     batch = _check_noise(objective, tuning_batch(scenarios, objective.horizon))
     if isinstance(gains_or_params, Gains):
         batch = batch.replace(gains=broadcast(gains_or_params, batch_size(batch)))
+        try:  # invalid gains are refused, not reported as diverged runs
+            validate(batch)
+        except ScenarioError as exc:
+            raise TuningError(f"evaluate: invalid gains: {exc}") from exc
         parametrization = GainParametrization((), {})
         params = {}
     else:

@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import is_finite_number
 from ..batching import take
 from ..controller import Gains
 from ..errors import TuningError
@@ -84,7 +85,7 @@ class GainSpec:
                               f"got {self.transform!r}")
         for side in ("lower", "upper"):
             b = getattr(self, side)
-            if b is not None and not (isinstance(b, (int, float)) and math.isfinite(b) and b > 0):
+            if b is not None and not (is_finite_number(b) and b > 0):
                 raise TuningError(f"{self.name}.{side} bound must be a finite number > 0, "
                                   f"got {b!r}")
         if self.lower is not None and self.upper is not None and not self.lower < self.upper:

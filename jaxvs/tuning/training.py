@@ -5,12 +5,13 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from typing import Callable, Mapping
+from typing import Callable, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import is_finite_number, is_integer
 from ..controller import Gains
 from ..errors import TuningError
 from ..scenario import Scenario
@@ -54,7 +55,7 @@ def make_optimizer(lr: float = 0.1, iters: int = 40, *, schedule: str = "cosine"
     (``"adam"``, ``"sgd"``, ``"adamw"``) on a learning-rate ``schedule``: ``"cosine"`` (decay
     from ``lr`` to ``lr/10`` over ``iters``), ``"warmup_cosine"`` (10 % linear warm-up), or
     ``"constant"``. Returns ``(optax.GradientTransformation, schedule_fn)``."""
-    if not (isinstance(lr, (int, float)) and math.isfinite(lr) and lr > 0):
+    if not (is_finite_number(lr) and lr > 0):
         raise TuningError(f"lr must be a positive number, got {lr!r}")
     _check_iters(iters)
     import optax
@@ -77,13 +78,13 @@ def make_optimizer(lr: float = 0.1, iters: int = 40, *, schedule: str = "cosine"
 
 
 def _check_clip(clip):
-    if not (isinstance(clip, (int, float)) and math.isfinite(clip) and clip > 0):
+    if not (is_finite_number(clip) and clip > 0):
         raise TuningError(f"clip must be a positive number or None, got {clip!r}")
     return clip
 
 
 def _check_iters(iters):
-    if not isinstance(iters, (int, np.integer)) or isinstance(iters, bool) or iters < 1:
+    if not is_integer(iters) or iters < 1:
         raise TuningError(f"iters must be an integer >= 1, got {iters!r}")
 
 
@@ -132,6 +133,12 @@ def tune(scenarios, tune_spec="Lambda,K", objective: Objective | None = None, *,
         optimizer, sched = make_optimizer(lr, iters, schedule=schedule, clip=clip)
     else:
         sched = None
+    if not (isinstance(scenarios, Scenario) or (
+            isinstance(scenarios, Sequence) and not isinstance(scenarios, str) and scenarios
+            and all(isinstance(s, Scenario) for s in scenarios))):
+        raise TuningError(f"scenarios must be a Scenario (one run or a batch) or a non-empty "
+                          f"sequence of Scenarios, e.g. plant_batch(paper_scenario(), 0, 8), "
+                          f"got {type(scenarios).__name__} {scenarios!r:.80}")
     if parametrization is None:
         first = scenarios if isinstance(scenarios, Scenario) else scenarios[0]
         dtype = np.float64 if first.dtype == "float64" else np.float32
