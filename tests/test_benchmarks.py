@@ -1,4 +1,8 @@
-"""The benchmark command runs and its implementations agree (speed is not tested here)."""
+"""The benchmark command runs and its implementations agree (speed is not tested here).
+
+The quick benchmark takes about a minute alone and several on a loaded machine: it is a
+``slow`` test, and it has no wall-clock limit (a test checks results, not speed; a busy
+machine made the 600 s limit it had fail a correct run)."""
 
 from __future__ import annotations
 
@@ -7,14 +11,17 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_quick_benchmark_runs_and_agrees(tmp_path):
     out = tmp_path / "quick.json"
     proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench.py"), "--quick",
                            "--reps", "1", "--out", str(out)],
-                          cwd=ROOT, capture_output=True, text=True, timeout=600)
+                          cwd=ROOT, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
     res = json.loads(out.read_text())
     assert res["all_agree"] is True
@@ -33,3 +40,17 @@ def test_quick_benchmark_runs_and_agrees(tmp_path):
     for r in res["forward"]:
         assert r["compile_s"] > 0 and r["run_steps_per_s"] > 0
     assert "Forward throughput" in proc.stdout and "NumPy batch baseline" in proc.stdout
+
+
+def test_the_benchmark_test_has_no_time_limit():
+    """The rule above, checked on this file: the quick benchmark's test is marked slow and
+    its subprocess has no ``timeout`` (which a loaded machine could hit)."""
+    import ast
+
+    tree = ast.parse(Path(__file__).read_text())
+    fn = next(n for n in tree.body if isinstance(n, ast.FunctionDef)
+              and n.name == "test_quick_benchmark_runs_and_agrees")
+    assert any(ast.unparse(d) == "pytest.mark.slow" for d in fn.decorator_list)
+    calls = [n for n in ast.walk(fn) if isinstance(n, ast.Call)
+             and ast.unparse(n.func) == "subprocess.run"]
+    assert calls and all(k.arg != "timeout" for c in calls for k in c.keywords)
