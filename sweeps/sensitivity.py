@@ -10,9 +10,10 @@ runs); per-run exact gradients of the metrics (jax.jacfwd through simulate, vmap
 Monte Carlo sample of --runs runs (--design), ranked by mean |d metric/dx| x std(x) and
 compared with the Sobol' ranking (Spearman); and the quantities that separate failed from
 healthy runs (two-sample KS statistic, with the start clearance as a derived quantity).
-Metric values are censored to the range of the first Sobol' matrix's healthy runs, a failed
-run taking the worst end; starts are kept outside the obstacle's zone as in the Monte Carlo
-studies (--free-starts: as drawn); see jaxvs/studies/sensitivity.py.
+A failed run's metric values are the worst end of the range of the first Sobol' matrix's
+healthy runs (healthy values are kept as they are); starts are kept outside the obstacle's
+zone as in the Monte Carlo studies (--free-starts: as drawn); see
+jaxvs/studies/sensitivity.py.
 
 Presets: "paper" is jaxvs.paper_scenario() under jaxvs.studies.default_model(); "realistic"
 is jaxvs.realistic_scenario() (1 kHz digital control, 50 Hz camera, 20 ms latency, 0.5 px
@@ -217,7 +218,8 @@ def analyse(name, base, model, args):
         "n": idx.n, "dimensions": len(labels), "evaluations": idx.n_evaluations,
         "confidence": idx.confidence, "n_resamples": idx.n_resamples,
         "starts_conditioned": sob.conditioned,
-        "calls": sob.calls, "censored_to": sob.bounds, "censored_healthy_values": sob.censored,
+        "calls": sob.calls, "healthy_range_of_A": sob.bounds,
+        "healthy_values_outside": sob.outside, "censored_healthy_values": sob.censored,
         "dropped_metrics": sob.dropped, "noise_share": sob.noise_share,
         "indices": idx.table(),
         "top_total": {m: [{"quantity": q, **idx.table()[m][q]} for q in idx.ranking(m)[:5]]

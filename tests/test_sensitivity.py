@@ -205,6 +205,46 @@ def test_gradients_match_central_differences(local):
         np.testing.assert_allclose(local.values[:, i], ref[name], rtol=1e-12, err_msg=name)
 
 
+def test_sobol_keeps_healthy_values_and_puts_failed_runs_at_the_worst_end(monkeypatch):
+    """The estimator sees every healthy value as it is, also outside the range of matrix A's
+    healthy runs (before, every value was clipped to that range, also where no run failed);
+    a failed run, or a non-finite value, takes the worst end of the range."""
+    seen = []
+    real = sens.sobol_indices
+
+    def spy(func, *args, **kwargs):
+        def recorded(u):
+            y = func(u)
+            seen.append(np.array(y))
+            return y
+        return real(recorded, *args, **kwargs)
+
+    monkeypatch.setattr(sens, "sobol_indices", spy)
+    model = UncertaintyModel({"plant.m1": Uniform(20), "plant.payload": Uniform(low=0, high=1)})
+    sob = sens.sobol_study(fd_base(), model, 4, seed=0, metrics=("ise", "min_clearance"),
+                           chunk=CHUNK, n_resamples=20, progress=False)
+    met = sob.samples[2]
+    assert np.all(met["status"] == 0) and [c["failed"] for c in sob.calls] == [0, 0, 0]
+    np.testing.assert_array_equal(seen[0][0], met["ise"][:4])  # A
+    np.testing.assert_array_equal(seen[1][0], met["ise"][4:])  # B, as run
+    np.testing.assert_array_equal(seen[1][1], met["min_clearance"][4:])
+    lo, hi = sob.bounds["ise"]
+    later = np.concatenate([seen[1][0], seen[2][0]])  # B and AB
+    assert np.any((later < lo) | (later > hi))  # values outside A's range, not clipped
+    assert sob.outside["ise"] == np.sum((later < lo) | (later > hi)) and sob.censored["ise"] == 0
+    y, n_out, n_cens = sens.censor(np.array([1.0, 5.0, np.nan, 2.0]),
+                                   np.array([False, False, False, True]), "ise", [1.5, 3.0])
+    np.testing.assert_array_equal(y, [1.0, 5.0, 3.0, 3.0])
+    assert (n_out, n_cens) == (2, 0)
+    y, _, _ = sens.censor(np.array([0.5, 0.4]), np.array([False, True]), "min_clearance",
+                          [0.3, 0.6])
+    np.testing.assert_array_equal(y, [0.5, 0.3])  # the lowest clearance is the worst
+    y, _, n_cens = sens.censor(np.array([0.0, 4.0]), np.array([False, False]), "log_ise",
+                               [2.0, 3.0])
+    np.testing.assert_allclose(y, np.log([2.0, 4.0]))
+    assert n_cens == 1
+
+
 def load_script():
     spec = importlib.util.spec_from_file_location("sensitivity_script",
                                                   ROOT / "sweeps" / "sensitivity.py")
@@ -228,7 +268,7 @@ def test_script_writes_summary_with_sobol_and_gradient_ranking(tmp_path, local, 
     assert sob["n"] == 2 and sob["evaluations"] == 2 * (len(labels) + 2)
     assert set(sob["indices"]) >= {"ise", "min_clearance", "failed", "log_ise"}
     assert "max_err" in sob["dropped_metrics"]  # 0.3 s runs end before the 2 s transient
-    assert sob["starts_conditioned"] and set(sob["censored_to"]) >= {"ise", "min_clearance"}
+    assert sob["starts_conditioned"] and set(sob["healthy_range_of_A"]) >= {"ise", "min_clearance"}
     assert set(sob["indices"]["ise"]) == set(labels)
     assert {"S1", "S1_ci", "ST", "ST_ci"} == set(sob["indices"]["ise"]["q0[0]"])
     g = s["gradient_ranking"]["paper"]["metrics"]["ise"]["ranking"]

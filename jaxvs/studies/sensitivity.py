@@ -15,13 +15,14 @@ scalar component of every sampled field (``"plant.m1"``, ``"q0[0]"``, …,
   vmapped). The estimator needs a deterministic function of independent inputs: the model's
   start conditioning (``start_margin``) is kept by redrawing ``q0`` from the point's own
   ``q0`` uniforms (:func:`sobol_study`). Diverged runs have no meaningful metrics (they stop
-  accumulating at the failure), and one extreme run can carry most of a metric's variance:
-  every value is censored to the range of the healthy runs of the first call (matrix A), a
-  failed run taking its worst end (a failure counts as the worst outcome seen), and
-  ``failed`` (0/1) is a metric of its own. Pixel noise is drawn afresh for
-  every evaluation (independent seeds for A, B and AB), so ``S1`` stays unbiased and ``ST``
-  is too high by at most the noise share of the variance, which is measured (A re-run with
-  other noise) and reported.
+  accumulating at the failure): a failed run takes the worst end of the range of the healthy
+  runs of the first call (matrix A), so that a failure counts as the worst outcome seen
+  there, and ``failed`` (0/1) is a metric of its own. Healthy values are kept as they are,
+  also outside that range (before, every value was clipped to it, also where no run
+  failed); the ``log_X`` outputs carry less of a metric's variance in one extreme run.
+  Pixel noise is drawn afresh for every evaluation (independent seeds for A, B and AB), so
+  ``S1`` stays unbiased and ``ST`` is too high by at most the noise share of the variance,
+  which is measured (A re-run with other noise) and reported.
 * **Local**: :func:`local_sensitivities` takes per-run Jacobians of every metric with respect
   to every quantity in one batched call (``jax.jacfwd`` through :func:`jaxvs.simulate` with
   the quantities as the differentiated inputs, ``vmap`` over runs, ``shard_map`` over
@@ -59,8 +60,8 @@ from .monte_carlo import MonteCarlo, check_base, check_seed
 # Continuous metrics of a run (jaxvs.Metrics) used by the analyses; "failed" is status != 0.
 GRADIENT_METRICS = ("ise", "effort", "zone_penalty", "max_err", "min_clearance", "max_tau",
                     "param_error")
-# log_X: the logarithm of the (censored) metric X, from the same runs: one extreme run
-# carries less of its variance.
+# log_X: the logarithm of the metric X (failed runs at the worst end), from the same runs:
+# one extreme run carries less of its variance.
 LOG_METRICS = ("log_ise", "log_max_err")
 SOBOL_METRICS = GRADIENT_METRICS + ("failed",) + LOG_METRICS
 LOWER_IS_WORSE = ("min_clearance",)  # the worst value of these is the smallest
@@ -173,8 +174,9 @@ def sobol_indices(func, d, n, *, seed=0, confidence=CONFIDENCE, n_resamples=N_RE
 class SobolStudy:
     """A Sobol' study of the simulator: the indices; per call (A, B, AB) the number of runs
     and of failed runs; ``bounds``: ``{metric: [low, high]}``, the range of the healthy runs
-    of matrix A that every value was censored to (a failed run takes the worst end);
-    ``censored``: ``{metric: healthy values outside that range}``; ``dropped``: metrics left
+    of matrix A, whose worst end a failed run takes (:func:`censor`); ``outside``: ``{metric:
+    healthy values outside that range}`` (kept as they are); ``censored``: ``{metric: healthy
+    values changed}`` (a ``log_`` metric's values <= 0); ``dropped``: metrics left
     out (not finite on healthy runs); ``noise_share``: fraction of each metric's variance
     from pixel noise (None without noise); ``conditioned``: whether starts were kept outside
     the zone; ``samples``: ``(x (m, D) quantities as run, start clearance (m,), metrics
@@ -183,6 +185,7 @@ class SobolStudy:
     indices: SobolIndices
     calls: list
     bounds: dict
+    outside: dict
     censored: dict
     dropped: dict
     noise_share: dict | None
@@ -193,11 +196,32 @@ class SobolStudy:
 
 def _outputs(metrics, names):
     """Rows (s, m) of the metrics ``names`` (``failed`` = status != 0; ``log_X``: X, the
-    logarithm is taken after censoring) of a study."""
+    logarithm is taken after :func:`censor`) of a study."""
     failed = np.asarray(metrics["status"]) != 0
     return np.stack([failed.astype(np.float64) if k == "failed"
                      else np.asarray(metrics[k.removeprefix("log_")], np.float64)
                      for k in names])
+
+
+def censor(y, failed, name, bounds):
+    """One metric's values ``y`` (m,) as the Sobol' estimator takes them: a failed run (or a
+    non-finite value) takes the worst end of ``bounds`` (the range of matrix A's healthy
+    runs: the highest, the lowest for :data:`LOWER_IS_WORSE`), a healthy value is kept as it
+    is, also outside that range; for a ``log_`` metric, the logarithm, a healthy value <= 0
+    (no logarithm) taking the lower end. Returns ``(values, healthy values outside bounds,
+    healthy values changed)``."""
+    lo, hi = bounds
+    worst = lo if name in LOWER_IS_WORSE else hi
+    y = np.asarray(y, np.float64)
+    bad = failed | ~np.isfinite(y)
+    n_out = int((~bad & ((y < lo) | (y > hi))).sum())
+    y = np.where(bad, worst, y)
+    n_cens = 0
+    if name.startswith("log_"):
+        low = ~bad & (y <= 0)
+        n_cens = int(low.sum())
+        y = np.log(np.where(low, lo, y))
+    return y, n_out, n_cens
 
 
 def sobol_study(base: Scenario, model: UncertaintyModel, n, *, seed=0,
@@ -219,9 +243,9 @@ def sobol_study(base: Scenario, model: UncertaintyModel, n, *, seed=0,
     indices are then those of the ``q0`` draw, and the obstacle's include its effect through
     the conditioning. Without, every point runs as drawn (starts may lie in the zone).
 
-    Metrics: every value is censored to the range of matrix A's healthy runs (outliers
-    beyond it and failed runs count as its worst end; module docstring); a metric not finite
-    on some healthy run of A is dropped.
+    Metrics: a failed run counts as the worst end of the range of matrix A's healthy runs;
+    healthy values are kept as they are, also outside that range (:func:`censor`; module
+    docstring); a metric not finite on some healthy run of A is dropped.
     """
     check_chunk(chunk)
     check_base(base)
@@ -240,7 +264,7 @@ def sobol_study(base: Scenario, model: UncertaintyModel, n, *, seed=0,
     noisy = bool(np.any(np.asarray(base.sensor.pixel_noise) > 0))
     conditioned = bool(condition_starts and model.start_margin is not None)
     key = jax.random.PRNGKey(seed) if conditioned else None
-    calls, bounds, censored, dropped, store = [], {}, {}, {}, []
+    calls, bounds, outside, censored, dropped, store = [], {}, {}, {}, {}, []
     t0 = time.perf_counter()
 
     def simulate_points(u, noise_seed, desc):
@@ -273,13 +297,9 @@ def sobol_study(base: Scenario, model: UncertaintyModel, n, *, seed=0,
                 bounds[name] = [float(ok.min()), float(ok.max())]
         for i, name in enumerate(metrics):
             if name in bounds:
-                lo, hi = bounds[name]
-                worst = lo if name in LOWER_IS_WORSE else hi
-                out = ~failed & np.isfinite(y[i]) & ((y[i] < lo) | (y[i] > hi))
-                censored[name] = censored.get(name, 0) + int(out.sum())
-                y[i] = np.where(failed | ~np.isfinite(y[i]), worst, np.clip(y[i], lo, hi))
-                if name.startswith("log_"):
-                    y[i] = np.log(y[i])
+                y[i], n_out, n_cens = censor(y[i], failed, name, bounds[name])
+                outside[name] = outside.get(name, 0) + n_out
+                censored[name] = censored.get(name, 0) + n_cens
             elif name != "failed":
                 y[i] = 0.0  # dropped: a constant output (indices 0), removed below
         calls.append({"call": desc.split()[1], "runs": int(u.shape[1]),
@@ -302,11 +322,17 @@ def sobol_study(base: Scenario, model: UncertaintyModel, n, *, seed=0,
         u_a, _, _, met_a = store[0]
         _, met_b = simulate_points(u_a.T, seed + 4, "noise check")
         ya, yb = _outputs(met_a, metrics), _outputs(met_b, metrics)
-        y_all = np.concatenate([ya, _outputs(store[1][3], metrics)], 1)
+        seen = [(_outputs(m, metrics), np.asarray(m["status"]) != 0)
+                for m in (met_a, store[1][3])]  # A and B as the estimator saw them
+        y_all = np.concatenate([y for y, _ in seen], 1)
+        for i, name in enumerate(metrics):
+            if name in bounds:
+                y_all[i] = np.concatenate([censor(y[i], f, name, bounds[name])[0]
+                                           for y, f in seen])
         with np.errstate(divide="ignore", invalid="ignore"):
             for i, name in enumerate(metrics):
                 if name.startswith("log_"):
-                    ya[i], yb[i], y_all[i] = np.log(ya[i]), np.log(yb[i]), np.log(y_all[i])
+                    ya[i], yb[i] = np.log(ya[i]), np.log(yb[i])
         noise_share = {}
         for i, name in enumerate(metrics):
             if name in dropped:
@@ -315,17 +341,15 @@ def sobol_study(base: Scenario, model: UncertaintyModel, n, *, seed=0,
                     if name != "failed" else np.ones(ya.shape[1], bool))
             both &= np.isfinite(ya[i]) & np.isfinite(yb[i])
             ok = np.isfinite(y_all[i])
-            if name in bounds:
-                lo, hi = np.log(bounds[name]) if name.startswith("log_") else bounds[name]
-                ok &= (y_all[i] >= lo) & (y_all[i] <= hi)
             var = np.var(y_all[i][ok]) if ok.any() else 0.0
             noise_share[name] = (float(0.5 * np.mean((ya[i][both] - yb[i][both]) ** 2) / var)
                                  if both.any() and var > 0 else None)
     x_ab = np.concatenate([store[0][1], store[1][1]])
     clr_ab = np.concatenate([store[0][2], store[1][2]])
     met_ab = {k: np.concatenate([store[0][3][k], store[1][3][k]]) for k in store[0][3]}
-    return SobolStudy(indices=idx, calls=calls, bounds=bounds, censored=censored,
-                      dropped=dropped, noise_share=noise_share, conditioned=conditioned,
+    return SobolStudy(indices=idx, calls=calls, bounds=bounds, outside=outside,
+                      censored=censored, dropped=dropped, noise_share=noise_share,
+                      conditioned=conditioned,
                       samples=(x_ab, clr_ab, met_ab),
                       timings={"sobol_s": t_sobol, "total_s": time.perf_counter() - t0})
 
