@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import jaxvs.rollout
-from jaxvs import cli
+from jaxvs import _io
 from jaxvs.cli import main
 
 FILES = {"fig2_path.png", "fig3_image_error.png", "fig4_parameters.png", "fig5_parameters.png",
@@ -104,7 +104,7 @@ def test_read_only_out_exits_2(tmp_path, capsys, no_simulation, monkeypatch):
             def refuse(*args, **kwargs):
                 raise PermissionError(13, "Permission denied")
 
-            monkeypatch.setattr(cli.tempfile, "mkstemp", refuse)
+            monkeypatch.setattr(_io.tempfile, "mkstemp", refuse)  # the check of --out
         assert main(["paper", "--out", str(ro), "--duration", "1"]) == 2
     finally:
         ro.chmod(0o755)
