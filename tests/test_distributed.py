@@ -19,6 +19,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -198,3 +199,62 @@ def test_a_lost_process_stops_the_other_with_one_message(tmp_path):
     assert done.returncode == 0, done.stderr[-3000:]
     info = json.loads((out / "summary.json").read_text())["run_info"]["timings"]
     assert info["chunks_loaded"] == len(kept) and info["chunks_run"] == 8 - len(kept)
+
+
+class _KeyValueStore:
+    """The two calls of the coordination client the watchdog makes, in memory."""
+
+    def __init__(self):
+        self.data = {}
+
+    def key_value_set(self, key, value, allow_overwrite=False):
+        self.data[key] = value
+
+    def key_value_try_get(self, key):
+        return self.data[key]  # a KeyError, as the client's NOT_FOUND, if not written
+
+
+@pytest.mark.parametrize("case", ["stops beating", "ended with an error", "done"])
+def test_watchdog_verdicts(monkeypatch, capfd, case):
+    """Process 0 of 3 watches 1 and 2 (heartbeats in a fake store, timeout 0.3 s): a process
+    whose counter stops is lost, one that marked "failed" at once, and one that marked "done"
+    ended normally and is not watched; exactly one message, then the exit."""
+    from jaxvs.studies import watchdog
+
+    exits = []
+    monkeypatch.setattr(watchdog.os, "_exit", exits.append)
+    monkeypatch.setattr(watchdog, "_client_is", lambda client: True)
+    monkeypatch.setattr(watchdog, "_OUT", [None])  # no study folder named
+    kv = _KeyValueStore()
+    w = watchdog.Watchdog(kv, 0, 3, timeout=0.3, period=0.02)
+    stop = []
+
+    def peers():  # process 2 beats throughout; process 1 as the case says
+        k = 0
+        while not stop:
+            k += 1
+            kv.key_value_set("jaxvs/heartbeat/2", str(k))
+            if case != "stops beating" or k < 10:
+                kv.key_value_set("jaxvs/heartbeat/1", {"ended with an error": "failed",
+                                                       "done": "done"}.get(case, str(k)))
+            time.sleep(0.02)
+
+    beat = threading.Thread(target=peers, daemon=True)
+    beat.start()
+    w.thread.start()
+    t0 = time.monotonic()
+    while not exits and time.monotonic() - t0 < (3.0 if case == "done" else 30.0):
+        time.sleep(0.05)
+    w.stopped.set()
+    stop.append(True)
+    err = capfd.readouterr().err
+    if case == "done":
+        assert exits == [] and "error" not in err
+        return
+    why = ("no heartbeat for 0.3 s: it crashed, was killed, or its host or network failed"
+           if case == "stops beating" else "it ended with an error: see its output")
+    assert exits == [watchdog.EXIT_LOST]
+    assert err.strip().splitlines() == [
+        f"error: process 1 of 3 is lost ({why}); process 0 stops too. The finished chunks of a "
+        f"study are kept in its output folder: start every process again with --resume to "
+        f"continue"]

@@ -84,6 +84,7 @@ def init_distributed(**kwargs):
     of lost processes (:mod:`jaxvs.studies.watchdog`); returns ``(process index, process
     count)``. Once started, a second call only checks ``num_processes`` and ``process_id``
     against the running setup (so that several studies can run in one process)."""
+    kwargs = {k: int(v) if is_integer(v) else v for k, v in kwargs.items()}  # np.int64 too
     if jax.distributed.is_initialized():
         now = {"num_processes": jax.process_count(), "process_id": jax.process_index()}
         bad = {k: v for k, v in kwargs.items() if k in now and v is not None and v != now[k]}

@@ -102,6 +102,9 @@ class Watchdog:
         ok_since = t0  # the last time the coordination service answered
         beat = 0
         while not self.stopped.wait(self.period):
+            if not _client_is(self.client):  # jax.distributed.shutdown() was called
+                self.stopped.set()
+                return
             beat += 1
             now = time.monotonic()
             if self._set(beat):
@@ -155,6 +158,15 @@ class Watchdog:
         """Called after a collective failed: wait for the heartbeats to tell whether a process
         is lost (then this process ends in :meth:`_report`); returns if none is."""
         self.verdict.wait(self.timeout + 3 * self.period)
+
+
+def _client_is(client):
+    """Whether ``client`` is still jax's coordination client (not shut down or replaced)."""
+    try:
+        from jax._src.distributed import global_state
+    except ImportError:
+        return False
+    return global_state.client is client
 
 
 def ensure_started(timeout=TIMEOUT_S):
