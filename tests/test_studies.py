@@ -273,9 +273,9 @@ def test_a_second_writer_is_refused_and_a_stale_lock_is_reported(full, tmp_path)
         holder.wait()
     assert (out / "chunks" / "chunk_000000.npz").read_bytes() == saved  # untouched
     with pytest.raises(studies.StudyError,
-                       match=rf"ended without releasing the folder's lock \(that process no "
-                             rf"longer runs: it crashed or was killed\); what it finished is "
-                             rf"kept: rerun with --resume"):
+                       match=r"ended without releasing the folder's lock \(that process no "
+                             r"longer runs: it crashed or was killed\); what it finished is "
+                             r"kept: rerun with --resume"):
         studies.monte_carlo(base(), model(), N, seed=SEED, chunk=CHUNK, out_dir=out,
                             progress=False)
     with pytest.warns(studies.StudyWarning, match=rf"pid {holder.pid} .*ended without "
