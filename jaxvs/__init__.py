@@ -32,6 +32,7 @@ from . import sim as sim
 from ._speed import compiler_options as compiler_options
 from .errors import JaxvsError as JaxvsError
 from .errors import ScenarioError as ScenarioError
+from .errors import StatusError as StatusError
 from .errors import StudyError as StudyError
 from .errors import TheoryError as TheoryError
 from .errors import TuningError as TuningError

@@ -19,6 +19,8 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -141,3 +143,118 @@ def test_a_bad_input_stops_both_processes_with_one_message(tmp_path, case):
     for p, o in zip(procs, outs):
         assert p.returncode == 2, o[-3000:]
         assert message in o and "Traceback" not in o
+
+
+@pytest.mark.slow
+def test_a_lost_process_stops_the_other_with_one_message(tmp_path):
+    """Process 1 is killed (SIGKILL) once chunk 1 is written: process 0 stops with one
+    message naming process 1 and saying that the finished chunks are kept and --resume
+    continues, exit 1 (before: a Gloo traceback, then jax's shutdown barrier gave up with a
+    C++ fatal error after 83 s, exit 134); it releases the folder's lock, and a resume in one
+    process completes the study from the chunks kept."""
+    from jaxvs._io import LOCK_NAME
+    from jaxvs.studies import watchdog
+
+    env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu",
+               JAX_COMPILATION_CACHE_DIR=str(tmp_path / "cache"),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    env.pop("XLA_FLAGS", None)
+    out = tmp_path / "mc"
+    argv = [sys.executable, str(ROOT / "sweeps" / "monte_carlo.py"), "--runs", "64", "--chunk",
+            "8", "--duration", "1", "--check-step", "0", "--worst", "0", *COMMON, "--out",
+            str(out)]
+    port = _free_port()
+    procs = [subprocess.Popen(argv + ["--distributed", "--coordinator", f"127.0.0.1:{port}",
+                                      "--num-processes", "2", "--process-id", str(i)],
+                              cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True, start_new_session=True)
+             for i in range(2)]
+    try:
+        t0 = time.monotonic()
+        while not (out / "chunks" / "chunk_000001.npz").exists():
+            assert procs[0].poll() is None and time.monotonic() - t0 < TIMEOUT, \
+                procs[0].communicate()[0][-3000:]
+            time.sleep(0.1)
+        os.killpg(procs[1].pid, signal.SIGKILL)
+        text = procs[0].communicate(timeout=TIMEOUT)[0]
+    except subprocess.TimeoutExpired:
+        pytest.fail("process 0 did not stop after process 1 was killed (a hang)")
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+    assert procs[0].returncode == watchdog.EXIT_LOST, text[-3000:]
+    lines = [ln for ln in text.splitlines() if "error" in ln.lower()]
+    assert lines == [f"error: process 1 of 2 is lost (no heartbeat for {watchdog.TIMEOUT_S:g} "
+                     f"s: it crashed, was killed, or its host or network failed); process 0 "
+                     f"stops too. The finished chunks are kept in {out}: start every process "
+                     f"again with --resume to continue"], text[-3000:]
+    assert "Traceback" not in text and "Terminating process" not in text
+    kept = sorted(p.name for p in (out / "chunks").glob("chunk_*.npz"))
+    assert len(kept) >= 2 and (out / LOCK_NAME).read_text() == ""  # lock released
+    done = subprocess.run(argv + ["--resume"], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=TIMEOUT)
+    assert done.returncode == 0, done.stderr[-3000:]
+    info = json.loads((out / "summary.json").read_text())["run_info"]["timings"]
+    assert info["chunks_loaded"] == len(kept) and info["chunks_run"] == 8 - len(kept)
+
+
+class _KeyValueStore:
+    """The two calls of the coordination client the watchdog makes, in memory."""
+
+    def __init__(self):
+        self.data = {}
+
+    def key_value_set(self, key, value, allow_overwrite=False):
+        self.data[key] = value
+
+    def key_value_try_get(self, key):
+        return self.data[key]  # a KeyError, as the client's NOT_FOUND, if not written
+
+
+@pytest.mark.parametrize("case", ["stops beating", "ended with an error", "done"])
+def test_watchdog_verdicts(monkeypatch, capfd, case):
+    """Process 0 of 3 watches 1 and 2 (heartbeats in a fake store, timeout 0.3 s): a process
+    whose counter stops is lost, one that marked "failed" at once, and one that marked "done"
+    ended normally and is not watched; exactly one message, then the exit."""
+    from jaxvs.studies import watchdog
+
+    exits = []
+    monkeypatch.setattr(watchdog.os, "_exit", exits.append)
+    monkeypatch.setattr(watchdog, "_client_is", lambda client: True)
+    monkeypatch.setattr(watchdog, "_OUT", [None])  # no study folder named
+    kv = _KeyValueStore()
+    w = watchdog.Watchdog(kv, 0, 3, timeout=0.3, period=0.02)
+    stop = []
+
+    def peers():  # process 2 beats throughout; process 1 as the case says
+        k = 0
+        while not stop:
+            k += 1
+            kv.key_value_set("jaxvs/heartbeat/2", str(k))
+            if case != "stops beating" or k < 10:
+                kv.key_value_set("jaxvs/heartbeat/1", {"ended with an error": "failed",
+                                                       "done": "done"}.get(case, str(k)))
+            time.sleep(0.02)
+
+    beat = threading.Thread(target=peers, daemon=True)
+    beat.start()
+    w.thread.start()
+    t0 = time.monotonic()
+    while not exits and time.monotonic() - t0 < (3.0 if case == "done" else 30.0):
+        time.sleep(0.05)
+    w.stopped.set()
+    stop.append(True)
+    err = capfd.readouterr().err
+    if case == "done":
+        assert exits == [] and "error" not in err
+        return
+    why = ("no heartbeat for 0.3 s: it crashed, was killed, or its host or network failed"
+           if case == "stops beating" else "it ended with an error: see its output")
+    assert exits == [watchdog.EXIT_LOST]
+    assert err.strip().splitlines() == [
+        f"error: process 1 of 3 is lost ({why}); process 0 stops too. The finished chunks of a "
+        f"study are kept in its output folder: start every process again with --resume to "
+        f"continue"]

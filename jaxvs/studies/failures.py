@@ -24,6 +24,7 @@ import dataclasses
 
 import numpy as np
 
+from .._checks import is_integer
 from ..errors import StudyError
 from ..model.workspace import reach_margin, start_clearance, started_in_zone
 from .engine import run_study
@@ -49,12 +50,13 @@ def step_check(study, runs, *, factor=4, chunk=256, progress=False):
     fine = dataclasses.replace(study, base=study.base.replace(dt=study.base.dt / factor))
     res = run_study(lambda idx: fine.build(runs[np.asarray(idx)]), runs.size, chunk=chunk,
                     config={"step_check": factor}, noise_seed=study.seed + 1,
-                    noise_index=runs, progress=progress, desc=f"step check dt/{factor}")
+                    noise_index=runs, noisy=getattr(study, "noisy", None), progress=progress,
+                    desc=f"step check dt/{factor}")
     return res.metrics
 
 
 def _check_factor(factor, allow_zero=False):
-    if isinstance(factor, bool) or not isinstance(factor, int) or not (
+    if not is_integer(factor) or not (
             factor >= 2 or (allow_zero and factor == 0)):
         raise StudyError(f"factor must be an integer >= 2{' or 0' if allow_zero else ''}, "
                          f"got {factor!r}")

@@ -18,6 +18,8 @@ from .axes import axis_targets, set_axis
 from ..sim.scenario import Scenario, scenario_to_dict, validate
 from .uncertainty import UncertaintyModel
 from .engine import StudyResult, check_chunk, constant_build, run_study
+from .._checks import is_integer
+from .monte_carlo import check_base, check_seed, may_draw_noise
 
 
 MODES = ("product", "one_at_a_time", "zip")
@@ -81,12 +83,16 @@ class GainGrid:
     seed: int = 0
 
     def __post_init__(self):
+        check_base(self.base)
+        check_seed(self.seed)
+        if not is_integer(self.mc_runs):
+            raise StudyError(f"mc_runs must be an integer >= 0, got {self.mc_runs!r}")
         self.points = grid_points(self.axes, self.mode)
         self.n_points = next(iter(self.points.values())).size
         if self.mc_runs < 0 or (self.mc_runs > 0) != (self.model is not None):
             raise StudyError("give both an uncertainty model and mc_runs >= 1, or neither")
         if self.model is not None and not isinstance(self.model, UncertaintyModel):
-            self.model = UncertaintyModel(dict(self.model))
+            self.model = UncertaintyModel(self.model)
         if self.model is not None:
             self.model.check_shapes(self.base)
             for name in self.axes:
@@ -131,6 +137,17 @@ class GainGrid:
                 continue
             batch = set_axis(batch, name, vals, keep)
         return batch
+
+    @property
+    def noisy(self) -> bool:
+        """Whether runs may draw pixel noise: a point's ``sensor.pixel_noise`` axis value,
+        or the base and model where no axis sets it (decided without building the runs)."""
+        vals = self.points.get("sensor.pixel_noise")
+        rest = may_draw_noise(self.base, self.model)
+        if vals is None:
+            return rest
+        keep = np.isnan(vals)
+        return bool(np.any(vals[~keep] > 0)) or bool(keep.any() and rest)
 
     def point_scenario(self, p: int) -> Scenario:
         """The base scenario with the values of grid point ``p`` (unbatched)."""
@@ -188,6 +205,6 @@ def gain_grid(base: Scenario, axes: dict, *, mode="product", model=None, mc_runs
     grid = GainGrid(base, dict(axes), mode, model, mc_runs, seed)
     res = run_study(grid.build, grid.n_runs, chunk=chunk, config=grid.config(),
                     out_dir=out_dir, resume=resume, overwrite=overwrite,
-                    max_chunks=max_chunks, noise_seed=seed + 1, progress=progress,
-                    desc="gain grid")
+                    max_chunks=max_chunks, noise_seed=seed + 1, noisy=grid.noisy,
+                    progress=progress, desc="gain grid")
     return grid, res

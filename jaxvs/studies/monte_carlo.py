@@ -8,9 +8,11 @@ import dataclasses
 import jax
 import numpy as np
 
+from .._checks import is_finite_number, is_integer
 from ..model.dynamics import Plant, theta_from_plant
-from ..sim.scenario import Scenario, scenario_to_dict, validate
-from .uncertainty import LogNormal, Normal, UncertaintyModel, Uniform
+from ..errors import ScenarioError, StudyError
+from ..sim.scenario import Scenario, check_unbatched, scenario_to_dict, validate
+from .uncertainty import Fixed, LogNormal, Normal, UncertaintyModel, Uniform
 from .engine import StudyResult, check_chunk, run_study
 
 START_MARGIN = 0.005  # m: default model, starts at least r + 5 mm from the obstacle surface
@@ -26,17 +28,61 @@ class MonteCarlo:
     seed: int = 0
 
     def __post_init__(self):
+        check_base(self.base)
+        check_seed(self.seed)
         if not isinstance(self.model, UncertaintyModel):
-            self.model = UncertaintyModel(dict(self.model))
+            self.model = UncertaintyModel(self.model)
         self.model.check_shapes(self.base)
         validate(self.base)
 
     def build(self, indices):
         return self.model.sample(self.base, jax.random.PRNGKey(self.seed), indices)
 
+    @property
+    def noisy(self) -> bool:
+        """Whether runs may draw pixel noise (decided without sampling, for
+        :func:`~jaxvs.studies.run_study`'s ``noisy``)."""
+        return may_draw_noise(self.base, self.model)
+
     def config(self):
         return {"study": "monte_carlo", "seed": int(self.seed),
                 "base": scenario_to_dict(self.base), "uncertainty": self.model.describe()}
+
+
+SEED_MAX = 2**31 - 2  # seeds are uint32 PRNG keys; a study also uses seed + 1 (pixel noise)
+
+
+def check_seed(seed, what="seed"):
+    """A study's seed: an integer (NumPy too) in ``[0, SEED_MAX]`` (as the scripts'
+    ``--seed``); raises :class:`~jaxvs.errors.StudyError`."""
+    if not is_integer(seed) or not 0 <= seed <= SEED_MAX:
+        raise StudyError(f"{what} must be an integer in [0, {SEED_MAX}] (the study also draws "
+                         f"pixel noise from {what} + 1), got {seed!r}")
+    return int(seed)
+
+
+def check_base(base, what="base"):
+    """A study's base scenario: one run (a :class:`~jaxvs.Scenario` with unbatched leaves),
+    checked before any sampling; raises :class:`~jaxvs.ScenarioError`."""
+    if not isinstance(base, Scenario):
+        raise ScenarioError(f"{what} must be a jaxvs.Scenario (e.g. jaxvs.paper_scenario()), "
+                            f"got {type(base).__name__} {base!r:.80}")
+    try:
+        check_unbatched(base)
+    except ScenarioError as exc:
+        raise ScenarioError(f"{what} must be one run, the study samples the batch: "
+                            f"{exc}") from exc
+    return base
+
+
+def may_draw_noise(base: Scenario, model: UncertaintyModel | None) -> bool:
+    """Whether runs of ``base`` sampled by ``model`` may have ``sensor.pixel_noise > 0``: as
+    the model's ``Fixed`` value says, True for any other distribution of the field, and as the
+    base says when the model leaves the field alone."""
+    d = None if model is None else model.dists.get("sensor.pixel_noise")
+    if isinstance(d, Fixed):
+        return bool(np.any(np.asarray(d.value, np.float64) > 0))
+    return d is not None or bool(np.any(np.asarray(base.sensor.pixel_noise) > 0))
 
 
 def monte_carlo(base: Scenario, model, n_runs, *, seed=0, chunk=256, out_dir=None,
@@ -64,7 +110,8 @@ def monte_carlo(base: Scenario, model, n_runs, *, seed=0, chunk=256, out_dir=Non
     mc = MonteCarlo(base, model, seed)
     res = run_study(mc.build, n_runs, chunk=chunk, config=mc.config(), out_dir=out_dir,
                     resume=resume, overwrite=overwrite, max_chunks=max_chunks,
-                    noise_seed=seed + 1, progress=progress, desc="monte carlo")
+                    noise_seed=seed + 1, noisy=mc.noisy, progress=progress,
+                    desc="monte carlo")
     return mc, res
 
 
@@ -106,6 +153,13 @@ def plant_batch(base: Scenario, seed: int, n: int, percent: float = 20.0) -> Sce
     ``1 + percent/100 · U[-1, 1]``, run ``i`` from ``fold_in(PRNGKey(seed), i)`` (via
     :class:`~jaxvs.studies.uncertainty.UncertaintyModel`); ``theta_hat0`` stays the controller's
     nominal prior (docs/model.md §7)."""
-    model = UncertaintyModel({f"plant.{k}": Uniform(percent)
+    check_base(base)
+    seed = check_seed(seed)
+    if not is_integer(n) or n < 1:
+        raise StudyError(f"n (plants) must be an integer >= 1, got {n!r}")
+    if not is_finite_number(percent) or not 0 <= percent < 100:
+        raise StudyError(f"percent must be a number in [0, 100) (the masses and lengths stay "
+                         f"positive), got {percent!r}")
+    model = UncertaintyModel({f"plant.{k}": Uniform(float(percent))
                               for k in ("m1", "m2", "lc1", "lc2", "I1", "I2")})
-    return model.sample(base, int(seed), np.arange(n))
+    return model.sample(base, seed, np.arange(int(n)))
