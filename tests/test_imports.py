@@ -26,16 +26,16 @@ def test_lazy_names_resolve():
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT, timeout=120)
 
 
-def test_the_readme_names_what_the_package_has():
-    """The error classes the README lists are importable from ``jaxvs``, and its tuning
-    example says what ``TuneResult.gains`` holds: every gain's diagonal (with shared=True
-    one tuned scalar, on every entry)."""
+def test_the_docs_name_what_the_package_has():
+    """The error classes that the getting-started page lists are importable from ``jaxvs``,
+    and the tuning guide's example says what ``TuneResult.gains`` holds: every gain's
+    diagonal (with shared=True one tuned scalar, on every entry)."""
     import re
 
     import jaxvs
     from jaxvs.tuning import parametrize
 
-    text = (ROOT / "README.md").read_text()
+    text = (ROOT / "docs" / "getting_started.md").read_text()
     listed = re.search(r"`jaxvs\.JaxvsError` and its subclasses \(([^)]*)\)", text).group(1)
     names = re.findall(r"`(\w+)`", listed)
     assert "TheoryError" in names
@@ -44,5 +44,6 @@ def test_the_readme_names_what_the_package_has():
     p = parametrize("Lambda,K,Kk", shared=True)
     gains = p.gains_dict(p.init)
     assert p.size == 3 and all(len(v) == 2 and v[0] == v[1] for v in gains.values())
-    line = next(ln for ln in text.splitlines() if ln.startswith("print(result.gains)"))
+    guide = (ROOT / "docs" / "guides" / "tuning.md").read_text()
+    line = next(ln for ln in guide.splitlines() if ln.startswith("print(result.gains)"))
     assert "diagonal" in line and "one scalar per gain" not in line

@@ -85,7 +85,7 @@ def test_identity_eq21_along_the_saved_run(runs):
 
 
 def test_the_fd_residual_falls_like_dt4_only_after_the_start_up(runs):
-    """The README's condition on the finite-difference check: over the whole run the max
+    """The Section 5 guide's condition on the finite-difference check: over the whole run the max
     residual sits in the first milliseconds and falls slower than dt⁴ (measured order 2.7
     from 2 to 1 ms), from t = 10 ms on like dt⁴ (4.2). Thresholds: below 3.3 and above 3.8."""
     res = {}
@@ -98,24 +98,24 @@ def test_the_fd_residual_falls_like_dt4_only_after_the_start_up(runs):
     late = np.log2(res[2e-3][2] / res[1e-3][2])
     assert whole < 3.3 and late > 3.8, (whole, late)
     assert res[1e-3][1] < 0.005  # the whole run's maximum: in the start-up
-    readme = (ROOT / "README.md").read_text()
+    readme = (ROOT / "docs" / "guides" / "theory.md").read_text()
     claim = readme[readme.index("with finite differences along the saved run"):][:400]
     assert "start-up" in claim and "whole run" in claim
 
 
 @pytest.mark.slow
 def test_the_error_on_the_nominal_plant_rises_from_lambda_15_to_30():
-    """The README's Remark 2 line: the late max |e| on the nominal plant (20 s, float64, the
+    """The Section 5 guide's Remark 2 line: the late max |e| on the nominal plant (20 s, float64, the
     theory check's settings) is 2.27 px at Lambda = 15 and 2.37 px at 30 (measured), so "the
     error falls with Lambda" holds for the median over plants from 7.5 to 15 only; the
-    README gives the numbers."""
+    guide gives the numbers."""
     sc = jaxvs.paper_scenario(dtype="float64", duration=20.0)
     e = {}
     for lam in (15.0, 30.0):
         s = sc.replace(gains=sc.gains.replace(Lambda=lam * np.eye(2)))
         e[lam] = float(theory.analyze(jaxvs.simulate(s, save_every=10), s).summary.e_late)
     np.testing.assert_allclose([e[15.0], e[30.0]], [2.270, 2.373], atol=5e-3)
-    readme = (ROOT / "README.md").read_text()
+    readme = (ROOT / "docs" / "guides" / "theory.md").read_text()
     assert "on the nominal plant 3.68,\n  2.27 and 2.37 px" in readme
     assert "the measured error falls with Λ" not in readme
 
