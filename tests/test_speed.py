@@ -109,21 +109,28 @@ def batch():
 @contextlib.contextmanager
 def _no_fusion_points():
     """Every fusion point of the loop replaced by the identity while inside (test
-    instrumentation: the modules' names patched, JAX's caches cleared on entry and exit)."""
+    instrumentation: the modules' names patched, the caches of the jitted functions that
+    trace them cleared on entry and exit)."""
     mods = (closed_loop, digital, rollout)
     saved = [(m, n, getattr(m, n)) for m in mods for n in ("materialize", "materialize_step")
              if hasattr(m, n)]
+    traced = (rollout._simulate, rollout._rhs_stage, digital._controller_rhs, digital._held_rhs,
+              digital._plant_ddq)
+
+    def clear():  # the jitted functions that read the patched names while tracing
+        for f in traced:
+            f.clear_cache()
+        rollout._batchable.cache_clear()
+
     for m, n, _ in saved:
         setattr(m, n, (lambda v: v) if n == "materialize" else (lambda v, t: v))
-    jax.clear_caches()
-    rollout._batchable.cache_clear()
+    clear()
     try:
         yield
     finally:
         for m, n, f in saved:
             setattr(m, n, f)
-        jax.clear_caches()
-        rollout._batchable.cache_clear()
+        clear()
 
 
 def _runs(sc, pay, tile):
@@ -141,6 +148,7 @@ def test_tiles_change_no_bit(batch):
         np.testing.assert_array_equal(x, y)
 
 
+@pytest.mark.slow
 def test_tiles_gradients(batch):
     """Reverse mode through a batch in tiles agrees with forward mode (1e-4) and with a
     central difference of the tiled forward pass (to 2e-3 of the largest component: the
@@ -165,6 +173,7 @@ def test_tiles_gradients(batch):
     np.testing.assert_allclose(g8, fd, rtol=2e-3, atol=2e-3 * float(np.max(np.abs(fd))))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["digital loop", "feature pattern"])
 def test_fusion_points_change_no_result(case):
     """The fusion points are identities: the digital loop's (the controller's stage
