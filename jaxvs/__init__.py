@@ -89,6 +89,7 @@ _LAZY_NAMES = {
     "grid_table": "studies",
     "init_distributed": "studies",
     "monte_carlo": "studies",
+    "pattern_scenario": "cli.args",
     "plant_batch": "studies",
     "run_study": "studies",
     "simulate_runs": "studies",

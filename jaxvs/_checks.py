@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 
+SEED_MAX = 2**31 - 2  # seeds are uint32 PRNG keys; a study also uses seed + 1 (pixel noise)
+
 
 def is_integer(v) -> bool:
     """An integer: ``int`` or a NumPy integer scalar, not ``bool``."""

@@ -248,6 +248,16 @@ def release_lock(key):
         _release(key)
 
 
+def claim_out_dir(out, what="--out", *, take_over=True) -> Path:
+    """An output folder of a command: :func:`check_out_dir` (a folder of its own, created if
+    needed, writable), then :func:`acquire_lock` until the process ends (``take_over``: a
+    stale lock is taken over with a :class:`~jaxvs.errors.StudyWarning`; otherwise it is
+    refused). Raises :class:`~jaxvs.errors.StudyError` naming ``what``; returns the path."""
+    path = check_out_dir(out, what)
+    acquire_lock(path, what, take_over=take_over)
+    return path
+
+
 @contextlib.contextmanager
 def lock_folder(folder, what="--out", *, take_over=False):
     """:func:`acquire_lock` for the block."""

@@ -13,6 +13,7 @@ import sys
 import time
 from pathlib import Path
 
+from .args import integer
 
 
 class UsageError(Exception):
@@ -20,21 +21,18 @@ class UsageError(Exception):
 
 
 def _check_out_dir(out) -> Path:
-    """Make sure ``out`` is (or can be made) a writable folder of its own
-    (:func:`jaxvs._io.check_out_dir`: not an empty path, nor a folder holding other files),
-    and lock it until the command ends (:func:`jaxvs._io.acquire_lock`; a stale lock left by
-    a crashed run is taken over with a warning). Raises :class:`UsageError` naming
-    ``--out``."""
+    """Make sure ``out`` is (or can be made) a writable folder of its own and lock it until
+    the command ends (:func:`jaxvs._io.claim_out_dir`; a stale lock left by a crashed run is
+    taken over with a warning). Raises :class:`UsageError` naming ``--out``."""
     import warnings
 
-    from .._io import acquire_lock, check_out_dir
+    from .._io import claim_out_dir
     from ..errors import StudyError, StudyWarning
 
     try:
-        path = check_out_dir(out, "--out")
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", StudyWarning)
-            acquire_lock(path, "--out", take_over=True)
+            path = claim_out_dir(out, "--out", take_over=True)
     except StudyError as exc:
         raise UsageError(str(exc)) from exc
     for w in caught:
@@ -45,8 +43,7 @@ def _check_out_dir(out) -> Path:
 def _scenario(args):
     """The validated paper scenario of the options (raises ``UsageError``)."""
     from ..errors import JaxvsError
-    from ..model.features import square_pattern
-    from ..sim.scenario import contour_scenario, paper_scenario, wall_scenario
+    from .args import make_scenario
 
     if args.save_every < 1:
         raise UsageError(f"--save-every must be an integer >= 1, got {args.save_every}")
@@ -56,14 +53,9 @@ def _scenario(args):
             raise UsageError(f"--{name} must be a positive finite number of seconds, got {v:g}")
     try:
         kw = dict(duration=args.duration, dt=args.dt, dtype=args.dtype)
-        if args.scenario in ("contour", "wall"):
-            preset = contour_scenario if args.scenario == "contour" else wall_scenario
-            sc = preset(**kw, **({"force_mode": args.force_mode} if args.force_mode else {}))
-        else:
-            sc = paper_scenario(**kw, force_mode=args.force_mode or "refractory")
-            if args.scenario == "pattern":
-                sc = paper_scenario(**kw, force_mode=sc.force_mode,
-                                    pattern=square_pattern(sc))
+        if args.force_mode:  # else the preset's own (refractory; attractive: contour, wall)
+            kw["force_mode"] = args.force_mode
+        sc = make_scenario(args.scenario, **kw)
     except JaxvsError as exc:
         raise UsageError(str(exc)) from exc
     if args.save_every > sc.n_steps:
@@ -171,13 +163,6 @@ def _paper(args) -> int:
     return 0
 
 
-def _integer(text):
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The ``jaxvs`` argument parser."""
     parser = argparse.ArgumentParser(
@@ -202,7 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="RK4 step in s (default 1e-3); must keep the filter poles inside "
                         "RK4's stability region, dt < 0.0139 s with the paper's gains "
                         "(docs/model.md §8.3)")
-    p.add_argument("--save-every", type=_integer, default=10,
+    p.add_argument("--save-every", type=integer(), default=10,
                    help="keep every k-th step for the figures and trajectory.npz, "
                         "1 <= k <= number of steps (default 10); the metrics use every step")
     p.add_argument("--force-mode", default=None,

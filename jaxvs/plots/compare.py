@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import figure
+
 ROWS = (("ise", "median ISE ∫|e|² dt (px² s)", True),
         ("max_err", "median max |e| after the transient (px)", True),
         ("failure_rate", "runs failed at dt (fraction)", False))
@@ -34,11 +36,10 @@ def comparison_figure(controllers: dict, speeds, settings, title=None):
     did not fail) the faint dotted one; a controller with no surviving run at a speed has no
     point there.
     """
-    from matplotlib.figure import Figure
     from matplotlib.ticker import NullLocator
 
     speeds = [float(w) for w in speeds]
-    fig = Figure(figsize=(5.2 * len(settings), 9.5), layout="constrained")
+    fig = figure(figsize=(5.2 * len(settings), 9.5), layout="constrained")
     axes = fig.subplots(len(ROWS), len(settings), squeeze=False, sharex=True)
     for col, setting in enumerate(settings):
         for row, (key, label, log) in enumerate(ROWS):

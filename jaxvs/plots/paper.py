@@ -14,6 +14,7 @@ import numpy as np
 
 from .._io import savefig
 from ..model.dynamics import theta_from_plant
+from . import figure
 
 THETA_LABELS = (r"$m_1 l_{c1}^2$", r"$m_1 l_{c1}$", r"$m_2 l_{c2}^2$", r"$m_2 l_{c2}$", r"$m_2$",
                 r"$I_1$", r"$I_2$")
@@ -22,9 +23,7 @@ FIGSIZE = {"path": (5.5, 5), "time": (6, 3.5)}
 
 def new_axes(figsize):
     """A fresh ``Figure`` with one ``Axes`` (no pyplot, no backend); returns the axes."""
-    from matplotlib.figure import Figure
-
-    return Figure(figsize=figsize).subplots()
+    return figure(figsize=figsize).subplots()
 
 
 def _finite_rows(a):

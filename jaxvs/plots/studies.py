@@ -9,13 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..studies import zone_entered
-
-
-def _figure(**kwargs):
-    """A ``matplotlib.figure.Figure`` (imported here: no matplotlib work at import time)."""
-    from matplotlib.figure import Figure
-
-    return Figure(**kwargs)
+from . import figure
 
 LABELS = {"ise": "ISE ∫|e|² dt (px² s)", "max_err": "max |e| after transient (px)",
           "min_clearance": "min obstacle clearance |d| (m)", "max_tau": "max |τ_i| (N m)",
@@ -47,7 +41,7 @@ def metric_ecdfs(metrics, nominal=None, *, names=ECDF_METRICS, zone_margin=0.01)
     ``r - margin`` (red)."""
     ok = np.asarray(metrics["status"]) == 0
     ncol = (len(names) + 1) // 2
-    fig = _figure(figsize=(4 * ncol, 6.5), layout="constrained")
+    fig = figure(figsize=(4 * ncol, 6.5), layout="constrained")
     axes = fig.subplots(2, ncol, squeeze=False)
     for ax, k in zip(axes.flat, names):
         v = np.sort(_finite(np.asarray(metrics[k], np.float64)[ok]))
@@ -78,7 +72,7 @@ def metric_histograms(metrics, nominal=None, *, names=ECDF_METRICS, bins=40):
     """Histograms of the metrics of the non-diverged runs, nominal value dashed."""
     ok = np.asarray(metrics["status"]) == 0
     ncol = (len(names) + 1) // 2
-    fig = _figure(figsize=(4 * ncol, 6.5), layout="constrained")
+    fig = figure(figsize=(4 * ncol, 6.5), layout="constrained")
     axes = fig.subplots(2, ncol, squeeze=False)
     for ax, k in zip(axes.flat, names):
         ax.hist(_finite(np.asarray(metrics[k], np.float64)[ok]), bins=bins, color="C0",
@@ -99,7 +93,7 @@ def worst_runs_figure(nominal, worst, labels, obstacle=None):
     (:func:`jaxvs.studies.worst_runs` picks the runs; this draws them.)"""
     from matplotlib.patches import Circle
 
-    fig = _figure(figsize=(12, 5), layout="constrained")
+    fig = figure(figsize=(12, 5), layout="constrained")
     ax_p, ax_e = fig.subplots(1, 2)
     ax_p.plot(*nominal.target[0].T, color="0.35", ls=(0, (4, 3)), lw=1, zorder=3,
               label="object path (nominal)")  # dashed, on top of the end-effector lines
@@ -141,7 +135,7 @@ def grid_heatmap(table, x, y, value="mean_ise", *, best=None, log=True):
         Z[i, j] = table[value][p]
         bad[i, j] = table["frac_diverged"][p] > 0
         zone[i, j] = table["frac_zone_entered"][p] > 0
-    fig = _figure(figsize=(7, 5.5), layout="constrained")
+    fig = figure(figsize=(7, 5.5), layout="constrained")
     ax = fig.subplots()
     data = np.log10(np.where(bad, np.nan, Z)) if log else np.where(bad, np.nan, Z)
     ax.set_facecolor("0.85")
@@ -169,7 +163,7 @@ def grid_lines(table, axes, values=("mean_ise", "mean_max_err", "worst_min_clear
     """Line plots of grid metrics against each 1-D axis (one row per axis; for
     product grids the other axes are held at their smallest value). Points where a run
     diverged are shaded red."""
-    fig = _figure(figsize=(3.6 * len(values), 3 * len(axes)), layout="constrained")
+    fig = figure(figsize=(3.6 * len(values), 3 * len(axes)), layout="constrained")
     grid = fig.subplots(len(axes), len(values), squeeze=False)
     for row, a in zip(grid, axes):
         sel = ~np.isnan(np.asarray(table[a], np.float64))

@@ -7,11 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-
-def _figure(**kwargs):
-    from matplotlib.figure import Figure
-
-    return Figure(**kwargs)
+from . import figure
 
 
 def _ok(*arrays):
@@ -48,7 +44,7 @@ def measured_vs_predicted(points):
     window (filled: from t = 0, docs/model.md §13; open: restarted after the transient) and the ultimate
     bound rho/gamma (×: from t = 0, +: restarted). Right: late
     max |e| against its bound (filled: envelope from t = 0; open: restarted)."""
-    fig = _figure(figsize=(12, 5.2), layout="constrained")
+    fig = figure(figsize=(12, 5.2), layout="constrained")
     axV, axE = fig.subplots(1, 2)
     xs_v, ys_v, xs_e, ys_e = [], [], [], []
     for i, (label, d) in enumerate(points.items()):
@@ -102,7 +98,7 @@ def envelopes(t, V, env, env_restart, eps=None, eps_paper=None, labels=None):
     k = V.shape[0]
     labels = labels or [f"run {i}" for i in range(k)]
     two = eps is not None
-    fig = _figure(figsize=(11, 7.5 if two else 4.5), layout="constrained")
+    fig = figure(figsize=(11, 7.5 if two else 4.5), layout="constrained")
     axes = np.atleast_1d(fig.subplots(2 if two else 1, 1, sharex=True))
     ax = axes[0]
     for i in range(k):

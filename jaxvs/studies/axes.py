@@ -126,17 +126,20 @@ def axis_targets(name: str):
 
 
 def get_field(tree, field: str):
-    """The dotted field ``field`` of a scenario (or any nested dataclass)."""
+    """The value of the dotted field ``field`` (``"plant.m1"``, ``"sensor.latency"``) of a
+    scenario (or any nested dataclass)."""
     for part in field.split("."):
         tree = getattr(tree, part)
     return tree
 
 
-def _replace_field(tree, field: str, value):
+def set_field(tree, field: str, value):
+    """A copy of ``tree`` (a scenario, or any nested dataclass with ``.replace``) with the
+    dotted field ``field`` replaced by ``value``."""
     head, _, rest = field.partition(".")
     if not rest:
         return tree.replace(**{head: value})
-    return tree.replace(**{head: _replace_field(getattr(tree, head), rest, value)})
+    return tree.replace(**{head: set_field(getattr(tree, head), rest, value)})
 
 
 def set_axis(batch, name, values, keep=None):
@@ -164,7 +167,7 @@ def set_axis(batch, name, values, keep=None):
         a = np.repeat(v[:, None], old.shape[-1], 1)
     if keep is not None:
         a = np.where(np.reshape(keep, (-1,) + (1,) * (a.ndim - 1)), old, a)
-    return _replace_field(batch, field, a)
+    return set_field(batch, field, a)
 
 
 def set_gain(gains, name, values):
@@ -234,3 +237,25 @@ def parse_range(text: str):
     if v.size == 0:
         raise StudyError(f"empty range {text!r}")
     return v
+
+
+def parse_axes(specs, mode="product"):
+    """Grid axes ``{name: values}`` from ``["NAME=RANGE", ...]`` (``--axis``): a gain name
+    (:func:`parse_gain_name`) and a range (:func:`parse_range`) each; raises
+    :class:`StudyError` for a spec without ``=``, an axis given twice, and (as
+    :func:`jaxvs.studies.grid_points` with ``mode``) axes that set the same entry or hold
+    non-finite values."""
+    from .grid import grid_points
+
+    axes = {}
+    for spec in specs:
+        name, sep, rng = spec.partition("=")
+        name = name.strip()
+        if not sep:
+            raise StudyError(f"must be NAME=RANGE, got {spec!r}")
+        parse_gain_name(name)
+        if name in axes:
+            raise StudyError(f"axis {name} given twice")
+        axes[name] = parse_range(rng)
+    grid_points(axes, mode)
+    return axes

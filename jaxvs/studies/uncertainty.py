@@ -68,6 +68,7 @@ from ..sim.batch import broadcast, validate_batch  # noqa: F401 (validate_batch 
 from ..errors import UncertaintyError
 from ..sim.scenario import FIELD_SHAPES, Scenario, _field_values
 from ..model.workspace import start_clearance
+from .axes import get_field, set_field  # noqa: F401 (the dotted field names, re-exported)
 
 # The documented quantities; any other array leaf of Scenario may be sampled as well.
 COMMON_FIELDS = ("plant.m1", "plant.m2", "plant.lc1", "plant.lc2", "plant.I1", "plant.I2",
@@ -187,22 +188,6 @@ DISTRIBUTIONS = (Uniform, Normal, LogNormal, Fixed)
 def field_names(sc: Scenario):
     """Dotted names of every array leaf of a scenario (``"plant.m1"``, ``"q0"``, …)."""
     return [name for name, _ in _field_values(sc)]
-
-
-def get_field(sc: Scenario, name: str):
-    """The value of the dotted field ``name`` of ``sc``."""
-    obj = sc
-    for part in name.split("."):
-        obj = getattr(obj, part)
-    return obj
-
-
-def set_field(sc: Scenario, name: str, value) -> Scenario:
-    """A copy of ``sc`` with the dotted field ``name`` replaced by ``value``."""
-    head, _, rest = name.partition(".")
-    if not rest:
-        return sc.replace(**{head: value})
-    return sc.replace(**{head: set_field(getattr(sc, head), rest, value)})
 
 
 def _seed_key(key):
