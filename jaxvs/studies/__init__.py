@@ -10,6 +10,7 @@ classes; ``reports``: headline figures and tables. Gain names and ranges are
 
 from ..sim.batch import concat as concat_batches
 from ..errors import StudyError as StudyError
+from .axes import parse_axes as parse_axes
 from .axes import parse_gain_name as parse_gain_name
 from .axes import parse_range as parse_range
 from .axes import set_gain as set_gain
@@ -27,6 +28,7 @@ from .engine import simulate_runs as simulate_runs
 from .failures import FAILURE_CLASSES as FAILURE_CLASSES
 from .failures import Failures as Failures
 from .failures import check_failures as check_failures
+from .failures import check_grid as check_grid
 from .failures import classify as classify
 from .failures import step_check as step_check
 from .grid import GainGrid as GainGrid
@@ -35,8 +37,11 @@ from .grid import grid_points as grid_points
 from .monte_carlo import START_MARGIN as START_MARGIN
 from .monte_carlo import MonteCarlo as MonteCarlo
 from .monte_carlo import default_model as default_model
+from .monte_carlo import default_model_text as default_model_text
 from .monte_carlo import monte_carlo as monte_carlo
 from .monte_carlo import plant_batch as plant_batch
+from .monte_carlo import plant_model as plant_model
+from .monte_carlo import replay as replay
 from .reports import BEST_CRITERION as BEST_CRITERION
 from .reports import PERCENTILES as PERCENTILES
 from .reports import WORST_RULE as WORST_RULE
@@ -55,9 +60,9 @@ from .reports import zone_entered as zone_entered
 __all__ = ["BEST_CRITERION", "FAILURE_CLASSES", "LANE", "METRIC_NAMES", "PERCENTILES",
            "REPORT_METRICS", "START_MARGIN", "TRAJECTORY_FIELDS", "WORST_RULE", "ZONE_MARGIN",
            "Failures", "GainGrid", "MonteCarlo", "StudyError", "StudyResult", "StudyWarning",
-           "best_point", "check_failures", "classify", "concat_batches", "constant_build",
-           "default_model", "gain_grid", "grid_points", "grid_table", "init_distributed",
-           "monte_carlo", "numerics", "on_main", "parse_gain_name", "parse_range",
-           "percentiles_table", "plant_batch", "run_record", "run_study", "runs_table",
+           "best_point", "check_failures", "check_grid", "classify", "concat_batches", "constant_build",
+           "default_model", "default_model_text", "gain_grid", "grid_points", "grid_table", "init_distributed",
+           "monte_carlo", "numerics", "on_main", "parse_axes", "parse_gain_name", "parse_range",
+           "percentiles_table", "plant_batch", "plant_model", "replay", "run_record", "run_study", "runs_table",
            "set_gain", "simulate_runs", "step_check", "summarize", "table_csv", "worst_runs",
            "zone_entered"]

@@ -151,3 +151,28 @@ def check_failures(study, result, *, factor=4, chunk=256, progress=False, block=
     return Failures(classes=classes, start_clearance=clearance, started_in_zone=in_zone,
                     reach_margin=reach, factor=int(factor),
                     checked=failed if factor else failed[:0], fine=fine)
+
+
+def check_grid(grid, table, best, failures, *, metric="ise", chunk=256, progress=False):
+    """The step check of a grid (:class:`~jaxvs.studies.GainGrid` with its
+    :func:`~jaxvs.studies.grid_table` ``table``, :func:`~jaxvs.studies.best_point` ``best``
+    and :func:`check_failures` ``failures``): the points with a failed run, how many of them
+    have no run that fails at ``dt / factor`` (integrator-limited), and the best point's runs
+    re-run at ``dt / factor`` (:func:`step_check`: a study, every process takes part) with
+    their mean ``metric``. Returns a dict for ``summary.json``."""
+    diverged = np.flatnonzero(table["frac_diverged"] > 0)
+    classes = failures.classes.reshape(grid.n_points, grid.runs_per_point)
+    limited = [p for p in diverged
+               if np.all((classes[p] == "ok") | (classes[p] == "step_limited"))]
+    out = {"factor": failures.factor, "dt_fine": grid.base.dt / failures.factor,
+           "diverged_points": int(diverged.size),
+           "diverged_points_ok_at_fine_step": len(limited)}
+    if best is not None:
+        runs = best["point"] * grid.runs_per_point + np.arange(grid.runs_per_point)
+        m = step_check(grid, runs, factor=failures.factor, chunk=chunk, progress=progress)
+        v = np.asarray(m[metric], np.float64)
+        v = v[np.isfinite(v)]
+        out["best_metric_dt"] = float(best[f"mean_{metric}"])
+        out["best_metric_fine"] = float(np.mean(v)) if v.size else None
+        out["best_diverged_at_fine_step"] = bool(np.any(np.asarray(m["status"]) != 0))
+    return out

@@ -8,7 +8,7 @@ import dataclasses
 import jax
 import numpy as np
 
-from .._checks import is_finite_number, is_integer
+from .._checks import SEED_MAX, is_finite_number, is_integer
 from ..model.dynamics import Plant, theta_from_plant
 from ..errors import ScenarioError, StudyError
 from ..sim.scenario import Scenario, check_unbatched, scenario_to_dict, validate
@@ -47,9 +47,6 @@ class MonteCarlo:
     def config(self):
         return {"study": "monte_carlo", "seed": int(self.seed),
                 "base": scenario_to_dict(self.base), "uncertainty": self.model.describe()}
-
-
-SEED_MAX = 2**31 - 2  # seeds are uint32 PRNG keys; a study also uses seed + 1 (pixel noise)
 
 
 def check_seed(seed, what="seed"):
@@ -146,6 +143,42 @@ def default_model(spread: float = 1.0, start_margin: float = START_MARGIN) -> Un
         "camera.scale": LogNormal(0.05 * s),
     })
     return UncertaintyModel(d, start_margin=start_margin)
+
+
+def default_model_text() -> str:
+    """The default uncertainty model (:func:`default_model`) in one paragraph, as the help
+    texts and the summaries state it."""
+    return " ".join(default_model.__doc__.split("\n\n")[1].split())
+
+
+def plant_model(spread=1) -> UncertaintyModel:
+    """The true plant alone (docs/model.md §1): ``m1, m2, lc1, lc2, I1, I2`` each uniform
+    ±``20 * spread`` % of the nominal value and a tip payload uniform in
+    ``[0, 1 * spread]`` kg; everything else nominal, so the controller keeps its prior
+    ``theta_hat0`` (docs/model.md §7). Run ``j`` is the same plant in every study with the
+    same seed (common random numbers across controllers, camera timings, gains)."""
+    d = {f"plant.{k}": Uniform(20 * spread) for k in ("m1", "m2", "lc1", "lc2", "I1", "I2")}
+    d["plant.payload"] = Uniform(low=0.0, high=1.0 * spread)
+    return UncertaintyModel(d)
+
+
+def replay(study, runs, *, save_every=20, noise_seed=None):
+    """The nominal run (the study's ``base``) and runs ``runs`` of ``study`` (a
+    :class:`MonteCarlo`, or anything with ``base`` and ``build``) replayed with their
+    trajectories every ``save_every`` steps, in one batch (:func:`~jaxvs.studies.simulate_runs`;
+    keyed runs: the same runs as in the study, pixel noise from ``noise_seed``). Returns
+    ``(nominal, runs)``: :class:`~jaxvs.Rollout` with NumPy leaves and a leading run axis of
+    1 and ``len(runs)`` (``None`` for no runs)."""
+    from ..sim.batch import concat
+    from .engine import constant_build, simulate_runs
+
+    runs = [int(i) for i in runs]
+    both = simulate_runs(lambda idx: concat(constant_build(study.base)([0]),
+                                            study.build(idx[1:])),
+                         [0, *runs], save_every=save_every, noise_seed=noise_seed)
+    nominal = jax.tree_util.tree_map(lambda a: a[:1], both)
+    chosen = jax.tree_util.tree_map(lambda a: a[1:], both) if runs else None
+    return nominal, chosen
 
 
 def plant_batch(base: Scenario, seed: int, n: int, percent: float = 20.0) -> Scenario:

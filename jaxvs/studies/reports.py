@@ -248,3 +248,225 @@ def best_point(table: dict, metric="ise", statistic="mean"):
         return None
     p = int(np.flatnonzero(eligible)[np.argmin(col[eligible])])
     return {k: (v[p].item() if hasattr(v[p], "item") else v[p]) for k, v in table.items()}
+
+
+# --- the files of a study's command (sweeps/monte_carlo.py, sweeps/gain_grid.py) ---------------
+
+def step_check_record(failures, n_runs, dt):
+    """``(record, line)``: the step check of a Monte Carlo study's failed runs for
+    ``summary.json`` (``None`` without one) and its printed line (``""``)."""
+    if not (failures.factor and failures.checked.size):
+        return None, ""
+    ok = int((np.asarray(failures.fine["status"]) == 0).sum())
+    n_failed = int(failures.checked.size)
+    rec = {"factor": failures.factor, "dt_fine": dt / failures.factor,
+           "diverged_runs": n_failed, "ok_at_fine_step": ok,
+           "frac_diverged_at_fine_step": (n_failed - ok) / n_runs}
+    line = (f"step check: of the {plural(n_failed, 'run')} that failed at dt = {dt:g} s, "
+            f"{ok} {'completes' if ok == 1 else 'complete'} without failure at "
+            f"dt/{failures.factor}")
+    return rec, line
+
+
+def headline(summary, factor):
+    """The divergence figure to quote: step-checked when a step check was made."""
+    if factor:
+        return {"frac_divergence": summary["frac_controller_divergence"],
+                "what": f"controller divergence (still fails at dt/{factor})",
+                "step_checked": True}
+    return {"frac_divergence": summary["frac_diverged"],
+            "what": "failed at dt (not step-checked)", "step_checked": False}
+
+
+def plural(n, word, words=None):
+    """``"1 run"``, ``"53 runs"``."""
+    return f"{n} {word if n == 1 else (words or word + 's')}"
+
+
+def study_info(result, *, command, t0, **timings):
+    """``run_info`` of a study's summary: host and package facts
+    (:func:`jaxvs._io.run_info`), the command, the study's timings with ``timings`` (s), the
+    wall time since ``t0`` (``time.perf_counter()``), chunks loaded and run, and the chunk
+    files set aside."""
+    import time
+
+    from .._io import run_info
+
+    info = run_info()
+    info["command"] = command
+    info["timings"] = {**result.timings, **timings, "wall_s": time.perf_counter() - t0,
+                       "chunks_loaded": result.chunks_loaded, "chunks_run": result.chunks_run}
+    info["chunks_set_aside"] = result.set_aside
+    return info
+
+
+def write_monte_carlo(out, mc, result, failures, *, zone_margin=ZONE_MARGIN, worst=(),
+                      traj_runs=(), nominal, trajs=None, plots=True, info=None,
+                      model_text="") -> list:
+    """The files of a Monte Carlo study (``sweeps/monte_carlo.py``) in the folder ``out``:
+    ``summary.json`` (headline figures, failure classes, the step check, the nominal and the
+    worst runs; ``info`` as ``run_info``), ``runs.csv`` (every run: the sampled values,
+    metrics, failure reason, start clearance and class), ``percentiles.csv``,
+    ``trajectories.npz`` (the nominal, the ``worst`` and ``traj_runs`` runs: ``trajs`` holds
+    ``sorted(set(worst) | set(traj_runs))``) and, with ``plots``, ``monte_carlo_ecdf.png``,
+    ``monte_carlo_hist.png`` and ``monte_carlo_worst.png``. ``mc``, ``result``,
+    ``failures``: the :class:`~jaxvs.studies.MonteCarlo`, its
+    :class:`~jaxvs.studies.StudyResult` and :class:`~jaxvs.studies.Failures`; ``nominal``,
+    ``trajs``: :func:`~jaxvs.studies.monte_carlo.replay`'s. Returns the lines to print."""
+    import jax
+
+    from .._io import savefig, write_json, write_npz, write_text
+    from ..plots import studies as study_plots
+    from ..sim.rollout import TRAJECTORY_FIELDS
+    from ..sim.status import describe_status
+    from pathlib import Path
+
+    out = Path(out)
+    base, m = mc.base, result.metrics
+    summary = summarize(m, zone_margin=zone_margin, failures=failures)
+    worst = [int(i) for i in worst]
+    replayed = sorted(set(worst) | {int(i) for i in traj_runs})
+    nominal_metrics = run_record(
+        {k: np.asarray(getattr(nominal.metrics, k)) for k in METRIC_NAMES}, 0)
+    check, check_line = step_check_record(failures, result.n_runs, base.dt)
+    lines = [check_line] if check_line else []
+    table = runs_table(result, sorted(mc.model.dists), mc.build, failures=failures)
+    write_text(out / "runs.csv", table_csv(table))
+    write_text(out / "percentiles.csv", table_csv(percentiles_table(summary)))
+    files = ["summary.json", "runs.csv", "percentiles.csv", "study_config.json"]
+    if trajs is not None:
+        write_npz(out / "trajectories.npz", runs=np.asarray(replayed),
+                  **{f"nominal_{k}": getattr(nominal, k)[0] for k in TRAJECTORY_FIELDS},
+                  **{k: getattr(trajs, k) for k in TRAJECTORY_FIELDS})
+        files.append("trajectories.npz")
+    plot_nominal = {k: np.nan if v is None else v for k, v in nominal_metrics.items()}
+    if plots:
+        savefig(study_plots.metric_ecdfs(m, plot_nominal, zone_margin=zone_margin),
+                out / "monte_carlo_ecdf.png", dpi=110)
+        savefig(study_plots.metric_histograms(m, plot_nominal), out / "monte_carlo_hist.png",
+                dpi=110)
+        files += ["monte_carlo_ecdf.png", "monte_carlo_hist.png"]
+        if len(worst):
+            sel = [replayed.index(i) for i in worst]
+            sub = jax.tree_util.tree_map(lambda a: a[np.asarray(sel)], trajs)
+            labels = [f"run {i}: ISE {m['ise'][i]:.3g}" + (
+                "" if m["status"][i] == 0 else
+                f", {describe_status(m['status'][i])} at {m['t_fail'][i]:.3g} s "
+                f"({failures.classes[i]})") for i in worst]
+            fig = study_plots.worst_runs_figure(
+                nominal, sub, labels,
+                obstacle=(np.asarray(base.obstacle.center), float(base.obstacle.r)))
+            savefig(fig, out / "monte_carlo_worst.png", dpi=110)
+            files.append("monte_carlo_worst.png")
+    head = headline(summary, failures.factor)
+    write_json(out / "summary.json", {
+        "study": "monte_carlo", "config": result.config, "uncertainty_model": model_text,
+        "nominal": nominal_metrics, "headline": head, **summary, "step_check": check,
+        "worst_rule": WORST_RULE,
+        "worst_runs": [{"run": int(i), "failure_class": str(failures.classes[i]),
+                        **run_record(m, i)} for i in worst],
+        "files": files, "run_info": info})
+    h = summary["metrics"]
+    cls = summary["failure_classes"]
+    lines.append(f"{plural(summary['n_runs'], 'run')}: {head['frac_divergence']:.2%} "
+                 f"{head['what']}; failures by class "
+                 + ", ".join(f"{k} {v}" for k, v in cls.items())
+                 + f"; {summary['started_in_zone']} started in the zone; "
+                 f"{summary['frac_zone_entered']:.2%} entered the zone")
+    pct = lambda k, p, f: "n/a" if h[k] is None else format(h[k][p], f)  # noqa: E731
+    lines.append(f"ISE p50 {pct('ise', 'p50', '.4g')} p95 {pct('ise', 'p95', '.4g')} px² s; "
+                 f"max_err p95 {pct('max_err', 'p95', '.3g')} px"
+                 + (" (runs not longer than the transient)"
+                    if h["max_err"] is None and summary["n_ok"] else "") + f"; wrote {out}")
+    return lines
+
+
+def format_point(best, names):
+    """``Lambda=79.6, K=398``; an axis a one-at-a-time point leaves alone is ``K=base``."""
+    out = []
+    for a in names:
+        v = best[a]
+        out.append(f"{a}=base" if v is None or (isinstance(v, float) and math.isnan(v))
+                   else f"{a}={v:.4g}")
+    return ", ".join(out)
+
+
+def write_gain_grid(out, grid, result, failures, *, metric="ise", zone_margin=ZONE_MARGIN,
+                    table=None, best=None, check=None, plots=True, info=None) -> list:
+    """The files of a gain grid (``sweeps/gain_grid.py``) in the folder ``out``:
+    ``summary.json`` (the best point under the stated criterion, headline figures, failure
+    classes, the step check ``check`` of :func:`~jaxvs.studies.check_grid`; ``info`` as
+    ``run_info``), ``points.csv`` (``table``, :func:`grid_table`), ``runs.csv`` (every run
+    with its point, sample, axis values and failure class) and, with ``plots``,
+    ``gain_grid_heatmap.png`` and ``gain_grid_heatmap_max_err.png`` (2-D product grids) or
+    ``gain_grid_lines.png``. ``best``: :func:`best_point` of ``table`` by ``metric``.
+    Returns the lines to print."""
+    from pathlib import Path
+
+    from .._io import savefig, write_json, write_text
+    from ..plots import studies as study_plots
+
+    out = Path(out)
+    if table is None:
+        table = grid_table(grid, result, zone_margin=zone_margin, failures=failures)
+    dt = grid.base.dt
+    criterion = (f"lowest mean {metric} over the point's runs among points with no "
+                 f"diverged run and no zone entry (min clearance >= r - {zone_margin} m)")
+    write_text(out / "points.csv", table_csv(table))
+    runs = runs_table(result, failures=failures)
+    p, j = np.divmod(runs["run"], grid.runs_per_point)
+    runs = {"run": runs.pop("run"), "point": p, "sample": j,
+            **{a: v[p] for a, v in grid.points.items()}, **runs}
+    write_text(out / "runs.csv", table_csv(runs))
+    files = ["summary.json", "points.csv", "runs.csv", "study_config.json"]
+    names = list(grid.axes)
+    if plots:
+        if len(names) == 2 and grid.mode == "product":
+            savefig(study_plots.grid_heatmap(table, names[0], names[1], f"mean_{metric}",
+                                             best=best), out / "gain_grid_heatmap.png", dpi=110)
+            savefig(study_plots.grid_heatmap(table, names[0], names[1], "worst_max_err",
+                                             best=best), out / "gain_grid_heatmap_max_err.png",
+                    dpi=110)
+            files += ["gain_grid_heatmap.png", "gain_grid_heatmap_max_err.png"]
+        else:
+            savefig(study_plots.grid_lines(table, names), out / "gain_grid_lines.png", dpi=110)
+            files.append("gain_grid_lines.png")
+    lines = []
+    if check is not None:
+        if check["diverged_points"]:
+            ok = check["diverged_points_ok_at_fine_step"]
+            lines.append(f"step check: of the {plural(check['diverged_points'], 'point')} with "
+                         f"a run that failed at dt = {dt:g} s, {ok} "
+                         f"{'has' if ok == 1 else 'have'} no failed run at "
+                         f"dt/{check['factor']} (integrator-limited)")
+        if best is not None:
+            fine = check["best_metric_fine"]
+            lines.append(f"step check: best point mean {metric} {check['best_metric_dt']:.4g} "
+                         f"at dt, {'n/a' if fine is None else format(fine, '.4g')} at "
+                         f"dt/{check['factor']}")
+    all_runs = summarize(result.metrics, zone_margin=zone_margin, failures=failures)
+    write_json(out / "summary.json", {
+        "study": "gain_grid", "config": result.config,
+        "axes": {k: v for k, v in grid.axes.items()},
+        "mode": grid.mode, "mc_runs_per_point": grid.mc_runs, "n_points": grid.n_points,
+        "n_runs": grid.n_runs, "criterion": criterion, "best_point": best,
+        "n_points_with_divergence": int((table["frac_diverged"] > 0).sum()),
+        "n_points_with_zone_entry": int((table["frac_zone_entered"] > 0).sum()),
+        "n_points_with_controller_divergence": int((table["n_controller_divergence"] > 0).sum()),
+        "step_check": check,
+        "failure_classes": all_runs["failure_classes"],
+        "started_in_zone": all_runs["started_in_zone"],
+        "all_runs": {k: all_runs[k] for k in ("frac_diverged", "frac_controller_divergence",
+                                              "step_checked", "diverged_reasons",
+                                              "frac_zone_entered", "metrics_unavailable")},
+        "files": files, "run_info": info})
+    n_div = int((table["frac_diverged"] > 0).sum())
+    if best is None:
+        lines.append(f"{plural(grid.n_points, 'point')}: no point meets the criterion "
+                     f"({criterion}); wrote {out}")
+    else:
+        lines.append(f"{plural(grid.n_points, 'point')} x {plural(grid.runs_per_point, 'run')}; "
+                     f"best ({format_point(best, names)}): mean {metric} "
+                     f"{best['mean_' + metric]:.4g}; {plural(n_div, 'point')} with divergence; "
+                     f"wrote {out}")
+    return lines

@@ -17,6 +17,7 @@ from .objective import MODES as MODES
 from .objective import BatchObjective as BatchObjective
 from .objective import Objective as Objective
 from .objective import evaluate as evaluate
+from .objective import tuning_batch as tuning_batch
 from .parametrization import TRANSFORMS as TRANSFORMS
 from .parametrization import TUNABLE as TUNABLE
 from .parametrization import GainParametrization as GainParametrization
@@ -29,4 +30,4 @@ from .training import tune as tune
 __all__ = ["AUTO_FORWARD_MAX", "MODES", "TRANSFORMS", "TUNABLE", "BatchObjective",
            "GainParametrization", "GainSpec", "Objective", "TuneResult", "TuningError",
            "batch_scenarios", "evaluate", "grid_counts", "grid_search", "make_optimizer",
-           "parametrize", "plant_batch", "tune"]
+           "parametrize", "plant_batch", "tune", "tuning_batch"]
