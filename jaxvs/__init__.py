@@ -89,7 +89,7 @@ _LAZY_NAMES = {
     "grid_table": "studies",
     "init_distributed": "studies",
     "monte_carlo": "studies",
-    "pattern_scenario": "cli.args",
+    "pattern_scenario": "presets",
     "plant_batch": "studies",
     "run_study": "studies",
     "simulate_runs": "studies",

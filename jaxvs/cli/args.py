@@ -19,10 +19,9 @@ exit 2), the options together next (:func:`parse`, same form), then the scenario
 folder and the study before the first compiled call (``error: ...``, exit 2, from
 :func:`errors`).
 
-Scenario presets (:data:`SCENARIOS`) are named once here: ``--scenario NAME`` builds
-``getattr(jaxvs, SCENARIOS[NAME])(**changes)``, so a preset added to :mod:`jaxvs` later is one
-line of this table. The presets and their models are docs/model.md's: ``paper`` (§2–§8),
-``realistic`` (§11), ``contour`` and ``wall`` (§5), ``pattern`` (§10).
+``--scenario NAME`` builds ``getattr(jaxvs, SCENARIOS[NAME])(**changes)`` from the one
+registry of presets, :data:`jaxvs.presets.SCENARIOS` (re-exported here): a preset added to
+:mod:`jaxvs` later is one line of that table.
 """
 
 from __future__ import annotations
@@ -37,55 +36,9 @@ import zlib
 from pathlib import Path
 
 from .._checks import SEED_MAX  # one bound for --seed and the studies' seed
+from ..presets import (CONTROL_UPDATES, SCENARIOS, control_update,  # noqa: F401
+                       make_scenario, preset, with_hardware)
 from ..studies.reports import plural  # noqa: F401 (counts in words, for the scripts)
-
-# --- scenario presets ---------------------------------------------------------------------------
-
-# --scenario NAME -> the jaxvs function that builds it (keyword arguments replace fields).
-SCENARIOS = {
-    "paper": "paper_scenario",          # docs/model.md §2–§8, the paper's Section 6 run
-    "realistic": "realistic_scenario",  # §11: digital controller, camera timing, hardware
-    "contour": "contour_scenario",      # §5: contour tracking around a circular obstacle
-    "wall": "wall_scenario",            # §5: contour tracking along a straight wall
-    "pattern": "pattern_scenario",      # §10: four feature points, least-squares law
-}
-# The static field --control-update sets (docs/model.md §11) and its values.
-CONTROL_UPDATES = ("rk4", "rk4_held", "euler")
-
-
-def pattern_scenario(**changes):
-    """The paper scenario observing four feature points in a 4 cm square around the object
-    (:func:`jaxvs.square_pattern`) with the least-squares law of docs/model.md §10; ``changes``
-    replace fields of the paper scenario first (e.g. ``duration``, ``force_mode``). Validated."""
-    import jaxvs
-
-    sc = jaxvs.paper_scenario(**changes)
-    return jaxvs.validate(sc.replace(pattern=jaxvs.square_pattern(sc)))
-
-
-def make_scenario(name: str, **changes):
-    """The preset ``name`` of :data:`SCENARIOS` with ``changes`` (validated; a
-    :class:`~jaxvs.ScenarioError` names a bad field)."""
-    import jaxvs
-
-    if name not in SCENARIOS:
-        raise jaxvs.ScenarioError(f"unknown scenario {name!r}; presets: {', '.join(SCENARIOS)}")
-    return getattr(jaxvs, SCENARIOS[name])(**changes)
-
-
-def with_hardware(sc):
-    """``sc`` (a preset of the continuous loop) on the realistic preset's hardware
-    (docs/model.md §11): its digital controller period, camera timing, noise, quantisation and
-    field of view, torque limits and joint friction; every other field kept.
-    ``with_hardware(paper_scenario(**kw))`` is ``realistic_scenario(**kw)``. Validated."""
-    import jaxvs
-
-    r = jaxvs.realistic_scenario(duration=sc.duration, dt=sc.dt, dtype=sc.dtype)
-    return jaxvs.validate(sc.replace(
-        control_period=r.control_period, hardware=True, sensor=r.sensor, actuator=r.actuator,
-        plant=sc.plant.replace(friction_viscous=r.plant.friction_viscous,
-                               friction_coulomb=r.plant.friction_coulomb)))
-
 
 # --- argument types: checked while parsing, before anything else --------------------------------
 
@@ -434,32 +387,13 @@ def scenario(args, name=None, **changes):
     name = name or getattr(args, "scenario", "paper")
     kw = {k: getattr(args, k) for k in ("duration", "dt", "dtype") if hasattr(args, k)}
     try:
-        sc = make_scenario(name, **kw, **changes)
+        sc = make_scenario(name, **{**kw, **changes})
     except jaxvs.ScenarioError as exc:
         raise jaxvs.ScenarioError(f"--duration/--dt: {exc}") from exc
     update = getattr(args, "control_update", None)
     if update is not None:
         sc = control_update(sc, update, f"--control-update {update}", name)
     return sc
-
-
-def control_update(sc, form, what="control_update", name=None):
-    """``sc`` with its digital controller's update form ``form`` (static, docs/model.md §11);
-    a :class:`~jaxvs.ScenarioError` naming ``what`` when ``form`` is not one of
-    :data:`CONTROL_UPDATES` or ``sc`` has no digital controller (``control_period = 0``: the
-    form would change nothing)."""
-    import jaxvs
-
-    if form not in CONTROL_UPDATES:
-        raise jaxvs.ScenarioError(f"{what}: the update form must be one of "
-                                  f"{', '.join(CONTROL_UPDATES)}, got {form!r}")
-    if not sc.control_period:
-        preset = f"the {name} scenario" if name else "the scenario"
-        raise jaxvs.ScenarioError(
-            f"{what}: {preset} runs the continuous loop (control_period = 0), where the "
-            f"update form of a digital controller's states changes nothing; give a scenario "
-            f"with a digital controller (e.g. --scenario realistic, docs/model.md §11)")
-    return jaxvs.validate(sc.replace(control_update=form))
 
 
 def _take_over(args):

@@ -25,12 +25,24 @@ from .monte_carlo import check_base, check_seed, may_draw_noise
 MODES = ("product", "one_at_a_time", "zip")
 
 
-def grid_points(axes: dict, mode="product"):
+def grid_points(axes: dict, mode="product", *, center=None, unique=False):
     """Grid points as ``{axis name: (n_points,)}``. ``mode="product"``: the cartesian
     product of all axes (C order, last axis fastest); ``"one_at_a_time"``: each axis swept
-    alone, the others at their base value (NaN in the table); ``"zip"``: the axes are
-    already the points (equal lengths; NaN: the base value). Axis names as in
+    alone (in the order of ``axes``), the others at their base value (NaN in the table), or
+    at their value in ``center`` (``{axis name: value}``; e.g. the camera study's frame rates
+    at zero latency, then its latencies at one frame rate); ``"zip"``: the axes are already
+    the points (equal lengths; NaN: the base value). With ``unique`` a point that comes again
+    is dropped (the first kept). Axis names as in
     :func:`jaxvs.studies.axes.parse_axis_name`."""
+    points = _grid_points(axes, mode, center)
+    if not unique:
+        return points
+    rows = list(zip(*(v.tolist() for v in points.values())))
+    keep = [i for i, r in enumerate(rows) if r not in rows[:i]]
+    return {k: v[keep] for k, v in points.items()}
+
+
+def _grid_points(axes, mode, center):
     if not axes:
         raise StudyError("a grid needs at least one axis")
     if mode not in MODES:
@@ -56,7 +68,8 @@ def grid_points(axes: dict, mode="product"):
             raise StudyError(f"mode 'zip' needs axes of equal length, got {sizes}")
         return vals
     n = sum(v.size for v in vals.values())
-    out = {k: np.full(n, np.nan) for k in vals}
+    out = {k: np.full(n, np.nan if center is None or k not in center else float(center[k]))
+           for k in vals}
     start = 0
     for k, v in vals.items():
         out[k][start:start + v.size] = v

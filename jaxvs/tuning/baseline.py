@@ -15,7 +15,7 @@ from ..sim.batch import batch_size, take
 from ..errors import TuningError
 from ..studies.axes import set_diagonal
 from ..studies.engine import run_study
-from .objective import Objective, batch_loss, tuning_batch
+from .objective import Objective, batch_loss, is_groups, tuning_batch
 from .parametrization import GainParametrization
 
 
@@ -97,6 +97,9 @@ def grid_search(parametrization: GainParametrization, scenarios,
         raise TuningError(f"span must be a number > 1, got {span!r}")
     if not is_integer(budget) or budget < 1:
         raise TuningError(f"budget must be an integer >= 1, got {budget!r}")
+    if is_groups(scenarios):
+        raise TuningError("grid_search takes one batch (groups of batches with other static "
+                          "fields: one grid_search per group)")
     batch = tuning_batch(scenarios, objective.horizon)
     n = batch_size(batch)
     counts, values = _grid_values(parametrization, budget, span, tied)

@@ -156,6 +156,42 @@ def tuning_batch(scenarios, horizon=None):
         raise TuningError(f"invalid scenario for tuning: {exc}") from exc
 
 
+def is_groups(scenarios) -> bool:
+    """Whether ``scenarios`` is a sequence of *batched* scenarios (groups of runs, each with
+    its own static fields, e.g. one batch per update form of the digital controller), rather
+    than one scenario, one batch or a sequence of unbatched scenarios (one batch)."""
+    from ..sim.scenario import Scenario
+
+    if isinstance(scenarios, Scenario) or not isinstance(scenarios, (list, tuple)):
+        return False
+    batched = [isinstance(s, Scenario) and np.ndim(s.q0) == 2 for s in scenarios]
+    if any(batched) and not all(batched):
+        raise TuningError("scenarios mixes batched and unbatched scenarios: give one batch, a "
+                          "sequence of unbatched scenarios (one batch) or a sequence of "
+                          "batched scenarios (groups, each compiled once)")
+    return bool(scenarios) and all(batched)
+
+
+def tuning_groups(scenarios, horizon=None) -> list:
+    """The batches of ``scenarios`` (:func:`tuning_batch` of each group when
+    :func:`is_groups`, else one batch), validated."""
+    if is_groups(scenarios):
+        return [tuning_batch(s, horizon) for s in scenarios]
+    return [tuning_batch(scenarios, horizon)]
+
+
+def _concat_info(infos):
+    """One ``info`` of several groups: per-run ``J``, ``valid`` and ``metrics`` joined along
+    the run axis (groups in order), ``n_masked`` summed."""
+    if len(infos) == 1:
+        return infos[0]
+    return {"J": jnp.concatenate([i["J"] for i in infos]),
+            "valid": jnp.concatenate([i["valid"] for i in infos]),
+            "n_masked": sum(i["n_masked"] for i in infos),
+            "metrics": jax.tree_util.tree_map(lambda *a: jnp.concatenate(a),
+                                              *[i["metrics"] for i in infos])}
+
+
 def _check_noise(objective, batch):
     """A batch with pixel noise needs ``Objective.noise_seed`` (without a key a noisy run
     would start failed with INVALID_INPUT and be masked)."""
@@ -262,6 +298,14 @@ class BatchObjective:
     per-run ``J`` (n,), ``valid`` (n,) bool, ``n_masked`` and the per-run ``metrics``
     (:class:`~jaxvs.Metrics` with (n,) leaves). Both are jitted with the settings static, so
     nothing recompiles when only parameter values change.
+
+    Groups: ``scenarios`` may be a sequence of ``G`` batched scenarios with different static
+    fields (:func:`is_groups`; e.g. the same plants under each update form of the digital
+    controller, docs/model.md §11). Each group is its own compiled program (compiled once)
+    and the objective is the mean of the groups' batch objectives,
+    ``J = (1/G) sum_g J_batch,g``, so its gradient is ``(1/G) sum_g grad J_batch,g`` (each
+    group's masked runs contribute none); ``info`` joins the groups' runs in order
+    (``n`` = every group's runs).
     """
 
     def __init__(self, parametrization: GainParametrization, scenarios,
@@ -270,20 +314,31 @@ class BatchObjective:
         if mode not in MODES:
             raise TuningError(f"mode must be one of {MODES}, got {mode!r}")
         self.parametrization = parametrization
-        self.batch = _check_noise(self.objective, tuning_batch(scenarios, self.objective.horizon))
-        self.n = batch_size(self.batch)
+        self.groups = [_check_noise(self.objective, b)
+                       for b in tuning_groups(scenarios, self.objective.horizon)]
+        self.batch = self.groups[0]
+        self.n = sum(batch_size(b) for b in self.groups)
         if mode == "auto":
-            mode = "forward" if self.n * parametrization.size <= AUTO_FORWARD_MAX else "reverse"
+            largest = max(batch_size(b) for b in self.groups)
+            mode = "forward" if largest * parametrization.size <= AUTO_FORWARD_MAX else "reverse"
         self.mode = mode
 
     def value(self, params):
         """``(J_batch, info)`` at ``params`` (forward only)."""
-        return _value_jit(self.parametrization, self.objective, params, self.batch)
+        out = [_value_jit(self.parametrization, self.objective, params, b) for b in self.groups]
+        if len(out) == 1:
+            return out[0]
+        return sum(v for v, _ in out) / len(out), _concat_info([i for _, i in out])
 
     def value_and_grad(self, params):
         """``(J_batch, grad, info)``; masked runs contribute no gradient."""
-        return _value_and_grad(self.parametrization, self.objective, self.mode, params,
-                               self.batch)
+        out = [_value_and_grad(self.parametrization, self.objective, self.mode, params, b)
+               for b in self.groups]
+        if len(out) == 1:
+            return out[0]
+        k = len(out)
+        grad = jax.tree_util.tree_map(lambda *g: sum(g) / k, *[g for _, g, _ in out])
+        return sum(v for v, _, _ in out) / k, grad, _concat_info([i for _, _, i in out])
 
 
 def evaluate(gains_or_params, scenarios, objective: Objective | None = None,
@@ -293,15 +348,18 @@ def evaluate(gains_or_params, scenarios, objective: Objective | None = None,
     ``gains_or_params``: unconstrained parameters of ``parametrization``, or a
     :class:`~jaxvs.Gains` applied to every run. Returns a dict with ``objective``
     (J_batch), ``n_diverged``, the mean weighted ``terms`` over valid runs and the mean raw
-    metrics over valid runs. ``pmap``: deprecated name of ``parametrization``.
+    metrics over valid runs. ``scenarios`` as for :class:`BatchObjective`, groups included
+    (then ``objective`` is the mean of the groups' and ``groups`` lists each group's).
+    ``pmap``: deprecated name of ``parametrization``.
     """
     parametrization = _renamed(parametrization, pmap, "evaluate")
     objective = (objective or Objective()).check()
-    batch = _check_noise(objective, tuning_batch(scenarios, objective.horizon))
+    groups = [_check_noise(objective, b) for b in tuning_groups(scenarios, objective.horizon)]
     if isinstance(gains_or_params, Gains):
-        batch = batch.replace(gains=broadcast(gains_or_params, batch_size(batch)))
+        groups = [b.replace(gains=broadcast(gains_or_params, batch_size(b))) for b in groups]
         try:  # invalid gains are refused, not reported as diverged runs
-            validate(batch)
+            for b in groups:
+                validate(b)
         except ScenarioError as exc:
             raise TuningError(f"evaluate: invalid gains: {exc}") from exc
         parametrization = GainParametrization((), {})
@@ -311,8 +369,12 @@ def evaluate(gains_or_params, scenarios, objective: Objective | None = None,
             raise TuningError("evaluate: a parametrization is needed when parameters are "
                               "given")
         params = gains_or_params
-    val, info = _value_jit(parametrization, objective, params, batch)
-    return _summarise(objective, val, info)
+    out = [_value_jit(parametrization, objective, params, b) for b in groups]
+    val = out[0][0] if len(out) == 1 else sum(v for v, _ in out) / len(out)
+    res = _summarise(objective, val, _concat_info([i for _, i in out]))
+    if len(out) > 1:  # groups: the objective is the mean of the groups' batch objectives
+        res["groups"] = [float(v) for v, _ in out]
+    return res
 
 
 def _renamed(parametrization, pmap, where):

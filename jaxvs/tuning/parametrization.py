@@ -219,7 +219,9 @@ def parametrize(tune, base: Gains | Scenario | None = None, *, transform: str = 
     given as strings get :func:`filter_bounds` on each side their ``bounds`` leave open,
     for the scenario's step
     (``max(dt, control_period)``, the paper's 1 ms for a :class:`~jaxvs.Gains` base) when
-    the integrator is RK4. Raises :class:`TuningError` naming the field.
+    the filters are integrated by RK4 (the integrator; with a digital controller its update
+    form, docs/model.md §11: none for ``"euler"``). Raises :class:`TuningError` naming the
+    field.
     """
     if isinstance(tune, str):
         tune = [t.strip() for t in tune.split(",") if t.strip()]
@@ -227,8 +229,10 @@ def parametrize(tune, base: Gains | Scenario | None = None, *, transform: str = 
         tune = [GainSpec(name=k, **dict(v or {})) for k, v in tune.items()]
     bounds = dict(bounds or {})
     step, integrator = 1e-3, "rk4"
-    if isinstance(base, Scenario):
+    if isinstance(base, Scenario):  # the filters' step and method (docs/model.md §8.3, §11)
         step, integrator = max(base.dt, base.control_period), base.integrator
+        if base.control_period and base.control_update == "euler":
+            integrator = "euler"
     stable = filter_bounds(step, integrator)
     specs = []
     for t in tune:

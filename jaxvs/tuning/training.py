@@ -98,8 +98,11 @@ def tune(scenarios, tune_spec="Lambda,K", objective: Objective | None = None, *,
     Every input is checked before anything compiles.
 
     Args:
-      scenarios: a scenario, a batched scenario or a sequence of scenarios (the batch);
-        tuning starts from their (first run's) gains.
+      scenarios: a scenario, a batched scenario or a sequence of scenarios (the batch), or
+        a sequence of batched scenarios with different static fields (groups, each compiled
+        once; the objective is the mean of the groups' batch objectives,
+        :class:`~jaxvs.tuning.BatchObjective`); tuning starts from their (first run's)
+        gains.
       tune_spec: the gains to tune, e.g. ``"Lambda,K"`` (see :func:`parametrize`).
       objective: weights, horizon and checkpointing (default :class:`Objective`).
       iters: number of gradient steps.
