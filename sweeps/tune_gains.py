@@ -44,13 +44,7 @@ def build_parser():
                    help="simulated seconds per run, a whole number of 1 ms steps (default: "
                         "%(default)g; 6 s includes the r-zone entry at ~4.4 s and the exit at "
                         "~5.4 s)")
-    p.add_argument("--batch", type=cli.integer(1), default=8,
-                   help="training plants per gradient step (default: %(default)s)")
-    p.add_argument("--heldout", type=cli.integer(1), default=32,
-                   help="held-out plants (default: %(default)s)")
-    p.add_argument("--spread", type=cli.number(0, hi=99.0), default=20.0,
-                   help="plant uncertainty, percent, 0 to 99 (uniform on m1, m2, lc1, lc2, I1, "
-                        "I2) (default: %(default)g)")
+    cli.plant_options(p, batch=8, heldout=32)
     p.add_argument("--tune", default="Lambda,K,Kk",
                    help="comma-separated gains to tune (Lambda, K, Gamma, L, Mm, Bb, Kk) "
                         "(default: %(default)s)")

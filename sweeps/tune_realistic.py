@@ -39,7 +39,7 @@ import time
 import jaxvs
 from jaxvs import tuning
 from jaxvs.cli import args as cli
-from jaxvs.tuning import report, staged
+from jaxvs.tuning import staged
 
 FORMS = cli.CONTROL_UPDATES
 
@@ -60,13 +60,7 @@ def build_parser():
                    help="tuning stages: simulated seconds per run in each (default: %(default)s)")
     p.add_argument("--iters", type=cli.integer(1), default=40,
                    help="gradient steps per stage (default: %(default)s)")
-    p.add_argument("--batch", type=cli.integer(1), default=4,
-                   help="training plants per gradient step (default: %(default)s)")
-    p.add_argument("--heldout", type=cli.integer(1), default=16,
-                   help="held-out plants (default: 16)")
-    p.add_argument("--spread", type=cli.number(0, hi=99.0), default=20.0,
-                   help="plant uncertainty, percent, 0 to 99 (uniform on m1, m2, lc1, lc2, I1, "
-                        "I2) (default: %(default)s)")
+    cli.plant_options(p, batch=4, heldout=16)
     p.add_argument("--tune", default="b0,b1,Lambda,K,Mm,Bb,Kk",
                    help="gains to tune (default: %(default)s)")
     cli.optimizer_options(p, "log-gain units")
@@ -108,7 +102,9 @@ def checks(a):
     a.diagnose_forms = a.diagnose_control_updates or (a.form,)
     return out + [(a.tune_control_updates is not None and len(a.tune_control_updates) < 2,
                    "argument --tune-control-updates: give at least two update forms (one form "
-                   "is --control-update)")]
+                   "is --control-update)"),
+                  (a.no_diagnose and a.diagnose_control_updates is not None,
+                   "argument --diagnose-control-updates: not allowed with --no-diagnose")]
 
 
 def main(argv=None):

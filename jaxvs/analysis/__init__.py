@@ -1,3 +1,5 @@
 """Analysis of runs: the paper's Section 5 argument checked numerically (``theory``,
-docs/model.md §9, §13) and which uncertainty matters (``sensitivity``: space-filling designs,
-Sobol indices, gradient importance, failure drivers)."""
+docs/model.md §9, §13; over a plant sample and a gain sweep with its statistics:
+``theory_study``) and which uncertainty matters (``sensitivity``: space-filling designs,
+Sobol indices, gradient importance, failure drivers; the study of both presets:
+``sensitivity_study``)."""

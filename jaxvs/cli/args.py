@@ -482,6 +482,19 @@ def heldout_seed(args, seed_max=SEED_MAX):
              "argument --heldout-seed: must differ from --seed (held-out plants)")]
 
 
+def plant_options(p, *, batch, heldout):
+    """A tuner's plants: ``--batch`` training plants (default ``batch``), ``--heldout``
+    held-out plants (default ``heldout``) and their ``--spread`` (%,
+    :func:`jaxvs.tuning.plant_batch`)."""
+    p.add_argument("--batch", type=integer(1), default=batch,
+                   help="training plants per gradient step (default: %(default)s)")
+    p.add_argument("--heldout", type=integer(1), default=heldout,
+                   help="held-out plants (default: %(default)s)")
+    p.add_argument("--spread", type=number(0, hi=99.0), default=20.0,
+                   help="plant uncertainty, percent, 0 to 99 (uniform on m1, m2, lc1, lc2, I1, "
+                        "I2) (default: %(default)g)")
+
+
 def optimizer_options(p, units="log-gain units"):
     """A tuner's ``--lr``, ``--schedule``, ``--clip`` and ``--mode``
     (:func:`jaxvs.tuning.tune`)."""

@@ -41,18 +41,16 @@ def camera_figure(rows, latency_rate, title):
         # A failed run's metrics stop at its failure: the nominal is drawn where it ran through.
         nom = lambda k: np.array([_NAN if rows[i]["nominal"][k] is None or f  # noqa: E731
                                   else rows[i]["nominal"][k] for i, f in zip(idx, nom_failed)])
-        ax = axes[0, c]
-        ax.plot(x, get("median_ise"), "o-", label="median (runs that did not fail)")
-        ax.plot(x, get("p95_ise"), "s--", label="95th percentile")
-        ax.plot(x, nom("ise"), "kx", label="nominal plant (where it did not fail)")
-        _log_if_positive(ax, get("median_ise"), get("p95_ise"), nom("ise"))
-        ax.set_ylabel("ISE (px² s)")
-        ax = axes[1, c]
-        ax.plot(x, get("median_max_err"), "o-", label="median")
-        ax.plot(x, get("max_max_err"), "s--", label="worst")
-        ax.plot(x, nom("max_err"), "kx", label="nominal plant (where it did not fail)")
-        _log_if_positive(ax, get("median_max_err"), get("max_max_err"), nom("max_err"))
-        ax.set_ylabel("max |e| after 2 s (px)")
+        for ax, metric, (mid, top), ylabel in (
+                (axes[0, c], "ise", (("median_ise", "median (runs that did not fail)"),
+                                     ("p95_ise", "95th percentile")), "ISE (px² s)"),
+                (axes[1, c], "max_err", (("median_max_err", "median"),
+                                         ("max_max_err", "worst")), "max |e| after 2 s (px)")):
+            ax.plot(x, get(mid[0]), "o-", label=mid[1])
+            ax.plot(x, get(top[0]), "s--", label=top[1])
+            ax.plot(x, nom(metric), "kx", label="nominal plant (where it did not fail)")
+            _log_if_positive(ax, get(mid[0]), get(top[0]), nom(metric))
+            ax.set_ylabel(ylabel)
         ax = axes[2, c]
         ax.plot(x, 100 * get("failure_rate"), "o-", color="C3", label="Monte Carlo runs")
         if nom_failed.any():
@@ -124,7 +122,7 @@ def forms_figure(rows_by_form, latency_rate, title):
     for c, label in enumerate(("camera frame rate (Hz), latency 0 ms",
                                f"camera latency (ms), {latency_rate:g} Hz")):
         _log_if_positive(axes[0, c], *[line.get_ydata() for line in axes[0, c].lines])
-        axes[0, c].set_ylabel("median ISE (px² s), runs that did not fail")
+        axes[0, c].set_ylabel("median ISE (px² s)")
         axes[1, c].set_ylim(-4, 104)
         axes[1, c].set_ylabel("failed runs (%)")
         axes[1, c].set_xlabel(label)

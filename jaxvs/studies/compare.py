@@ -17,7 +17,6 @@ final parameter error over the runs that did not fail (§8), the failure rate an
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from pathlib import Path
 
@@ -231,13 +230,13 @@ def chunk_of(n_runs, max_chunk):
 
 def check_before_running(plan, out, *, chunk, check_step=0, resume=False, overwrite=False):
     """Validate every batch (and the step-check scenario at ``dt / check_step``) on every
-    process, and the output folders ``out/NAME`` on process 0 (told to every process: a
-    ``--resume`` whose saved config differs, chunks of an earlier study without
-    ``--resume``/``--overwrite``), before any simulation; a bad one raises with the reason
-    (:class:`~jaxvs.StudyError`, :class:`~jaxvs.ScenarioError`)."""
-    from .._io import _jsonable, check_out_dir
+    process, and the output folders ``out/NAME`` on process 0 (told to every process:
+    :func:`~jaxvs.studies.engine.check_saved_study`, as every study will check its own), before
+    any simulation; a bad one raises with the reason (:class:`~jaxvs.StudyError`,
+    :class:`~jaxvs.ScenarioError`)."""
+    from .._io import check_out_dir
     from ..sim.batch import validate_batch
-    from .engine import numerics, on_main
+    from .engine import check_saved_study, on_main, saved_config
 
     for name, st in plan:
         size = chunk_of(st.n_runs, chunk)
@@ -256,28 +255,9 @@ def check_before_running(plan, out, *, chunk, check_step=0, resume=False, overwr
     def folders():
         for name, st in plan:
             folder = check_out_dir(Path(out) / name, "--out")
-            chunks = list((folder / "chunks").glob("chunk_*.npz"))
-            cfg_path = folder / "study_config.json"
-            if resume and cfg_path.exists():
-                want = _jsonable({**st.config(), "n_runs": st.n_runs,  # as run_study saves it
-                                  "chunk": chunk_of(st.n_runs, chunk), "numerics": numerics()})
-                try:
-                    saved = json.loads(cfg_path.read_text())
-                except (OSError, ValueError) as exc:
-                    raise StudyError(f"cannot resume in {folder}: {cfg_path} is unreadable "
-                                     f"({exc}); use another --out, or --overwrite to start "
-                                     f"over") from exc
-                if saved != want:
-                    diff = (sorted(k for k in set(saved) | set(want)
-                                   if saved.get(k) != want.get(k))
-                            if isinstance(saved, dict) else ["(all)"])
-                    raise StudyError(f"cannot resume in {folder}: the saved study config "
-                                     f"differs in {diff}; use the same settings or another "
-                                     f"--out")
-            elif chunks and not overwrite:
-                raise StudyError(f"{folder} already holds {len(chunks)} chunk files of a "
-                                 f"study; pass --resume to continue it or --overwrite to "
-                                 f"start over")
+            check_saved_study(folder, saved_config(st.config(), st.n_runs,
+                                                   chunk_of(st.n_runs, chunk)),
+                              resume=resume, overwrite=overwrite)
         return None, {}
 
     on_main(folders)

@@ -340,17 +340,22 @@ def _config_diff(saved, config):
     return sorted(k for k in set(saved) | set(config) if saved.get(k) != config.get(k))
 
 
-def _prepare_out_dir(out_dir, config, n_runs, chunk, resume, overwrite, held):
-    """Process 0: check and lock the folder (the lock's key is appended to ``held``), write
-    or check ``study_config.json``, load the finished chunks. Returns ``(info, arrays)``:
-    ``info = {"done": [chunk, ...], "set_aside": [...]}`` and ``arrays = {"<chunk>/<metric>":
-    values}``."""
-    out_dir = check_out_dir(out_dir, "out_dir")
-    held.append(acquire_lock(out_dir, "out_dir", take_over=resume or overwrite))
+def saved_config(config, n_runs, chunk):
+    """The config a study saves as ``study_config.json`` (and compares on resume):
+    ``config`` with ``n_runs``, ``chunk`` and :func:`numerics`, as JSON stores it."""
+    return _jsonable({**(config or {}), "n_runs": n_runs, "chunk": chunk,
+                      "numerics": numerics()})
+
+
+def check_saved_study(out_dir, config, *, resume=False, overwrite=False):
+    """What the folder ``out_dir`` holds, checked against a study of ``config``
+    (:func:`saved_config`) before anything runs; raises :class:`StudyError`: with ``resume``
+    a ``study_config.json`` that is unreadable or differs (named keys), chunk files without
+    one; without ``resume`` or ``overwrite`` chunk files of an earlier study. Returns
+    ``(the chunk files, whether they are resumed)``."""
+    out_dir = Path(out_dir)
     cfg_path = out_dir / "study_config.json"
     existing = sorted((out_dir / "chunks").glob("chunk_*.npz"))
-    done, set_aside, arrays = [], [], {}
-    n_chunks = -(-n_runs // chunk)
     if resume and cfg_path.exists():
         try:
             saved = json.loads(cfg_path.read_text())
@@ -365,6 +370,30 @@ def _prepare_out_dir(out_dir, config, n_runs, chunk, resume, overwrite, held):
                     if diff == ["numerics"] else "")
             raise StudyError(f"cannot resume in {out_dir}: the saved study config differs "
                              f"in {diff}{hint}; use the same settings or another --out")
+        return existing, True
+    if existing and not overwrite:
+        if resume:
+            raise StudyError(f"cannot resume in {out_dir}: it holds {len(existing)} chunk "
+                             f"files but no study_config.json, so they cannot be matched to "
+                             f"this study; use another --out, or --overwrite to start over")
+        raise StudyError(f"{out_dir} already holds {len(existing)} chunk files of a "
+                         f"study; pass resume=True (--resume) to continue it or "
+                         f"overwrite=True (--overwrite) to start over")
+    return existing, False
+
+
+def _prepare_out_dir(out_dir, config, n_runs, chunk, resume, overwrite, held):
+    """Process 0: check and lock the folder (the lock's key is appended to ``held``), write
+    or check ``study_config.json`` (:func:`check_saved_study`), load the finished chunks.
+    Returns ``(info, arrays)``: ``info = {"done": [chunk, ...], "set_aside": [...]}`` and
+    ``arrays = {"<chunk>/<metric>": values}``."""
+    out_dir = check_out_dir(out_dir, "out_dir")
+    held.append(acquire_lock(out_dir, "out_dir", take_over=resume or overwrite))
+    cfg_path = out_dir / "study_config.json"
+    existing, resumed = check_saved_study(out_dir, config, resume=resume, overwrite=overwrite)
+    done, set_aside, arrays = [], [], {}
+    n_chunks = -(-n_runs // chunk)
+    if resumed:
         config_sum = config_checksum(config)
         for path in existing:
             m = _CHUNK_NAME.fullmatch(path.name)
@@ -389,14 +418,6 @@ def _prepare_out_dir(out_dir, config, n_runs, chunk, resume, overwrite, held):
                 continue
             done.append(c)
             arrays.update({f"{c}/{k}": v for k, v in res.items()})
-    elif existing and not overwrite:
-        if resume:
-            raise StudyError(f"cannot resume in {out_dir}: it holds {len(existing)} chunk "
-                             f"files but no study_config.json, so they cannot be matched to "
-                             f"this study; use another --out, or --overwrite to start over")
-        raise StudyError(f"{out_dir} already holds {len(existing)} chunk files of a "
-                         f"study; pass resume=True (--resume) to continue it or "
-                         f"overwrite=True (--overwrite) to start over")
     else:
         for p in existing:
             p.unlink()
@@ -509,8 +530,7 @@ def run_study(build, n_runs, *, chunk=256, config=None, out_dir=None, resume=Fal
         raise StudyError("pixel_noise > 0 needs a noise_seed")
 
     # As write_json stores it, so that a saved config compares equal on resume.
-    config = _jsonable({**(config or {}), "n_runs": n_runs, "chunk": chunk,
-                        "numerics": numerics()})
+    config = saved_config(config, n_runs, chunk)
     config_sum = config_checksum(config)
     main = jax.process_index() == 0
     metrics = {}  # {name: (n_runs,)}, filled chunk by chunk

@@ -203,12 +203,8 @@ def gain_grid(base: Scenario, axes: dict, *, mode="product", model=None, mc_runs
       mc_runs: Monte Carlo samples per point (0 with ``model=None``).
       seed: sample ``j`` draws from ``fold_in(PRNGKey(seed), j)`` at every point; pixel noise
         is keyed by run from ``seed + 1``.
-      chunk: runs per compiled call and per chunk file.
-      out_dir: folder for the config and chunk files (None: keep nothing).
-      resume: continue the study saved in ``out_dir``.
-      overwrite: discard an earlier study's chunks in ``out_dir``.
-      max_chunks: stop after this many new chunks.
-      progress: show a progress bar.
+      chunk, out_dir, resume, overwrite, max_chunks, progress: the study's chunks, its
+        folder and progress bar, as for :func:`~jaxvs.studies.monte_carlo`.
 
     Returns:
       ``(GainGrid, StudyResult)``; run ``r = p * runs_per_point + j`` is point ``p``, sample

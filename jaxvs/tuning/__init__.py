@@ -4,7 +4,9 @@
 :class:`GainSpec`); ``objective``: the masked batch objective and its gradient
 (:class:`Objective`, :class:`BatchObjective`, :func:`evaluate`); ``training``: the optax loop
 (:func:`tune`, :func:`make_optimizer`); ``baseline``: the grid-search baseline run as a study
-(:func:`grid_search`). Monte Carlo plants for robust tuning: :func:`plant_batch`.
+(:func:`grid_search`); ``staged``: the staged tuner, the held-out evaluation and the
+diagnosis for the realistic loop; ``report``: what a tuning run writes. Monte Carlo plants
+for robust tuning: :func:`plant_batch`.
 """
 
 from ..sim.batch import batch_scenarios as batch_scenarios
