@@ -102,7 +102,7 @@ def main(argv=None):
     with cli.errors(args):
         f, lat = camera.camera_points(args.frame_rates, args.latencies, args.grid,
                                       args.latency_rate)
-        fb = camera.frames_in_flight(f, lat)
+        fb = camera.frame_buffer(f, lat, args.hardware)
         bases = {form: camera.base_scenario(
             args.hardware, task=cli.preset(args.scenario), duration=args.duration, dt=args.dt,
             dtype=args.dtype, control_period=args.control_period, frame_buffer=fb,

@@ -81,8 +81,14 @@ def build_parser():
     return p
 
 
+def checks(a):
+    return [(a.control_updates != ("rk4",) and "realistic" not in a.settings,
+             "argument --control-updates: the ideal setting runs the continuous loop (no "
+             "digital controller); give --settings realistic or ideal,realistic")]
+
+
 def main(argv=None):
-    args = cli.parse(build_parser(), argv)
+    args = cli.parse(build_parser(), argv, checks)
     with cli.errors(args):  # the lists and overrides, before any JAX work
         speeds = compare.parse_speeds(args.speeds)
         controllers, settings = args.controllers, args.settings
@@ -105,10 +111,10 @@ def main(argv=None):
         # Every process takes part in the step checks (studies over every device); process 0
         # alone writes. The re-runs at dt/F draw the pixel noise of the study's own runs.
         t1 = time.perf_counter()
-        checks = {name: studies.check_failures(st, results[name], factor=args.check_step,
-                                               chunk=args.chunk,
-                                               progress=not args.no_progress and is_main)
-                  for name, st in plan}
+        failures = {name: studies.check_failures(st, results[name], factor=args.check_step,
+                                                 chunk=args.chunk,
+                                                 progress=not args.no_progress and is_main)
+                    for name, st in plan}
         t_check = time.perf_counter() - t1
     if not is_main:
         return 0
@@ -131,7 +137,7 @@ def main(argv=None):
                             "still fail at dt/check_step",
               "control_updates": list(args.control_updates), "scenario": args.scenario}
     print("\n".join(compare.write_comparison(
-        out, plan, results, checks, controllers=controllers, speeds=speeds, settings=names,
+        out, plan, results, failures, controllers=controllers, speeds=speeds, settings=names,
         config=config, zone_margin=args.zone_margin, plots=not args.no_plots, info=info,
         seed=args.seed, title=f"{args.runs} plants per point, {args.duration:g} s runs{sets} "
                               f"(median solid, p95 dotted, over runs that did not fail)")))

@@ -62,7 +62,8 @@ def orders(pred, meas):
 
 def spearman(x, y):
     """Spearman's rank correlation of the pairs where both are finite (``None`` with fewer
-    than 3 pairs or a constant side). Ties take their order of appearance."""
+    than 3 pairs). Ties take their order of appearance, not average ranks: it is meant for
+    continuous values (the runs' inertia constants and bounds), where ties do not occur."""
     x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
     ok = np.isfinite(x) & np.isfinite(y)
     if ok.sum() < 3:

@@ -94,6 +94,19 @@ def frames_in_flight(frame_rate, latency):
     return int(np.max(np.ceil(np.asarray(latency) * np.asarray(frame_rate) - 1e-9) + 1))
 
 
+def frame_buffer(frame_rates, latencies, hardware="realistic"):
+    """The latency buffer (frames) of the study: enough for every grid point
+    (:func:`frames_in_flight` of ``frame_rates`` Hz, ``latencies`` s) and for the hardware's
+    own camera timing (``realistic``: 50 Hz, 20 ms), which the base scenario is validated
+    with before the points replace it."""
+    import jaxvs
+
+    own = (jaxvs.realistic_scenario().sensor if hardware == "realistic"
+           else jaxvs.paper_scenario().sensor)
+    return max(frames_in_flight(frame_rates, latencies),
+               frames_in_flight(own.frame_rate, own.latency))
+
+
 def base_scenario(hardware="realistic", *, task=None, control_period=1e-3, frame_buffer=4,
                   pixel_noise=None, gains_file=None, control_update=None, **changes):
     """The nominal scenario of the study (frame rate and latency are set per point):
