@@ -121,6 +121,7 @@ def test_help_cites_the_model_page(capsys):
     assert "docs/model.md" in out and "SPEC" not in out
 
 
+@pytest.mark.slow
 def test_paper_command_runs_the_pattern_and_contour_scenarios(tmp_path):
     for name in ("pattern", "contour", "wall"):
         out = tmp_path / name

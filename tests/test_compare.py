@@ -1,37 +1,33 @@
-"""sweeps/compare_controllers.py: the five controllers x speeds x settings over one plant
-sample, resumable, its step check keyed by the study's own noise, bad options refused before
-any simulation with a message naming the option.
+"""The controller comparison (jaxvs.studies.compare, sweeps/compare_controllers.py): the five
+controllers x speeds x settings over one plant sample, resumable, its step check keyed by the
+study's own noise, bad options refused before any simulation with a message naming the
+option, and the realistic setting under several update forms on the same plants.
 
 One tiny comparison (2 plants, 2 speeds, 1 s runs) is run once for the module; the other
 tests reuse its folder and its compiled programs."""
 
 import csv
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import run_script, set_tripwire
 
 import jaxvs
 from jaxvs import studies
+from jaxvs.studies import compare
 
-ROOT = Path(__file__).resolve().parents[1]
-TINY = ["--runs", "2", "--speeds", "0.5,2", "--duration", "1", "--no-progress"]
+TINY = ["--runs", "2", "--speeds", "0.5,2", "--duration", "1", "--no-progress",
+        "--host-devices", "1"]
 N_ROWS = 5 * 2 * 2 * 2  # controllers x speeds x settings x plants
 
 
-def _load():
-    spec = importlib.util.spec_from_file_location(
-        "compare_controllers", ROOT / "sweeps" / "compare_controllers.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses look their module up
-    spec.loader.exec_module(mod)
-    return mod
-
-
-cc = _load()
+def _plan(settings=compare.SETTINGS, control_updates=("rk4",)):
+    """The studies of the TINY options (as the script builds them)."""
+    return dict(compare.make_studies(settings=settings, controllers=compare.CONTROLLERS,
+                                     speeds=(0.5, 2.0), runs=2, seed=0,
+                                     control_updates=control_updates, duration=1.0, dt=1e-3,
+                                     dtype="float32"))
 
 
 def _rows(folder):
@@ -42,13 +38,14 @@ def _rows(folder):
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     out = tmp_path_factory.mktemp("compare") / "out"
-    assert cc.main([*TINY, "--out", str(out)]) == 0
+    assert run_script("compare_controllers", [*TINY, "--out", out]) == 0
     return out
 
 
+@pytest.mark.slow
 def test_tiny_comparison_writes_every_controller_and_run(tiny):
     s = json.loads((tiny / "summary.json").read_text())
-    assert list(s["controllers"]) == list(cc.CONTROLLERS)
+    assert list(s["controllers"]) == list(compare.CONTROLLERS)
     for name, per in s["controllers"].items():
         assert set(per) == {"description", "ideal", "realistic"}
         for setting in (per["ideal"], per["realistic"]):
@@ -68,15 +65,16 @@ def test_tiny_comparison_writes_every_controller_and_run(tiny):
     assert (tiny / "compare_controllers.png").stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_every_controller_speed_and_setting_gets_the_same_plants(tiny):
     plants = {}
     for r in _rows(tiny):
-        vals = tuple(float(r[f]) for f in cc.PLANT_FIELDS)
+        vals = tuple(float(r[f]) for f in compare.PLANT_FIELDS)
         plants.setdefault(r["run"], set()).add(vals)
     assert len(plants) == 2 and all(len(v) == 1 for v in plants.values())
     assert plants["0"] != plants["1"]
     # known_dynamics starts from the true plant's theta, the others from the nominal prior.
-    st = dict(cc.make_studies(cc_args(TINY)))["ideal-adaptive-family"]
+    st = _plan()["ideal-adaptive-family"]
     b = st.build(np.arange(st.n_runs))
     c, _, _ = st.decode(np.arange(st.n_runs))
     theta = np.asarray(jaxvs.theta_from_plant(b.plant))
@@ -87,37 +85,26 @@ def test_every_controller_speed_and_setting_gets_the_same_plants(tiny):
     assert np.all(b.gains.Gamma[c == st.controllers.index("fixed_model")] == 0)
 
 
-def cc_args(argv):
-    args = cc.parse([*argv, "--out", "unused"])
-    cc.check_options(args)
-    return args
-
-
+@pytest.mark.slow
 def test_resume_loads_every_study_and_a_rerun_without_it_is_refused(tiny, monkeypatch):
     before = json.loads((tiny / "summary.json").read_text())
-    assert cc.main([*TINY, "--out", str(tiny), "--resume"]) == 0
+    assert run_script("compare_controllers", [*TINY, "--out", tiny, "--resume"]) == 0
     after = json.loads((tiny / "summary.json").read_text())
     assert after["controllers"] == before["controllers"]
     assert all(v["timings"]["chunks_run"] == 0 for v in after["studies"].values())
-
-    def boom(*a, **k):
-        raise AssertionError("simulated")
-
-    monkeypatch.setattr(studies, "run_study", boom)
-    with pytest.raises(SystemExit) as exc:
-        cc.main([*TINY, "--out", str(tiny)])
-    assert exc.value.code == 2
-    with pytest.raises(SystemExit) as exc:  # another config cannot resume this folder
-        cc.main([*TINY, "--out", str(tiny), "--resume", "--seed", "1"])
-    assert exc.value.code == 2
+    set_tripwire(monkeypatch)
+    assert run_script("compare_controllers", [*TINY, "--out", tiny]) == 2
+    # another config cannot resume this folder
+    assert run_script("compare_controllers", [*TINY, "--out", tiny, "--resume", "--seed", "1"]) == 2
 
 
+@pytest.mark.slow
 def test_step_check_keys_the_study_noise(tiny):
     """The step check re-runs chosen runs of a study with their own pixel noise (run_study's
     noise_index, as studies.step_check passes it): runs [3, 1] of the realistic IBVS study,
     re-run so at the study's own step, are its runs bit for bit; keyed by their position
     instead, run 3 draws run 0's noise and differs."""
-    st = dict(cc.make_studies(cc_args(TINY)))["realistic-ibvs"]
+    st = _plan()["realistic-ibvs"]
     with np.load(tiny / "realistic-ibvs" / "chunks" / "chunk_000000.npz") as z:
         assert list(z["indices"]) == list(range(st.n_runs))
         saved = {k: z[k] for k in z.files}
@@ -150,25 +137,66 @@ BAD = [
     ["--dt", "0.0004"],                         # the 1 ms control period is no multiple
     ["--max-chunks", "-1"], ["--set", "frame_buffer=x"],
     ["--resume", "--overwrite"], ["--dtype", "float16"],
+    ["--control-updates", "x"], ["--control-updates", "rk4,rk4"],
+    ["--settings", "ideal", "--control-updates", "euler"], ["--set", "control_update=euler"],
+    ["--scenario", "pattern"],
 ]
 
 
 @pytest.mark.parametrize("bad", BAD, ids=[" ".join(b) for b in BAD])
 def test_bad_options_exit_2_before_any_simulation(bad, tmp_path, monkeypatch):
-    def boom(*a, **k):
-        raise AssertionError("a simulation started")
-
-    monkeypatch.setattr(studies, "run_study", boom)
-    with pytest.raises(SystemExit) as exc:
-        cc.main([*TINY, "--out", str(tmp_path / "o"), *bad])
-    assert exc.value.code == 2
+    set_tripwire(monkeypatch)
+    assert run_script("compare_controllers", [*TINY, "--out", tmp_path / "o", *bad]) == 2
     assert not (tmp_path / "o").exists() or not any((tmp_path / "o").rglob("*.npz"))
 
 
 def test_out_must_be_a_folder(tmp_path, monkeypatch):
-    monkeypatch.setattr(studies, "run_study", lambda *a, **k: pytest.fail("simulated"))
+    set_tripwire(monkeypatch)
     f = tmp_path / "file"
     f.write_text("x")
-    with pytest.raises(SystemExit) as exc:
-        cc.main([*TINY, "--out", str(f)])
-    assert exc.value.code == 2
+    assert run_script("compare_controllers", [*TINY, "--out", f]) == 2
+
+
+def test_overrides_and_the_update_forms_build_the_intended_studies():
+    """--set parses into fields of the settings it names; --control-updates makes a setting
+    per form of the realistic setting (realistic for rk4, realistic-FORM), each with its
+    form and otherwise the same base, on the same plants."""
+    o = compare.parse_override("realistic:sensor.latency=0")
+    assert o[:2] == (("realistic",), "sensor.latency") and float(o[2]) == 0.0
+    o = compare.parse_override("gains.L=diag:0.5")
+    np.testing.assert_array_equal(o[2], 0.5 * np.eye(7))
+    assert compare.parse_speeds("2,0.5") == (0.5, 2.0)
+    with pytest.raises(studies.StudyError, match="set by --control-updates"):
+        compare.parse_override("control_update=euler")
+    plan = _plan(control_updates=("rk4", "euler"))
+    assert list(plan) == ["ideal-adaptive-family", "ideal-ibvs", "realistic-adaptive-family",
+                          "realistic-ibvs", "realistic-euler-adaptive-family",
+                          "realistic-euler-ibvs"]
+    a, b = plan["realistic-adaptive-family"], plan["realistic-euler-adaptive-family"]
+    assert (a.base.control_update, b.base.control_update) == ("rk4", "euler")
+    assert b.setting == "realistic-euler" and plan["ideal-ibvs"].base.control_update == "rk4"
+    da = jaxvs.sim.scenario.scenario_to_dict(a.base)
+    db = jaxvs.sim.scenario.scenario_to_dict(b.base)
+    assert {k for k in da if da[k] != db[k]} == {"control_update"}
+    ba, bb = a.build(np.arange(a.n_runs)), b.build(np.arange(b.n_runs))
+    for f in compare.PLANT_FIELDS:  # common random numbers across the forms
+        np.testing.assert_array_equal(studies.axes.get_field(ba, f), studies.axes.get_field(bb, f))
+    # the default keeps the study names and configs of the single form
+    assert a.config() == _plan()["realistic-adaptive-family"].config()
+
+
+@pytest.mark.slow
+def test_the_realistic_setting_under_two_update_forms(tmp_path):
+    out = tmp_path / "forms"
+    assert run_script("compare_controllers", [
+        "--runs", "1", "--speeds", "1", "--duration", "0.2", "--no-progress", "--no-plots",
+        "--host-devices", "1", "--settings", "realistic", "--controllers", "adaptive",
+        "--check-step", "0", "--control-updates", "rk4,rk4_held", "--out", out]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert set(s["controllers"]["adaptive"]) == {"description", "realistic", "realistic-rk4_held"}
+    assert s["config"]["control_updates"] == ["rk4", "rk4_held"]
+    assert set(s["studies"]) == {"realistic-adaptive-family",
+                                 "realistic-rk4_held-adaptive-family"}
+    rows = _rows(out)
+    assert [r["setting"] for r in rows] == ["realistic", "realistic-rk4_held"]
+    assert rows[0]["plant.m1"] == rows[1]["plant.m1"] and rows[0]["ise"] != rows[1]["ise"]

@@ -6,7 +6,8 @@ part in), and must finish and write the very files one process writes.
 Small on purpose: 20 runs of 1 s in chunks of 10 (8 runs per device with two processes, 16
 with one: the determinism claim of docs/bad_inputs.md across per-device batch sizes and
 process counts) and a 2-point grid. ``--spread 2.4`` makes run 2 diverge. Both drivers run
-the Monte Carlo script and then the grid script in one interpreter (their ``main(argv)``),
+the Monte Carlo script and then the grid script in one interpreter (``runpy``, as ``python
+sweeps/SCRIPT.py`` runs them),
 with a persistent compilation cache shared by the runs, to keep the test short. A hang is a
 failure after TIMEOUT seconds, not a stuck suite.
 """
@@ -21,23 +22,29 @@ import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import pytest
+from helpers import ROOT, SWEEPS, wait_all
 
-ROOT = Path(__file__).resolve().parents[1]
 TIMEOUT = 300  # s per stage; the whole test takes about 60-80 s on 2 shared cores
 MC = ["--runs", "20", "--chunk", "10", "--duration", "1", "--spread", "2.4"]
 GRID = ["--axis", "K=50,100", "--duration", "1", "--chunk", "10"]
 COMMON = ["--no-progress", "--no-plots", "--host-devices", "1"]
 
 DRIVER = """
-import json, sys
-sys.path.insert(0, {sweeps!r})
-import monte_carlo, gain_grid
+import json, runpy, sys
 extra = json.loads(sys.argv[1])
-codes = [monte_carlo.main({mc!r} + ["--out", {out!r} + "/mc"] + extra),
-         gain_grid.main({grid!r} + ["--out", {out!r} + "/grid"] + extra)]
+
+def run(script, argv):  # as python sweeps/SCRIPT.py ARGV, in this interpreter
+    sys.argv = [script, *argv]
+    try:
+        runpy.run_path(script, run_name="__main__")
+    except SystemExit as exc:
+        return exc.code or 0
+    return 0
+
+codes = [run({mc_script!r}, {mc!r} + ["--out", {out!r} + "/mc"] + extra),
+         run({grid_script!r}, {grid!r} + ["--out", {out!r} + "/grid"] + extra)]
 sys.exit(max(codes))
 """
 
@@ -49,26 +56,17 @@ def _free_port():
 
 
 def _start(out, extra, env):
-    code = DRIVER.format(sweeps=str(ROOT / "sweeps"), mc=MC + COMMON, grid=GRID + COMMON,
-                         out=str(out))
+    code = DRIVER.format(mc_script=str(SWEEPS / "monte_carlo.py"),
+                         grid_script=str(SWEEPS / "gain_grid.py"), mc=MC + COMMON,
+                         grid=GRID + COMMON, out=str(out))
     return subprocess.Popen([sys.executable, "-c", code, json.dumps(extra)], cwd=ROOT,
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True, start_new_session=True)
 
 
 def _wait(procs):
-    """Wait for every process; on a timeout stop them all (their own process groups) and
-    fail with their output."""
-    outs = []
-    try:
-        for p in procs:
-            outs.append(p.communicate(timeout=TIMEOUT)[0])
-    except subprocess.TimeoutExpired:
-        for p in procs:
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGKILL)
-        logs = "\n----\n".join((p.communicate()[0] or "")[-3000:] for p in procs)
-        pytest.fail(f"the processes did not finish within {TIMEOUT} s (a hang):\n{logs}")
+    """Wait for every process (tests/helpers.py ``wait_all``); each must end with 0."""
+    outs = wait_all(procs, TIMEOUT)
     for p, o in zip(procs, outs):
         assert p.returncode == 0, o[-4000:]
     return outs
@@ -81,6 +79,7 @@ def _summary(path):
     return s
 
 
+@pytest.mark.slow
 def test_two_processes_write_what_one_process_writes(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu",
                JAX_COMPILATION_CACHE_DIR=str(tmp_path / "cache"),
@@ -131,15 +130,7 @@ def test_a_bad_input_stops_both_processes_with_one_message(tmp_path, case):
          "--num-processes", "2", "--process-id", str(i)], cwd=ROOT, env=env,
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
         for i in range(2)]
-    outs = []
-    try:
-        for p in procs:
-            outs.append(p.communicate(timeout=TIMEOUT)[0])
-    except subprocess.TimeoutExpired:
-        for p in procs:
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGKILL)
-        pytest.fail(f"{case}: the processes hung")
+    outs = wait_all(procs, TIMEOUT, what=f"{case}: the processes")
     for p, o in zip(procs, outs):
         assert p.returncode == 2, o[-3000:]
         assert message in o and "Traceback" not in o

@@ -1,45 +1,28 @@
 """The command lines (sweeps/*.py, ``jaxvs paper``) with bad input: each case gets its exact
 message and exit code before anything is simulated, and leaves what was computed before in
-place (docs/bad_inputs.md lists the same cases). The scripts' ``main(argv)`` runs in-process;
-a tripwire on every simulating entry point (the study engine's compiled programs and replays,
-``jaxvs.simulate``, the tuner) fails a case that would simulate.
+place (docs/bad_inputs.md lists the same cases). The scripts run in-process as a user runs
+them (``runpy`` with ``sys.argv``, tests/helpers.py); a tripwire on every simulating entry
+point (the study engine's compiled programs and replays, ``jaxvs.simulate``, the tuner, the
+sensitivity study's Jacobians) fails a case that would simulate.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import re
+import runpy
 import socket
 import subprocess
 import sys
-import tempfile
 import warnings
 from pathlib import Path
 
 import pytest
+from helpers import ROOT, SCRIPTS, bad_input_paths, run_script, script_namespace, set_tripwire
 
 import jaxvs
-import jaxvs.sim.rollout
-import jaxvs.studies.engine as engine
-import jaxvs.tuning
 from jaxvs.cli import paper as cli
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _load(name):
-    spec = importlib.util.spec_from_file_location(f"sweep_{name}", ROOT / "sweeps" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses look their module up
-    spec.loader.exec_module(mod)
-    return mod
-
-
-SCRIPTS = {name: _load(name) for name in ("monte_carlo", "gain_grid", "tune_gains",
-                                          "camera_study", "compare_controllers",
-                                          "theory_check", "sensitivity", "tune_realistic")}
 
 
 @pytest.fixture(autouse=True)
@@ -52,53 +35,17 @@ def _restore(monkeypatch):
 @pytest.fixture
 def tripwire(monkeypatch):
     """Any simulation fails the test."""
-    def boom(*args, **kwargs):
-        raise AssertionError("a bad-input case started a simulation")
-
-    monkeypatch.setattr(engine, "_programs", boom)
-    monkeypatch.setattr(engine, "_traj_fn", boom)
-    monkeypatch.setattr(jaxvs.sim.rollout, "simulate", boom)
-    monkeypatch.setattr(jaxvs, "simulate", boom)
-    for name in ("tune", "evaluate", "grid_search"):
-        monkeypatch.setattr(jaxvs.tuning, name, boom)
-
-
-def _paths(tmp_path):
-    """Placeholders of the cases: FILE a regular file, OUT a fresh folder, RO a folder that
-    cannot be written (a chmod 555 folder, or /sys when running as root), OTHER a folder
-    holding a file of its own."""
-    f = tmp_path / "file"
-    f.write_text("x")
-    ro = tmp_path / "ro"
-    ro.mkdir()
-    ro.chmod(0o555)
-    if _writable(ro):  # root ignores the mode
-        ro = Path("/sys")
-        if not ro.is_dir() or _writable(ro):
-            ro = None
-    other = tmp_path / "other"
-    other.mkdir()
-    (other / "notes.txt").write_text("not a jaxvs file")
-    return {"FILE": str(f), "OUT": str(tmp_path / "out"), "RO": None if ro is None else str(ro),
-            "OTHER": str(other)}
-
-
-def _writable(folder):
-    try:
-        fd, name = tempfile.mkstemp(dir=folder)
-    except OSError:
-        return False
-    os.close(fd)
-    os.unlink(name)
-    return True
+    set_tripwire(monkeypatch)
 
 
 def _run(script, argv):
-    """The exit code of a script's main(argv), or of ``jaxvs`` (cli)."""
-    try:
-        return cli.main(argv) if script == "jaxvs" else SCRIPTS[script].main(argv)
-    except SystemExit as exc:
-        return exc.code
+    """The exit code of a script run as ``python sweeps/SCRIPT.py ARGV``, or of ``jaxvs``."""
+    if script == "jaxvs":
+        try:
+            return cli.main(argv)
+        except SystemExit as exc:
+            return exc.code
+    return run_script(script, argv)
 
 
 # (id, script, argv, exact last line of stderr); the argv and message may use FILE, OUT, RO.
@@ -348,6 +295,71 @@ CASES = [
      "error: --out FILE: exists and is not a folder"),
     ("tune_realistic out read-only", "tune_realistic", ["--out", "RO"],
      "error: --out RO: the folder is not writable (Permission denied)"),
+    # --scenario and the update form of the digital controller (docs/model.md §11)
+    ("mc unknown scenario", "monte_carlo", MC + ["--scenario", "lab"],
+     "monte_carlo.py: error: argument --scenario: invalid choice: 'lab' (choose from 'paper', "
+     "'realistic', 'contour', 'wall', 'pattern')"),
+    ("mc unknown control-update", "monte_carlo", MC + ["--control-update", "rk5"],
+     "monte_carlo.py: error: argument --control-update: invalid choice: 'rk5' (choose from "
+     "'rk4', 'rk4_held', 'euler')"),
+    ("mc control-update of a continuous loop", "monte_carlo", MC + ["--control-update", "euler"],
+     "error: --control-update euler: the paper scenario runs the continuous loop "
+     "(control_period = 0), where the update form of a digital controller's states changes "
+     "nothing; give a scenario with a digital controller (e.g. --scenario realistic, "
+     "docs/model.md §11)"),
+    ("mc realistic dt no divisor of the control period", "monte_carlo",
+     MC + ["--scenario", "realistic", "--dt", "0.0004"],
+     "error: --duration/--dt: control_period=0.001 s must be a whole multiple of dt=0.0004 s "
+     "and divide duration=20.0 s"),
+    ("grid control-update of a continuous loop", "gain_grid",
+     GG + ["--scenario", "contour", "--control-update", "rk4_held"],
+     "error: --control-update rk4_held: the contour scenario runs the continuous loop "
+     "(control_period = 0), where the update form of a digital controller's states changes "
+     "nothing; give a scenario with a digital controller (e.g. --scenario realistic, "
+     "docs/model.md §11)"),
+    ("tune scenario realistic", "tune_gains", TG + ["--scenario", "realistic"],
+     "tune_gains.py: error: argument --scenario: invalid choice: 'realistic' (choose from "
+     "'paper', 'contour', 'wall')"),
+    ("camera unknown control-updates", "camera_study", MC + ["--control-updates", "rk4,rk5"],
+     "camera_study.py: error: argument --control-updates: must be a comma-separated list of "
+     "distinct names from rk4, rk4_held, euler, got 'rk4,rk5'"),
+    ("camera control-updates twice", "camera_study", MC + ["--control-updates", "euler,euler"],
+     "camera_study.py: error: argument --control-updates: must be a comma-separated list of "
+     "distinct names from rk4, rk4_held, euler, got 'euler,euler'"),
+    ("compare unknown control-updates", "compare_controllers",
+     MC + ["--control-updates", "heun"],
+     "compare_controllers.py: error: argument --control-updates: must be a comma-separated "
+     "list of distinct names from rk4, rk4_held, euler, got 'heun'"),
+    ("compare control-updates without the realistic setting", "compare_controllers",
+     MC + ["--settings", "ideal", "--control-updates", "rk4,euler"],
+     "compare_controllers.py: error: argument --control-updates: the ideal setting runs the "
+     "continuous loop (no digital controller); give --settings realistic or ideal,realistic"),
+    ("compare set control_update", "compare_controllers",
+     MC + ["--set", "realistic:control_update=euler"],
+     "error: --set control_update: set by --control-updates (the update forms of the "
+     "realistic setting)"),
+    ("sensitivity control-update of the paper preset", "sensitivity",
+     MC + ["--preset", "paper", "--control-update", "euler"],
+     "sensitivity.py: error: argument --control-update: the paper preset runs the continuous "
+     "loop; give --preset realistic or both"),
+    ("sensitivity unknown control-update", "sensitivity", MC + ["--control-update", "rk5"],
+     "sensitivity.py: error: argument --control-update: invalid choice: 'rk5' (choose from "
+     "'rk4', 'rk4_held', 'euler')"),
+    ("tune_realistic unknown control-update", "tune_realistic",
+     TG + ["--control-update", "midpoint"],
+     "tune_realistic.py: error: argument --control-update: invalid choice: 'midpoint' "
+     "(choose from 'rk4', 'rk4_held', 'euler')"),
+    ("tune_realistic one form to tune over", "tune_realistic",
+     TG + ["--tune-control-updates", "euler"],
+     "tune_realistic.py: error: argument --tune-control-updates: give at least two update "
+     "forms (one form is --control-update)"),
+    ("tune_realistic no evaluation form", "tune_realistic", TG + ["--eval-control-updates", ""],
+     "tune_realistic.py: error: argument --eval-control-updates: must be a comma-separated "
+     "list of distinct names from rk4, rk4_held, euler, got ''"),
+    ("tune_realistic diagnosis forms without the diagnosis", "tune_realistic",
+     TG + ["--no-diagnose", "--diagnose-control-updates", "euler"],
+     "tune_realistic.py: error: argument --diagnose-control-updates: not allowed with "
+     "--no-diagnose"),
     # jaxvs paper (jaxvs/cli/paper.py)
     ("paper dt 0", "jaxvs", ["paper", "--out", "OUT", "--dt", "0"],
      "jaxvs: error: --dt must be a positive finite number of seconds, got 0"),
@@ -386,10 +398,14 @@ CASES = [
 ]
 
 
-@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
+SLOW_CASES = {"mc spread makes a sample invalid"}  # the sampler's first compile (~20 s)
+
+
+@pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.slow) if c[0] in SLOW_CASES
+                                  else c for c in CASES], ids=[c[0] for c in CASES])
 def test_bad_input_is_refused_before_simulating(case, tmp_path, capsys, tripwire):
     _, script, argv, message = case
-    paths = _paths(tmp_path)
+    paths = bad_input_paths(tmp_path)
     if "RO" in " ".join(argv) and paths["RO"] is None:
         pytest.skip("no read-only folder here")
 
@@ -409,7 +425,7 @@ def test_bad_input_is_refused_before_simulating(case, tmp_path, capsys, tripwire
 @pytest.mark.parametrize("script", ["monte_carlo", "jaxvs"])
 def test_the_current_directory_with_other_files_is_refused(tmp_path, capsys, tripwire,
                                                            monkeypatch, script):
-    paths = _paths(tmp_path)
+    paths = bad_input_paths(tmp_path)
     monkeypatch.chdir(paths["OTHER"])
     argv = ["paper", "--out", "."] if script == "jaxvs" else ["--host-devices", "1", "--out", "."]
     assert _run(script, argv) == 2
@@ -456,11 +472,12 @@ SMALL = ["--host-devices", "1", "--runs", "10", "--chunk", "5", "--duration", "0
          "--no-progress", "--no-plots", "--worst", "2"]
 
 
+@pytest.mark.slow
 def test_monte_carlo_script_small_run(tmp_path, capsys):
     """A whole (tiny) run: 0.05 s runs (shorter than the transient: max_err is missing and
     said to be), the step check, the replay, the files; JSON without NaN or "inf"."""
     out = tmp_path / "mc"
-    assert SCRIPTS["monte_carlo"].main(SMALL + ["--out", str(out)]) == 0
+    assert run_script("monte_carlo", SMALL + ["--out", str(out)]) == 0
     text = capsys.readouterr().out
     assert "10 runs:" in text and "max_err p95 n/a px (runs not longer than the transient)" in text
     s = json.loads((out / "summary.json").read_text())
@@ -473,6 +490,7 @@ def test_monte_carlo_script_small_run(tmp_path, capsys):
     assert s["config"]["numerics"] == jaxvs.studies.numerics()
 
 
+@pytest.mark.slow
 def test_bad_option_on_a_saved_study_loses_nothing(tmp_path, capsys, monkeypatch):
     """An interrupted study, then bad options on the same --out: refused before anything is
     simulated, every chunk file is left as it was; then --resume completes it, setting a
@@ -492,7 +510,7 @@ def test_bad_option_on_a_saved_study_loses_nothing(tmp_path, capsys, monkeypatch
     (chunks / "chunk_000001.npz").write_bytes(b"")  # an empty file where chunk 1 goes
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        assert SCRIPTS["monte_carlo"].main(argv + ["--resume"]) == 0
+        assert run_script("monte_carlo", argv + ["--resume"]) == 0
     msgs = [str(w.message) for w in caught if issubclass(w.category, jaxvs.studies.StudyWarning)]
     assert msgs == [f"chunk file {chunks / 'chunk_000001.npz'} cannot be used (not a readable "
                     f"npz file: EOFError: No data left in file); moved it to "
@@ -504,8 +522,8 @@ def test_bad_option_on_a_saved_study_loses_nothing(tmp_path, capsys, monkeypatch
 
 
 def test_help_texts_state_each_default_once():
-    for name, mod in SCRIPTS.items():
-        parser = mod.build_parser()
+    for name in SCRIPTS:
+        parser = script_namespace(name)["build_parser"]()
         text = parser.format_help()
         assert "(default: None)" not in text, name
         fmt = parser._get_formatter()
@@ -517,9 +535,78 @@ def test_help_texts_state_each_default_once():
 def test_quick_benchmark_writes_no_file_by_default():
     """bench.py --quick writes JSON only to --out; a full run defaults to the committed
     benchmarks/results.json."""
-    spec = importlib.util.spec_from_file_location("bench", ROOT / "benchmarks" / "bench.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
-    assert bench.output_path(bench._parse(["--quick"])) is None
-    assert bench.output_path(bench._parse(["--quick", "--out", "q.json"])) == "q.json"
-    assert bench.output_path(bench._parse([])) == str(ROOT / "benchmarks" / "results.json")
+    bench = runpy.run_path(str(ROOT / "benchmarks" / "bench.py"), run_name="bench")
+    assert bench["output_path"](bench["_parse"](["--quick"])) is None
+    assert bench["output_path"](bench["_parse"](["--quick", "--out", "q.json"])) == "q.json"
+    assert bench["output_path"](bench["_parse"]([])) == str(ROOT / "benchmarks" /
+                                                            "results.json")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("script", ["monte_carlo", "gain_grid"])
+def test_a_study_of_the_realistic_preset_under_another_update_form(tmp_path, script):
+    """--scenario realistic --control-update euler: the study's runs (its saved config) are
+    the realistic preset under the Euler update of the digital controller."""
+    out = tmp_path / script
+    extra = (["--runs", "2", "--worst", "0"] if script == "monte_carlo"
+             else ["--axis", "K=100"])
+    assert _run(script, ["--host-devices", "1", "--duration", "0.1", "--chunk", "8",
+                         "--check-step", "0", "--no-progress", "--no-plots", "--scenario",
+                         "realistic", "--control-update", "euler", "--out", str(out),
+                         *extra]) == 0
+    cfg = json.loads((out / "study_config.json").read_text())
+    assert cfg["base"]["control_update"] == "euler" and cfg["base"]["control_period"] == 1e-3
+    assert json.loads((out / "summary.json").read_text())["config"] == cfg
+
+
+@pytest.mark.parametrize("script", ["monte_carlo", "tune_gains"])
+def test_a_stale_lock_is_refused_or_taken_over(tmp_path, capsys, tripwire, script):
+    """A lock left by a command that was killed: a study script without --resume or
+    --overwrite refuses it, saying how to go on; a script with nothing to resume (the tuners,
+    the Section 5 and sensitivity checks) takes it over with a warning and goes on (here to
+    a bad option, checked after the folder)."""
+    out = tmp_path / "out"
+    out.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", HOLD, str(out)], cwd=ROOT,
+                              stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "locked"
+    holder.kill()
+    holder.wait()
+    stale = (rf"--out {re.escape(str(out))}: a command \(pid {holder.pid} on host .*\) ended "
+             rf"without releasing the folder's lock \(that process no longer runs: it crashed "
+             rf"or was killed\)")
+    if script == "monte_carlo":
+        assert _run(script, MC[:-1] + [str(out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert re.fullmatch(rf"error: {stale}; what it finished is kept: rerun with --resume .*",
+                            err[-1]), err
+        return
+    with pytest.warns(jaxvs.studies.StudyWarning) as caught:
+        assert _run(script, ["--out", str(out), "--horizon", "0.0015"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("error: --horizon 0.0015: duration must be a whole number"), err
+    (w,) = caught
+    line = warnings.formatwarning(w.message, w.category, w.filename, w.lineno)
+    assert re.fullmatch(rf"warning: {stale}; taking the lock over\n", line), line
+
+
+def test_every_row_of_the_bad_input_tables_is_a_case():
+    """docs/bad_inputs.md's tables of commands are this file's cases: every row's message is
+    the message of a case (or of the current-directory test), and every case is a row."""
+    text = (ROOT / "docs" / "bad_inputs.md").read_text()
+    messages = {m for *_, m in CASES} | {
+        "error: --out . (the current directory): holds files that no jaxvs command writes "
+        "(notes.txt); results go into a folder of their own: give a new or empty folder"}
+    rows, table = [], False
+    for line in text.splitlines():
+        if line.startswith("| command (besides `--out OUT`) |"):
+            table = True
+        elif not line.startswith("|"):
+            table = False
+        elif table and not line.startswith("|---"):
+            cell = re.split(r"(?<!\\)\|", line)[2]  # the message column
+            rows.append(re.match(r"\s*`(.+?)`(?:\s|$)", cell).group(1).replace("\\|", "|"))
+    assert len(rows) > 100
+    missing = [r for r in rows if r not in messages]
+    assert not missing, missing
+    assert not messages - set(rows), sorted(messages - set(rows))  # and every case a row

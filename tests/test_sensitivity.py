@@ -8,13 +8,12 @@ well under a minute.
 """
 
 import dataclasses
-import importlib.util
 import json
-from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
+from helpers import run_script
 
 import jaxvs
 from jaxvs import studies
@@ -23,7 +22,6 @@ from jaxvs.analysis import sensitivity as sens
 from jaxvs.studies.uncertainty import (Fixed, LogNormal, Normal, UncertaintyError, UncertaintyModel,
                                Uniform, get_field, set_field)
 
-ROOT = Path(__file__).resolve().parents[1]
 DURATION = 0.3   # s: short runs (float64) for the derivative check and the script
 TRANSIENT = 0.1  # s: so that max_err has a window
 CHUNK = 4
@@ -156,6 +154,7 @@ def local():
                                     progress=False)
 
 
+@pytest.mark.slow
 def test_gradients_match_central_differences(local):
     """jacfwd through simulate against central differences of the same float64 runs.
 
@@ -245,19 +244,11 @@ def test_sobol_keeps_healthy_values_and_puts_failed_runs_at_the_worst_end(monkey
     assert n_cens == 1
 
 
-def load_script():
-    spec = importlib.util.spec_from_file_location("sensitivity_script",
-                                                  ROOT / "sweeps" / "sensitivity.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
+@pytest.mark.slow
 def test_script_writes_summary_with_sobol_and_gradient_ranking(tmp_path, local, capsys):
-    script = load_script()
     out = tmp_path / "sens"
     # In-process and with the gradient check's settings: the compiled programs are shared.
-    rc = script.main(["--out", str(out), "--runs", "2", "--duration", str(DURATION),
+    rc = run_script("sensitivity", ["--out", out, "--runs", "2", "--duration", str(DURATION),
                       "--dtype", "float64", "--seed", "0", "--preset", "paper",
                       "--chunk", str(CHUNK), "--jac-chunk", str(CHUNK), "--no-progress",
                       "--host-devices", "1", "--resamples", "50", "--design", "lhs"])
@@ -291,15 +282,47 @@ def test_script_writes_summary_with_sobol_and_gradient_ranking(tmp_path, local, 
     (["--confidence", "1.5"], "--confidence"),
 ])
 def test_script_checks_options_before_simulating(tmp_path, capsys, argv, msg):
-    script = load_script()
-    with pytest.raises(SystemExit) as e:
-        script.main(["--out", str(tmp_path / "o"), *argv])
-    assert e.value.code == 2 and msg in capsys.readouterr().err
+    assert run_script("sensitivity", ["--out", tmp_path / "o", *argv]) == 2
+    assert msg in capsys.readouterr().err
 
 
 def test_script_refuses_a_file_as_output_folder(tmp_path, capsys):
     f = tmp_path / "file"
     f.write_text("")
-    with pytest.raises(SystemExit) as e:
-        load_script().main(["--out", str(f)])
-    assert e.value.code == 2 and "exists and is not a folder" in capsys.readouterr().err
+    assert run_script("sensitivity", ["--out", f]) == 2
+    assert "exists and is not a folder" in capsys.readouterr().err
+
+
+def test_presets_build_the_paper_and_the_realistic_loop_under_an_update_form():
+    from jaxvs.analysis import sensitivity_study as study
+
+    base, model, text = study.preset("paper", duration=0.3)
+    assert base.control_period == 0 and "plant.friction_viscous" not in model.dists
+    assert text == "jaxvs.paper_scenario() under jaxvs.studies.default_model()"
+    base, model, text = study.preset("realistic", duration=0.3, control_update="euler",
+                                     filter=(2500.0, 100.0))
+    want = jaxvs.realistic_scenario(duration=0.3, control_update="euler",
+                                    gains=jaxvs.Gains(b0=2500.0, b1=100.0))
+    assert jaxvs.sim.scenario.scenario_to_dict(base) == \
+        jaxvs.sim.scenario.scenario_to_dict(want)
+    assert model.dists["plant.friction_coulomb"].percent == study.FRICTION_PERCENT
+    assert "control_update=euler" in text
+    with pytest.raises(jaxvs.ScenarioError, match=r"--duration/--dt \(realistic preset\): "
+                                                  r"control_period=0.001 s"):
+        study.preset("realistic", dt=4e-4)
+    wall, _, text = study.preset("realistic", task=jaxvs.wall_scenario, duration=0.3)
+    assert wall.obstacle.kind == "wall" and wall.hardware and "wall_scenario" in text
+
+
+@pytest.mark.slow
+def test_script_analyses_the_realistic_preset_under_an_update_form(tmp_path):
+    out = tmp_path / "sens"
+    assert run_script("sensitivity", [
+        "--out", out, "--runs", "2", "--duration", "0.1", "--realistic",
+        "--control-update", "rk4_held", "--resamples", "10", "--chunk", "64",
+        "--jac-chunk", "64", "--no-progress", "--no-plots", "--host-devices", "1"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert list(s["sobol"]) == ["realistic"] and s["config"]["control_update"] == "rk4_held"
+    assert "control_update=rk4_held" in s["setup"]["realistic"]
+    with np.load(out / "samples_realistic.npz") as z:
+        assert z["grad_x"].shape[0] == 2
