@@ -4,7 +4,9 @@
 :class:`GainSpec`); ``objective``: the masked batch objective and its gradient
 (:class:`Objective`, :class:`BatchObjective`, :func:`evaluate`); ``training``: the optax loop
 (:func:`tune`, :func:`make_optimizer`); ``baseline``: the grid-search baseline run as a study
-(:func:`grid_search`). Monte Carlo plants for robust tuning: :func:`plant_batch`.
+(:func:`grid_search`); ``staged``: the staged tuner, the held-out evaluation and the
+diagnosis for the realistic loop; ``report``: what a tuning run writes. Monte Carlo plants
+for robust tuning: :func:`plant_batch`.
 """
 
 from ..sim.batch import batch_scenarios as batch_scenarios
@@ -17,6 +19,7 @@ from .objective import MODES as MODES
 from .objective import BatchObjective as BatchObjective
 from .objective import Objective as Objective
 from .objective import evaluate as evaluate
+from .objective import tuning_batch as tuning_batch
 from .parametrization import TRANSFORMS as TRANSFORMS
 from .parametrization import TUNABLE as TUNABLE
 from .parametrization import GainParametrization as GainParametrization
@@ -29,4 +32,4 @@ from .training import tune as tune
 __all__ = ["AUTO_FORWARD_MAX", "MODES", "TRANSFORMS", "TUNABLE", "BatchObjective",
            "GainParametrization", "GainSpec", "Objective", "TuneResult", "TuningError",
            "batch_scenarios", "evaluate", "grid_counts", "grid_search", "make_optimizer",
-           "parametrize", "plant_batch", "tune"]
+           "parametrize", "plant_batch", "tune", "tuning_batch"]
