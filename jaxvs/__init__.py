@@ -44,6 +44,8 @@ from .model import controller as controller
 from .model import dynamics as dynamics
 from .model import impedance as impedance
 from .model.actuator import Actuator as Actuator
+from .model.arm import PlanarArm as PlanarArm
+from .model.arm import planar_arm as planar_arm
 from .model.camera import Camera as Camera
 from .model.controller import Gains as Gains
 from .model.dynamics import Plant as Plant
@@ -62,6 +64,7 @@ from .sim.scenario import Scenario as Scenario
 from .sim.scenario import contour_scenario as contour_scenario
 from .sim.scenario import paper_scenario as paper_scenario
 from .sim.scenario import realistic_scenario as realistic_scenario
+from .sim.scenario import three_link_scenario as three_link_scenario
 from .sim.scenario import validate as validate
 from .sim.scenario import wall_scenario as wall_scenario
 from .sim.status import Status as Status

@@ -11,11 +11,12 @@ from .._pytree import array_field, pytree_dataclass
 
 @pytree_dataclass
 class Actuator:
-    """``tau_max`` (2,) N m per joint (default +inf: no limit)."""
+    """``tau_max`` (n,) N m per joint (default +inf: no limit; (2,) for the paper's arm)."""
 
     tau_max: object = array_field((float("inf"), float("inf")))
 
 
 def saturate_terms(tau_max, tau):
-    """The applied torque pair: each joint clipped to ``[-tau_max_i, tau_max_i]``."""
-    return tuple(jnp.clip(tau[i], -tau_max[i], tau_max[i]) for i in range(2))
+    """The applied torques (a pair, or an n-tuple): each joint clipped to
+    ``[-tau_max_i, tau_max_i]``."""
+    return tuple(jnp.clip(tau[i], -tau_max[i], tau_max[i]) for i in range(len(tau)))

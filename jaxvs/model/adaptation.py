@@ -8,6 +8,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from .._pytree import components
+from . import arm
 from .dynamics import regressor_terms, regressor_transpose_apply
 from .kinematics import trig
 
@@ -29,8 +30,28 @@ def adaptation_input_terms(Gamma, rows, nu):
 
 
 def leakage_terms(L, theta_hat):
-    """``L theta^`` (7 components), the sigma-modification's leakage of eq. (18)."""
-    return [sum(L[i][j] * theta_hat[j] for j in range(7)) for i in range(7)]
+    """``L theta^`` (7 components, or 3n for a planar arm), the sigma-modification's leakage
+    of eq. (18)."""
+    p = len(theta_hat)
+    return [sum(L[i][j] * theta_hat[j] for j in range(p)) for i in range(p)]
+
+
+def arm_adaptation_terms(Gamma, L, rows, nu, theta_hat):
+    """Eq. (18) on a planar arm (docs/model.md §14): ``theta^'`` (3n components) from the
+    regressor ``rows`` of :func:`jaxvs.model.arm.regressor_terms`, the n-tuple ``nu'`` and
+    the 3n components of ``theta^``; ``Gamma``, ``L`` nested 3n-tuples."""
+    ytn = arm.regressor_transpose_apply(rows, nu)
+    p = len(theta_hat)
+    return [sum(Gamma[i][j] * ytn[j] - L[i][j] * theta_hat[j] for j in range(p))
+            for i in range(p)]
+
+
+def arm_adaptation_input_terms(Gamma, rows, nu):
+    """``Gamma Y^T nu'`` (3n components) on a planar arm (what a digital controller may hold
+    over a tick, docs/model.md §11)."""
+    ytn = arm.regressor_transpose_apply(rows, nu)
+    p = len(ytn)
+    return [sum(Gamma[i][j] * ytn[j] for j in range(p)) for i in range(p)]
 
 
 def adaptation_rate(gains, plant, q, dq, dqr, ddqr, theta_hat):

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._pytree import array_field, components, pytree_dataclass
+from . import arm
 from .camera import image_jacobian_rate_terms, image_jacobian_terms, rotate_t
 from .dynamics import gravity_terms, inverse2, regressor_apply, regressor_terms
 from .kinematics import Trig, trig
@@ -121,6 +122,39 @@ def ibvs_torque_terms(K, l1, gravity, tr: Trig, dq, dqr, theta_hat):
     g1, g2 = gravity_terms(theta_hat, l1, gravity, tr.s1, tr.s12)
     k1, k2 = matvec2(K, nu1, nu2)
     return (k1 + g1, k2 + g2), (nu1, nu2)
+
+
+# --- the same law on a planar n-link arm (docs/model.md §14; component form) -----------------
+
+def matvec(A, x):
+    """``A x`` for the nested n-tuple ``A`` of an (n, n) matrix's entries and an n-tuple."""
+    out = []
+    for row in A:
+        acc = row[0] * x[0]
+        for a, b in zip(row[1:], x[1:]):
+            acc = acc + a * b
+        out.append(acc)
+    return tuple(out)
+
+
+def arm_torque_terms(K, l, gravity, tr, dq, dqr, ddqr, theta_hat):
+    """Eq. (15) on a planar arm, ``tau = K nu' + Y(q, q', qr'', qr') theta^`` (n-tuple, N m):
+    ``K`` nested n×n tuple, ``l`` n-tuple (m), ``tr`` the
+    :class:`~jaxvs.model.arm.ArmTrig` of ``q``, ``dq``, ``dqr``, ``ddqr`` n-tuples,
+    ``theta_hat`` 3n components. Returns ``(tau, nu', rows)`` with the regressor rows of
+    :func:`jaxvs.model.arm.regressor_terms` for the adaptation law."""
+    nu = tuple(a - b for a, b in zip(dqr, dq))                      # nu' (eq. 16)
+    rows = arm.regressor_terms(l, gravity, tr, dq, ddqr, dqr)
+    y = arm.regressor_apply(rows, theta_hat)
+    return tuple(a + b for a, b in zip(matvec(K, nu), y)), nu, rows
+
+
+def arm_ibvs_torque_terms(K, l, gravity, tr, dq, dqr, theta_hat):
+    """IBVS on a planar arm (docs/model.md §12): ``tau = K (qr' - q') + g(q; theta^)`` with
+    the arm's gravity model (:func:`jaxvs.model.arm.gravity_terms`). Returns ``(tau, nu)``."""
+    nu = tuple(a - b for a, b in zip(dqr, dq))
+    g = arm.gravity_terms(theta_hat, l, gravity, tr)
+    return tuple(a + b for a, b in zip(matvec(K, nu), g)), nu
 
 
 # --- public vector functions (trailing axes as documented, any leading batch axes) -----------

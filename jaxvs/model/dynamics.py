@@ -85,7 +85,12 @@ def friction(plant: Plant, dq):
 
 
 def theta_from_plant(plant: Plant):
-    """The paper's parameter vector (Sec. 6), shape ``(..., 7)``."""
+    """The paper's parameter vector (Sec. 6), shape ``(..., 7)``; for a
+    :class:`jaxvs.model.arm.PlanarArm` its ``(..., 3n)`` vector (docs/model.md §14,
+    :func:`jaxvs.model.arm.theta_from_arm`)."""
+    if not isinstance(plant, Plant):
+        from .arm import theta_from_arm  # lazy: jaxvs.model.arm imports this module
+        return theta_from_arm(plant)
     return jnp.stack(jnp.broadcast_arrays(*theta_components(plant)), axis=-1)
 
 
@@ -213,6 +218,15 @@ def forward_dynamics(plant: Plant, q, dq, tau):
     return jnp.stack(jnp.broadcast_arrays(*ddq), -1)
 
 
+def hcg(plant, q, dq):
+    """``(H, C, g)`` at ``(q, q')`` for either plant kind: a :class:`Plant` (the closed forms
+    above, n = 2) or a :class:`jaxvs.model.arm.PlanarArm` (docs/model.md §14); shapes
+    ``(..., n, n)``, ``(..., n, n)``, ``(..., n)`` (kg m², kg m²/s, N m). ``C`` is in
+    Christoffel form. This is :func:`jaxvs.model.arm.hcg`."""
+    from .arm import hcg as _hcg  # lazy: jaxvs.model.arm imports this module
+    return _hcg(plant, q, dq)
+
+
 __all__ = ["Plant", "theta_components", "theta_from_plant", "effective_link2", "inertia", "coriolis", "gravity",
            "regressor", "forward_dynamics", "forward_dynamics_terms", "friction",
-           "friction_terms", "theta_after_step"]
+           "friction_terms", "theta_after_step", "hcg"]

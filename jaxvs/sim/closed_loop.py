@@ -6,8 +6,15 @@ form of that module wraps); this file only wires them together.
 
 Two pytrees travel through the time loop: :class:`Params`, the per-run constants computed
 once by :func:`derive` (like MJX's ``Model``), and :class:`State`, the 19 state components
-(like MJX's ``Data``). Both hold one array per scalar component, so a vmapped batch of runs is
-a set of contiguous vectors.
+(like MJX's ``Data``; ``8 + 5n`` for a planar n-link arm). Both hold one array per scalar
+component, so a vmapped batch of runs is a set of contiguous vectors.
+
+The plant kind is static (``Params.n_links``: 0 for the paper's :class:`jaxvs.Plant`, ``n``
+for a :class:`jaxvs.PlanarArm`, docs/model.md §14). Every stage that depends on it goes
+through the dispatch functions below (:func:`joint_trig`, :func:`tip`, :func:`camera_angle`,
+:func:`image_of`, :func:`rebuild_of`, :func:`det_relative`) or branches in Python on
+``P.n_links`` (the control law, the plant); the paper's arm keeps its closed forms and its
+program.
 """
 
 from __future__ import annotations
@@ -19,12 +26,16 @@ import jax.numpy as jnp
 
 from .._speed import materialize
 from .._pytree import components, pytree_dataclass, static_field
-from ..model.adaptation import adaptation_input_terms, adaptation_terms
+from ..model import arm
+from ..model.adaptation import (adaptation_input_terms, adaptation_terms,
+                                arm_adaptation_input_terms, arm_adaptation_terms)
 from ..model.camera import project_terms, reconstruct_terms, rotate_t
-from ..model.controller import GAIN_SHAPES, ibvs_torque_terms, reference_terms, torque_terms
+from ..model.controller import (GAIN_SHAPES, arm_ibvs_torque_terms, arm_torque_terms,
+                                ibvs_torque_terms, reference_terms, torque_terms)
 from ..model.actuator import saturate_terms
 from ..model.dynamics import forward_dynamics_terms, friction_terms, theta_after_step, theta_from_plant
-from ..model.features import mean_pair, project_points, reconstruct_mean, reference_points_terms, rms_pair
+from ..model.features import (arm_det_scale, arm_reference_terms, mean_pair, project_points,
+                              reconstruct_mean, reference_points_terms, rms_pair)
 from ..model.filters import velocity_filter_accel
 from ..model.impedance import (fictitious_force_terms, impedance_accel, obstacle_distance_terms,
                         wall_distance_terms)
@@ -39,7 +50,8 @@ STATE_SIZES = {"q": 2, "dq": 2, "theta_hat": 7, "z": 2, "dz": 2, "xi_o": 2, "dxi
 class State:
     """Closed-loop state (docs/model.md §8): ``q`` (2) rad, ``dq`` (2) rad/s, ``theta_hat``
     (7), ``z``, ``dz`` (2) velocity-filter state (m, m/s), ``xi_o``, ``dxi_o`` (2) impedance
-    filter output (px, px/s).
+    filter output (px, px/s). A planar n-link arm (§14): ``q``, ``dq`` (n), ``theta_hat``
+    (3n).
 
     In the time loop each field is a tuple of its scalar components (one array each);
     :meth:`stacked` gives the vector view, each field an array ``(..., k)``, which is what
@@ -61,11 +73,12 @@ class State:
 
     def unstacked(self) -> "State":
         """The component view (inverse of :meth:`stacked`)."""
-        return State(*(tuple(getattr(self, n)[..., i] for i in range(k))
-                       for n, k in STATE_SIZES.items()))
+        return State(*(tuple(getattr(self, n)[..., i] for i in range(jnp.shape(getattr(self, n))[-1]))
+                       for n in STATE_SIZES))
 
     def flat(self):
-        """All 19 components of the vector view as one array ``(..., 19)``, in field order."""
+        """All 19 components (``8 + 5n`` for an n-link arm) of the vector view as one array
+        ``(..., 19)``, in field order."""
         return jnp.concatenate([jnp.asarray(getattr(self, n)) for n in STATE_SIZES], -1)
 
 
@@ -89,6 +102,12 @@ class Params:
     ``n_points`` (0: the paper's single point), ``obstacle_kind`` and ``path_kind`` (§4–§5);
     ``obstacle_normal`` (pair) only for a wall, ``path_direction`` (pair) only for a line
     path (empty otherwise, so the default program is unchanged).
+
+    A planar n-link arm (docs/model.md §14; static ``n_links = n``, 0 for the paper's
+    :class:`jaxvs.Plant`): ``theta``, ``theta_step`` 3n components, ``l`` the n link lengths
+    (m) in place of ``l1``, ``l2`` (``None``), ``K`` n×n, ``Gamma``, ``L`` 3n×3n, friction
+    and ``tau_max`` n-tuples, and ``det_scale`` the normalisation of the Jacobian measure
+    (:func:`jaxvs.model.features.arm_det_scale`).
     """
 
     theta: tuple
@@ -135,15 +154,30 @@ class Params:
     obstacle_normal: tuple = ()
     path_kind: str = static_field(default="circle")
     path_direction: tuple = ()
+    l: tuple = ()
+    det_scale: object = None
+    n_links: int = static_field(default=0)
 
 
 def _pair(v):
     return v[..., 0], v[..., 1]
 
 
+def _parts(v):
+    """The components of the trailing axis of ``v`` (``_pair`` for a pair)."""
+    return tuple(v[..., i] for i in range(jnp.shape(v)[-1]))
+
+
+def _theta_after_step(pl):
+    """The true parameters after the payload step, for either plant kind."""
+    if isinstance(pl, arm.PlanarArm):
+        return arm.theta_after_step(pl)
+    return theta_after_step(pl)
+
+
 def derive(scenario) -> Params:
     """:class:`Params` of one (unbatched, or vmapped) scenario."""
-    th = theta_from_plant(scenario.plant)
+    th = theta_from_plant(scenario.plant)  # (7,) or, for a PlanarArm, (3n,)
     g, pl, path, obs = scenario.gains, scenario.plant, scenario.path, scenario.obstacle
     gains = {k: components(jnp.asarray(getattr(g, k)), len(s)) for k, s in GAIN_SHAPES.items()}
     pts = {}
@@ -165,7 +199,14 @@ def derive(scenario) -> Params:
         shapes["obstacle_normal"] = _pair(obs.normal)
     if path.kind == "line":
         shapes["path_direction"] = _pair(path.direction)
-    return Params(theta=tuple(th[..., i] for i in range(7)), l1=pl.l1, l2=pl.l2,
+    if isinstance(pl, arm.PlanarArm):  # docs/model.md §14: the link lengths replace l1, l2
+        lengths = _parts(pl.l)
+        shapes.update(l=lengths, n_links=len(lengths), det_scale=arm_det_scale(
+            scenario.camera_model.kc, lengths, pts.get("points", ())))
+        l1 = l2 = None
+    else:
+        l1, l2 = pl.l1, pl.l2
+    return Params(theta=tuple(th[..., i] for i in range(th.shape[-1])), l1=l1, l2=l2,
                   gravity=pl.gravity, kc=scenario.camera.kc, kc_hat=scenario.camera_model.kc,
                   path_center=_pair(path.center), path_radius=path.radius,
                   path_omega=path.omega, path_phase=path.phase,
@@ -173,10 +214,10 @@ def derive(scenario) -> Params:
                   obstacle_r=obs.r, obstacle_stiffness=obs.stiffness,
                   xi_d=_pair(scenario.xi_d), force_mode=scenario.force_mode,
                   controller=scenario.controller, hardware=scenario.hardware,
-                  theta_step=tuple(theta_after_step(pl)), payload_time=pl.payload_time,
-                  friction_viscous=_pair(pl.friction_viscous),
-                  friction_coulomb=_pair(pl.friction_coulomb),
-                  tau_max=_pair(scenario.actuator.tau_max), quantize=sn.quantize,
+                  theta_step=tuple(_theta_after_step(pl)), payload_time=pl.payload_time,
+                  friction_viscous=_parts(pl.friction_viscous),
+                  friction_coulomb=_parts(pl.friction_coulomb),
+                  tau_max=_parts(scenario.actuator.tau_max), quantize=sn.quantize,
                   half_view=_pair(0.5 * sn.image_size), pixel_noise=sn.pixel_noise,
                   frame_ticks=frame_ticks, latency_ticks=latency_ticks, **pts, **gains,
                   **shapes)
@@ -196,20 +237,20 @@ def initial_state(params: Params, scenario, noise=(0.0, 0.0)) -> State:
     ``z' = 0``, ``xi_o = xi_o' = 0`` and ``z`` the object position reconstructed with the
     controller's camera model from the first measured image as delivered: the true image plus
     ``noise`` px, quantised where the scenario quantises (the frame of ``t = 0``)."""
-    q0, dq0 = _pair(scenario.q0), _pair(scenario.dq0)
+    q0, dq0 = _parts(scenario.q0), _parts(scenario.dq0)
     zero = jnp.zeros_like(q0[0])
-    tr = trig(*q0)
-    p = end_effector_terms(params.l1, params.l2, tr)
+    tr = joint_trig(params, q0)
+    p = tip(params, tr)
     s_o = object_position(params, zero)
     if params.n_points:  # the filter's input for a pattern (§10)
-        xis = project_points(params.kc, tr, p, s_o, params.points)
+        xis = project_points(params.kc, tr, p, s_o, params.points, image_of(params))
         xis = tuple(measure(params, (a + noise[0], b + noise[1])) for a, b in xis)
-        z = reconstruct_mean(params.kc_hat, tr, p, xis, params.points)
+        z = reconstruct_mean(params.kc_hat, tr, p, xis, params.points, rebuild_of(params))
     else:
-        xi = project_terms(params.kc, tr, p, s_o)
+        xi = image_of(params)(params.kc, tr, p, s_o)
         xi = measure(params, (xi[0] + noise[0], xi[1] + noise[1]))
-        z = reconstruct_terms(params.kc_hat, tr, p, xi)
-    th = tuple(scenario.theta_hat0[..., i] for i in range(7))
+        z = rebuild_of(params)(params.kc_hat, tr, p, xi)
+    th = tuple(scenario.theta_hat0[..., i] for i in range(jnp.shape(scenario.theta_hat0)[-1]))
     return State(q=q0, dq=dq0, theta_hat=th, z=(z[0] + zero, z[1] + zero), dz=(zero, zero),
                  xi_o=(zero, zero), dxi_o=(zero, zero))
 
@@ -227,6 +268,43 @@ class Outputs(NamedTuple):
     xi_meas: tuple    # the image the controller sees (noise, quantisation), px
 
 
+# --- the plant kind (static ``P.n_links``): the paper's Plant or a PlanarArm (§14) -----------
+
+def joint_trig(P: Params, q):
+    """Sines and cosines of the joints ``q`` (a tuple): a :class:`Trig` for the paper's arm,
+    an :class:`~jaxvs.model.arm.ArmTrig` (absolute angles) for a planar arm."""
+    return arm.arm_trig(q) if P.n_links else trig(*q)
+
+
+def tip(P: Params, tr):
+    """The end effector (= camera) position ``p(q)`` (pair, m; docs/model.md §1, §14)."""
+    return arm.end_effector_terms(P.l, tr) if P.n_links else end_effector_terms(P.l1, P.l2, tr)
+
+
+def camera_angle(P: Params, tr):
+    """``(cos phi, sin phi)`` of the camera angle (``q1 + q2``; ``phi_n`` for a planar arm)."""
+    return arm.camera_angle_terms(tr) if P.n_links else (tr.c12, tr.s12)
+
+
+def image_of(P: Params):
+    """The projection ``(kc, tr, p, s) -> xi`` (eq. 5) of the plant kind."""
+    return arm.project_terms if P.n_links else project_terms
+
+
+def rebuild_of(P: Params):
+    """The reconstruction ``(kc, tr, p, xi) -> p + R(phi) xi / kc`` of the plant kind."""
+    return arm.reconstruct_terms if P.n_links else reconstruct_terms
+
+
+def det_relative(P: Params, det):
+    """The Jacobian measure the run records and checks (docs/model.md §8.5): ``det J /
+    (k_c^ l1 l2)`` for the paper's arm (the control law's ``det``), ``det / det_scale`` for a
+    planar arm (:func:`jaxvs.model.features.arm_det_scale`)."""
+    if P.n_links:
+        return det / P.det_scale
+    return det / (P.kc_hat ** 2 * P.l1 * P.l2)
+
+
 # --- stages shared by the continuous loop (rhs) and the digital controller (jaxvs.sim.digital) ---
 
 def sense_obstacle(P: Params, tr: Trig, p):
@@ -238,7 +316,7 @@ def sense_obstacle(P: Params, tr: Trig, p):
         dist, ux, uy = obstacle_distance_terms(P.obstacle_center, P.obstacle_radius, p)
     fx, fy = fictitious_force_terms(P.force_mode, P.obstacle_r, P.obstacle_stiffness, dist,
                                     ux, uy)
-    return dist, rotate_t(tr.c12, tr.s12, P.kc_hat * fx, P.kc_hat * fy)
+    return dist, rotate_t(*camera_angle(P, tr), P.kc_hat * fx, P.kc_hat * fy)
 
 
 def filter_accels(P: Params, x: State, s_meas, f_img):
@@ -254,7 +332,10 @@ def control_law(P: Params, tr: Trig, x: State, xi, ddxo, ddz, split=False):
     """Control law (eq. 11–17) on the measured image ``xi`` and adaptation (eq. 18); the IBVS
     baseline when ``P.controller == "ibvs"`` (§12). Returns ``(tau, theta^', det J)``; with
     ``split``, ``(tau, Gamma Y^T nu', det J)``: the adaptation input without the leakage
-    ``-L theta^`` (for a controller that holds it over a tick, docs/model.md §11)."""
+    ``-L theta^`` (for a controller that holds it over a tick, docs/model.md §11). A planar
+    arm (``P.n_links``) takes :func:`arm_control_law`."""
+    if P.n_links:
+        return arm_control_law(P, tr, x, xi, ddxo, ddz, split)
     th_hat = x.theta_hat
     if P.n_points:  # m feature points: the least-squares law (§10); xi a tuple of pairs
         e = tuple((d[0] + x.xi_o[0] - xj[0], d[1] + x.xi_o[1] - xj[1])
@@ -277,6 +358,36 @@ def control_law(P: Params, tr: Trig, x: State, xi, ddxo, ddz, split=False):
     return tau, adaptation_terms(P.Gamma, P.L, rows, nu, th_hat), det
 
 
+def arm_control_law(P: Params, tr, x: State, xi, ddxo, ddz, split=False):
+    """:func:`control_law` on a planar n-link arm (docs/model.md §14): the law of §10
+    (:func:`jaxvs.model.features.arm_reference_terms`: the square law for one point on two
+    links, the least-squares law otherwise), ``tau = K nu' + Y theta^`` (eq. 15) with the
+    arm's regressor, eq. (18) in 3n components; IBVS with the arm's gravity model. ``xi`` is a
+    pair (one point) or a tuple of pairs (``P.n_points``). Returns ``(tau, theta^' or
+    Gamma Y^T nu', det)``, ``det`` as :func:`det_relative` takes it."""
+    th_hat = x.theta_hat
+    if P.n_points:
+        xis = xi
+        e = tuple((d[0] + x.xi_o[0] - xj[0], d[1] + x.xi_o[1] - xj[1])
+                  for d, xj in zip(P.points_xi_d, xi))
+    else:
+        xis = (xi,)
+        e = ((P.xi_d[0] + x.xi_o[0] - xi[0], P.xi_d[1] + x.xi_o[1] - xi[1]),)
+    dqr, ddqr, det = arm_reference_terms(P.Lambda, P.kc_hat, P.l, tr, x.dq, xis, e, x.dxi_o,
+                                         ddxo, x.dz, ddz)
+    if 2 * len(xis) != P.n_links:  # least squares: det(J^T J) -> sqrt, as the pattern path
+        det = jnp.sqrt(jnp.abs(det))
+    dqr, ddqr, det = materialize((dqr, ddqr, det))
+    if P.controller == "ibvs":  # kinematic baseline: no feed-forward, no adaptation (§12)
+        tau, _ = arm_ibvs_torque_terms(P.K, P.l, P.gravity, tr, x.dq, dqr, th_hat)
+        return tau, [jnp.zeros_like(a) for a in th_hat], det
+    tau, nu, rows = materialize(arm_torque_terms(P.K, P.l, P.gravity, tr, x.dq, dqr, ddqr,
+                                                 th_hat))
+    if split:
+        return tau, arm_adaptation_input_terms(P.Gamma, rows, nu), det
+    return tau, arm_adaptation_terms(P.Gamma, P.L, rows, nu, th_hat), det
+
+
 def plant_step(P: Params, t_step) -> Params:
     """``P`` for the plant step that starts at ``t_step`` (s): with real hardware the true
     parameters carry the payload step from the first step whose start is ``>= payload_time``
@@ -291,6 +402,14 @@ def plant_accel(P: Params, tr: Trig, dq, tau):
     """The true plant (eq. 2) under the applied torque: saturation and joint friction (§11)
     act here only; the payload step is in ``P.theta`` (:func:`plant_step`). Returns
     ``(applied tau, q'')``."""
+    if P.n_links:  # a planar arm (docs/model.md §14)
+        if P.hardware:
+            tau = saturate_terms(P.tau_max, tau)
+            tau_f = arm.friction_terms(P.friction_viscous, P.friction_coulomb, dq)
+            tau_p = tuple(a - b for a, b in zip(tau, tau_f))
+        else:
+            tau_p = tau
+        return tau, arm.forward_dynamics_terms(P.theta, P.l, P.gravity, tr, dq, tau_p)
     if not P.hardware:  # the paper's ideal plant
         return tau, forward_dynamics_terms(P.theta, P.l1, P.gravity, tr, dq, tau)
     tau = saturate_terms(P.tau_max, tau)
@@ -308,12 +427,12 @@ def rhs_points(P: Params, x: State, t, noise=(0.0, 0.0)):
     """:func:`rhs` for a pattern of feature points (docs/model.md §10); ``noise`` is added
     to every point's image. Outputs: ``xi`` the mean image, ``e`` the RMS error pair. The
     fusion points are :func:`rhs`'s."""
-    tr = materialize(trig(*x.q))
-    p = end_effector_terms(P.l1, P.l2, tr)
+    tr = materialize(joint_trig(P, x.q))
+    p = tip(P, tr)
     s_o = object_position(P, t)
-    xts = project_points(P.kc, tr, p, s_o, P.points)
+    xts = project_points(P.kc, tr, p, s_o, P.points, image_of(P))
     xis = tuple(measure(P, (a + noise[0], b + noise[1])) for a, b in xts)
-    s_meas = reconstruct_mean(P.kc_hat, tr, p, xis, P.points)
+    s_meas = reconstruct_mean(P.kc_hat, tr, p, xis, P.points, rebuild_of(P))
     dist, f_img = sense_obstacle(P, tr, p)
     ddz, ddxo = filter_accels(P, x, s_meas, f_img)
     p, xts, xis, ddz, ddxo, dist = materialize((p, xts, xis, ddz, ddxo, dist))
@@ -326,13 +445,13 @@ def rhs_points(P: Params, x: State, t, noise=(0.0, 0.0)):
               for d, (a, b) in zip(P.points_xi_d, xts))
     far = tuple(functools.reduce(jnp.maximum, [jnp.abs(xi[i]) for xi in xis]) for i in range(2))
     out = Outputs(xi=mean_pair(xts), e=rms_pair(e), tau=tau, ee=p, target=s_o, clearance=dist,
-                  det_rel=det / (P.kc_hat ** 2 * P.l1 * P.l2), xi_meas=far)
+                  det_rel=det_relative(P, det), xi_meas=far)
     return dx, out
 
 
 def rhs(params: Params, x: State, t, noise=(0.0, 0.0)):
     """Time derivative of the closed-loop state ``x`` (component view) at time ``t`` (s), the
-    paper's continuous loop.
+    paper's continuous loop (on either plant kind, docs/model.md §14).
 
     ``noise`` (px) is added to the measured image, held over the step; the true plant's
     parameters are ``params.theta`` (those of the step, :func:`plant_step`). Returns
@@ -341,17 +460,17 @@ def rhs(params: Params, x: State, t, noise=(0.0, 0.0)):
     P = params
     if P.n_points:
         return rhs_points(P, x, t, noise)
-    tr = materialize(trig(*x.q))
+    tr = materialize(joint_trig(P, x.q))
 
     # Camera in hand (eq. 5): the true image, then the measurement (noise, quantisation).
-    p = end_effector_terms(P.l1, P.l2, tr)
+    p = tip(P, tr)
     s_o = object_position(P, t)
-    xt1, xt2 = project_terms(P.kc, tr, p, s_o)
+    xt1, xt2 = image_of(P)(P.kc, tr, p, s_o)
     xi = measure(P, (xt1 + noise[0], xt2 + noise[1]))
 
     # Object velocity estimate (eq. 13) from the reconstructed object position; fictitious
     # force (eq. 1) and impedance filter (eq. 10).
-    s_meas = reconstruct_terms(P.kc_hat, tr, p, xi)
+    s_meas = rebuild_of(P)(P.kc_hat, tr, p, xi)
     dist, f_img = sense_obstacle(P, tr, p)
     ddz, ddxo = filter_accels(P, x, s_meas, f_img)
 
@@ -367,6 +486,5 @@ def rhs(params: Params, x: State, t, noise=(0.0, 0.0)):
     dx = materialize(dx)
     xd1, xd2 = P.xi_d
     out = Outputs(xi=(xt1, xt2), e=(xd1 + x.xi_o[0] - xt1, xd2 + x.xi_o[1] - xt2), tau=tau,
-                  ee=p, target=s_o, clearance=dist,
-                  det_rel=det / (P.kc_hat ** 2 * P.l1 * P.l2), xi_meas=xi)
+                  ee=p, target=s_o, clearance=dist, det_rel=det_relative(P, det), xi_meas=xi)
     return dx, out

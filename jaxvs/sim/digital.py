@@ -23,7 +23,11 @@ frame outside it fails the run at its capture time) and arrives ``latency_ticks`
 later; a ring buffer of ``Scenario.frame_buffer`` frames holds those in flight. At start the
 frame of ``t = 0`` is held whatever the latency. The velocity filter is fed the object
 reconstructed with the frame's own joints; the control law uses the frame's image with the
-current joints.
+current joints. With a pattern of feature points (docs/model.md §10) a frame holds every
+point's image (the same noise pair added to each), the filter is fed the mean of their
+reconstructions minus the mean offset, and the frame is in view when every point is. On a
+planar n-link arm (§14) the kinematics are the arm's (:func:`jaxvs.sim.closed_loop.joint_trig`
+and the other dispatch functions there).
 """
 
 from __future__ import annotations
@@ -37,11 +41,11 @@ from jax import lax
 from .._speed import finite_cotangents, materialize
 from ..model.actuator import saturate_terms
 from ..model.adaptation import leakage_terms
-from ..model.camera import project_terms, reconstruct_terms
-from .closed_loop import (Outputs, Params, State, control_law, filter_accels, measure,
-                          object_position, plant_accel, plant_step, sense_obstacle)
+from ..model.features import mean_pair, project_points, reconstruct_mean, rms_pair
+from .closed_loop import (Outputs, Params, State, control_law, det_relative, filter_accels,
+                          image_of, joint_trig, measure, object_position, plant_accel,
+                          plant_step, rebuild_of, sense_obstacle, tip)
 from .integrators import euler, rk4
-from ..model.kinematics import end_effector_terms, trig
 from ..model.sensor import in_view_terms
 from .status import all_finite
 
@@ -51,8 +55,8 @@ CONTROL_UPDATES = ("rk4", "rk4_held", "euler")
 
 
 class Frame(NamedTuple):
-    """A camera frame: the measured image ``xi`` (pair, px) and the joints ``q`` (pair, rad)
-    at its capture time."""
+    """A camera frame: the measured image ``xi`` (pair, px; a tuple of pairs for a pattern)
+    and the joints ``q`` (pair, rad; n-tuple for a planar arm) at its capture time."""
 
     xi: tuple
     q: tuple
@@ -60,9 +64,12 @@ class Frame(NamedTuple):
 
 def capture(P: Params, q, t, noise) -> Frame:
     """The frame taken at time ``t`` with the arm at ``q`` (true camera, ``noise`` px)."""
-    tr = trig(*q)
-    p = end_effector_terms(P.l1, P.l2, tr)
-    xt = project_terms(P.kc, tr, p, object_position(P, t))
+    tr = joint_trig(P, q)
+    p = tip(P, tr)
+    if P.n_points:  # every point of the pattern, the same noise pair on each (§10)
+        xts = project_points(P.kc, tr, p, object_position(P, t), P.points, image_of(P))
+        return Frame(tuple(measure(P, (a + noise[0], b + noise[1])) for a, b in xts), tuple(q))
+    xt = image_of(P)(P.kc, tr, p, object_position(P, t))
     return Frame(measure(P, (xt[0] + noise[0], xt[1] + noise[1])), tuple(q))
 
 
@@ -90,9 +97,12 @@ def initial_buffer(P: Params, q0, n_slots, noise0) -> tuple:
 
 
 def frame_object(P: Params, frame: Frame):
-    """The object position (pair, m) reconstructed from a frame with its own joints."""
-    ftr = trig(*frame.q)
-    return reconstruct_terms(P.kc_hat, ftr, end_effector_terms(P.l1, P.l2, ftr), frame.xi)
+    """The object position (pair, m) reconstructed from a frame with its own joints (for a
+    pattern the mean of the points' reconstructions minus the mean offset)."""
+    ftr = joint_trig(P, frame.q)
+    if P.n_points:
+        return reconstruct_mean(P.kc_hat, ftr, tip(P, ftr), frame.xi, P.points, rebuild_of(P))
+    return rebuild_of(P)(P.kc_hat, ftr, tip(P, ftr), frame.xi)
 
 
 def controller_rhs(P: Params, tr, dq, c: State, frame: Frame, f_img, split=False):
@@ -107,7 +117,7 @@ def controller_rhs(P: Params, tr, dq, c: State, frame: Frame, f_img, split=False
     # continuous loop's ``dx`` is; without it the realistic preset ran 2.7x slower, its four
     # largest kernels 2-3x longer (``benchmarks/README.md``).
     dth, ddz, ddxo = materialize((tuple(dth), ddz, ddxo))
-    zero = (jnp.zeros_like(dq[0]), jnp.zeros_like(dq[1]))
+    zero = tuple(jnp.zeros_like(d) for d in dq)
     dc = State(q=zero, dq=zero, theta_hat=tuple(dth), z=c.dz, dz=ddz, xi_o=c.dxi_o, dxi_o=ddxo)
     return dc, tau, det
 
@@ -122,10 +132,11 @@ _controller_rhs = jax.jit(lambda P, tr, dq, c, frame, f_img, split=False: contro
 def held_rhs(P: Params, c: State, s_meas, f_img, u):
     """Derivative of the controller's states in the ``"rk4_held"`` form: the filters' own
     dynamics (eq. 13, eq. 10, fed the tick's ``s_meas`` and ``F_img``) and ``theta^' = u -
-    L theta^`` with the tick's adaptation input ``u = Gamma Y^T nu'`` (7 components)."""
+    L theta^`` with the tick's adaptation input ``u = Gamma Y^T nu'`` (7 components; 3n on a
+    planar arm)."""
     ddz, ddxo = filter_accels(P, c, s_meas, f_img)
     leak = leakage_terms(P.L, c.theta_hat)
-    zero = (jnp.zeros_like(c.dq[0]), jnp.zeros_like(c.dq[1]))
+    zero = tuple(jnp.zeros_like(d) for d in c.dq)
     return State(q=zero, dq=zero, theta_hat=tuple(a - b for a, b in zip(u, leak)), z=c.dz,
                  dz=ddz, xi_o=c.dxi_o, dxi_o=ddxo)
 
@@ -165,11 +176,20 @@ class PlantState(NamedTuple):
 def observe_plant(P: Params, y: PlantState, xi_o, tau_a, t) -> Outputs:
     """What a plant step shows: the true image and error (with the tick's ``xi_o``), the
     applied torque ``tau_a``, end effector, object and clearance (``det_rel``, ``xi_meas``:
-    NaN, they belong to the tick)."""
-    tr = trig(*y.q)
-    p = end_effector_terms(P.l1, P.l2, tr)
+    NaN, they belong to the tick). For a pattern, the mean image and the RMS error pair
+    over the points (docs/model.md §10)."""
+    tr = joint_trig(P, y.q)
+    p = tip(P, tr)
     s_o = object_position(P, t)
-    xt = project_terms(P.kc, tr, p, s_o)
+    if P.n_points:
+        xts = project_points(P.kc, tr, p, s_o, P.points, image_of(P))
+        dist, _ = sense_obstacle(P, tr, p)
+        e = rms_pair(tuple((d[0] + xi_o[0] - a, d[1] + xi_o[1] - b)
+                           for d, (a, b) in zip(P.points_xi_d, xts)))
+        nan = jnp.full_like(dist, jnp.nan)
+        return Outputs(xi=mean_pair(xts), e=e, tau=tau_a, ee=p, target=s_o, clearance=dist,
+                       det_rel=nan, xi_meas=(nan, nan))
+    xt = image_of(P)(P.kc, tr, p, s_o)
     dist, _ = sense_obstacle(P, tr, p)
     xd1, xd2 = P.xi_d
     e = (xd1 + xi_o[0] - xt[0], xd2 + xi_o[1] - xt[1])
@@ -181,7 +201,7 @@ def observe_plant(P: Params, y: PlantState, xi_o, tau_a, t) -> Outputs:
 @jax.jit
 def _plant_ddq(P: Params, y: PlantState, tau_a):
     P, y, tau_a = finite_cotangents((P, y, tau_a))
-    return plant_accel(P, trig(*y.q), y.dq, tau_a)[1]
+    return plant_accel(P, joint_trig(P, y.q), y.dq, tau_a)[1]
 
 
 def tick(P: Params, integrate, update, tc, dt, substeps, x: State, buf, k, noise_of, fold,
@@ -216,13 +236,13 @@ def tick(P: Params, integrate, update, tc, dt, substeps, x: State, buf, k, noise
     buf = _write(buf, j_now % n_slots, taken, phase == 0)
     j_del = jnp.maximum(k - P.latency_ticks, 0) // P.frame_ticks
     frame = read_frame(buf, j_del % n_slots)
-    # The field of view is checked on the frame as delivered, when it is taken (§11).
-    in_view = ((phase != 0) | in_view_terms(P.half_view[0], P.half_view[1], taken.xi)
-               if P.hardware else True)
+    # The field of view is checked on the frame as delivered, when it is taken (§11); for a
+    # pattern every point must be in view.
+    in_view = ((phase != 0) | _frame_in_view(P, taken.xi) if P.hardware else True)
 
     # Controller: tau_k from the tick's readings; its states advance over [t, t + tc].
-    tr = trig(*x.q)
-    _, f_img = sense_obstacle(P, tr, end_effector_terms(P.l1, P.l2, tr))
+    tr = joint_trig(P, x.q)
+    _, f_img = sense_obstacle(P, tr, tip(P, tr))
     c_next, (tau, det) = advance_controller(P, update, tr, x, frame, f_img, t, tc)
     tau_a = saturate_terms(P.tau_max, tau) if P.hardware else tau
 
@@ -258,4 +278,14 @@ def tick(P: Params, integrate, update, tc, dt, substeps, x: State, buf, k, noise
     # (``benchmarks/README.md``).
     y = materialize(y)
     x_next = c_next.replace(q=y.q, dq=y.dq)
-    return x_next, buf, acc, det / (P.kc_hat ** 2 * P.l1 * P.l2), in_view
+    return x_next, buf, acc, det_relative(P, det), in_view
+
+
+def _frame_in_view(P: Params, xi):
+    """Whether a frame's point (every point of a pattern) lies inside the image."""
+    if not P.n_points:
+        return in_view_terms(P.half_view[0], P.half_view[1], xi)
+    ok = in_view_terms(P.half_view[0], P.half_view[1], xi[0])
+    for xj in xi[1:]:
+        ok = ok & in_view_terms(P.half_view[0], P.half_view[1], xj)
+    return ok

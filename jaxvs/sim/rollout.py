@@ -19,9 +19,9 @@ from .._pytree import pytree_dataclass
 from .._speed import NAME, TILE, finite_cotangents, materialize_step, spread, tiled
 from ..errors import ScenarioError
 from ..model.actuator import saturate_terms
-from ..model.kinematics import end_effector_terms, trig
 from ..model.sensor import in_view_terms
-from .closed_loop import State, derive, initial_state, plant_step, rhs, sense_obstacle
+from .closed_loop import (State, derive, initial_state, joint_trig, plant_step, rhs,
+                          sense_obstacle, tip)
 from .digital import (PlantState, controller_rhs, initial_buffer, observe_plant, read_frame,
                       tick)
 from .integrators import INTEGRATORS
@@ -71,8 +71,9 @@ METRIC_NAMES = tuple(f.name for f in dataclasses.fields(Metrics))
 class Rollout:
     """Result of :func:`simulate`. Trajectory fields have a leading axis over saved times
     ``t = 0, k dt, 2k dt, …`` (``k = save_every``; length 0 when ``save_every=0``); samples
-    after a failure are NaN. ``q``, ``dq`` (rad, rad/s), ``theta_hat`` (7), ``xi`` image (px),
-    ``xi_err`` image error ``xi_r - xi`` (px), ``xi_o`` impedance output (px), ``ee`` end
+    after a failure are NaN. ``q``, ``dq`` (rad, rad/s; n joints), ``theta_hat`` (7; 3n for a
+    planar arm, docs/model.md §14), ``xi`` image (px; the mean over a pattern's points),
+    ``xi_err`` image error ``xi_r - xi`` (px; the RMS pair over a pattern's points), ``xi_o`` impedance output (px), ``ee`` end
     effector and ``target`` object positions (m), ``tau`` (N m), ``clearance`` |d| (m),
     ``z``, ``dz`` velocity-filter state (m, m/s) and ``dxi_o`` (px/s), so that the whole
     state is saved (:meth:`states`); ``final``: the last :class:`~jaxvs.State` (vector
@@ -238,8 +239,8 @@ def _tick_torque(P, x, buf, k):
     controller on the frame it would hold (no noise of a new capture)."""
     j_del = jnp.maximum(k - P.latency_ticks, 0) // P.frame_ticks
     frame = read_frame(buf, j_del % len(buf))
-    tr = trig(*x.q)
-    _, f_img = sense_obstacle(P, tr, end_effector_terms(P.l1, P.l2, tr))
+    tr = joint_trig(P, x.q)
+    _, f_img = sense_obstacle(P, tr, tip(P, tr))
     _, tau, _ = controller_rhs(P, tr, x.dq, x, frame, f_img)
     return saturate_terms(P.tau_max, tau) if P.hardware else tau
 
@@ -270,8 +271,7 @@ def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Roll
         xn, acc, det_rel, in_view, t = advance(x_in, i, acc, alive)
         st = state_of(xn)
         code = (jnp.where(all_finite(st), 0, NONFINITE)
-                | jnp.where(jnp.maximum(jnp.abs(st.dq[0]), jnp.abs(st.dq[1]))
-                            > sc.max_joint_speed, OVERSPEED, 0)
+                | jnp.where(_max_abs(st.dq) > sc.max_joint_speed, OVERSPEED, 0)
                 | jnp.where(jnp.abs(det_rel) < sc.min_det_rel, SINGULAR, 0)
                 | jnp.where(in_view, 0, OUT_OF_VIEW))
         # the new state and its failure code once, not in each of the selects below
@@ -362,7 +362,7 @@ def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Roll
 def _accumulate(acc, out, t, dt, alive, sc):
     """Fold one observation (the state at time ``t``, weight ``dt``) into the metrics."""
     e2 = out.e[0] ** 2 + out.e[1] ** 2
-    tau2 = out.tau[0] ** 2 + out.tau[1] ** 2
+    tau2 = functools.reduce(lambda a, b: a + b, [v ** 2 for v in out.tau])  # n joints
     intr = jnp.maximum(sc.obstacle.r - out.clearance, 0.0)
     w = jnp.where(alive, dt, 0.0)
     acc = dict(acc)
@@ -373,6 +373,11 @@ def _accumulate(acc, out, t, dt, alive, sc):
     acc["max_err2"] = jnp.where(in_window, jnp.maximum(acc["max_err2"], e2), acc["max_err2"])
     acc["min_clearance"] = jnp.where(alive, jnp.minimum(acc["min_clearance"], out.clearance),
                                      acc["min_clearance"])
-    acc["max_tau"] = jnp.where(alive, jnp.maximum(acc["max_tau"], jnp.maximum(
-        jnp.abs(out.tau[0]), jnp.abs(out.tau[1]))), acc["max_tau"])
+    acc["max_tau"] = jnp.where(alive, jnp.maximum(acc["max_tau"], _max_abs(out.tau)),
+                               acc["max_tau"])
     return acc
+
+
+def _max_abs(v):
+    """``max_i |v_i|`` of a tuple of arrays (joint rates or torques, n joints)."""
+    return functools.reduce(jnp.maximum, [jnp.abs(a) for a in v])

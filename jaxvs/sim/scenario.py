@@ -5,7 +5,9 @@ camera model, the object path, the obstacle, the gains, ``theta_hat0``, the init
 state, the desired image point, the pixel-noise level and the metric settings. Static
 (part of the compiled program): ``dt``, ``duration``, ``force_mode``, ``integrator``,
 ``controller``, ``dtype``, and the shapes ``obstacle.kind`` (circle or wall) and ``path.kind``
-(circle or line).
+(circle or line). The plant is the paper's :class:`~jaxvs.Plant` or a planar n-link arm
+(:class:`~jaxvs.PlanarArm`, n = 2 or 3, docs/model.md §14); its kind and n are static, and
+the shapes of the joint-sized leaves follow n (:func:`field_shapes`).
 """
 
 from __future__ import annotations
@@ -17,11 +19,12 @@ import numpy as np
 
 from .._pytree import array_field, pytree_dataclass, static_field
 from ..model.actuator import Actuator
+from ..model.arm import PlanarArm, arm_n, theta_from_arm
 from ..model.camera import Camera
 from ..model.controller import Gains
 from ..model.dynamics import Plant, theta_components
 from ..errors import ScenarioError  # noqa: F401 (re-exported)
-from ..model.features import Pattern
+from ..model.features import Pattern, centred_pattern
 from ..model.impedance import Obstacle
 from ..model.sensor import Sensor
 from ..model.target import CirclePath, line_path
@@ -38,7 +41,11 @@ def _default_theta_hat0():
 class Scenario:
     """One run of the closed loop. Defaults are the paper's Section 6 simulation.
 
-    ``theta_hat0`` (7,) is the controller's initial estimate; it is stored here, not derived
+    ``plant`` is the true plant: the paper's :class:`~jaxvs.Plant` (7 parameters) or a
+    :class:`~jaxvs.PlanarArm` of n = 2 or 3 links (3n parameters; docs/model.md §14, e.g.
+    :func:`three_link_scenario`); ``q0``, ``dq0``, ``actuator.tau_max`` then have n entries,
+    ``gains.K`` is n × n, ``gains.Gamma``, ``gains.L`` 3n × 3n and ``theta_hat0`` 3n
+    (:func:`field_shapes`). ``theta_hat0`` (7,) is the controller's initial estimate; it is stored here, not derived
     from ``plant``, so replacing the true plant (a Monte Carlo) keeps the controller's prior.
     ``camera`` is the true camera, ``camera_model`` the one the controller assumes
     (calibration error when they differ). ``sensor`` (:class:`~jaxvs.model.sensor.Sensor`): frame
@@ -60,7 +67,7 @@ class Scenario:
     ``min_det_rel``, or the state stops being finite.
     """
 
-    plant: Plant = dataclasses.field(default_factory=Plant)
+    plant: Plant | PlanarArm = dataclasses.field(default_factory=Plant)
     camera: Camera = dataclasses.field(default_factory=Camera)
     camera_model: Camera = dataclasses.field(default_factory=Camera)
     path: CirclePath = dataclasses.field(default_factory=CirclePath)
@@ -155,6 +162,34 @@ def wall_scenario(**changes) -> Scenario:
     return sc
 
 
+# [chosen] three-link preset (docs/model.md §14): the camera centred on s_o(0) at a camera
+# angle of 8.50°, q2 as far from 0 and pi as possible round the whole circle.
+THREE_LINK_Q0 = (0.808253, 0.930899, -1.590799)
+THREE_LINK_OFFSETS = ((0.05, 0.0), (-0.05, 0.0))  # m: two points 0.1 m apart
+
+
+def three_link_scenario(**changes) -> Scenario:
+    """The **[chosen]** three-link preset of docs/model.md §14: a :class:`~jaxvs.PlanarArm`
+    with ``l = (0.45, 0.35, 0.20)`` m (the paper's reach of 1 m), ``m = (23.9, 6.0, 2.5)`` kg
+    (link 3 carries the camera), ``lc = (0.091, 0.15, 0.08)`` m, ``I = (1.27, 0.30, 0.04)``
+    kg m²; the paper's path, obstacle, camera and filters; ``Lambda = 15 I`` (on each point's
+    error), ``K = 100 I3``, ``Gamma = 0.9 I9``, ``L = 0.00025 I9``, ``theta_hat0 = 0.6
+    theta``; ``q0 = (0.808253, 0.930899, -1.590799)`` rad; two feature points at ``(±0.05,
+    0)`` m from the object with the desired images of docs/model.md §10 (the pattern seen with
+    the camera centred on ``s_o`` at the initial camera angle, 8.50°). ``changes`` replace
+    top-level fields afterwards (the pattern keeps the preset's desired images)."""
+    plant = PlanarArm()
+    theta = np.asarray(theta_from_arm(plant), np.float64)
+    base = Scenario(plant=plant, q0=np.array(THREE_LINK_Q0), dq0=np.zeros(3),
+                    theta_hat0=0.6 * theta,
+                    gains=Gains(K=100.0 * np.eye(3), Gamma=0.9 * np.eye(9),
+                                L=0.00025 * np.eye(9)),
+                    actuator=Actuator(tau_max=np.full(3, np.inf)))
+    sc = base.replace(pattern=centred_pattern(base, THREE_LINK_OFFSETS)).replace(**changes)
+    validate(sc)
+    return sc
+
+
 def _inverse_kinematics(plant, p):
     """Joint angles (rad, q2 > 0) that put the end effector at ``p`` (m), float64."""
     l1, l2 = float(plant.l1), float(plant.l2)
@@ -203,6 +238,45 @@ def _field_values(sc):
 # The shape of every array leaf, read off the defaults (one table: gains, centres, q0, ...).
 FIELD_DEFAULTS = {name: np.asarray(v, np.float64) for name, v in _field_values(Scenario())}
 FIELD_SHAPES = {name: v.shape for name, v in FIELD_DEFAULTS.items()}
+
+# Leaves whose shape follows the arm (docs/model.md §14): "n" joints, "p" = 3n parameters.
+JOINT_FIELDS = {"q0": ("n",), "dq0": ("n",), "theta_hat0": ("p",), "gains.K": ("n", "n"),
+                "gains.Gamma": ("p", "p"), "gains.L": ("p", "p"), "actuator.tau_max": ("n",)}
+ARM_LINK_FIELDS = ("l", "m", "lc", "I", "friction_viscous", "friction_coulomb")  # (n,) each
+
+
+def is_arm(plant) -> bool:
+    """True for a :class:`~jaxvs.PlanarArm` (docs/model.md §14), False for the paper's
+    :class:`~jaxvs.Plant` (static: the plant kind is part of the program)."""
+    return isinstance(plant, PlanarArm)
+
+
+def field_shapes(sc: Scenario) -> dict:
+    """``{dotted name: shape}`` of one run's array leaves for the scenario ``sc`` (static: read
+    from its plant kind, ``n`` and its pattern's ``m``), in field order. The paper's arm gives
+    :data:`FIELD_SHAPES` (plus ``pattern.offsets``, ``pattern.xi_d`` (m, 2) with a pattern); a
+    planar arm of n links has its own ``plant.*`` leaves (``plant.l``, ``plant.m``,
+    ``plant.lc``, ``plant.I`` and the friction (n,), the rest scalars) and the leaves of
+    :data:`JOINT_FIELDS` sized by n (``p = 3n``). Every leaf is addressable by its dotted name
+    and index (``plant.m[2]``, ``gains.K[1]``)."""
+    if is_arm(sc.plant):
+        n = arm_n(sc.plant)
+        size = {"n": n, "p": 3 * n}
+    out = {}
+    for name, _ in _field_values(sc):
+        if name.startswith("pattern."):
+            out[name] = (sc.pattern.m, 2)
+        elif not is_arm(sc.plant):
+            out[name] = FIELD_SHAPES[name]
+        elif name.startswith("plant."):
+            out[name] = (n,) if name[len("plant."):] in ARM_LINK_FIELDS else ()
+        elif name in JOINT_FIELDS:
+            out[name] = tuple(size[k] for k in JOINT_FIELDS[name])
+        else:
+            out[name] = FIELD_SHAPES[name]
+    return out
+
+
 def scenario_to_dict(sc: Scenario) -> dict:
     """A JSON-able record of a scenario (for the files beside results): every array leaf under
     its dotted field name (``"plant.m1"``) as nested lists, and every static field (those of

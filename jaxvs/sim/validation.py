@@ -19,7 +19,9 @@ from ..errors import ScenarioError
 from ..model.filters import velocity_filter_poles
 from ..model.impedance import FORCE_MODES, OBSTACLE_KINDS, impedance_poles
 from .integrators import INTEGRATORS
-from .scenario import DTYPES, FIELD_DEFAULTS, FIELD_SHAPES, Scenario, _field_values
+from ..model.arm import arm_n, validate_arm
+from .scenario import (DTYPES, FIELD_DEFAULTS, FIELD_SHAPES, JOINT_FIELDS, Scenario,  # noqa: F401
+                       _field_values, field_shapes, is_arm)
 from ..model.target import PATH_KINDS
 
 # Effects of real hardware (docs/model.md §11), modelled only when Scenario.hardware is on.
@@ -38,6 +40,50 @@ _MAY_BE_INF = ("sensor.image_size", "actuator.tau_max")  # +inf: unbounded
 _POS_DEF = ("gains.Lambda", "gains.K")
 _POS_SEMIDEF = ("gains.Gamma", "gains.L")  # Gamma = 0: no adaptation (jaxvs.model.baselines)
 MIN_DIRECTION = 1e-6  # smallest |obstacle.normal| of a wall, |path.direction| of a line path
+ARM_LINKS = (2, 3)  # the closed loop's planar arms (docs/model.md §14)
+_ARM_POSITIVE = ("plant.l", "plant.m", "plant.lc", "plant.I")
+
+
+def _positive(sc):
+    """The leaves that must be > 0: the paper's link parameters, or a planar arm's."""
+    if not is_arm(sc.plant):
+        return _POSITIVE
+    return _ARM_POSITIVE + tuple(n for n in _POSITIVE if not n.startswith("plant."))
+
+
+def _hardware_default(sc, name):
+    """The value a hardware leaf keeps in the ideal loop (:data:`FIELD_DEFAULTS`; for a
+    planar arm the same value at the arm's shape)."""
+    d = FIELD_DEFAULTS[name]
+    if not is_arm(sc.plant) or name not in JOINT_FIELDS and not name.startswith("plant."):
+        return d
+    return np.full(field_shapes(sc)[name], d.flat[0])
+
+
+def _check_arm(sc):
+    """Static checks of a planar arm's scenario (docs/model.md §14): n = 2 or 3, a pattern of
+    m >= 2 points for three links, and the joint-sized leaves shaped by n."""
+    validate_arm(sc.plant, "plant")
+    n = arm_n(sc.plant)
+    if n not in ARM_LINKS:
+        raise ScenarioError(
+            f"plant.l has n = {n} links: a planar arm of more than 3 links is redundant for a "
+            f"planar camera pose (3 degrees of freedom: x, y and the camera angle); the closed "
+            f"loop takes n = 2 or 3 (docs/model.md §14)")
+    if n == 3 and (sc.pattern is None or sc.pattern.m < 2):
+        got = "none" if sc.pattern is None else f"m = {sc.pattern.m}"
+        raise ScenarioError(
+            f"pattern: a three-link arm needs m >= 2 feature points (Scenario.pattern, "
+            f"docs/model.md §10), got {got}: with one point J is 2 x 3 and cannot have full "
+            f"column rank (the camera angle is not seen)")
+    shapes = field_shapes(sc)
+    for name, v in _field_values(sc):
+        if name in JOINT_FIELDS:
+            want, got = shapes[name], np.shape(v)
+            if got[len(got) - len(want):] != want or len(got) < len(want):
+                raise ScenarioError(
+                    f"{name} must have shape {want} (plus leading batch axes) for a planar arm "
+                    f"of n = {n} links (3n = {3 * n} parameters), got shape {got}")
 
 
 def _directions(sc):
@@ -124,11 +170,8 @@ def validate_static(sc: Scenario) -> Scenario:
         m = sc.pattern.m
         if isinstance(m, bool) or not isinstance(m, (int, np.integer)) or m < 1:
             raise ScenarioError(f"pattern.m is static: an integer >= 1 (points), got {m!r}")
-        if tc > 0:
-            raise ScenarioError("a pattern of feature points runs in the continuous loop only "
-                                "(control_period = 0)")
-        if sc.controller != "adaptive":
-            raise ScenarioError("a pattern of feature points needs controller='adaptive'")
+    if is_arm(sc.plant):
+        _check_arm(sc)
     fb = sc.frame_buffer
     if isinstance(fb, bool) or not isinstance(fb, (int, np.integer)) or fb < 1:
         raise ScenarioError(f"frame_buffer is static: an integer >= 1 (frames), got {fb!r}")
@@ -182,10 +225,9 @@ def _timing_ok(sc, v):
 
 
 def _shape(sc, name):
-    """The shape of one run's leaf ``name`` (the pattern's (m, 2) from its static ``m``)."""
-    if name.startswith("pattern."):
-        return (sc.pattern.m, 2)
-    return FIELD_SHAPES[name]
+    """The shape of one run's leaf ``name`` (:func:`jaxvs.sim.scenario.field_shapes`: the
+    pattern's (m, 2) from its static ``m``, a planar arm's leaves from its n)."""
+    return field_shapes(sc)[name]
 
 
 def check_unbatched(sc: Scenario) -> Scenario:
@@ -224,11 +266,12 @@ def validate(sc: Scenario) -> Scenario:
     _check_timing(sc, vals)
     if not sc.hardware:
         for name in _HARDWARE:
-            if np.any(vals[name] != FIELD_DEFAULTS[name]):
+            keep = _hardware_default(sc, name)
+            if np.any(vals[name] != keep):
                 raise ScenarioError(f"{name} needs Scenario.hardware=True (static; the ideal "
-                                    f"loop keeps {FIELD_DEFAULTS[name].tolist()}), got "
+                                    f"loop keeps {keep.tolist()}), got "
                                     f"{np.unique(vals[name]).tolist()}")
-    for name in _POSITIVE:
+    for name in _positive(sc):
         if np.any(vals[name] <= 0):
             raise ScenarioError(f"{name} must be > 0, got min {vals[name].min():g}")
     for name in _NONNEGATIVE:
@@ -265,10 +308,23 @@ def validate(sc: Scenario) -> Scenario:
                 f"region (for real poles {what} < {2.785 if method == 'rk4' else 2.0} / "
                 f"|pole|)")
 
+    if is_arm(sc.plant) and arm_n(sc.plant) == 3:
+        spread = _pattern_spread(vals["pattern.offsets"], np)
+        if np.any(spread <= 0):
+            raise ScenarioError("pattern.offsets must not all coincide for a three-link arm: J "
+                                "(2m x 3) has full column rank only with distinct points")
+
     # The image Jacobian must be invertible at the start (Assumption 4.2).
     with jax.ensure_compile_time_eval():  # concrete values, also inside a caller's jit
         det = np.asarray(start_det_rel(sc))
-    if np.any(np.abs(det) < max(1e-3, float(vals["min_det_rel"].max()))):
+    if is_arm(sc.plant):
+        thr = max(1e-3, float(vals["min_det_rel"].max()))
+        if not np.all(np.abs(det) >= thr):
+            raise ScenarioError(
+                f"q0 starts at a singular image Jacobian: the Jacobian measure det_rel "
+                f"(docs/model.md §14) is {np.abs(det).min():.3g}; it must be >= max(1e-3, "
+                f"min_det_rel) (J is singular at q2 = 0 or ±pi)")
+    elif np.any(np.abs(det) < max(1e-3, float(vals["min_det_rel"].max()))):
         raise ScenarioError(
             f"q0 starts at a singular image Jacobian: |det J| / (k_c^2 l1 l2) = "
             f"{np.abs(det).min():.3g}; it must be >= max(1e-3, min_det_rel) "
@@ -296,11 +352,51 @@ def _filter_poles(v, xp):
              impedance_poles(v["gains.Mm"], v["gains.Bb"], v["gains.Kk"], xp))]
 
 
+def _pattern_spread(offsets, xp):
+    """``sum_j |d_j - mean d|²`` of a pattern's offsets (..., m, 2)."""
+    d = offsets - offsets.mean(-2, keepdims=True)
+    return xp.sum(d * d, axis=(-2, -1))
+
+
+def _arm_start_det_rel(sc: Scenario):
+    """The planar arm's Jacobian measure at the start (docs/model.md §14; as the closed loop
+    records it: :func:`jaxvs.sim.closed_loop.det_relative`), with the true images of the
+    pattern's points (or the object point) and the controller's camera model."""
+    from .._pytree import components
+    from ..model import arm
+    from ..model.features import arm_det_scale, arm_reference_terms
+    from ..model.target import position
+
+    q0 = jnp.asarray(sc.q0)
+    parts = lambda a: tuple(a[..., i] for i in range(a.shape[-1]))  # noqa: E731
+    lengths = parts(jnp.asarray(sc.plant.l))
+    tr = arm.arm_trig(parts(q0))
+    p = arm.end_effector_terms(lengths, tr)
+    s_o = parts(position(sc.path, 0.0))
+    offs = (() if sc.pattern is None else
+            tuple(parts(jnp.asarray(sc.pattern.offsets)[..., j, :]) for j in range(sc.pattern.m)))
+    xis = tuple(arm.project_terms(sc.camera.kc, tr, p, (s_o[0] + d[0], s_o[1] + d[1]))
+                for d in (offs or ((0.0, 0.0),)))
+    zero = jnp.zeros_like(q0[..., 0])
+    z2 = (zero, zero)
+    kh = sc.camera_model.kc
+    _, _, det = arm_reference_terms(components(jnp.asarray(sc.gains.Lambda), 2), kh, lengths, tr,
+                                    tuple(zero for _ in lengths), xis, (z2,) * len(xis), z2,
+                                    z2, z2, z2)
+    if 2 * len(xis) != len(lengths):
+        det = jnp.sqrt(jnp.abs(det))
+    return det / arm_det_scale(kh, lengths, offs)
+
+
 def start_det_rel(sc: Scenario):
     """``det J / (k_c² l1 l2)`` at the initial state (the controller's camera model, the true
-    image; leaves may carry batch axes)."""
+    image; leaves may carry batch axes); for a planar arm its own measure
+    (:func:`_arm_start_det_rel`)."""
     from ..model.camera import image_jacobian_terms, project
     from ..model.target import position
+
+    if is_arm(sc.plant):
+        return _arm_start_det_rel(sc)
 
     q0 = jnp.asarray(sc.q0)
     xi = project(sc.plant, sc.camera, q0, position(sc.path, 0.0))
@@ -347,8 +443,8 @@ def traced_validity(sc: Scenario):
     ok &= _timing_ok(sc, v)
     if not sc.hardware:
         for name in _HARDWARE:
-            ok &= jnp.all(v[name] == FIELD_DEFAULTS[name])
-    for name in _POSITIVE:
+            ok &= jnp.all(v[name] == _hardware_default(sc, name))
+    for name in _positive(sc):
         ok &= jnp.all(v[name] > 0)
     for name in _NONNEGATIVE:
         ok &= jnp.all(v[name] >= 0)
@@ -361,6 +457,8 @@ def traced_validity(sc: Scenario):
     stable = _STABLE[_filter_method(sc)]
     for _, poles in _filter_poles(v, jnp):
         ok &= jnp.all(stable(_filter_step(sc)[0] * poles, jnp))
+    if is_arm(sc.plant) and arm_n(sc.plant) == 3:
+        ok &= jnp.all(_pattern_spread(v["pattern.offsets"], jnp) > 0)
     det = jax.lax.stop_gradient(start_det_rel(sc))
     ok &= jnp.abs(det) >= jnp.maximum(1e-3, v["min_det_rel"])
     return ok
