@@ -53,6 +53,21 @@ definite ``Gamma`` is covered (:class:`TheoryError` otherwise); under tracing an
 ``Gamma`` gives NaN. A singular ``L`` (``mu = 0``, e.g. ``L = 0``) is outside the argument:
 the bound is then reported as absent (``bounded = False``, envelope and bound ``+inf``).
 The quantities are those of the noise-free loop; runs with image noise are refused.
+
+**A planar n-link arm** (docs/model.md §13–§14; ``Scenario.plant`` a
+:class:`~jaxvs.PlanarArm`, n = 2 or 3, with or without a pattern of feature points): the same
+quantities with the arm's ``H``, ``C`` and ``Y`` (:mod:`jaxvs.model.arm`) and its law
+(:func:`jaxvs.model.features.arm_reference_terms`). ``eps_paper`` is ``H J^+ (Lambda J_o (v_o -
+v_o^))_j`` (``J^+ = J^-1`` for one point on two links, ``(J^T J)^-1 J^T`` otherwise) and
+``eps_rotation`` the effect of the estimated image velocity on ``J'``; both are ``jax.jvp``s
+of the law's ``qr'`` (in the errors ``e_j``, along ``J_o (v_o - v_o^)``, and in the images
+``xi_j``, along ``-J_o (v_o - v_o^)``), so that with an exact camera ``eps = eps_paper +
+eps_rotation`` to rounding, as for the paper's arm. ``beta_1 = ½ sup_q sigma_max(H)`` and
+``lam_H = inf_q lambda_min(H)`` come from :func:`jaxvs.model.arm.inertia_extremes` (a grid over
+the relative angles refined by a pattern search; H does not depend on ``q1``). The image-error
+bound of Proposition 5.1 (c) (``e_bound``) needs ``J`` invertible (``nu^ = J nu'``): with more
+image errors than joints (a pattern, or three links) only the projection ``J J^+ nu^`` is
+bounded by ``nu'``, and ``e_bound`` is NaN.
 """
 
 from __future__ import annotations
@@ -63,13 +78,15 @@ import numpy as np
 from jax import lax
 
 from .._pytree import pytree_dataclass
+from ..model import arm
 from ..model.camera import image_jacobian_terms, project_terms, reconstruct_terms, rotate_t
+from ..model.features import arm_reference_terms, project_points, reconstruct_mean
 from ..sim.closed_loop import State, derive, filter_accels, object_position, rhs, sense_obstacle
 from ..model.controller import reference_terms
 from ..model.dynamics import coriolis_h, inertia_terms, inverse2, regressor_apply, regressor_terms
 from ..errors import TheoryError
 from ..model.kinematics import end_effector_terms, trig
-from ..sim.scenario import Scenario
+from ..sim.scenario import Scenario, is_arm
 from ..sim.validation import _definite, is_concrete, validate_static
 
 
@@ -85,14 +102,18 @@ def check_scenario(scenario: Scenario) -> Scenario:
     if scenario.controller != "adaptive":
         raise TheoryError(f"the Section 5 checks cover the adaptive controller only, got "
                           f"controller={scenario.controller!r}")
-    if scenario.control_period or scenario.hardware or scenario.pattern is not None:
+    if scenario.control_period or scenario.hardware:
+        raise TheoryError("the Section 5 checks cover the continuous, ideal loop "
+                          "(control_period=0, hardware=False)")
+    if scenario.pattern is not None and not is_arm(scenario.plant):
         raise TheoryError("the Section 5 checks cover the paper's continuous, ideal, "
                           "single-point loop (control_period=0, hardware=False, pattern=None)")
     if not is_concrete(scenario):
         return scenario
     G = np.asarray(scenario.gains.Gamma, np.float64)
-    if G.shape[-2:] != (7, 7):
-        raise TheoryError(f"gains.Gamma must have shape (7, 7), got {G.shape}")
+    p = _n_params(scenario)
+    if G.shape[-2:] != (p, p):
+        raise TheoryError(f"gains.Gamma must have shape ({p}, {p}), got {G.shape}")
     if not np.all(np.isfinite(G)):
         raise TheoryError("gains.Gamma must be finite")
     asym = np.abs(G - np.swapaxes(G, -1, -2)).max()
@@ -108,6 +129,11 @@ def check_scenario(scenario: Scenario) -> Scenario:
         raise TheoryError("sensor.pixel_noise must be 0: the saved states do not carry the "
                           "image noise, and Section 5 is the noise-free loop")
     return scenario
+
+
+def _n_params(sc):
+    """Number of parameters: 7 for the paper's arm, 3n for a planar arm."""
+    return 3 * arm.arm_n(sc.plant) if is_arm(sc.plant) else 7
 
 
 def _gamma_ok(Gamma):
@@ -171,11 +197,15 @@ def constants(scenario: Scenario) -> Constants:
     g = sc.gains
     K, Lam, G, L = (jnp.asarray(a) for a in (g.K, g.Lambda, g.Gamma, g.L))
     ok = _gamma_ok(G)
-    Ginv = jnp.linalg.inv(jnp.where(ok, G, jnp.eye(7, dtype=G.dtype)))
+    Ginv = jnp.linalg.inv(jnp.where(ok, G, jnp.eye(G.shape[-1], dtype=G.dtype)))
     sv = lambda A: jnp.linalg.svd(A, compute_uv=False)  # noqa: E731 (descending)
     sK, sGL, sGi = sv(K), sv(Ginv @ L), sv(Ginv)
     th = derive(sc).theta
-    hmax, hmin = inertia_extremes(th, sc.plant.l1)
+    if is_arm(sc.plant):  # docs/model.md §14: grid plus pattern search over q2 ... qn
+        ext = arm.inertia_extremes(jnp.stack(th), jnp.asarray(sc.plant.l))
+        hmax, hmin = ext.lam_max, ext.lam_min
+    else:
+        hmax, hmin = inertia_extremes(th, sc.plant.l1)
     nan = jnp.asarray(jnp.nan, G.dtype)
     m = lambda v: jnp.where(ok, v, nan)  # noqa: E731
     return Constants(mu_K=sK[-1], mu=m(sGL[-1]), gamma_L=m(sGL[0]), beta_1=0.5 * hmax,
@@ -289,12 +319,13 @@ class Trace:
     failure, ``valid`` False there).
 
     ``t`` (s); ``V``, ``V_nu = ½ nu'^T H nu'``, ``V_theta = ½ theta~^T Gamma^-1 theta~``;
-    ``nu`` = nu' (T, 2) rad/s; ``dqr`` qr', ``ddqr`` the controller's qr'', ``ddqr_true`` the
-    true d/dt qr' (rad/s²), ``ddq`` q'' (T, 2); ``H`` (T, 2, 2); ``KC_nu`` = (K + C) nu' and
-    ``Y_theta`` = Y(q, q', qr'', qr') theta~ (T, 2) N m; ``eps``, ``eps_paper``,
-    ``eps_rotation`` (T, 2) N m; ``eps_o = v_o - v_o^`` (T, 2) m/s; ``residual`` of eq. (21)
-    with jvp ``nu''`` (T, 2) N m; ``dV`` (jvp) and ``dV_eq24`` (eq. 24) (T,) W; ``e`` the
-    true image error (T, 2) px; ``sigma_J = sigma_max(J)`` (T,) px/rad; ``valid`` (T,)."""
+    ``nu`` = nu' (T, n) rad/s; ``dqr`` qr', ``ddqr`` the controller's qr'', ``ddqr_true`` the
+    true d/dt qr' (rad/s²), ``ddq`` q'' (T, n); ``H`` (T, n, n); ``KC_nu`` = (K + C) nu' and
+    ``Y_theta`` = Y(q, q', qr'', qr') theta~ (T, n) N m; ``eps``, ``eps_paper``,
+    ``eps_rotation`` (T, n) N m; ``eps_o = v_o - v_o^`` (T, 2) m/s; ``residual`` of eq. (21)
+    with jvp ``nu''`` (T, n) N m; ``dV`` (jvp) and ``dV_eq24`` (eq. 24) (T,) W; ``e`` the
+    true image error (T, 2) px (the RMS pair over a pattern's points); ``sigma_J =
+    sigma_max(J)`` (T,) px/rad; ``valid`` (T,). ``n = 2`` for the paper's arm."""
 
     t: object
     V: object
@@ -323,7 +354,13 @@ class Trace:
 def reference_at(P, x: State, t):
     """The controller's ``(qr', qr'', xi)`` (pairs) at the state ``x`` (component view) and
     time ``t``: the stages of :func:`jaxvs.sim.closed_loop.rhs` up to the control law, noise-free
-    (the same functions, without the fusion boundaries)."""
+    (the same functions, without the fusion boundaries). For a planar arm the images ``xi``
+    are a tuple of the pattern's points (one point without a pattern)."""
+    if P.n_links:
+        tr, xis, e, ddxo, ddz = _arm_law_inputs(P, x, t)
+        dqr, ddqr, _ = arm_reference_terms(P.Lambda, P.kc_hat, P.l, tr, x.dq, xis, e, x.dxi_o,
+                                           ddxo, x.dz, ddz)
+        return dqr, ddqr, xis
     tr = trig(*x.q)
     p = end_effector_terms(P.l1, P.l2, tr)
     xi = project_terms(P.kc, tr, p, object_position(P, t))
@@ -335,8 +372,92 @@ def reference_at(P, x: State, t):
     return dqr, ddqr, xi
 
 
+def _arm_law_inputs(P, x: State, t):
+    """The planar arm's law inputs at ``(x, t)``, noise-free: ``(tr, xis, e, xi_o'', z'')``
+    with the images ``xis`` and errors ``e`` of every point (one point without a pattern)."""
+    tr = arm.arm_trig(x.q)
+    p = arm.end_effector_terms(P.l, tr)
+    s_o = object_position(P, t)
+    _, f_img = sense_obstacle(P, tr, p)
+    if P.n_points:
+        xis = project_points(P.kc, tr, p, s_o, P.points, arm.project_terms)
+        s_meas = reconstruct_mean(P.kc_hat, tr, p, xis, P.points, arm.reconstruct_terms)
+        ds = P.points_xi_d
+    else:
+        xi = arm.project_terms(P.kc, tr, p, s_o)
+        xis, s_meas, ds = (xi,), arm.reconstruct_terms(P.kc_hat, tr, p, xi), (P.xi_d,)
+    e = tuple((d[0] + x.xi_o[0] - xj[0], d[1] + x.xi_o[1] - xj[1]) for d, xj in zip(ds, xis))
+    ddz, ddxo = filter_accels(P, x, s_meas, f_img)
+    return tr, xis, e, ddxo, ddz
+
+
 def _mv(A, v):
     return jnp.einsum("...ij,...j->...i", A, v)
+
+
+def _mat(rows):
+    return jnp.stack([jnp.stack(r) for r in rows])
+
+
+def _point_arm(P, mats, xv: State, t):
+    """:func:`_point` for a planar arm (module docstring)."""
+    K, Lam, Ginv, GinvL = mats
+    x = xv.unstacked()
+    dx, out = rhs(P, x, t)
+    one = jnp.ones_like(t)
+
+    def qr1(x, t):
+        return jnp.stack(reference_at(P, x, t)[0])
+
+    dqr, D = jax.jvp(qr1, (x, t), (dx, one))
+    tr, xis, e, ddxo, ddz = _arm_law_inputs(P, x, t)
+    _, ddqr, _ = arm_reference_terms(P.Lambda, P.kc_hat, P.l, tr, x.dq, xis, e, x.dxi_o, ddxo,
+                                     x.dz, ddz)
+    ddqr = jnp.stack(ddqr)
+    dq, th_hat = xv.dq, xv.theta_hat
+    ddq = jnp.stack(dx.dq)
+    theta = jnp.stack(P.theta)
+    tt = theta - th_hat
+    H = _mat(arm.inertia_terms(P.theta, P.l, tr))
+    C = _mat(arm.coriolis_terms(P.theta, P.l, tr, x.dq))
+    rows = arm.regressor_terms(P.l, P.gravity, tr, x.dq, tuple(ddqr), tuple(dqr))
+    Ytt = jnp.stack(arm.regressor_apply(rows, tuple(tt)))
+    nu = dqr - dq
+    dnu = D - ddq
+    eps = _mv(H, ddqr - D)
+    KC_nu = _mv(K + C, nu)
+    residual = _mv(H, dnu) + KC_nu - Ytt + eps
+
+    # The paper's eps and the rotation term, as jvps of the law's qr' (module docstring).
+    v_o = jnp.stack(jax.jvp(lambda s: object_position(P, s), (t,), (one,))[1])
+    eps_o = v_o - xv.dz
+    c, s = arm.camera_angle_terms(tr)
+    w = rotate_t(c, s, P.kc_hat * eps_o[0], P.kc_hat * eps_o[1])    # J_o (v_o - v_o^)
+
+    def law(xis_, e_):
+        return jnp.stack(arm_reference_terms(P.Lambda, P.kc_hat, P.l, tr, x.dq, xis_, e_,
+                                             x.dxi_o, ddxo, x.dz, ddz)[0])
+
+    zero = tuple((jnp.zeros_like(w[0]), jnp.zeros_like(w[1])) for _ in xis)
+    along = tuple((w[0], w[1]) for _ in xis)
+    against = tuple((-w[0], -w[1]) for _ in xis)
+    eps_paper = _mv(H, jax.jvp(law, (xis, e), (zero, along))[1])
+    eps_rot = _mv(H, jax.jvp(law, (xis, e), (against, zero))[1])
+    J = jnp.concatenate([_mat(arm.image_jacobian_terms(P.kc_hat, P.l, tr, xi)) for xi in xis])
+    sigma_J = jnp.sqrt(jnp.maximum(jnp.linalg.eigvalsh(J.T @ J)[-1], 0.0))
+
+    def lyap(x, t):
+        n = jnp.stack(reference_at(P, x, t)[0]) - jnp.stack(x.dq)
+        Hx = _mat(arm.inertia_terms(P.theta, P.l, arm.arm_trig(x.q)))
+        dth = theta - jnp.stack(x.theta_hat)
+        return 0.5 * n @ (Hx @ n), 0.5 * dth @ (Ginv @ dth)
+
+    (V_nu, V_th), (dVn, dVt) = jax.jvp(lyap, (x, t), (dx, one))
+    dV_eq24 = -nu @ (K @ nu) - tt @ (GinvL @ tt) - nu @ eps + tt @ (GinvL @ theta)
+    return dict(V=V_nu + V_th, V_nu=V_nu, V_theta=V_th, nu=nu, dqr=dqr, ddqr=ddqr,
+                ddqr_true=D, ddq=ddq, H=H, KC_nu=KC_nu, Y_theta=Ytt, eps=eps,
+                eps_paper=eps_paper, eps_rotation=eps_rot, eps_o=eps_o, residual=residual,
+                dV=dVn + dVt, dV_eq24=dV_eq24, e=jnp.stack(out.e), sigma_J=sigma_J)
 
 
 def _point(P, mats, xv: State, t):
@@ -418,13 +539,14 @@ def _trace(rollout, scenario: Scenario) -> Trace:
     P = derive(sc)
     g = sc.gains
     ok = _gamma_ok(g.Gamma)
-    G = jnp.where(ok, jnp.asarray(g.Gamma), jnp.eye(7, dtype=jnp.dtype(sc.dtype)))
+    G = jnp.where(ok, jnp.asarray(g.Gamma), jnp.eye(_n_params(sc), dtype=jnp.dtype(sc.dtype)))
     Ginv = jnp.where(ok, jnp.linalg.inv(G), jnp.nan)
     mats = (jnp.asarray(g.K), jnp.asarray(g.Lambda), Ginv, Ginv @ jnp.asarray(g.L))
     dtype = jnp.dtype(sc.dtype)
     xs = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), rollout.states())
     t = jnp.asarray(rollout.t, dtype)
-    d = jax.vmap(lambda xv, ti: _point(P, mats, xv, ti))(xs, t)
+    point = _point_arm if P.n_links else _point
+    d = jax.vmap(lambda xv, ti: point(P, mats, xv, ti))(xs, t)
     valid = jnp.isfinite(t)
     for v in d.values():
         valid = valid & jnp.all(jnp.isfinite(v.reshape(v.shape[0], -1)), -1)
@@ -558,6 +680,8 @@ def _analyze(rollout, scenario, late_start, t_restart, rtol) -> Analysis:
     sJ = _wmax(tr.sigma_J, late)
     kc_hat = jnp.asarray(scenario.camera_model.kc, t.dtype)
     e_b, e_br = ((sJ * n + kc_hat * eps_o_late) / c.lam_Lambda for n in (nu_b, nu_br))
+    if _overdetermined(scenario):  # Proposition 5.1 (c) needs J invertible (docstring)
+        e_b = e_br = jnp.full_like(e_b, jnp.nan)
     eps_n, epsp_n = _norm(tr.eps), _norm(tr.eps_paper)
     eps_late = _wmax(eps_n, late)
     terms = jnp.stack([_norm(_mv(tr.H, tr.ddqr_true - tr.ddq)), _norm(tr.KC_nu),
@@ -577,6 +701,14 @@ def _analyze(rollout, scenario, late_start, t_restart, rtol) -> Analysis:
         dV_rel=_wmax(jnp.abs(tr.dV - tr.dV_eq24), valid) / _wmax(jnp.abs(tr.dV), valid),
         delta=b.delta, eta=b.eta, gamma=b.gamma, failed=~valid.all())
     return Analysis(trace=tr, constants=c, bound=b, bound_restart=br, summary=s)
+
+
+def _overdetermined(sc):
+    """More image errors than joints: a planar arm with a pattern, or of three links."""
+    if not is_arm(sc.plant):
+        return False
+    m = 1 if sc.pattern is None else sc.pattern.m
+    return 2 * m != arm.arm_n(sc.plant)
 
 
 _analyze_jit = jax.jit(_analyze)

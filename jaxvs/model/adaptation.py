@@ -36,22 +36,34 @@ def leakage_terms(L, theta_hat):
     return [sum(L[i][j] * theta_hat[j] for j in range(p)) for i in range(p)]
 
 
+def matrix_apply(A, x):
+    """``A x`` for a matrix array ``A`` (..., p, p) and a p-tuple ``x`` of components, as a
+    p-tuple: one batched matrix-vector product. On a planar arm (docs/model.md §14) ``Gamma``
+    and ``L`` (3n × 3n) stay arrays: read each run's matrix contiguously, the three-link loop
+    ran 2x faster than with the 162 entries as components (``benchmarks/README.md``)."""
+    v = jnp.stack(jnp.broadcast_arrays(*x), -1)
+    out = jnp.einsum("...ij,...j->...i", A, v)
+    return tuple(out[..., i] for i in range(out.shape[-1]))
+
+
 def arm_adaptation_terms(Gamma, L, rows, nu, theta_hat):
     """Eq. (18) on a planar arm (docs/model.md §14): ``theta^'`` (3n components) from the
     regressor ``rows`` of :func:`jaxvs.model.arm.regressor_terms`, the n-tuple ``nu'`` and
-    the 3n components of ``theta^``; ``Gamma``, ``L`` nested 3n-tuples."""
-    ytn = arm.regressor_transpose_apply(rows, nu)
-    p = len(theta_hat)
-    return [sum(Gamma[i][j] * ytn[j] - L[i][j] * theta_hat[j] for j in range(p))
-            for i in range(p)]
+    the 3n components of ``theta^``; ``Gamma``, ``L`` arrays (..., 3n, 3n)
+    (:func:`matrix_apply`)."""
+    u = matrix_apply(Gamma, arm.regressor_transpose_apply(rows, nu))
+    return [a - b for a, b in zip(u, matrix_apply(L, theta_hat))]
 
 
 def arm_adaptation_input_terms(Gamma, rows, nu):
     """``Gamma Y^T nu'`` (3n components) on a planar arm (what a digital controller may hold
-    over a tick, docs/model.md §11)."""
-    ytn = arm.regressor_transpose_apply(rows, nu)
-    p = len(ytn)
-    return [sum(Gamma[i][j] * ytn[j] for j in range(p)) for i in range(p)]
+    over a tick, docs/model.md §11); ``Gamma`` an array (..., 3n, 3n)."""
+    return list(matrix_apply(Gamma, arm.regressor_transpose_apply(rows, nu)))
+
+
+def arm_leakage_terms(L, theta_hat):
+    """``L theta^`` (3n components) on a planar arm; ``L`` an array (..., 3n, 3n)."""
+    return list(matrix_apply(L, theta_hat))
 
 
 def adaptation_rate(gains, plant, q, dq, dqr, ddqr, theta_hat):

@@ -16,12 +16,16 @@ means the task asks the end effector to leave the workspace.
 A wall (``obstacle.kind = "wall"``, docs/model.md §5) has the signed distance
 ``n_hat . (p - center)`` and moves the point along ``n_hat``; a line path (``path.kind =
 "line"``, §4) is sampled like the circle, over the same phase span.
+
+A planar n-link arm (:class:`~jaxvs.PlanarArm`, docs/model.md §14) has the tip
+``p(q) = sum_i l_i [sin phi_i, -cos phi_i]`` and the reach ``l1 + ... + ln``.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from .arm import PlanarArm
 from .kinematics import end_effector_terms, trig
 
 PATH_SAMPLES = 721  # points on the traversed arc (at most one full circle: 0.5 degree apart)
@@ -32,8 +36,12 @@ def _f64(x):
 
 
 def end_effector(plant, q):
-    """``p(q)`` (..., 2) in m, float64 NumPy (:func:`jaxvs.model.kinematics.end_effector_terms`)."""
+    """``p(q)`` (..., 2) in m, float64 NumPy (:func:`jaxvs.model.kinematics.end_effector_terms`;
+    for a planar arm ``sum_i l_i [sin phi_i, -cos phi_i]``)."""
     q = _f64(q)
+    if isinstance(plant, PlanarArm):
+        phi, l = np.cumsum(q, -1), _f64(plant.l)
+        return np.stack([np.sum(l * np.sin(phi), -1), -np.sum(l * np.cos(phi), -1)], -1)
     tr = trig(q[..., 0], q[..., 1], np)
     return np.stack(end_effector_terms(_f64(plant.l1), _f64(plant.l2), tr), -1)
 
@@ -97,5 +105,8 @@ def _reach_margin(sc, pick):
         eq = a + (r[:, None] - a) * (k / (k + kk))[:, None]
         moved = np.where(a < r[:, None], eq, a) if sc.force_mode == "refractory" else eq
         s = o[:, None, :] + ((rho[:, None] + moved) / dn)[..., None] * d
-    reach = pick(sc.plant.l1) + pick(sc.plant.l2)
+    if isinstance(sc.plant, PlanarArm):
+        reach = pick(sc.plant.l).sum(-1)
+    else:
+        reach = pick(sc.plant.l1) + pick(sc.plant.l2)
     return reach - np.linalg.norm(s, axis=-1).max(-1)

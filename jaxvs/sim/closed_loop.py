@@ -105,7 +105,8 @@ class Params:
 
     A planar n-link arm (docs/model.md §14; static ``n_links = n``, 0 for the paper's
     :class:`jaxvs.Plant`): ``theta``, ``theta_step`` 3n components, ``l`` the n link lengths
-    (m) in place of ``l1``, ``l2`` (``None``), ``K`` n×n, ``Gamma``, ``L`` 3n×3n, friction
+    (m) in place of ``l1``, ``l2`` (``None``), ``K`` n×n, ``Gamma``, ``L`` arrays (..., 3n,
+    3n) (:func:`jaxvs.model.adaptation.matrix_apply`), friction
     and ``tau_max`` n-tuples, and ``det_scale`` the normalisation of the Jacobian measure
     (:func:`jaxvs.model.features.arm_det_scale`).
     """
@@ -204,6 +205,8 @@ def derive(scenario) -> Params:
         shapes.update(l=lengths, n_links=len(lengths), det_scale=arm_det_scale(
             scenario.camera_model.kc, lengths, pts.get("points", ())))
         l1 = l2 = None
+        # Gamma, L (3n × 3n) as arrays: one matrix-vector product each (adaptation.matrix_apply)
+        gains.update(Gamma=jnp.asarray(g.Gamma), L=jnp.asarray(g.L))
     else:
         l1, l2 = pl.l1, pl.l2
     return Params(theta=tuple(th[..., i] for i in range(th.shape[-1])), l1=l1, l2=l2,

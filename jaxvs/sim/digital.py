@@ -40,7 +40,7 @@ from jax import lax
 
 from .._speed import finite_cotangents, materialize
 from ..model.actuator import saturate_terms
-from ..model.adaptation import leakage_terms
+from ..model.adaptation import arm_leakage_terms, leakage_terms
 from ..model.features import mean_pair, project_points, reconstruct_mean, rms_pair
 from .closed_loop import (Outputs, Params, State, control_law, det_relative, filter_accels,
                           image_of, joint_trig, measure, object_position, plant_accel,
@@ -135,7 +135,7 @@ def held_rhs(P: Params, c: State, s_meas, f_img, u):
     L theta^`` with the tick's adaptation input ``u = Gamma Y^T nu'`` (7 components; 3n on a
     planar arm)."""
     ddz, ddxo = filter_accels(P, c, s_meas, f_img)
-    leak = leakage_terms(P.L, c.theta_hat)
+    leak = (arm_leakage_terms if P.n_links else leakage_terms)(P.L, c.theta_hat)
     zero = tuple(jnp.zeros_like(d) for d in c.dq)
     return State(q=zero, dq=zero, theta_hat=tuple(a - b for a, b in zip(u, leak)), z=c.dz,
                  dz=ddz, xi_o=c.dxi_o, dxi_o=ddxo)

@@ -25,7 +25,7 @@ from .closed_loop import (State, derive, initial_state, joint_trig, plant_step, 
 from .digital import (PlantState, controller_rhs, initial_buffer, observe_plant, read_frame,
                       tick)
 from .integrators import INTEGRATORS
-from .scenario import Scenario
+from .scenario import Scenario, is_arm
 from .status import Status, all_finite, describe_status  # noqa: F401 (re-exported)
 from .validation import check_unbatched, is_concrete, traced_validity, validate, \
     validate_static
@@ -111,8 +111,14 @@ def _cast(sc: Scenario) -> Scenario:
     return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), sc)
 
 
+# Runs per tile for a planar arm (docs/model.md §14): its larger per-run state (Gamma, L
+# 3n × 3n, the pattern's points) keeps a tile in a core's cache at 128 runs; at 512 the
+# three-link loop ran 1.3x slower (benchmarks/README.md). The paper's arm keeps TILE.
+ARM_TILE = 128
+
+
 def simulate(scenario: Scenario, *, save_every: int = 1, key=None, checkpoint_every: int = 0,
-             tile: int = TILE):
+             tile: int | None = None):
     """Run the closed loop of ``scenario``; returns a :class:`Rollout`.
 
     Args:
@@ -127,7 +133,8 @@ def simulate(scenario: Scenario, *, save_every: int = 1, key=None, checkpoint_ev
         ``n / c + c`` states instead of ``n``); when saving, chunks are the save intervals.
       tile: under ``vmap`` on a CPU, a batch of more than ``tile`` runs runs in tiles of
         ``tile`` runs (a speed device, ``jaxvs._speed.tiles``: the results are bitwise the
-        same for any tile size).
+        same for any tile size); default ``TILE`` (512) for the paper's arm, :data:`ARM_TILE`
+        (128) for a planar arm.
 
     Works under ``jax.vmap`` over any array leaf, under ``jax.grad``/``jax.jvp``, and inside
     ``jax.jit``. Static fields are always checked; concrete array values are validated
@@ -138,6 +145,8 @@ def simulate(scenario: Scenario, *, save_every: int = 1, key=None, checkpoint_ev
     if (isinstance(checkpoint_every, bool) or not isinstance(checkpoint_every, int)
             or checkpoint_every < 0):
         raise ValueError(f"checkpoint_every must be an integer >= 0, got {checkpoint_every!r}")
+    if tile is None:
+        tile = ARM_TILE if is_arm(scenario.plant) else TILE
     if isinstance(tile, bool) or not isinstance(tile, int) or tile < 1:
         raise ValueError(f"tile must be an integer >= 1 (runs per tile), got {tile!r}")
     validate_static(scenario)
