@@ -90,7 +90,8 @@ def batched(sc, batch):
 
 
 def forward_fn(devices=None):
-    """``jit(vmap(simulate))`` returning the final state (19 components) and the metrics;
+    """``jit(vmap(simulate))`` returning the final state (19 components; 23 for three links)
+    and the metrics;
     with ``devices`` the batch is split over them with ``shard_map``."""
     def run(s):
         r = jaxvs.simulate(s, save_every=0)
@@ -462,6 +463,40 @@ def realistic_rows(quick, reps, host_devices):
     return dict(forward=out, gradient=grad_rows)
 
 
+def three_link_rows(quick, reps, host_devices):
+    """:func:`jaxvs.three_link_scenario` (docs/model.md §14: a planar 3-link arm, two feature
+    points and the least-squares law, 9 parameters), forward, float32, every leaf batched,
+    against the paper's arm at the same batch and horizon: run-steps/s and the ratio per
+    step. Sharded over the host devices like the realistic rows."""
+    b = 256 if quick else 4096
+    n = 100 if quick else 2000
+    sc = jaxvs.three_link_scenario(duration=round(n * DT, 9), dtype="float32")
+    forms = [("1 device", None)]
+    if host_devices and len(host_devices) > 1 and b % len(host_devices) == 0 and not quick:
+        forms.append((f"sharded x{len(host_devices)}", host_devices))  # quick: 1 device
+    out, rows = [], []
+    batch = batched(sc, b)
+    for form, devs in forms:
+        c, tc = compile_timed(forward_fn(devs), batch)
+        tr, (flat, m) = best_time(c, batch, reps=reps)
+        ci, _ = compiled_forward("float32", b, n, devs)
+        tri, _ = best_time(ci, batched(scenario("float32", n), b), reps=reps)
+        xf = final_np(flat)
+        rec = dict(batch=b, n_steps=n, form=form, compile_s=tc, run_s=tr,
+                   run_steps_per_s=b * n / tr, paper_run_steps_per_s=b * n / tri,
+                   three_link_over_paper_time=tr / tri,
+                   n_failed=int(np.sum(np.asarray(m.status) != 0)),
+                   finite=bool(np.all(np.isfinite(xf))), **hlo_stats(c))
+        out.append(rec)
+        rows.append([form, b, n, g(tc), g(tr), f"{b * n / tr:.3e}", f"{b * n / tri:.3e}",
+                     g(tr / tri)])
+        print(f"  ... three_link batch {b} {form}: {b * n / tr:.3e} run-steps/s", flush=True)
+    table("three_link_scenario() against the paper's arm (float32, per plant step)",
+          ["form", "batch", "steps", "compile s", "run s", "run-steps/s", "paper run-steps/s",
+           "time / paper"], rows)
+    return out
+
+
 def scaling(quick, reps):
     """Time and temporary memory against the horizon (batch 1024, float32, no trajectory)."""
     b = 256 if quick else 1024
@@ -504,12 +539,14 @@ def main():
     res["gradient"] = gradient_cost(args.quick, reps)
     res["scaling"] = scaling(args.quick, reps)
     res["realistic"] = realistic_rows(args.quick, reps, host)
+    res["three_link"] = three_link_rows(args.quick, reps, host)
     res["all_agree"] = bool(
         all(v["agree"] for v in res["correctness"].values())
         and all(r["batch_agrees_with_single_run"] for r in res["forward"])
         and all(r["agree"] for r in res["numpy"]) and all(r["agree"] for r in res["scipy"])
         and res["gradient"]["gradients_agree"]
-        and all(r["finite"] for r in res["realistic"]["gradient"]))
+        and all(r["finite"] for r in res["realistic"]["gradient"])
+        and all(r["finite"] for r in res["three_link"]))
     res["total_s"] = time.perf_counter() - t_start
     out = output_path(args)
     if out is not None:

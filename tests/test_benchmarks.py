@@ -30,6 +30,7 @@ def test_quick_benchmark_runs_and_agrees(tmp_path):
     assert res["gradient"]["gradients_agree"] is True
     assert len(res["scaling"]) >= 2
     assert res["realistic"]["forward"] and all(r["finite"] for r in res["realistic"]["gradient"])
+    assert res["three_link"] and all(r["finite"] and r["n_failed"] == 0 for r in res["three_link"])
     for r in res["forward"]:
         assert r["compile_s"] > 0 and r["run_steps_per_s"] > 0
     assert "Forward throughput" in proc.stdout and "NumPy batch baseline" in proc.stdout

@@ -40,7 +40,7 @@ def matrix_apply(A, x):
     """``A x`` for a matrix array ``A`` (..., p, p) and a p-tuple ``x`` of components, as a
     p-tuple: one batched matrix-vector product. On a planar arm (docs/model.md §14) ``Gamma``
     and ``L`` (3n × 3n) stay arrays: read each run's matrix contiguously, the three-link loop
-    ran 2x faster than with the 162 entries as components (``benchmarks/README.md``)."""
+    ran 2x faster than with the 162 entries as components (docs/model.md §14)."""
     v = jnp.stack(jnp.broadcast_arrays(*x), -1)
     out = jnp.einsum("...ij,...j->...i", A, v)
     return tuple(out[..., i] for i in range(out.shape[-1]))

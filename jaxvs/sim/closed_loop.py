@@ -73,8 +73,7 @@ class State:
 
     def unstacked(self) -> "State":
         """The component view (inverse of :meth:`stacked`)."""
-        return State(*(tuple(getattr(self, n)[..., i] for i in range(jnp.shape(getattr(self, n))[-1]))
-                       for n in STATE_SIZES))
+        return State(*(_parts(getattr(self, n)) for n in STATE_SIZES))
 
     def flat(self):
         """All 19 components (``8 + 5n`` for an n-link arm) of the vector view as one array
@@ -180,7 +179,9 @@ def derive(scenario) -> Params:
     """:class:`Params` of one (unbatched, or vmapped) scenario."""
     th = theta_from_plant(scenario.plant)  # (7,) or, for a PlanarArm, (3n,)
     g, pl, path, obs = scenario.gains, scenario.plant, scenario.path, scenario.obstacle
-    gains = {k: components(jnp.asarray(getattr(g, k)), len(s)) for k, s in GAIN_SHAPES.items()}
+    planar = isinstance(pl, arm.PlanarArm)
+    gains = {k: components(jnp.asarray(getattr(g, k)), len(s)) for k, s in GAIN_SHAPES.items()
+             if not (planar and k in ("Gamma", "L"))}
     pts = {}
     if scenario.pattern is not None:
         pat = scenario.pattern
@@ -200,16 +201,14 @@ def derive(scenario) -> Params:
         shapes["obstacle_normal"] = _pair(obs.normal)
     if path.kind == "line":
         shapes["path_direction"] = _pair(path.direction)
-    if isinstance(pl, arm.PlanarArm):  # docs/model.md §14: the link lengths replace l1, l2
+    kin = dict(l1=None, l2=None) if planar else dict(l1=pl.l1, l2=pl.l2)
+    if planar:  # docs/model.md §14: the link lengths replace l1, l2
         lengths = _parts(pl.l)
-        shapes.update(l=lengths, n_links=len(lengths), det_scale=arm_det_scale(
+        kin.update(l=lengths, n_links=len(lengths), det_scale=arm_det_scale(
             scenario.camera_model.kc, lengths, pts.get("points", ())))
-        l1 = l2 = None
         # Gamma, L (3n × 3n) as arrays: one matrix-vector product each (adaptation.matrix_apply)
         gains.update(Gamma=jnp.asarray(g.Gamma), L=jnp.asarray(g.L))
-    else:
-        l1, l2 = pl.l1, pl.l2
-    return Params(theta=tuple(th[..., i] for i in range(th.shape[-1])), l1=l1, l2=l2,
+    return Params(theta=tuple(th[..., i] for i in range(th.shape[-1])),
                   gravity=pl.gravity, kc=scenario.camera.kc, kc_hat=scenario.camera_model.kc,
                   path_center=_pair(path.center), path_radius=path.radius,
                   path_omega=path.omega, path_phase=path.phase,
@@ -223,7 +222,7 @@ def derive(scenario) -> Params:
                   tau_max=_parts(scenario.actuator.tau_max), quantize=sn.quantize,
                   half_view=_pair(0.5 * sn.image_size), pixel_noise=sn.pixel_noise,
                   frame_ticks=frame_ticks, latency_ticks=latency_ticks, **pts, **gains,
-                  **shapes)
+                  **shapes, **kin)
 
 
 def object_position(params: Params, t):

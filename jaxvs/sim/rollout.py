@@ -73,8 +73,9 @@ class Rollout:
     ``t = 0, k dt, 2k dt, …`` (``k = save_every``; length 0 when ``save_every=0``); samples
     after a failure are NaN. ``q``, ``dq`` (rad, rad/s; n joints), ``theta_hat`` (7; 3n for a
     planar arm, docs/model.md §14), ``xi`` image (px; the mean over a pattern's points),
-    ``xi_err`` image error ``xi_r - xi`` (px; the RMS pair over a pattern's points), ``xi_o`` impedance output (px), ``ee`` end
-    effector and ``target`` object positions (m), ``tau`` (N m), ``clearance`` |d| (m),
+    ``xi_err`` image error ``xi_r - xi`` (px; the RMS pair over a pattern's points),
+    ``xi_o`` impedance output (px), ``ee`` end effector and ``target`` object positions (m),
+    ``tau`` (N m, n joints), ``clearance`` |d| (m),
     ``z``, ``dz`` velocity-filter state (m, m/s) and ``dxi_o`` (px/s), so that the whole
     state is saved (:meth:`states`); ``final``: the last :class:`~jaxvs.State` (vector
     view)."""
@@ -113,7 +114,7 @@ def _cast(sc: Scenario) -> Scenario:
 
 # Runs per tile for a planar arm (docs/model.md §14): its larger per-run state (Gamma, L
 # 3n × 3n, the pattern's points) keeps a tile in a core's cache at 128 runs; at 512 the
-# three-link loop ran 1.3x slower (benchmarks/README.md). The paper's arm keeps TILE.
+# three-link loop ran 1.3x slower (docs/model.md §14). The paper's arm keeps TILE.
 ARM_TILE = 128
 
 

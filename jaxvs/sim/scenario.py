@@ -45,8 +45,9 @@ class Scenario:
     :class:`~jaxvs.PlanarArm` of n = 2 or 3 links (3n parameters; docs/model.md §14, e.g.
     :func:`three_link_scenario`); ``q0``, ``dq0``, ``actuator.tau_max`` then have n entries,
     ``gains.K`` is n × n, ``gains.Gamma``, ``gains.L`` 3n × 3n and ``theta_hat0`` 3n
-    (:func:`field_shapes`). ``theta_hat0`` (7,) is the controller's initial estimate; it is stored here, not derived
-    from ``plant``, so replacing the true plant (a Monte Carlo) keeps the controller's prior.
+    (:func:`field_shapes`). ``theta_hat0`` (7,) is the controller's initial estimate; it is
+    stored here, not derived from ``plant``, so replacing the true plant (a Monte Carlo) keeps
+    the controller's prior.
     ``camera`` is the true camera, ``camera_model`` the one the controller assumes
     (calibration error when they differ). ``sensor`` (:class:`~jaxvs.model.sensor.Sensor`): frame
     rate, latency, pixel noise (px std; per step in the continuous loop, per frame in sampled
