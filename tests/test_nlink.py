@@ -5,8 +5,8 @@ Tolerances (float64):
 - SAME_LOOP = 1e-9: the paper's arm and the general arm at n = 2 are the same closed loop
   written twice (the paper's closed forms of §2, §3, §6 against the arm's absolute-angle
   forms); they differ by rounding (1e-16 relative per operation), which a contracting closed
-  loop carries along without growth. Measured over 3 s: 6e-17 rad in the final state, 4e-13
-  N m in torques of up to 670 N m, 2e-13 px in the image error.
+  loop carries along without growth. Measured (3 s; 1 s for the hardware case): up to 5e-15
+  in the final state, 2e-11 N m in torques of up to 670 N m, 2e-12 px in the image error.
 - LAW_RTOL = 1e-10: the closed-form qr'' against a jax.jvp of qr', and qr' against NumPy's
   least squares, on quantities of order 1-100 with J^T J of condition number up to about 1e3.
 - BATCH_RTOL = 1e-12: a vmapped batch runs the same operations as single runs, XLA may fuse
