@@ -8,6 +8,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from .._pytree import components
+from . import arm
 from .dynamics import regressor_terms, regressor_transpose_apply
 from .kinematics import trig
 
@@ -29,8 +30,40 @@ def adaptation_input_terms(Gamma, rows, nu):
 
 
 def leakage_terms(L, theta_hat):
-    """``L theta^`` (7 components), the sigma-modification's leakage of eq. (18)."""
-    return [sum(L[i][j] * theta_hat[j] for j in range(7)) for i in range(7)]
+    """``L theta^`` (7 components, or 3n for a planar arm), the sigma-modification's leakage
+    of eq. (18)."""
+    p = len(theta_hat)
+    return [sum(L[i][j] * theta_hat[j] for j in range(p)) for i in range(p)]
+
+
+def matrix_apply(A, x):
+    """``A x`` for a matrix array ``A`` (..., p, p) and a p-tuple ``x`` of components, as a
+    p-tuple: one batched matrix-vector product. On a planar arm (docs/model.md §14) ``Gamma``
+    and ``L`` (3n × 3n) stay arrays: read each run's matrix contiguously, the three-link loop
+    ran 2x faster than with the 162 entries as components (docs/model.md §14)."""
+    v = jnp.stack(jnp.broadcast_arrays(*x), -1)
+    out = jnp.einsum("...ij,...j->...i", A, v)
+    return tuple(out[..., i] for i in range(out.shape[-1]))
+
+
+def arm_adaptation_terms(Gamma, L, rows, nu, theta_hat):
+    """Eq. (18) on a planar arm (docs/model.md §14): ``theta^'`` (3n components) from the
+    regressor ``rows`` of :func:`jaxvs.model.arm.regressor_terms`, the n-tuple ``nu'`` and
+    the 3n components of ``theta^``; ``Gamma``, ``L`` arrays (..., 3n, 3n)
+    (:func:`matrix_apply`)."""
+    u = matrix_apply(Gamma, arm.regressor_transpose_apply(rows, nu))
+    return [a - b for a, b in zip(u, matrix_apply(L, theta_hat))]
+
+
+def arm_adaptation_input_terms(Gamma, rows, nu):
+    """``Gamma Y^T nu'`` (3n components) on a planar arm (what a digital controller may hold
+    over a tick, docs/model.md §11); ``Gamma`` an array (..., 3n, 3n)."""
+    return list(matrix_apply(Gamma, arm.regressor_transpose_apply(rows, nu)))
+
+
+def arm_leakage_terms(L, theta_hat):
+    """``L theta^`` (3n components) on a planar arm; ``L`` an array (..., 3n, 3n)."""
+    return list(matrix_apply(L, theta_hat))
 
 
 def adaptation_rate(gains, plant, q, dq, dqr, ddqr, theta_hat):
