@@ -1,7 +1,8 @@
 """The jaxvs benchmark: forward throughput, baselines, gradient cost and scaling.
 
     python benchmarks/bench.py            # full run (about 10 min on 2 CPU cores)
-    python benchmarks/bench.py --quick    # small run (about 1.5 min), used by tests/test_benchmarks.py
+    python benchmarks/bench.py --quick    # small run (about 1.5 min), used by
+    tests/test_benchmarks.py
 
 Prints tables and writes JSON atomically: a full run to ``--out`` (default
 ``benchmarks/results.json``, the committed figures); a ``--quick`` run only to ``--out`` when

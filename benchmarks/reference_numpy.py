@@ -82,7 +82,8 @@ def _theta_entries(p):
 
 
 def theta_true(p):
-    """True parameter vector theta = [m1 lc1², m1 lc1, m2 lc2², m2 lc2, m2, I1, I2] (docs/model.md §2).
+    """True parameter vector theta = [m1 lc1², m1 lc1, m2 lc2², m2 lc2, m2, I1, I2] (docs/model.md
+    §2).
 
     Shape (7,) for scalar parameters, (7, B) for per-run parameters.
     """
@@ -384,7 +385,8 @@ def _rk4(x, dt, n_steps, c, record=None):
 
 
 def simulate_rk4(p, x0, dt, n_steps, dtype=np.float64):
-    """Integrate the closed loop with classical RK4 (docs/model.md §8); returns the final state (B, 19).
+    """Integrate the closed loop with classical RK4 (docs/model.md §8); returns the final state (B,
+    19).
 
     ``dtype`` is the floating type of the whole computation (float64 or float32).
     """
@@ -460,13 +462,15 @@ def _check_closed_forms(rng, n=64, h=1e-6):
     Y = _regressor(cr, s1, s2, c2, s12, dq[0], dq[1], qa[0], qa[1], qb[0], qb[1])
     Yth = _Y_theta(Y, theta_true(rp))
     H, Cqb, g = _dynamics(cr, s1, s2, c2, s12, dq[0], dq[1], qb[0], qb[1])
-    direct = (H[0] * qa[0] + H[1] * qa[1] + Cqb[0] + g[0], H[2] * qa[0] + H[3] * qa[1] + Cqb[1] + g[1])
+    direct = (H[0] * qa[0] + H[1] * qa[1] + Cqb[0] + g[0],
+              H[2] * qa[0] + H[3] * qa[1] + Cqb[1] + g[1])
     err["Y theta"] = max(np.max(np.abs(Yth[i] - direct[i])) for i in range(2))
     # Y^T n consistent with Y theta: n . (Y theta) == (Y^T n) . theta
     nn = rng.normal(size=(2, n))
     ytn = _Y_T(Y, nn[0], nn[1])
     th = theta_true(rp)
-    err["Y^T"] = np.max(np.abs(sum(ytn[j] * th[j] for j in range(7)) - (nn[0] * Yth[0] + nn[1] * Yth[1])))
+    err["Y^T"] = np.max(np.abs(sum(ytn[j] * th[j] for j in range(7))
+                               - (nn[0] * Yth[0] + nn[1] * Yth[1])))
     return err
 
 
@@ -492,7 +496,8 @@ def main():
     th_hat = traj[-1, 0, 4:11]
     print("(2) paper scenario, 20 s, dt = 1 ms, batch 1:")
     print(f"    final q               = {traj[-1, 0, :2]} rad")
-    print(f"    max |e|, t in [2, 20] = {enorm[late].max():.4g} px  (|e| at 20 s: {enorm[-1]:.4g} px)")
+    print(f"    max |e|, t in [2, 20] = {enorm[late].max():.4g} px  "
+          f"(|e| at 20 s: {enorm[-1]:.4g} px)")
     print(f"    min clearance |d|     = {clear.min():.4f} m at t = {ts[clear.argmin()]:.3f} s"
           f"  (r = {p['r_act']})")
     print(f"    |d| >= r - 0.01       : {bool(clear.min() >= p['r_act'] - 0.01)}")

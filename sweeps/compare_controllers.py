@@ -1,5 +1,6 @@
 #!/usr/bin/env python
-"""Compare the paper's adaptive law with the controllers of docs/model.md §12 (jaxvs.model.baselines).
+"""Compare the paper's adaptive law with the controllers of docs/model.md §12
+(jaxvs.model.baselines).
 
 Every controller (adaptive, known_dynamics, fixed_model, no_sigma_mod, ibvs) runs at every
 object speed (path.omega, --speeds) in two settings, the paper's ideal loop

@@ -1,4 +1,5 @@
-"""The closed loop end to end (docs/model.md §8): integration order, precision, batching, compilation,
+"""The closed loop end to end (docs/model.md §8): integration order, precision, batching,
+compilation,
 the paper's qualitative results, failure flags and noise keys."""
 
 import jax

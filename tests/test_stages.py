@@ -5,7 +5,6 @@ All in float64 on O(1)–O(1e4) quantities: the closed forms and the dense-matri
 only by rounding, so 1e-10 relative leaves room for rounding and catches any wrong term.
 """
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -28,7 +27,8 @@ def state():
 
 def test_reference_rates_against_the_matrix_form(state):
     """qr' = J^-1 (xi_o' - J_o v + Lambda e) and qr'' = J^-1 (xi_o'' - J_o' v - J_o v' +
-    Lambda e'^ - J' qr') with J, J_o, J', J_o' from jaxvs.model.camera and a dense solve (eq. 14-17)."""
+    Lambda e'^ - J' qr') with J, J_o, J', J_o' from jaxvs.model.camera and a dense solve (eq.
+    14-17)."""
     pl, cam, g, s = jaxvs.Plant(), jaxvs.Camera(), jaxvs.Gains(), state
     lam = np.array([[15.0, 2.0], [1.0, 12.0]])
     g = g.replace(Lambda=lam)

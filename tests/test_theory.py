@@ -1,4 +1,5 @@
-"""Section 5 checks (jaxvs.analysis.theory, docs/model.md §13): the closed-loop identity of eq. (21), the exact
+"""Section 5 checks (jaxvs.analysis.theory, docs/model.md §13): the closed-loop identity of eq.
+(21), the exact
 eps against a finite difference, the constants and envelope of eq. (26)–(30), vmapping."""
 
 from pathlib import Path
@@ -105,7 +106,8 @@ def test_the_fd_residual_falls_like_dt4_only_after_the_start_up(runs):
 
 @pytest.mark.slow
 def test_the_error_on_the_nominal_plant_rises_from_lambda_15_to_30():
-    """The Section 5 guide's Remark 2 line: the late max |e| on the nominal plant (20 s, float64, the
+    """The Section 5 guide's Remark 2 line: the late max |e| on the nominal plant (20 s, float64,
+    the
     theory check's settings) is 2.27 px at Lambda = 15 and 2.37 px at 30 (measured), so "the
     error falls with Lambda" holds for the median over plants from 7.5 to 15 only; the
     guide gives the numbers."""

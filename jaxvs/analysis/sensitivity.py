@@ -10,7 +10,8 @@ scalar component of every sampled field (``"plant.m1"``, ``"q0[0]"``, …,
   matrices, ``n (d + 2)`` evaluations) and its BCa bootstrap for confidence intervals; it
   takes any ``func`` of points of the unit hypercube. :func:`sobol_study` gives it a ``func``
   that maps the points through the model's distributions
-  (:meth:`~jaxvs.studies.uncertainty.UncertaintyModel.from_unit`) and runs the whole sample matrix of
+  (:meth:`~jaxvs.studies.uncertainty.UncertaintyModel.from_unit`) and runs the whole sample matrix
+  of
   each call through the study engine (:func:`~jaxvs.studies.run_study`: chunked, sharded,
   vmapped). The estimator needs a deterministic function of independent inputs: the model's
   start conditioning (``start_margin``) is kept by redrawing ``q0`` from the point's own

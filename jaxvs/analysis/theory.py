@@ -1,4 +1,4 @@
-"""Section 5 of the paper, checked numerically along a run (docs/model.md §13; docs/model.md §9, §13).
+"""Section 5 of the paper, checked numerically along a run (docs/model.md §9, §13).
 
 Along the saved states of ``simulate(sc, save_every=k)`` (:meth:`jaxvs.Rollout.states`) this
 module evaluates the closed-loop right-hand side :func:`jaxvs.sim.closed_loop.rhs` (vmapped over

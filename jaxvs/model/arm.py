@@ -123,7 +123,8 @@ def validate_arm(arm: PlanarArm, field: str = "plant") -> PlanarArm:
     ``payload``, ``payload_step``, ``payload_time`` finite and >= 0.
     """
     if not isinstance(arm, PlanarArm):
-        raise ScenarioError(f"{field} must be a jaxvs.model.arm.PlanarArm, got {type(arm).__name__}")
+        raise ScenarioError(f"{field} must be a jaxvs.model.arm.PlanarArm, got "
+                            f"{type(arm).__name__}")
     shapes = {k: np.shape(getattr(arm, k)) for k in
               ("l", "m", "lc", "I", "friction_viscous", "friction_coulomb")}
     if len(shapes["l"]) < 1 or shapes["l"][-1] < 2:
@@ -861,7 +862,8 @@ def inertia_extremes(theta, l, points: int | None = None, rounds: int = 64,
     ``h0 / 2^k`` after k halvings; the default 64 rounds leave ``h`` at rounding level, or the
     search still walking along a flat valley). It finds the global extreme when one of the
     best coarse points lies in its basin (extremes narrower than the grid spacing could be
-    missed). For n = 2 the extremes are at ``q2 = 0, pi`` (:func:`jaxvs.analysis.theory.inertia_extremes`),
+    missed). For n = 2 the extremes are at ``q2 = 0, pi``
+    (:func:`jaxvs.analysis.theory.inertia_extremes`),
     both grid points. ``eigvalsh`` of H also gives ``sigma_max``: H is symmetric positive
     definite.
     """

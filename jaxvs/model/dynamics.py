@@ -105,7 +105,8 @@ def inertia_terms(th, l1, c2):
 
 
 def coriolis_h(th, l1, s2):
-    """``h = m2 l1 lc2 sin q2``; ``C = [[-h q2', -h (q1' + q2')], [h q1', 0]]`` (docs/model.md §2)."""
+    """``h = m2 l1 lc2 sin q2``; ``C = [[-h q2', -h (q1' + q2')], [h q1', 0]]`` (docs/model.md
+    §2)."""
     return l1 * s2 * th[3]
 
 
@@ -199,7 +200,8 @@ def gravity(plant: Plant, q):
 
 
 def regressor(plant: Plant, q, dq, qa, qb):
-    """Regressor ``Y(q, q', qa, qb)``, shape ``(..., 2, 7)``; uses only the known ``l1`` and gravity."""
+    """Regressor ``Y(q, q', qa, qb)``, shape ``(..., 2, 7)``; uses only the known ``l1`` and
+    gravity."""
     q1, q2 = q[..., 0], q[..., 1]
     row1, row2 = regressor_terms(plant.l1, plant.gravity, jnp.sin(q1), jnp.cos(q2), jnp.sin(q2),
                                  jnp.sin(q1 + q2), dq[..., 0], dq[..., 1], qa[..., 0], qa[..., 1],
@@ -227,6 +229,6 @@ def hcg(plant, q, dq):
     return _hcg(plant, q, dq)
 
 
-__all__ = ["Plant", "theta_components", "theta_from_plant", "effective_link2", "inertia", "coriolis", "gravity",
-           "regressor", "forward_dynamics", "forward_dynamics_terms", "friction",
-           "friction_terms", "theta_after_step", "hcg"]
+__all__ = ["Plant", "theta_components", "theta_from_plant", "effective_link2", "inertia",
+           "coriolis", "gravity", "regressor", "forward_dynamics", "forward_dynamics_terms",
+           "friction", "friction_terms", "theta_after_step", "hcg"]

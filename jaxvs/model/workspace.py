@@ -1,7 +1,8 @@
 """Where a run's task lies in the arm's workspace (NumPy, batched scenarios or single ones).
 
 :func:`start_clearance` is the obstacle distance ``|d|`` of eq. (1) at ``t = 0``, from the
-forward kinematics ``p(q0) = (l1 sin q1 + l2 sin(q1+q2), -l1 cos q1 - l2 cos(q1+q2))`` (docs/model.md §1)
+forward kinematics ``p(q0) = (l1 sin q1 + l2 sin(q1+q2), -l1 cos q1 - l2 cos(q1+q2))``
+(docs/model.md §1)
 of the true plant: a run starts inside the r-zone when it is below ``obstacle.r``.
 
 :func:`reach_margin` is how far inside the arm's reach ``l1 + l2`` the end effector must stay

@@ -41,7 +41,8 @@ def measured_vs_predicted(points):
     :class:`jaxvs.analysis.theory.Summary` fields ``V_late``, ``ultimate``, ``ultimate_restart``,
     ``envelope_late``, ``envelope_late_restart``, ``e_late``, ``e_bound``,
     ``e_bound_restart``. Left: late-time max V against the envelope of eq. (30) in the late
-    window (filled: from t = 0, docs/model.md §13; open: restarted after the transient) and the ultimate
+    window (filled: from t = 0, docs/model.md §13; open: restarted after the transient) and the
+    ultimate
     bound rho/gamma (×: from t = 0, +: restarted). Right: late
     max |e| against its bound (filled: envelope from t = 0; open: restarted)."""
     fig = figure(figsize=(12, 5.2), layout="constrained")

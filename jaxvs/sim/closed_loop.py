@@ -33,7 +33,8 @@ from ..model.camera import project_terms, reconstruct_terms, rotate_t
 from ..model.controller import (GAIN_SHAPES, arm_ibvs_torque_terms, arm_torque_terms,
                                 ibvs_torque_terms, reference_terms, torque_terms)
 from ..model.actuator import saturate_terms
-from ..model.dynamics import forward_dynamics_terms, friction_terms, theta_after_step, theta_from_plant
+from ..model.dynamics import (forward_dynamics_terms, friction_terms, theta_after_step,
+                              theta_from_plant)
 from ..model.features import (arm_det_scale, arm_reference_terms, mean_pair, project_points,
                               reconstruct_mean, reference_points_terms, rms_pair)
 from ..model.filters import velocity_filter_accel

@@ -107,7 +107,8 @@ class Scenario:
 
 
 def paper_scenario(**changes) -> Scenario:
-    """The Section 6 simulation of the paper (docs/model.md defaults), optionally with fields changed.
+    """The Section 6 simulation of the paper (docs/model.md defaults), optionally with fields
+    changed.
 
     Values the paper leaves open are the **[chosen]** ones of docs/model.md: object-circle centre
     (0.5, -0.45) m, camera depth 0.5 m, obstacle radius 0 and force stiffness 300,

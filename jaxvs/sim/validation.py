@@ -340,7 +340,8 @@ def validate(sc: Scenario) -> Scenario:
         if (ev <= 0) if name in _POS_DEF else (ev < 0):
             kind = "positive definite" if name in _POS_DEF else "positive semidefinite"
             raise ScenarioError(f"{name} must be {kind} (eigenvalues of its symmetric part "
-                                f"{'>' if name in _POS_DEF else '>='} 0), got min eigenvalue {ev:g}")
+                                f"{'>' if name in _POS_DEF else '>='} 0), got min eigenvalue "
+                                f"{ev:g}")
 
     # The filters' step (dt, or control_period for a digital controller, whose states step
     # once per tick) must be inside the integrator's stability region for their poles.

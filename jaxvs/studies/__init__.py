@@ -61,9 +61,9 @@ from .reports import zone_entered as zone_entered
 __all__ = ["BEST_CRITERION", "FAILURE_CLASSES", "LANE", "METRIC_NAMES", "PERCENTILES",
            "REPORT_METRICS", "START_MARGIN", "TRAJECTORY_FIELDS", "WORST_RULE", "ZONE_MARGIN",
            "Failures", "GainGrid", "MonteCarlo", "StudyError", "StudyResult", "StudyWarning",
-           "best_point", "check_failures", "check_grid", "classify", "concat_batches", "constant_build",
-           "default_model", "default_model_text", "gain_grid", "grid_points", "grid_table", "init_distributed",
-           "monte_carlo", "numerics", "on_main", "parse_axes", "parse_gain_name", "parse_range",
-           "percentiles_table", "plant_batch", "plant_model", "replay", "run_record", "run_study", "runs_table",
-           "set_gain", "simulate_runs", "step_check", "summarize", "table_csv", "worst_runs",
-           "zone_entered"]
+           "best_point", "check_failures", "check_grid", "classify", "concat_batches",
+           "constant_build", "default_model", "default_model_text", "gain_grid", "grid_points",
+           "grid_table", "init_distributed", "monte_carlo", "numerics", "on_main", "parse_axes",
+           "parse_gain_name", "parse_range", "percentiles_table", "plant_batch", "plant_model",
+           "replay", "run_record", "run_study", "runs_table", "set_gain", "simulate_runs",
+           "step_check", "summarize", "table_csv", "worst_runs", "zone_entered"]

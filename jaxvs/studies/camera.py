@@ -315,7 +315,7 @@ def write_summary(out, rows, *, base, result, failures, hardware, control_period
 
 def write_forms(out, rows, summaries, *, latency_rate, plots=True, info=None):
     """The files that put the update forms side by side in the folder ``out``:
-    ``summary.json`` (``{"forms": {form: its summary}}``, the same plants), 
+    ``summary.json`` (``{"forms": {form: its summary}}``, the same plants),
     ``camera_study.csv`` (every form's rows, a ``control_update`` column first) and, with
     ``plots``, ``camera_study_forms.png`` (:func:`jaxvs.plots.camera.forms_figure`).
     ``rows``, ``summaries``: ``{form: ...}``."""

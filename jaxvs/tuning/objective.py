@@ -1,4 +1,5 @@
-"""The tuning objective: a weighted sum of a run's streaming metrics (docs/model.md §8), averaged over
+"""The tuning objective: a weighted sum of a run's streaming metrics (docs/model.md §8), averaged
+over
 a batch of runs with the diverged runs masked, and its gradient through the closed loop.
 
 .. math::
