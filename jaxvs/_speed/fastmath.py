@@ -27,8 +27,8 @@ _C = (np.float32(4.166664568298827e-2), np.float32(-1.388731625493765e-3),
 
 def sincos(x):
     """``(sin x, cos x)`` elementwise. float32: within 1.2e-7 of the exact values for
-    |x| <= 100 rad (``tests/test_fastpath.py``); the three-part reduction holds to
-    |x| ~ 8000 rad, beyond which the error grows with |x|."""
+    ``|x|`` <= 100 rad (``tests/test_fastpath.py``); the three-part reduction holds to
+    ``|x|`` ~ 8000 rad, beyond which the error grows with ``|x|``."""
     x = jnp.asarray(x)
     if x.dtype != jnp.float32:
         return jnp.sin(x), jnp.cos(x)

@@ -4,7 +4,7 @@ Along the saved states of ``simulate(sc, save_every=k)`` (:meth:`jaxvs.Rollout.s
 module evaluates the closed-loop right-hand side :func:`jaxvs.sim.closed_loop.rhs` (vmapped over
 time) and rebuilds the controller's reference rates from the same stage functions, so that
 every time derivative below is exact (``jax.jvp`` along the true state derivative), not a
-finite difference:
+finite difference::
 
     nu'      = qr' - q'                                           (eq. 16)
     V        = ½ nu'^T H(q) nu' + ½ theta~^T Gamma^-1 theta~      (eq. 22)
@@ -584,16 +584,17 @@ class Summary:
     ``frac_violated`` (fraction of the run's valid samples with V above its envelope) and
     ``violated``; ``frac_eq30_violated``: samples where ``V' > -gamma V + rho_inst`` (eq. 30
     pointwise, ``rho_inst`` with the instantaneous ``|eps|²``). The same for the envelope
-    restarted at ``t_restart`` (``*_restart``). Joint rates: ``nu_late`` = max |nu'| and
+    restarted at ``t_restart`` (``*_restart``). Joint rates: ``nu_late`` = max ``|nu'|`` and
     ``nu_bound`` = ``sqrt(2 env_late / lam_H)`` (``V >= ½ lam_H |nu'|²``). Image error:
-    ``e_late`` = max |e| (px) and ``e_bound = (sup sigma_J nu_bound + kc^ sup |eps_o|) /
+    ``e_late`` = max ``|e|`` (px) and ``e_bound = (sup sigma_J nu_bound + kc^ sup |eps_o|) /
     lam_Lambda``, sups over the late window (from ``nu = e' + Lambda e = J nu' - J_o eps_o``
     (eq. 31): ``|e|`` is ultimately below ``sup |nu| / lambda_min(Lambda)``; ``J`` and
     ``eps_o`` are taken from the run, a posteriori).
-    ``eps_sup`` = sup |eps| over the run, ``eps_late``, ``eps_paper_late`` = max
-    over the late window, ``eps_gap_late`` = max |eps - eps_paper| / max |eps| there.
-    ``residual_rel`` = max |eq. 21 residual| / max of the largest term; ``dV_rel`` = max
-    |V' - eq. 24| / max |V'|. ``delta, eta, gamma`` of the envelope from t = 0; ``failed``."""
+    ``eps_sup`` = sup ``|eps|`` over the run, ``eps_late``, ``eps_paper_late`` = max
+    over the late window, ``eps_gap_late`` = max ``|eps - eps_paper|`` / max ``|eps|`` there.
+    ``residual_rel`` = max ``|eq. 21 residual|`` / max of the largest term; ``dV_rel`` = max
+    ``|V' - eq. 24|`` / max ``|V'|``. ``delta, eta, gamma`` of the envelope from t = 0;
+    ``failed``."""
 
     V0: object
     V_late: object

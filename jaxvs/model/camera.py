@@ -2,13 +2,13 @@
 
 The optical axis is normal to the motion plane; the object moves in a parallel plane at depth
 ``Z``; the camera frame turns with link 2 (``phi = q1 + q2``). With ``k_c = alpha f / Z``
-(px per metre) the image of the object point is
+(px per metre) the image of the object point is::
 
     xi  = k_c R(phi)^T (s_o - p(q))                                  (eq. 5)
     xi' = J q' + J_o v_o                                             (eq. 7)
 
 Closed forms (derived from the above, checked against autodiff and finite differences in
-``tests/test_camera.py``), with ``c2 = cos q2``, ``s2 = sin q2``:
+``tests/test_camera.py``), with ``c2 = cos q2``, ``s2 = sin q2``::
 
     J   = [[xi2 - k_c (l1 c2 + l2),  xi2 - k_c l2],
            [-xi1 + k_c l1 s2,        -xi1        ]]

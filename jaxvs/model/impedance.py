@@ -1,5 +1,5 @@
 """Fictitious force from the sensed obstacle distance (eq. 1) and the impedance filter
-(eq. 10–11; docs/model.md §5).
+(eq. 10–11; docs/model.md §5)::
 
     refractory (obstacle avoidance):  F = k (|d| - r) d_hat  if |d| < r,  else 0
     attractive (contour tracking):    F = k (|d| - r) d_hat  always

@@ -44,7 +44,7 @@ def measured_vs_predicted(points):
     window (filled: from t = 0, docs/model.md §13; open: restarted after the transient) and the
     ultimate
     bound rho/gamma (×: from t = 0, +: restarted). Right: late
-    max |e| against its bound (filled: envelope from t = 0; open: restarted)."""
+    max ``|e|`` against its bound (filled: envelope from t = 0; open: restarted)."""
     fig = figure(figsize=(12, 5.2), layout="constrained")
     axV, axE = fig.subplots(1, 2)
     xs_v, ys_v, xs_e, ys_e = [], [], [], []
@@ -92,7 +92,7 @@ def measured_vs_predicted(points):
 def envelopes(t, V, env, env_restart, eps=None, eps_paper=None, labels=None):
     """V(t) of a few runs with the envelope of eq. (30) from t = 0 (dashed) and restarted
     after the transient (dotted), log scale; with ``eps`` and ``eps_paper`` ((k, T, 2)) a
-    second panel of |eps| (solid) and the paper's |eps_paper| (thin dashed). ``t`` (T,),
+    second panel of ``|eps|`` (solid) and the paper's ``|eps_paper|`` (thin dashed). ``t`` (T,),
     the others (k, T)."""
     t = np.asarray(t, np.float64)
     V, env, env_r = (np.asarray(a, np.float64) for a in (V, env, env_restart))

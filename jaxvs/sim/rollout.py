@@ -40,11 +40,11 @@ INVALID_INPUT, OUT_OF_VIEW = int(Status.INVALID_INPUT), int(Status.OUT_OF_VIEW)
 class Metrics:
     """Summary of one run, accumulated inside the scan.
 
-    ``ise`` = ∫|e|² dt (px² s), ``effort`` = ∫|tau|² dt (N² m² s), ``zone_penalty`` =
-    ∫ max(0, r - |d|)² dt (m² s), all by the left-rectangle rule over steps; ``max_err`` =
-    max |e| (px) over ``t >= transient`` (NaN when the run ends, or fails, before
-    ``transient``); ``min_clearance`` = min |d| (m); ``max_tau`` = max |tau_i| (N m);
-    ``param_error`` = |theta^(T) - theta| / |theta|; ``status`` = failure bit mask (0 = ok,
+    ``ise`` = ``∫|e|² dt`` (px² s), ``effort`` = ``∫|tau|² dt`` (N² m² s), ``zone_penalty``
+    = ``∫ max(0, r - |d|)² dt`` (m² s), all by the left-rectangle rule over steps; ``max_err`` =
+    max ``|e|`` (px) over ``t >= transient`` (NaN when the run ends, or fails, before
+    ``transient``); ``min_clearance`` = min ``|d|`` (m); ``max_tau`` = max ``|tau_i|`` (N m);
+    ``param_error`` = ``|theta^(T) - theta|`` / ``|theta|``; ``status`` = failure bit mask (0 = ok,
     see :class:`jaxvs.Status`); ``t_fail`` = time of failure (s, +inf if none). Quantities
     stop accumulating when a run fails; with ``Status.INVALID_INPUT`` every metric is NaN.
     """
@@ -76,7 +76,7 @@ class Rollout:
     planar arm, docs/model.md §14), ``xi`` image (px; the mean over a pattern's points),
     ``xi_err`` image error ``xi_r - xi`` (px; the RMS pair over a pattern's points),
     ``xi_o`` impedance output (px), ``ee`` end effector and ``target`` object positions (m),
-    ``tau`` (N m, n joints), ``clearance`` |d| (m),
+    ``tau`` (N m, n joints), ``clearance`` ``|d|`` (m),
     ``z``, ``dz`` velocity-filter state (m, m/s) and ``dxi_o`` (px/s), so that the whole
     state is saved (:meth:`states`); ``final``: the last :class:`~jaxvs.State` (vector
     view)."""

@@ -89,8 +89,8 @@ def monte_carlo(base: Scenario, model, n_runs, *, seed=0, chunk=256, out_dir=Non
 
     Args:
       base: the nominal scenario (unbatched).
-      model: an :class:`~jaxvs.studies.uncertainty.UncertaintyModel` or its ``{field:
-      distribution}``.
+      model: an :class:`~jaxvs.studies.uncertainty.UncertaintyModel` or its
+        ``{field: distribution}``.
       n_runs: number of runs.
       seed: run ``i`` is sampled from ``fold_in(PRNGKey(seed), i)``; pixel noise, when the
         base has some, is keyed by run from ``seed + 1``.
