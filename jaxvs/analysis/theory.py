@@ -71,6 +71,7 @@ bounded by ``nu'``, and ``e_bound`` is NaN.
 """
 
 from __future__ import annotations
+from jax import Array
 
 import jax
 import jax.numpy as jnp
@@ -166,15 +167,15 @@ class Constants:
     which may be below the smallest singular value, is the valid constant. The specification's
     singular values are kept; :attr:`Summary.frac_eq30_violated` checks eq. (30) pointwise."""
 
-    mu_K: object
-    mu: object
-    gamma_L: object
-    beta_1: object
-    beta_2: object
-    theta_sq: object
-    lam_H: object
-    lam_Lambda: object
-    ok: object
+    mu_K: Array
+    mu: Array
+    gamma_L: Array
+    beta_1: Array
+    beta_2: Array
+    theta_sq: Array
+    lam_H: Array
+    lam_Lambda: Array
+    ok: Array
 
 
 def inertia_extremes(theta, l1):
@@ -255,16 +256,16 @@ class Bound:
     (``+inf`` before ``t0``, after the last valid sample, or without a bound), ``ultimate``
     ``rho(T)/gamma``, ``bounded`` (``mu > 0``, ``Gamma`` valid), ``t0``."""
 
-    t0: object
-    delta: object
-    eta: object
-    alpha_1: object
-    alpha_2: object
-    gamma: object
-    rho: object
-    envelope: object
-    ultimate: object
-    bounded: object
+    t0: Array
+    delta: Array
+    eta: Array
+    alpha_1: Array
+    alpha_2: Array
+    gamma: Array
+    rho: Array
+    envelope: Array
+    ultimate: Array
+    bounded: Array
 
 
 def envelope(t, V, eps_sq, c: Constants, *, valid=None, t0=0.0, delta=None, eta=None) -> Bound:
@@ -327,28 +328,28 @@ class Trace:
     true image error (T, 2) px (the RMS pair over a pattern's points); ``sigma_J =
     sigma_max(J)`` (T,) px/rad; ``valid`` (T,). ``n = 2`` for the paper's arm."""
 
-    t: object
-    V: object
-    V_nu: object
-    V_theta: object
-    nu: object
-    dqr: object
-    ddqr: object
-    ddqr_true: object
-    ddq: object
-    H: object
-    KC_nu: object
-    Y_theta: object
-    eps: object
-    eps_paper: object
-    eps_rotation: object
-    eps_o: object
-    residual: object
-    dV: object
-    dV_eq24: object
-    e: object
-    sigma_J: object
-    valid: object
+    t: Array
+    V: Array
+    V_nu: Array
+    V_theta: Array
+    nu: Array
+    dqr: Array
+    ddqr: Array
+    ddqr_true: Array
+    ddq: Array
+    H: Array
+    KC_nu: Array
+    Y_theta: Array
+    eps: Array
+    eps_paper: Array
+    eps_rotation: Array
+    eps_o: Array
+    residual: Array
+    dV: Array
+    dV_eq24: Array
+    e: Array
+    sigma_J: Array
+    valid: Array
 
 
 def reference_at(P, x: State, t):
@@ -596,33 +597,33 @@ class Summary:
     ``|V' - eq. 24|`` / max ``|V'|``. ``delta, eta, gamma`` of the envelope from t = 0;
     ``failed``."""
 
-    V0: object
-    V_late: object
-    V_nu_late: object
-    envelope_late: object
-    ultimate: object
-    frac_violated: object
-    violated: object
-    frac_eq30_violated: object
-    envelope_late_restart: object
-    ultimate_restart: object
-    frac_violated_restart: object
-    nu_late: object
-    nu_bound: object
-    nu_bound_restart: object
-    e_late: object
-    e_bound: object
-    e_bound_restart: object
-    eps_sup: object
-    eps_late: object
-    eps_paper_late: object
-    eps_gap_late: object
-    residual_rel: object
-    dV_rel: object
-    delta: object
-    eta: object
-    gamma: object
-    failed: object
+    V0: Array
+    V_late: Array
+    V_nu_late: Array
+    envelope_late: Array
+    ultimate: Array
+    frac_violated: Array
+    violated: Array
+    frac_eq30_violated: Array
+    envelope_late_restart: Array
+    ultimate_restart: Array
+    frac_violated_restart: Array
+    nu_late: Array
+    nu_bound: Array
+    nu_bound_restart: Array
+    e_late: Array
+    e_bound: Array
+    e_bound_restart: Array
+    eps_sup: Array
+    eps_late: Array
+    eps_paper_late: Array
+    eps_gap_late: Array
+    residual_rel: Array
+    dV_rel: Array
+    delta: Array
+    eta: Array
+    gamma: Array
+    failed: Array
 
 
 @pytree_dataclass

@@ -17,10 +17,15 @@ NumPy arrays and leave out what is not finite (failed runs, samples without a bo
 from __future__ import annotations
 
 import dataclasses
+import typing
 import time
 from pathlib import Path
 
 import numpy as np
+
+if typing.TYPE_CHECKING:
+    from ..sim.scenario import Scenario
+    from ..studies.uncertainty import UncertaintyModel
 
 DT = 1e-3                                       # s, RK4 step of every run
 K_VALUES = (50.0, 100.0, 200.0, 400.0)          # N m s/rad, K = k I (paper: 100)
@@ -170,9 +175,9 @@ class TheorySweep:
     runs), ``curves`` (the first runs' ``V`` and envelopes, for the figure), ``scaling``
     (:func:`identity_scaling`), ``timings`` (s)."""
 
-    base: object
-    plants: object
-    model: object
+    base: Scenario
+    plants: Scenario  # a batch of n runs
+    model: UncertaintyModel
     seed: int
     save_every: int
     points: list

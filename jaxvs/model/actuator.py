@@ -3,6 +3,7 @@ the adaptation law sees the commanded torque's terms unchanged. ``jnp.clip`` pas
 (zero) gradient where it saturates."""
 
 from __future__ import annotations
+from jax.typing import ArrayLike
 
 import jax.numpy as jnp
 
@@ -13,7 +14,7 @@ from .._pytree import array_field, pytree_dataclass
 class Actuator:
     """``tau_max`` (n,) N m per joint (default +inf: no limit; (2,) for the paper's arm)."""
 
-    tau_max: object = array_field((float("inf"), float("inf")))
+    tau_max: ArrayLike = array_field((float("inf"), float("inf")))
 
 
 def saturate_terms(tau_max, tau):

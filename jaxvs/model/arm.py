@@ -35,6 +35,8 @@ functions take arrays with trailing axes ``(..., n)`` and any leading batch axes
 """
 
 from __future__ import annotations
+from jax import Array
+from jax.typing import ArrayLike
 
 import functools
 from typing import NamedTuple
@@ -72,16 +74,16 @@ class PlanarArm:
     right length for another n.
     """
 
-    l: object = array_field(THREE_LINK["l"])
-    m: object = array_field(THREE_LINK["m"])
-    lc: object = array_field(THREE_LINK["lc"])
-    I: object = array_field(THREE_LINK["I"])  # noqa: E741
-    gravity: object = 9.81
-    payload: object = 0.0
-    payload_step: object = 0.0
-    payload_time: object = 0.0
-    friction_viscous: object = array_field((0.0, 0.0, 0.0))
-    friction_coulomb: object = array_field((0.0, 0.0, 0.0))
+    l: ArrayLike = array_field(THREE_LINK["l"])
+    m: ArrayLike = array_field(THREE_LINK["m"])
+    lc: ArrayLike = array_field(THREE_LINK["lc"])
+    I: ArrayLike = array_field(THREE_LINK["I"])  # noqa: E741
+    gravity: ArrayLike = 9.81
+    payload: ArrayLike = 0.0
+    payload_step: ArrayLike = 0.0
+    payload_time: ArrayLike = 0.0
+    friction_viscous: ArrayLike = array_field((0.0, 0.0, 0.0))
+    friction_coulomb: ArrayLike = array_field((0.0, 0.0, 0.0))
 
     @property
     def n(self) -> int:
@@ -788,10 +790,10 @@ class InertiaExtremes(NamedTuple):
     positive definite) and ``lam_min = min_q lambda_min(H(q))`` (kg m²), with joint vectors
     ``q_max``, ``q_min`` (n,) where they are attained (``q1 = 0``: H does not depend on it)."""
 
-    lam_max: object
-    lam_min: object
-    q_max: object
-    q_min: object
+    lam_max: Array
+    lam_min: Array
+    q_max: Array
+    q_min: Array
 
 
 def default_grid_points(n: int) -> int:

@@ -18,6 +18,7 @@ Closed forms (derived from the above, checked against autodiff and finite differ
 """
 
 from __future__ import annotations
+from jax.typing import ArrayLike
 
 import jax.numpy as jnp
 
@@ -29,9 +30,9 @@ from .kinematics import Trig, end_effector, end_effector_terms, trig  # noqa: F4
 class Camera:
     """Pinhole camera: focal length ``focal`` (m), ``scale`` alpha (px/m), ``depth`` Z (m)."""
 
-    focal: object = 0.008
-    scale: object = 72727.0
-    depth: object = 0.5
+    focal: ArrayLike = 0.008
+    scale: ArrayLike = 72727.0
+    depth: ArrayLike = 0.5
 
     @property
     def kc(self):

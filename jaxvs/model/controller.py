@@ -15,6 +15,7 @@ pair. The public functions take arrays and wrap the same stages.
 """
 
 from __future__ import annotations
+from jax.typing import ArrayLike
 
 import dataclasses
 
@@ -39,15 +40,15 @@ class Gains:
     400).
     """
 
-    Lambda: object = array_field(15.0 * np.eye(2))
-    K: object = array_field(100.0 * np.eye(2))
-    Gamma: object = array_field(0.9 * np.eye(7))
-    L: object = array_field(0.00025 * np.eye(7))
-    Mm: object = array_field((0.01, 0.01))
-    Bb: object = array_field((1.0, 1.0))
-    Kk: object = array_field((30.0, 30.0))
-    b0: object = 4.0e4
-    b1: object = 400.0
+    Lambda: ArrayLike = array_field(15.0 * np.eye(2))
+    K: ArrayLike = array_field(100.0 * np.eye(2))
+    Gamma: ArrayLike = array_field(0.9 * np.eye(7))
+    L: ArrayLike = array_field(0.00025 * np.eye(7))
+    Mm: ArrayLike = array_field((0.01, 0.01))
+    Bb: ArrayLike = array_field((1.0, 1.0))
+    Kk: ArrayLike = array_field((30.0, 30.0))
+    b0: ArrayLike = 4.0e4
+    b1: ArrayLike = 400.0
 
 
 # Control laws (static: ``Scenario.controller``): the paper's adaptive law, and kinematic

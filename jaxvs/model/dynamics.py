@@ -11,6 +11,7 @@ the form the closed loop uses; the public functions assemble matrices from them.
 """
 
 from __future__ import annotations
+from jax.typing import ArrayLike
 
 import jax.numpy as jnp
 
@@ -30,20 +31,20 @@ class Plant:
     true plant only: the controller's model is ``theta_hat``.
     """
 
-    m1: object = 23.9
-    m2: object = 4.44
-    lc1: object = 0.091
-    lc2: object = 0.105
-    I1: object = 1.27
-    I2: object = 0.24
-    l1: object = 0.45
-    l2: object = 0.55
-    gravity: object = 9.81
-    payload: object = 0.0
-    payload_step: object = 0.0
-    payload_time: object = 0.0
-    friction_viscous: object = array_field((0.0, 0.0))
-    friction_coulomb: object = array_field((0.0, 0.0))
+    m1: ArrayLike = 23.9
+    m2: ArrayLike = 4.44
+    lc1: ArrayLike = 0.091
+    lc2: ArrayLike = 0.105
+    I1: ArrayLike = 1.27
+    I2: ArrayLike = 0.24
+    l1: ArrayLike = 0.45
+    l2: ArrayLike = 0.55
+    gravity: ArrayLike = 9.81
+    payload: ArrayLike = 0.0
+    payload_step: ArrayLike = 0.0
+    payload_time: ArrayLike = 0.0
+    friction_viscous: ArrayLike = array_field((0.0, 0.0))
+    friction_coulomb: ArrayLike = array_field((0.0, 0.0))
 
 
 def effective_link2(plant: Plant):

@@ -18,6 +18,7 @@ metrics are RMS over the points.
 """
 
 from __future__ import annotations
+from jax.typing import ArrayLike
 
 import jax
 import jax.numpy as jnp
@@ -35,8 +36,8 @@ class Pattern:
     """Feature points: ``offsets`` (m, 2) m from the object point, ``xi_d`` (m, 2) px their
     desired images; ``m`` (static) the number of points."""
 
-    offsets: object
-    xi_d: object
+    offsets: ArrayLike
+    xi_d: ArrayLike
     m: int = static_field(default=4)
 
 

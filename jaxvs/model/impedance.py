@@ -10,6 +10,7 @@ or a straight wall (``Obstacle.kind = "wall"``).
 """
 
 from __future__ import annotations
+from jax.typing import ArrayLike
 
 import jax.numpy as jnp
 import numpy as np
@@ -33,11 +34,11 @@ class Obstacle:
     must be 0. ``normal`` is not used by a circle.
     """
 
-    center: object = array_field((0.67, -0.6))
-    radius: object = 0.0
-    r: object = 0.1
-    stiffness: object = 300.0
-    normal: object = array_field((0.0, 1.0))
+    center: ArrayLike = array_field((0.67, -0.6))
+    radius: ArrayLike = 0.0
+    r: ArrayLike = 0.1
+    stiffness: ArrayLike = 300.0
+    normal: ArrayLike = array_field((0.0, 1.0))
     kind: str = static_field(default="circle")
 
 

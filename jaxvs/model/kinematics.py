@@ -5,6 +5,7 @@
 """
 
 from __future__ import annotations
+from jax import Array
 
 from typing import NamedTuple
 
@@ -16,12 +17,12 @@ from .._speed import sincos
 class Trig(NamedTuple):
     """Sines and cosines of ``q1``, ``q2`` and ``phi = q1 + q2`` (the camera angle)."""
 
-    s1: object
-    c1: object
-    s2: object
-    c2: object
-    s12: object
-    c12: object
+    s1: Array
+    c1: Array
+    s2: Array
+    c2: Array
+    s12: Array
+    c12: Array
 
 
 def trig(q1, q2, xp=jnp) -> Trig:

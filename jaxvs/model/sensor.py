@@ -12,6 +12,7 @@ controller (``Scenario.control_period > 0``).
 """
 
 from __future__ import annotations
+from jax.typing import ArrayLike
 
 import jax
 import jax.numpy as jnp
@@ -24,11 +25,11 @@ class Sensor:
     """``frame_rate`` (Hz, 0: every evaluation), ``latency`` (s), ``pixel_noise`` (px, std),
     ``quantize`` (0 or 1), ``image_size`` (2,) px (W, H)."""
 
-    frame_rate: object = 0.0
-    latency: object = 0.0
-    pixel_noise: object = 0.0
-    quantize: object = 0.0
-    image_size: object = array_field((float("inf"), float("inf")))
+    frame_rate: ArrayLike = 0.0
+    latency: ArrayLike = 0.0
+    pixel_noise: ArrayLike = 0.0
+    quantize: ArrayLike = 0.0
+    image_size: ArrayLike = array_field((float("inf"), float("inf")))
 
 
 def round_half_away(x):

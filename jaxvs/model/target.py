@@ -1,6 +1,7 @@
 """The moving object's path in the work plane (paper Sec. 6; docs/model.md §4)."""
 
 from __future__ import annotations
+from jax.typing import ArrayLike
 
 import jax.numpy as jnp
 import numpy as np
@@ -23,11 +24,11 @@ class CirclePath:
     the stroke; :func:`line_path` builds one). ``direction`` (2,) is not used by a circle.
     """
 
-    center: object = array_field((0.5, -0.45))
-    radius: object = 0.2
-    omega: object = 1.05
-    phase: object = 0.0
-    direction: object = array_field((1.0, 0.0))
+    center: ArrayLike = array_field((0.5, -0.45))
+    radius: ArrayLike = 0.2
+    omega: ArrayLike = 1.05
+    phase: ArrayLike = 0.0
+    direction: ArrayLike = array_field((1.0, 0.0))
     kind: str = static_field(default="circle")
 
 

@@ -18,6 +18,7 @@ program.
 """
 
 from __future__ import annotations
+from jax import Array
 
 import functools
 from typing import NamedTuple
@@ -59,13 +60,13 @@ class State:
     :attr:`jaxvs.Rollout.final` holds.
     """
 
-    q: object
-    dq: object
-    theta_hat: object
-    z: object
-    dz: object
-    xi_o: object
-    dxi_o: object
+    q: Array
+    dq: Array
+    theta_hat: Array
+    z: Array
+    dz: Array
+    xi_o: Array
+    dxi_o: Array
 
     def stacked(self) -> "State":
         """The vector view: each field an array ``(..., k)`` of its components."""
@@ -112,19 +113,19 @@ class Params:
     """
 
     theta: tuple
-    l1: object
-    l2: object
-    gravity: object
-    kc: object
-    kc_hat: object
+    l1: Array
+    l2: Array
+    gravity: Array
+    kc: Array
+    kc_hat: Array
     path_center: tuple
-    path_radius: object
-    path_omega: object
-    path_phase: object
+    path_radius: Array
+    path_omega: Array
+    path_phase: Array
     obstacle_center: tuple
-    obstacle_radius: object
-    obstacle_r: object
-    obstacle_stiffness: object
+    obstacle_radius: Array
+    obstacle_r: Array
+    obstacle_stiffness: Array
     xi_d: tuple
     Lambda: tuple
     K: tuple
@@ -133,18 +134,18 @@ class Params:
     Mm: tuple
     Bb: tuple
     Kk: tuple
-    b0: object
-    b1: object
+    b0: Array
+    b1: Array
     theta_step: tuple
-    payload_time: object
+    payload_time: Array
     friction_viscous: tuple
     friction_coulomb: tuple
     tau_max: tuple
-    quantize: object
+    quantize: Array
     half_view: tuple
-    pixel_noise: object
-    frame_ticks: object
-    latency_ticks: object
+    pixel_noise: Array
+    frame_ticks: Array
+    latency_ticks: Array
     force_mode: str = static_field(default="refractory")
     controller: str = static_field(default="adaptive")
     hardware: bool = static_field(default=False)
@@ -156,7 +157,7 @@ class Params:
     path_kind: str = static_field(default="circle")
     path_direction: tuple = ()
     l: tuple = ()
-    det_scale: object = None
+    det_scale: Array = None
     n_links: int = static_field(default=0)
 
 
@@ -266,8 +267,8 @@ class Outputs(NamedTuple):
     tau: tuple        # applied joint torques (after saturation), N m
     ee: tuple         # end-effector position, m
     target: tuple     # object position, m
-    clearance: object  # distance end effector → obstacle surface |d|, m
-    det_rel: object   # det J / (k_c² l1 l2): 1 at the image centre with q2 = ±90°, 0 singular
+    clearance: Array  # distance end effector → obstacle surface |d|, m
+    det_rel: Array   # det J / (k_c² l1 l2): 1 at the image centre with q2 = ±90°, 0 singular
     xi_meas: tuple    # the image the controller sees (noise, quantisation), px
 
 

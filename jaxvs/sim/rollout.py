@@ -7,6 +7,7 @@ produces NaN nor spoils the other runs of a batch or their gradients.
 """
 
 from __future__ import annotations
+from jax import Array
 
 import dataclasses
 import functools
@@ -49,15 +50,15 @@ class Metrics:
     stop accumulating when a run fails; with ``Status.INVALID_INPUT`` every metric is NaN.
     """
 
-    ise: object
-    effort: object
-    zone_penalty: object
-    max_err: object
-    min_clearance: object
-    max_tau: object
-    param_error: object
-    status: object
-    t_fail: object
+    ise: Array
+    effort: Array
+    zone_penalty: Array
+    max_err: Array
+    min_clearance: Array
+    max_tau: Array
+    param_error: Array
+    status: Array
+    t_fail: Array
 
     @property
     def diverged(self):
@@ -81,20 +82,20 @@ class Rollout:
     state is saved (:meth:`states`); ``final``: the last :class:`~jaxvs.State` (vector
     view)."""
 
-    t: object
-    q: object
-    dq: object
-    theta_hat: object
-    xi: object
-    xi_err: object
-    xi_o: object
-    ee: object
-    target: object
-    tau: object
-    clearance: object
-    z: object
-    dz: object
-    dxi_o: object
+    t: Array
+    q: Array
+    dq: Array
+    theta_hat: Array
+    xi: Array
+    xi_err: Array
+    xi_o: Array
+    ee: Array
+    target: Array
+    tau: Array
+    clearance: Array
+    z: Array
+    dz: Array
+    dxi_o: Array
     final: State
     metrics: Metrics
 

@@ -11,6 +11,7 @@ the shapes of the joint-sized leaves follow n (:func:`field_shapes`).
 """
 
 from __future__ import annotations
+from jax.typing import ArrayLike
 
 import dataclasses
 import math
@@ -74,16 +75,16 @@ class Scenario:
     path: CirclePath = dataclasses.field(default_factory=CirclePath)
     obstacle: Obstacle = dataclasses.field(default_factory=Obstacle)
     gains: Gains = dataclasses.field(default_factory=Gains)
-    theta_hat0: object = dataclasses.field(default_factory=_default_theta_hat0)
-    q0: object = array_field(np.radians([30.0, 45.0]))
-    dq0: object = array_field((0.0, 0.0))
-    xi_d: object = array_field((0.0, 0.0))
+    theta_hat0: ArrayLike = dataclasses.field(default_factory=_default_theta_hat0)
+    q0: ArrayLike = array_field(np.radians([30.0, 45.0]))
+    dq0: ArrayLike = array_field((0.0, 0.0))
+    xi_d: ArrayLike = array_field((0.0, 0.0))
     pattern: Pattern | None = None
     sensor: Sensor = dataclasses.field(default_factory=Sensor)
     actuator: Actuator = dataclasses.field(default_factory=Actuator)
-    transient: object = 2.0
-    max_joint_speed: object = 100.0
-    min_det_rel: object = 1e-3
+    transient: ArrayLike = 2.0
+    max_joint_speed: ArrayLike = 100.0
+    min_det_rel: ArrayLike = 1e-3
     dt: float = static_field(default=1e-3)
     duration: float = static_field(default=20.0)
     force_mode: str = static_field(default="refractory")

@@ -17,10 +17,14 @@ final parameter error over the runs that did not fail (§8), the failure rate an
 from __future__ import annotations
 
 import dataclasses
+import typing
 import math
 from pathlib import Path
 
 import numpy as np
+
+if typing.TYPE_CHECKING:
+    from ..sim.scenario import Scenario
 
 from ..errors import StudyError
 
@@ -54,7 +58,7 @@ class Comparison:
     plant for every controller, speed and setting). ``base`` is the setting's nominal
     scenario; it is what the step check replaces (``dt / F``)."""
 
-    base: object
+    base: Scenario
     controllers: tuple
     speeds: tuple
     runs: int

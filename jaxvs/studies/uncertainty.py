@@ -51,6 +51,7 @@ above, unchanged.
 """
 
 from __future__ import annotations
+from jax.typing import ArrayLike
 
 import dataclasses
 import functools
@@ -104,9 +105,9 @@ class Uniform:
     """Uniform: ``nominal (1 + percent/100 · u)``, ``u ~ U[-1, 1]`` (``Uniform(20)`` is ±20 %),
     or, with ``low``/``high`` instead, ``U[low, high]`` in the field's units."""
 
-    percent: object = None
-    low: object = None
-    high: object = None
+    percent: ArrayLike = None
+    low: ArrayLike = None
+    high: ArrayLike = None
 
     def check(self, what):
         if (self.percent is None) == (self.low is None and self.high is None):
@@ -137,8 +138,8 @@ class Normal:
     """Normal: ``mean + std · n``, ``n ~ N(0, 1)``; ``mean`` defaults to the nominal value;
     ``std`` (>= 0) is in the field's units."""
 
-    std: object
-    mean: object = None
+    std: ArrayLike
+    mean: ArrayLike = None
 
     def check(self, what):
         if np.any(_arr(self.std, f"{what}: Normal std") < 0):
@@ -158,7 +159,7 @@ class LogNormal:
     """Log-normal: ``nominal · exp(sigma · n)``, ``n ~ N(0, 1)``; the median is the nominal
     value and the sign is kept (the natural choice for masses, lengths and depths)."""
 
-    sigma: object
+    sigma: ArrayLike
 
     def check(self, what):
         if np.any(_arr(self.sigma, f"{what}: LogNormal sigma") < 0):
@@ -175,7 +176,7 @@ class Fixed:
     """The same ``value`` in every run (overrides the nominal value; set exactly, in
     float64, without drawing)."""
 
-    value: object
+    value: ArrayLike
 
     def check(self, what):
         _arr(self.value, f"{what}: Fixed value")

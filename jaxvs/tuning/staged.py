@@ -24,10 +24,15 @@ sets swapped, under an update form.
 from __future__ import annotations
 
 import dataclasses
+import typing
 import math
 import time
 
 import numpy as np
+
+if typing.TYPE_CHECKING:
+    from ..sim.scenario import Scenario
+    from .parametrization import GainParametrization
 
 DIAGNOSES = ("realistic (reference)", "camera every tick (1 kHz, latency 20 ms)",
              "latency 0 (50 Hz)", "no pixel noise, no quantisation", "no torque limits",
@@ -233,8 +238,8 @@ class RealisticTuning:
     the name of the task's preset function (for the texts). Every scenario is built and
     validated on construction, before anything compiles."""
 
-    base: object
-    parametrization: object
+    base: Scenario
+    parametrization: GainParametrization
     objectives: list
     seed: int = 0
     heldout_seed: int = 1000
