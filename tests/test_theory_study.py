@@ -61,7 +61,7 @@ def test_sweep_points_and_their_gains():
     np.testing.assert_array_equal(b.gains.b1, [200.0] * 3)
     np.testing.assert_array_equal(b.plant.m1, plants.plant.m1)
     with pytest.raises(jaxvs.TheoryError, match="sweep point nominal: the Section 5 checks "
-                                                "cover the paper's continuous"):
+                                                "cover the continuous, ideal loop"):
         ts.sweep_batches(jaxvs.realistic_scenario(duration=5.0, dtype="float64"),
                          studies.plant_model(), 2)
 
