@@ -12,6 +12,7 @@ camera-timing study; ``compare``: the controller comparison. Gain names and rang
 from ..sim.batch import concat as concat_batches
 from ..errors import StudyError as StudyError
 from .axes import parse_axes as parse_axes
+from .axes import parse_axis_name as parse_axis_name
 from .axes import parse_gain_name as parse_gain_name
 from .axes import parse_range as parse_range
 from .axes import set_gain as set_gain
@@ -37,10 +38,12 @@ from .grid import gain_grid as gain_grid
 from .grid import grid_points as grid_points
 from .monte_carlo import START_MARGIN as START_MARGIN
 from .monte_carlo import MonteCarlo as MonteCarlo
+from .monte_carlo import arm_default_model as arm_default_model
 from .monte_carlo import default_model as default_model
 from .monte_carlo import default_model_text as default_model_text
 from .monte_carlo import monte_carlo as monte_carlo
 from .monte_carlo import plant_batch as plant_batch
+from .monte_carlo import plant_fields as plant_fields
 from .monte_carlo import plant_model as plant_model
 from .monte_carlo import replay as replay
 from .reports import BEST_CRITERION as BEST_CRITERION
@@ -61,9 +64,10 @@ from .reports import zone_entered as zone_entered
 __all__ = ["BEST_CRITERION", "FAILURE_CLASSES", "LANE", "METRIC_NAMES", "PERCENTILES",
            "REPORT_METRICS", "START_MARGIN", "TRAJECTORY_FIELDS", "WORST_RULE", "ZONE_MARGIN",
            "Failures", "GainGrid", "MonteCarlo", "StudyError", "StudyResult", "StudyWarning",
-           "best_point", "check_failures", "check_grid", "classify", "concat_batches", "constant_build",
-           "default_model", "default_model_text", "gain_grid", "grid_points", "grid_table", "init_distributed",
-           "monte_carlo", "numerics", "on_main", "parse_axes", "parse_gain_name", "parse_range",
-           "percentiles_table", "plant_batch", "plant_model", "replay", "run_record", "run_study", "runs_table",
-           "set_gain", "simulate_runs", "step_check", "summarize", "table_csv", "worst_runs",
-           "zone_entered"]
+           "arm_default_model", "best_point", "check_failures", "check_grid", "classify",
+           "concat_batches", "constant_build", "default_model", "default_model_text",
+           "gain_grid", "grid_points", "grid_table", "init_distributed", "monte_carlo",
+           "numerics", "on_main", "parse_axes", "parse_axis_name", "parse_gain_name",
+           "parse_range", "percentiles_table", "plant_batch", "plant_fields", "plant_model",
+           "replay", "run_record", "run_study", "runs_table", "set_gain", "simulate_runs",
+           "step_check", "summarize", "table_csv", "worst_runs", "zone_entered"]

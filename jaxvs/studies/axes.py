@@ -10,18 +10,32 @@ here as soon as it is a field there. ``Lambda``, ``K``, ``Gamma``, ``L`` are mat
 Study axes (:func:`parse_axis_name`) name a gain as above or any other array leaf of a
 :class:`~jaxvs.Scenario` by its dotted name (``"sensor.frame_rate"``, ``"sensor.latency"``,
 ``"actuator.tau_max"`` for both entries or ``"actuator.tau_max[0]"`` for one, ``"plant.m1"``,
-``"q0[1]"``; the table is :data:`jaxvs.sim.scenario.FIELD_SHAPES`).
+``"q0[1]"``).
+
+Shapes come from the scenario given (the study's base, :func:`scenario_shapes`:
+:func:`jaxvs.sim.scenario.field_shapes`), so the same names serve the paper's
+:class:`~jaxvs.Plant` and a planar n-link arm (:class:`~jaxvs.PlanarArm`, docs/model.md §14):
+on the arm ``"plant.m"`` is every link mass, ``"plant.m[2]"`` the mass of link 3,
+``"plant.l[0]"``, ``"plant.I[1]"``, ``"q0[2]"`` one entry, ``"K[2]"`` a diagonal entry of the
+3 × 3 ``K``, ``"Gamma[8]"`` of the 9 × 9 ``Gamma``. Without a scenario the table is the
+paper's (:data:`jaxvs.sim.scenario.FIELD_SHAPES`). An index out of range, an index on a
+scalar, or a field the scenario's plant does not have (``"plant.m1"`` on an arm,
+``"plant.m"`` on the paper's plant) is a :class:`~jaxvs.errors.StudyError` naming the field
+and its valid range.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import re
 
+import jax
 import numpy as np
 
 from ..model.controller import GAIN_SHAPES, Gains  # noqa: F401 (GAIN_SHAPES: the one table)
 from ..errors import StudyError
-from ..sim.scenario import FIELD_SHAPES
+from ..model.dynamics import Plant
+from ..sim.scenario import FIELD_SHAPES, field_shapes, is_arm
 
 MATRIX_GAINS = tuple(k for k, s in GAIN_SHAPES.items() if len(s) == 2)
 DIAGONAL_GAINS = tuple(k for k, s in GAIN_SHAPES.items() if len(s) >= 1)
@@ -36,33 +50,53 @@ def diagonal_size(name: str) -> int:
 _GAIN_RE = re.compile(r"^(?:gains\.)?([A-Za-z]\w*)(?:\[(\d+)\])?$")
 
 
-def parse_gain_name(name: str):
+def parse_gain_name(name: str, base=None):
     """``"K"`` → ``("K", None)``, ``"Kk[1]"`` → ``("Kk", 1)``; raises :class:`StudyError`.
 
     Matrices: the value times the identity, or ``X[i]`` one diagonal entry; vectors: every
-    entry, or ``X[i]`` one; scalars take no index.
+    entry, or ``X[i]`` one; scalars take no index. The sizes are those of the scenario
+    ``base`` (``K[2]`` exists on a three-link arm, docs/model.md §14), the paper's without.
     """
+    return _parse_gain(name, _gain_sizes(scenario_shapes(base)))
+
+
+def _gain_sizes(shapes):
+    """``{gain: entries addressable one at a time}`` (0 for a scalar) from one-run shapes."""
+    return {g: (shapes[f"gains.{g}"][0] if shapes[f"gains.{g}"] else 0) for g in GAIN_SHAPES}
+
+
+def _parse_gain(name, sizes):
     m = _GAIN_RE.match(str(name).strip())
     if not m or m.group(1) not in GAIN_SHAPES:
         raise StudyError(f"unknown gain name {name!r}; valid: {', '.join(GAIN_SHAPES)} "
                          f"(matrices/vectors also as e.g. 'K[0]', 'Kk[1]')")
     g, i = m.group(1), m.group(2)
-    size = diagonal_size(g)
+    size = sizes[g]
     if i is not None:
         i = int(i)
         if size == 0:
             raise StudyError(f"gain {g} is a scalar and takes no index, got {name!r}")
         if i >= size:
-            raise StudyError(f"index {i} out of range for {g} (size {size}) in {name!r}")
+            raise StudyError(f"index {i} out of range for {g} (size {size}: indices 0 to "
+                             f"{size - 1}) in {name!r}")
     return g, i
 
 
-def targets(name: str):
-    """The ``(gain, entry)`` pairs that ``name`` sets (entry ``None`` for a scalar)."""
-    g, i = parse_gain_name(name)
+def targets(name: str, base=None):
+    """The ``(gain, entry)`` pairs that ``name`` sets (entry ``None`` for a scalar; sizes of
+    the scenario ``base``, the paper's without)."""
+    sizes = _gain_sizes(scenario_shapes(base))
+    g, i = _parse_gain(name, sizes)
     if i is not None:
         return [(g, i)]
-    return [(g, j) for j in range(diagonal_size(g))] or [(g, None)]
+    return [(g, j) for j in range(sizes[g])] or [(g, None)]
+
+
+def scenario_shapes(base=None) -> dict:
+    """``{dotted name: one-run shape}`` of the scenario ``base``
+    (:func:`jaxvs.sim.scenario.field_shapes`; a batch of runs gives its runs' shapes), or the
+    paper's table :data:`AXIS_SHAPES` when ``base`` is None."""
+    return AXIS_SHAPES if base is None else field_shapes(base)
 
 
 # Study axes: every array leaf of a scenario by its dotted name; gains also by their short name.
@@ -71,15 +105,19 @@ MATRIX_FIELDS = tuple(f"gains.{g}" for g in MATRIX_GAINS)
 _AXIS_RE = re.compile(r"^([A-Za-z_][\w.]*?)(?:\[(\d+)\])?$")
 
 
-def parse_axis_name(name: str):
+def parse_axis_name(name: str, base=None):
     """The scenario field and entry a study axis sets: ``"K"`` → ``("gains.K", None)``,
     ``"Lambda[1]"`` → ``("gains.Lambda", 1)``, ``"sensor.frame_rate"`` →
-    ``("sensor.frame_rate", None)``, ``"actuator.tau_max[0]"`` → ``("actuator.tau_max", 0)``;
-    raises :class:`StudyError`.
+    ``("sensor.frame_rate", None)``, ``"actuator.tau_max[0]"`` → ``("actuator.tau_max", 0)``,
+    on a planar arm ``"plant.m[2]"`` → ``("plant.m", 2)``; raises :class:`StudyError`.
 
     Matrices (the gains ``Lambda``, ``K``, ``Gamma``, ``L``): the value times the identity, or
     ``X[i]`` one diagonal entry; vectors: every entry, or ``X[i]`` one; scalars take no index.
+    The fields and their sizes are those of the scenario ``base`` (:func:`scenario_shapes`;
+    the paper's without): on a three-link arm ``plant.m``, ``plant.l``, ``plant.lc``,
+    ``plant.I``, ``q0`` have 3 entries, ``K`` 3 and ``Gamma``, ``L`` 9 diagonal entries.
     """
+    shapes = scenario_shapes(base)
     text = str(name).strip()
     m = _AXIS_RE.match(text)
     field = None
@@ -87,28 +125,54 @@ def parse_axis_name(name: str):
         field = m.group(1)
         if field in GAIN_SHAPES:
             field = f"gains.{field}"
-    if field not in AXIS_SHAPES:
+    if field not in shapes:
         what = "field" if field and "." in field else "gain"
+        example = "'plant.m[2]'" if base is not None and is_arm(base.plant) else "'plant.m1'"
         raise StudyError(
             f"unknown {what} name {name!r}: give a gain ({', '.join(GAIN_SHAPES)}, matrices and "
             f"vectors also as e.g. 'K[0]', 'Kk[1]') or an array leaf of the scenario by its "
             f"dotted name (e.g. 'sensor.frame_rate', 'sensor.latency', 'actuator.tau_max[0]', "
-            f"'plant.m1')")
+            f"{example})" + plant_hint(field, base))
     i = m.group(2)
-    size = _axis_size(field)
+    size = _axis_size(field, shapes)
     if i is not None:
         i = int(i)
         if size == 0:
             raise StudyError(f"{field} is a scalar and takes no index, got {name!r}")
         if i >= size:
-            raise StudyError(f"index {i} out of range for {field} (size {size}) in {name!r}")
+            raise StudyError(f"index {i} out of range for {field} (size {size}: indices 0 to "
+                             f"{size - 1}) in {name!r}")
     return field, i
 
 
-def _axis_size(field):
+def plant_hint(field, base) -> str:
+    """``"; plant.m1 is a field of the paper's Plant, ..."``: why a ``plant.*`` name that the
+    other plant kind has is not a field of ``base``'s plant, and which fields it has; ``""``
+    for any other name."""
+    if not field or not field.startswith("plant."):
+        return ""
+    from ..model.arm import PlanarArm, arm_n
+
+    arm = base is not None and is_arm(base.plant)
+    own = [k for k in scenario_shapes(base) if k.startswith("plant.")]
+    other = [f"plant.{f.name}" for f in dataclasses.fields(Plant if arm else PlanarArm)]
+    if field not in other:
+        return ""
+    if arm:
+        n = arm_n(base.plant)
+        return (f"; {field} is a field of the paper's 2-link Plant: this scenario's plant is a "
+                f"{n}-link PlanarArm, whose fields are {', '.join(own)} (plant.l, plant.m, "
+                f"plant.lc, plant.I and the friction have {n} entries: e.g. 'plant.m[{n - 1}]'"
+                f" for link {n}, 'plant.m' for every link)")
+    return (f"; {field} is a field of a planar n-link arm (jaxvs.PlanarArm, docs/model.md "
+            f"§14): this scenario's plant is the paper's Plant, whose fields are "
+            f"{', '.join(own)}")
+
+
+def _axis_size(field, shapes=None):
     """Entries an axis can address one at a time: the diagonal of a matrix gain, the entries
-    of a vector, 0 for a scalar."""
-    shape = AXIS_SHAPES[field]
+    of a vector, 0 for a scalar (one-run ``shapes``, the paper's without)."""
+    shape = (AXIS_SHAPES if shapes is None else shapes)[field]
     if field in MATRIX_FIELDS:
         return shape[0]
     if len(shape) > 1:
@@ -117,12 +181,53 @@ def _axis_size(field):
     return shape[0] if shape else 0
 
 
-def axis_targets(name: str):
-    """The ``(field, entry)`` pairs that axis ``name`` sets (entry ``None`` for a scalar)."""
-    field, i = parse_axis_name(name)
+def axis_targets(name: str, base=None):
+    """The ``(field, entry)`` pairs that axis ``name`` sets (entry ``None`` for a scalar;
+    fields and sizes of the scenario ``base``, the paper's without)."""
+    shapes = scenario_shapes(base)
+    field, i = parse_axis_name(name, base)
     if i is not None:
         return [(field, i)]
-    return [(field, j) for j in range(_axis_size(field))] or [(field, None)]
+    return [(field, j) for j in range(_axis_size(field, shapes))] or [(field, None)]
+
+
+_ENTRY_RE = re.compile(r"^(.*)\[(\d+)\]$")
+
+
+def split_entry(name: str):
+    """``"plant.m[2]"`` → ``("plant.m", 2)``, ``"plant.m"`` → ``("plant.m", None)`` (syntax
+    only; :func:`parse_axis_name` checks the field and the index)."""
+    m = _ENTRY_RE.match(str(name))
+    return (m.group(1), int(m.group(2))) if m else (str(name), None)
+
+
+def get_value(tree, name: str):
+    """The value of ``name`` in ``tree`` (a scenario, batched or not): the dotted field
+    (:func:`get_field`), or with an index ``"field[i]"`` entry ``i`` of a vector leaf
+    (``[..., i]``) or diagonal entry ``i`` of a matrix gain (``[..., i, i]``), leading batch
+    axes kept."""
+    field, i = split_entry(name)
+    v = get_field(tree, field)
+    if i is None:
+        return v
+    return v[..., i, i] if field in MATRIX_FIELDS else v[..., i]
+
+
+def set_value(tree, name: str, value):
+    """A copy of ``tree`` with ``name`` (as :func:`get_value`) replaced by ``value``: a whole
+    field, or one entry of a vector leaf or the diagonal of a matrix gain (NumPy leaves are
+    copied to float64; JAX arrays, also traced ones, by ``.at[...].set``)."""
+    field, i = split_entry(name)
+    if i is None:
+        return set_field(tree, field, value)
+    old = get_field(tree, field)
+    ix = (Ellipsis, i, i) if field in MATRIX_FIELDS else (Ellipsis, i)
+    if isinstance(old, jax.Array):
+        new = old.at[ix].set(value)
+    else:
+        new = np.array(old, np.float64)
+        new[ix] = value
+    return set_field(tree, field, new)
 
 
 def get_field(tree, field: str):
@@ -144,9 +249,10 @@ def set_field(tree, field: str, value):
 
 def set_axis(batch, name, values, keep=None):
     """``batch`` (a scenario with NumPy leaves and a leading run axis ``n``) with axis
-    ``name`` set to ``values`` (n,) (addressing as :func:`parse_axis_name`); where ``keep``
+    ``name`` set to ``values`` (n,) (addressing as :func:`parse_axis_name`, with the fields
+    and sizes of the batch's runs: ``"plant.m[2]"`` on a three-link arm); where ``keep``
     (n,) bool is True the run keeps its value (``values`` there are ignored, may be NaN)."""
-    field, i = parse_axis_name(name)
+    field, i = parse_axis_name(name, batch)
     v = np.asarray(values, np.float64).reshape(-1)
     old = np.asarray(get_field(batch, field), np.float64)
     if old.shape[:1] != v.shape:
@@ -172,11 +278,13 @@ def set_axis(batch, name, values, keep=None):
 
 def set_gain(gains, name, values):
     """``gains`` (NumPy leaves with a leading batch axis ``n``) with ``name`` set to
-    ``values`` (n,); see :func:`parse_gain_name` for the addressing."""
-    g, i = parse_gain_name(name)
+    ``values`` (n,); see :func:`parse_gain_name` for the addressing (sizes those of
+    ``gains``: ``K[2]`` of a three-link arm's 3 × 3 ``K``)."""
+    sizes = {k: (np.shape(getattr(gains, k))[-1] if s else 0) for k, s in GAIN_SHAPES.items()}
+    g, i = _parse_gain(name, sizes)
     v = np.asarray(values, np.float64)
     a = np.array(getattr(gains, g), np.float64)
-    size = diagonal_size(g)
+    size = sizes[g]
     if size == 0:
         a = v.copy()
     elif i is not None:
@@ -239,12 +347,15 @@ def parse_range(text: str):
     return v
 
 
-def parse_axes(specs, mode="product"):
+def parse_axes(specs, mode="product", base=None, *, check_names=True):
     """Grid axes ``{name: values}`` from ``["NAME=RANGE", ...]`` (``--axis``): a gain name
-    (:func:`parse_gain_name`) and a range (:func:`parse_range`) each; raises
+    (:func:`parse_gain_name`) or a dotted field of the scenario (:func:`parse_axis_name`:
+    ``sensor.latency``, ``plant.m[2]`` on a planar arm) and a range (:func:`parse_range`)
+    each, names and sizes those of the scenario ``base`` (the paper's without); raises
     :class:`StudyError` for a spec without ``=``, an axis given twice, and (as
     :func:`jaxvs.studies.grid_points` with ``mode``) axes that set the same entry or hold
-    non-finite values."""
+    non-finite values. ``check_names=False``: the syntax and the ranges alone (the scenario
+    is not built yet; check the names against it later)."""
     from .grid import grid_points
 
     axes = {}
@@ -253,9 +364,14 @@ def parse_axes(specs, mode="product"):
         name = name.strip()
         if not sep:
             raise StudyError(f"must be NAME=RANGE, got {spec!r}")
-        parse_gain_name(name)
+        if check_names:
+            if "." in name:
+                parse_axis_name(name, base)
+            else:
+                parse_gain_name(name, base)
         if name in axes:
             raise StudyError(f"axis {name} given twice")
         axes[name] = parse_range(rng)
-    grid_points(axes, mode)
+    if check_names:
+        grid_points(axes, mode, base=base)
     return axes

@@ -25,7 +25,7 @@ from .monte_carlo import check_base, check_seed, may_draw_noise
 MODES = ("product", "one_at_a_time", "zip")
 
 
-def grid_points(axes: dict, mode="product", *, center=None, unique=False):
+def grid_points(axes: dict, mode="product", *, center=None, unique=False, base=None):
     """Grid points as ``{axis name: (n_points,)}``. ``mode="product"``: the cartesian
     product of all axes (C order, last axis fastest); ``"one_at_a_time"``: each axis swept
     alone (in the order of ``axes``), the others at their base value (NaN in the table), or
@@ -33,8 +33,9 @@ def grid_points(axes: dict, mode="product", *, center=None, unique=False):
     at zero latency, then its latencies at one frame rate); ``"zip"``: the axes are already
     the points (equal lengths; NaN: the base value). With ``unique`` a point that comes again
     is dropped (the first kept). Axis names as in
-    :func:`jaxvs.studies.axes.parse_axis_name`."""
-    points = _grid_points(axes, mode, center)
+    :func:`jaxvs.studies.axes.parse_axis_name`, with the fields and sizes of the scenario
+    ``base`` (the paper's without: ``plant.m[2]`` needs a three-link ``base``)."""
+    points = _grid_points(axes, mode, center, base)
     if not unique:
         return points
     rows = list(zip(*(v.tolist() for v in points.values())))
@@ -42,14 +43,14 @@ def grid_points(axes: dict, mode="product", *, center=None, unique=False):
     return {k: v[keep] for k, v in points.items()}
 
 
-def _grid_points(axes, mode, center):
+def _grid_points(axes, mode, center, base):
     if not axes:
         raise StudyError("a grid needs at least one axis")
     if mode not in MODES:
         raise StudyError(f"mode must be one of {MODES}, got {mode!r}")
     owner = {}
     for name, vals in axes.items():
-        for t in axis_targets(name):
+        for t in axis_targets(name, base):
             if t in owner:
                 raise StudyError(f"grid axes {owner[t]!r} and {name!r} set the same entry")
             owner[t] = name
@@ -100,7 +101,7 @@ class GainGrid:
         check_seed(self.seed)
         if not is_integer(self.mc_runs):
             raise StudyError(f"mc_runs must be an integer >= 0, got {self.mc_runs!r}")
-        self.points = grid_points(self.axes, self.mode)
+        self.points = grid_points(self.axes, self.mode, base=self.base)
         self.n_points = next(iter(self.points.values())).size
         if self.mc_runs < 0 or (self.mc_runs > 0) != (self.model is not None):
             raise StudyError("give both an uncertainty model and mc_runs >= 1, or neither")
@@ -108,9 +109,12 @@ class GainGrid:
             self.model = UncertaintyModel(self.model)
         if self.model is not None:
             self.model.check_shapes(self.base)
+            sampled = self.model.targets(self.base)
             for name in self.axes:
-                field = axis_targets(name)[0][0]
-                if field in self.model.dists:
+                hit = [t for t in axis_targets(name, self.base) if t in sampled]
+                if hit:
+                    key = sampled[hit[0]]
+                    field = hit[0][0] + ("" if key == hit[0][0] else f"[{hit[0][1]}]")
                     raise StudyError(f"grid axis {name!r} sets {field}, which the uncertainty "
                                      f"model samples: drop one of them")
         validate(self.base)
@@ -179,7 +183,7 @@ class GainGrid:
         return {"study": "gain_grid", "seed": int(self.seed), "mode": self.mode,
                 "axes": {k: np.asarray(v, np.float64).tolist() for k, v in self.axes.items()},
                 "mc_runs": int(self.mc_runs), "base": scenario_to_dict(self.base),
-                "uncertainty": None if self.model is None else self.model.describe()}
+                "uncertainty": None if self.model is None else self.model.describe(self.base)}
 
 
 def gain_grid(base: Scenario, axes: dict, *, mode="product", model=None, mc_runs=0, seed=0,
@@ -195,7 +199,8 @@ def gain_grid(base: Scenario, axes: dict, *, mode="product", model=None, mc_runs
     Args:
       base: the nominal scenario (unbatched); fields not on an axis keep its values.
       axes: ``{name: values}``: gains (``"K"``, ``"Lambda[1]"``, ``"b0"``) or dotted scenario
-        fields (``"sensor.frame_rate"``, ``"sensor.latency"``, ``"actuator.tau_max[0]"``);
+        fields (``"sensor.frame_rate"``, ``"sensor.latency"``, ``"actuator.tau_max[0]"``;
+        on a planar arm ``"plant.m[2]"``, ``"K[2]"``), with the fields and sizes of ``base``;
         see :func:`jaxvs.studies.axes.parse_axis_name`.
       mode: ``"product"`` (every combination), ``"one_at_a_time"`` (each axis alone) or
         ``"zip"`` (the axes, of equal length, are the points).

@@ -1,5 +1,6 @@
 """Monte Carlo robustness studies: a base scenario, an uncertainty model and a seed; the
-default uncertainty of the paper scenario; batches of Monte Carlo plants for tuning."""
+default uncertainty of the paper scenario (and its planar-arm form, docs/model.md §14);
+batches of Monte Carlo plants for tuning."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import numpy as np
 
 from .._checks import SEED_MAX, is_finite_number, is_integer
 from ..model.dynamics import Plant, theta_from_plant
+from ..sim.scenario import is_arm
 from ..errors import ScenarioError, StudyError
 from ..sim.scenario import Scenario, check_unbatched, scenario_to_dict, validate
 from .uncertainty import Fixed, LogNormal, Normal, UncertaintyModel, Uniform
@@ -46,7 +48,8 @@ class MonteCarlo:
 
     def config(self):
         return {"study": "monte_carlo", "seed": int(self.seed),
-                "base": scenario_to_dict(self.base), "uncertainty": self.model.describe()}
+                "base": scenario_to_dict(self.base),
+                "uncertainty": self.model.describe(self.base)}
 
 
 def check_seed(seed, what="seed"):
@@ -89,7 +92,9 @@ def monte_carlo(base: Scenario, model, n_runs, *, seed=0, chunk=256, out_dir=Non
 
     Args:
       base: the nominal scenario (unbatched).
-      model: an :class:`~jaxvs.studies.uncertainty.UncertaintyModel` or its ``{field: distribution}``.
+      model: an :class:`~jaxvs.studies.uncertainty.UncertaintyModel` or its
+        ``{field: distribution}`` (fields and shapes of ``base``: ``"plant.m[2]"`` on a
+        three-link arm).
       n_runs: number of runs.
       seed: run ``i`` is sampled from ``fold_in(PRNGKey(seed), i)``; pixel noise, when the
         base has some, is keyed by run from ``seed + 1``.
@@ -112,7 +117,22 @@ def monte_carlo(base: Scenario, model, n_runs, *, seed=0, chunk=256, out_dir=Non
     return mc, res
 
 
-def default_model(spread: float = 1.0, start_margin: float = START_MARGIN) -> UncertaintyModel:
+PAPER_PLANT_FIELDS = ("m1", "m2", "lc1", "lc2", "I1", "I2")  # the paper's Plant, scalars
+ARM_PLANT_FIELDS = ("m", "lc", "I")  # a planar arm's, (n,) each: every entry on its own
+
+
+def plant_fields(base=None):
+    """The dotted plant fields the default models sample (``±20 %`` each): the paper's
+    ``plant.m1, plant.m2, plant.lc1, plant.lc2, plant.I1, plant.I2``, or for a planar arm
+    (``base`` a scenario of a :class:`~jaxvs.PlanarArm`, docs/model.md §14) ``plant.m``,
+    ``plant.lc``, ``plant.I``, every link's entry drawn independently. The link lengths are
+    known to the controller (its kinematics) and are not sampled, as on the paper's arm."""
+    names = ARM_PLANT_FIELDS if base is not None and is_arm(base.plant) else PAPER_PLANT_FIELDS
+    return tuple(f"plant.{k}" for k in names)
+
+
+def default_model(spread: float = 1.0, start_margin: float = START_MARGIN,
+                  base=None) -> UncertaintyModel:
     """The default uncertainty of the paper scenario (spreads times ``spread``).
 
     True plant: each of m1, m2, lc1, lc2, I1, I2 uniform ±20 %, a tip payload uniform in
@@ -127,11 +147,23 @@ def default_model(spread: float = 1.0, start_margin: float = START_MARGIN) -> Un
     The obstacle and path draws are not conditioned: the few runs whose path, moved out of
     the r-zone, leaves the arm's reach are told apart when they fail (``unreachable``,
     :mod:`jaxvs.studies.failures`). ``start_margin`` (m) replaces the 5 mm.
+
+    ``base``: the scenario the model is for (None: the paper's). For a planar n-link arm
+    (:class:`~jaxvs.PlanarArm`, docs/model.md §14) the same model in the arm's fields:
+    :func:`arm_default_model`.
     """
+    if base is not None and is_arm(base.plant):
+        return arm_default_model(base, spread, start_margin)
     s = float(spread)
     theta = np.asarray(theta_from_plant(Plant()), np.float64)
-    d = {f"plant.{k}": Uniform(20 * s) for k in ("m1", "m2", "lc1", "lc2", "I1", "I2")}
-    d.update({
+    d = {f"plant.{k}": Uniform(20 * s) for k in PAPER_PLANT_FIELDS}
+    d.update(_common_dists(s, theta))
+    return UncertaintyModel(d, start_margin=start_margin)
+
+
+def _common_dists(s, theta):
+    """Everything of the default model but the plant's link parameters."""
+    return {
         "plant.payload": Uniform(low=0.0, high=1.0 * s),
         "theta_hat0": Uniform(low=(1 - 0.4 * s) * theta, high=(1 + 0.4 * s) * theta),
         "q0": Normal(np.radians(3.0) * s),
@@ -141,23 +173,46 @@ def default_model(spread: float = 1.0, start_margin: float = START_MARGIN) -> Un
         "obstacle.center": Normal(0.01 * s),
         "camera.depth": Uniform(10 * s),
         "camera.scale": LogNormal(0.05 * s),
-    })
+    }
+
+
+def arm_default_model(base, spread: float = 1.0,
+                      start_margin: float = START_MARGIN) -> UncertaintyModel:
+    """The default uncertainty of a planar n-link arm's scenario ``base`` (docs/model.md
+    §14; spreads times ``spread``), :func:`default_model`'s in the arm's fields.
+
+    True plant: every link's mass, centre of mass and inertia (plant.m, plant.lc, plant.I,
+    each of the n entries on its own) uniform ±20 %, a tip payload uniform in [0, 1] kg; the
+    controller's theta_hat(0) uniform in [0.6, 1.4] theta of the base's arm (3n entries);
+    each of the n initial joints normal, 3 deg, conditioned on the start as for the paper's
+    arm (r + 5 mm); object path centre normal 1 cm, radius ±10 %, speed ±20 %; obstacle
+    centre normal 1 cm; true camera depth ±10 % and scale log-normal 5 %."""
+    s = float(spread)
+    theta = np.asarray(theta_from_plant(base.plant), np.float64)
+    d = {k: Uniform(20 * s) for k in plant_fields(base)}
+    d.update(_common_dists(s, theta))
     return UncertaintyModel(d, start_margin=start_margin)
 
 
-def default_model_text() -> str:
+def default_model_text(base=None, *, arm=False) -> str:
     """The default uncertainty model (:func:`default_model`) in one paragraph, as the help
-    texts and the summaries state it."""
-    return " ".join(default_model.__doc__.split("\n\n")[1].split())
+    texts and the summaries state it; for a planar arm's ``base`` (or ``arm=True``, no
+    scenario built), :func:`arm_default_model`'s."""
+    arm = arm or (base is not None and is_arm(base.plant))
+    fn = arm_default_model if arm else default_model
+    text = fn.__doc__.split("\n\n")[1]
+    return " ".join(text.split())
 
 
-def plant_model(spread=1) -> UncertaintyModel:
+def plant_model(spread=1, base=None) -> UncertaintyModel:
     """The true plant alone (docs/model.md §1): ``m1, m2, lc1, lc2, I1, I2`` each uniform
     ±``20 * spread`` % of the nominal value and a tip payload uniform in
     ``[0, 1 * spread]`` kg; everything else nominal, so the controller keeps its prior
     ``theta_hat0`` (docs/model.md §7). Run ``j`` is the same plant in every study with the
-    same seed (common random numbers across controllers, camera timings, gains)."""
-    d = {f"plant.{k}": Uniform(20 * spread) for k in ("m1", "m2", "lc1", "lc2", "I1", "I2")}
+    same seed (common random numbers across controllers, camera timings, gains). For a
+    planar arm's ``base`` the arm's ``plant.m``, ``plant.lc``, ``plant.I`` (every entry,
+    :func:`plant_fields`)."""
+    d = {k: Uniform(20 * spread) for k in plant_fields(base)}
     d["plant.payload"] = Uniform(low=0.0, high=1.0 * spread)
     return UncertaintyModel(d)
 
@@ -183,7 +238,8 @@ def replay(study, runs, *, save_every=20, noise_seed=None):
 
 def plant_batch(base: Scenario, seed: int, n: int, percent: float = 20.0) -> Scenario:
     """``n`` Monte Carlo plants around ``base``: ``m1, m2, lc1, lc2, I1, I2`` each scaled by
-    ``1 + percent/100 · U[-1, 1]``, run ``i`` from ``fold_in(PRNGKey(seed), i)`` (via
+    ``1 + percent/100 · U[-1, 1]`` (a planar arm: every entry of ``plant.m``, ``plant.lc``,
+    ``plant.I``, :func:`plant_fields`), run ``i`` from ``fold_in(PRNGKey(seed), i)`` (via
     :class:`~jaxvs.studies.uncertainty.UncertaintyModel`); ``theta_hat0`` stays the controller's
     nominal prior (docs/model.md §7)."""
     check_base(base)
@@ -193,6 +249,5 @@ def plant_batch(base: Scenario, seed: int, n: int, percent: float = 20.0) -> Sce
     if not is_finite_number(percent) or not 0 <= percent < 100:
         raise StudyError(f"percent must be a number in [0, 100) (the masses and lengths stay "
                          f"positive), got {percent!r}")
-    model = UncertaintyModel({f"plant.{k}": Uniform(float(percent))
-                              for k in ("m1", "m2", "lc1", "lc2", "I1", "I2")})
+    model = UncertaintyModel({k: Uniform(float(percent)) for k in plant_fields(base)})
     return model.sample(base, seed, np.arange(int(n)))

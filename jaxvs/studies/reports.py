@@ -181,16 +181,17 @@ def _fmt(x):
 
 def runs_table(result, batch_fields=None, build=None, failures=None) -> dict:
     """Columns of a per-run table: run index, the values of the scenario fields in
-    ``batch_fields`` (dotted names; components as ``name[i]``; needs ``build``), metrics,
+    ``batch_fields`` (dotted names, or one entry as ``plant.m[2]``; components as
+    ``name[i]``; needs ``build``), metrics,
     status text and, given ``failures``, the start clearance (m) and the failure class."""
     m = result.metrics
     cols = {"run": np.arange(result.n_runs)}
     if batch_fields:
-        from .uncertainty import get_field
+        from .axes import get_value
 
         batch = build(np.arange(result.n_runs))
         for name in batch_fields:
-            v = np.asarray(get_field(batch, name)).reshape(result.n_runs, -1)
+            v = np.asarray(get_value(batch, name)).reshape(result.n_runs, -1)
             for i in range(v.shape[1]):
                 cols[name if v.shape[1] == 1 else f"{name}[{i}]"] = v[:, i]
     cols.update({k: m[k] for k in METRIC_NAMES})

@@ -15,7 +15,20 @@ Every distribution is stated relative to the *nominal* value of its field in the
 scenario (except the absolute forms ``Uniform(low=, high=)``, ``Normal(std, mean=)`` and
 ``Fixed``). Vector fields (``q0`` (2,), ``path.center`` (2,), ``obstacle.center`` (2,),
 ``theta_hat0`` (7,)) get independent draws per component; parameters broadcast to the field
-shape. ``camera.*`` is the *true* camera; the controller's ``camera_model`` stays nominal, so
+shape.
+
+The shapes are those of the base scenario (:func:`jaxvs.sim.scenario.field_shapes`), so the
+same model form serves the paper's :class:`~jaxvs.Plant` and a planar n-link arm
+(:class:`~jaxvs.PlanarArm`, docs/model.md §14), whose plant fields are ``plant.l``,
+``plant.m``, ``plant.lc``, ``plant.I`` (n,) and whose ``q0`` (n,), ``theta_hat0`` (3n,),
+``gains.K`` (n, n) follow n. A name may address one entry of a vector field, ``"plant.m[2]"``
+(the mass of link 3 alone: a scalar distribution; the other entries keep the base's values),
+or one diagonal entry of a matrix gain, ``"gains.K[1]"``; ``"plant.m"`` samples every entry,
+independently. A field and one of its entries, a field the base's plant does not have
+(``"plant.m1"`` on an arm) or an index out of range is refused, naming the field and its
+valid range (:meth:`UncertaintyModel.check_shapes`, before anything is sampled).
+
+``camera.*`` is the *true* camera; the controller's ``camera_model`` stays nominal, so
 sampling it is a calibration error (docs/model.md §3). Sampling ``plant.*`` changes the true plant
 only; ``theta_hat0`` is the controller's prior and is sampled on its own (docs/model.md §7).
 
@@ -66,15 +79,19 @@ from .._checks import is_finite_number, is_integer
 from .._io import _jsonable
 from ..sim.batch import broadcast, validate_batch  # noqa: F401 (validate_batch re-exported)
 from ..errors import UncertaintyError
-from ..sim.scenario import FIELD_SHAPES, Scenario, _field_values
+from ..sim.scenario import Scenario, _field_values
+from ..model.arm import PlanarArm
 from ..model.workspace import start_clearance
-from .axes import get_field, set_field  # noqa: F401 (the dotted field names, re-exported)
+from .axes import (MATRIX_FIELDS, get_field, get_value, plant_hint,  # noqa: F401 (re-exported)
+                   scenario_shapes, set_field, set_value, split_entry)
 
 # The documented quantities; any other array leaf of Scenario may be sampled as well.
 COMMON_FIELDS = ("plant.m1", "plant.m2", "plant.lc1", "plant.lc2", "plant.I1", "plant.I2",
                  "plant.payload", "theta_hat0", "q0", "path.center", "path.radius",
                  "path.omega", "obstacle.center", "camera.depth", "camera.scale")
 
+
+ARM_FIELDS = ("plant.l", "plant.m", "plant.lc", "plant.I")  # (n,) each on a planar arm
 
 DESIGNS = ("random", "lhs", "sobol")
 
@@ -190,6 +207,11 @@ def field_names(sc: Scenario):
     return [name for name, _ in _field_values(sc)]
 
 
+# Field names a model may sample: those of the paper's scenario and of a planar arm's.
+KNOWN_FIELDS = frozenset(field_names(Scenario())) | frozenset(
+    field_names(Scenario(plant=PlanarArm())))
+
+
 def _seed_key(key):
     """A typed-or-raw PRNG key from a key or an integer seed."""
     if isinstance(key, (int, np.integer)):
@@ -221,15 +243,24 @@ class UncertaintyModel:
             raise UncertaintyError(f"dists must be a mapping {{dotted field name: "
                                    f"distribution}}, e.g. {{'plant.m1': Uniform(20)}}, got "
                                    f"{type(self.dists).__name__} {self.dists!r:.80}")
-        known = set(field_names(Scenario()))
+        fields = {}
         for name, d in self.dists.items():
             if not isinstance(name, str):
                 raise UncertaintyError(f"the uncertainty model's field names must be dotted "
                                        f"names (str) such as 'plant.m1', got {name!r}")
-            if name not in known:
+            field, entry = split_entry(name)
+            if field not in KNOWN_FIELDS:
                 raise UncertaintyError(
                     f"unknown scenario field {name!r} in the uncertainty model; valid names "
-                    f"include {', '.join(COMMON_FIELDS)} (any array leaf of Scenario)")
+                    f"include {', '.join(COMMON_FIELDS)} (any array leaf of Scenario); on a "
+                    f"planar arm (jaxvs.PlanarArm) {', '.join(ARM_FIELDS)}, and one entry of a "
+                    f"vector field as e.g. 'plant.m[2]'")
+            fields.setdefault(field, []).append(name)
+            if len(fields[field]) > 1 and any(k == field for k in fields[field]):
+                raise UncertaintyError(
+                    f"the uncertainty model samples {field} and its entry "
+                    f"{[k for k in fields[field] if k != field][0]!r}: give the whole field "
+                    f"or its entries")
             if not isinstance(d, DISTRIBUTIONS):
                 raise UncertaintyError(f"{name}: expected one of Uniform, Normal, LogNormal, "
                                        f"Fixed, got {d!r}")
@@ -253,19 +284,50 @@ class UncertaintyModel:
             raise UncertaintyError(f"design={self.design!r} needs n_design, the number of runs "
                                    f"of the study (an integer in [1, 2**31)), got {nd!r}")
 
-    def dimensions(self):
+    def shape(self, name, base=None):
+        """The one-run shape of what ``name`` samples in the scenario ``base`` (``()`` for an
+        entry ``"plant.m[2]"``); without ``base`` the paper's table, for its fields only."""
+        field, entry = split_entry(name)
+        if entry is not None:
+            return ()
+        shapes = scenario_shapes(base)
+        if field not in shapes:
+            raise UncertaintyError(f"{name}: not a field of the paper's scenario; its shape "
+                                   f"is that of the base scenario: give base (e.g. "
+                                   f"dimensions(base))")
+        return tuple(shapes[field])
+
+    def dimensions(self, base=None):
         """``[(name, component index)]``, one entry per dimension of a design: every scalar
         component of every sampled (non-``Fixed``) field, fields sorted by name, components
-        in C order (``index`` is a tuple, ``()`` for a scalar field)."""
+        in C order (``index`` is a tuple, ``()`` for a scalar field or one entry such as
+        ``"plant.m[2]"``). Shapes of the scenario ``base`` (the paper's without)."""
         out = []
         for name in sorted(k for k, d in self.dists.items() if not isinstance(d, Fixed)):
-            out.extend((name, ix) for ix in np.ndindex(*FIELD_SHAPES[name]))
+            out.extend((name, ix) for ix in np.ndindex(*self.shape(name, base)))
         return out
 
-    def dimension_labels(self):
-        """Names of the dimensions: ``"plant.m1"``, ``"q0[0]"``, ``"gains.K[0,1]"``."""
+    def dimension_labels(self, base=None):
+        """Names of the dimensions: ``"plant.m1"``, ``"q0[0]"``, ``"gains.K[0,1]"``; on a
+        planar arm ``"plant.m[2]"`` (the field's entry, or the entry sampled alone)."""
         return [name + (f"[{','.join(map(str, ix))}]" if ix else "")
-                for name, ix in self.dimensions()]
+                for name, ix in self.dimensions(base)]
+
+    def targets(self, base=None) -> dict:
+        """``{(field, entry): name}``: the entries each sampled name sets (as
+        :func:`jaxvs.studies.axes.axis_targets` counts them: a vector's entries, a matrix
+        gain's diagonal, ``(field, None)`` for a scalar), fields and sizes of ``base``."""
+        shapes = scenario_shapes(base)
+        out = {}
+        for name in self.dists:
+            field, entry = split_entry(name)
+            if entry is not None:
+                out[(field, entry)] = name
+                continue
+            shape = shapes.get(field, ())
+            out.update({(field, j): name for j in range(shape[0])} if shape
+                       else {(field, None): name})
+        return out
 
     def from_unit(self, base: Scenario, u, key=None) -> Scenario:
         """Scenarios from points ``u`` (n, D) of the unit hypercube (columns in the order of
@@ -280,7 +342,7 @@ class UncertaintyModel:
         same ``q0`` uniforms and the same other values give the same run."""
         self.check_shapes(base)
         u = np.asarray(u, np.float64)
-        dims = self.dimensions()
+        dims = self.dimensions(base)
         if u.ndim != 2 or u.shape[1] != len(dims):
             raise UncertaintyError(f"unit-hypercube points must have shape (n, {len(dims)}) "
                                    f"(one column per dimension), got {u.shape}")
@@ -290,15 +352,15 @@ class UncertaintyModel:
         batch = broadcast(base, n)
         col = 0
         for k in sorted(self.dists):
-            d, shape = self.dists[k], np.shape(get_field(base, k))
+            d, shape = self.dists[k], np.shape(get_value(base, k))
             if isinstance(d, Fixed):
                 v = np.broadcast_to(np.asarray(d.value, np.float64), (n, *shape)).copy()
             else:
                 size = int(np.prod(shape, dtype=np.int64))
                 std = _unit_to_standard(u[:, col:col + size].reshape(n, *shape), d.standard)
                 col += size
-                v = d.transform(std, np.asarray(get_field(base, k), np.float64))
-            batch = set_field(batch, k, v)
+                v = d.transform(std, np.asarray(get_value(base, k), np.float64))
+            batch = set_value(batch, k, v)
         if key is not None and self.start_margin is not None:
             cols = [j for j, (name, _) in enumerate(dims) if name == "q0"]
             ids = np.array([zlib.crc32(np.ascontiguousarray(r).tobytes()) & 0x7FFFFFFF
@@ -306,20 +368,46 @@ class UncertaintyModel:
             batch = self._start_outside_zone(batch, base, _seed_key(key), ids)
         return batch
 
-    def design_points(self, key, indices=None):
+    def design_points(self, key, indices=None, base=None):
         """Rows ``indices`` (default: all) of the design (``(n_design, D)`` points of the
         unit hypercube) generated from ``key`` (a PRNG key or an integer seed); ``"lhs"`` or
-        ``"sobol"`` only."""
+        ``"sobol"`` only; ``D`` counts the dimensions in the shapes of ``base`` (the paper's
+        without)."""
         if self.design == "random":
             raise UncertaintyError("design='random' has no design matrix (keyed draws)")
-        pts = _design(self.design, int(self.n_design), len(self.dimensions()),
+        pts = _design(self.design, int(self.n_design), len(self.dimensions(base)),
                       _key_entropy(_seed_key(key)))
         return pts if indices is None else pts[np.asarray(indices, np.int64)]
 
     def check_shapes(self, base: Scenario):
-        """Raise if a distribution's parameters do not broadcast to their field's shape."""
+        """Raise if a name is not a field of ``base`` (a plant field of the other plant
+        kind: ``"plant.m1"`` on a planar arm, ``"plant.m"`` on the paper's plant), indexes a
+        scalar or a field out of range (``"plant.m[3]"`` on three links), or if a
+        distribution's parameters do not broadcast to the shape of what it samples."""
+        from .axes import _axis_size
+
+        shapes = scenario_shapes(base)
+        for name in self.dists:
+            field, entry = split_entry(name)
+            if field not in shapes:
+                raise UncertaintyError(
+                    f"{name}: not a field of this scenario (the uncertainty model samples "
+                    f"{name!r})" + (plant_hint(field, base) or
+                                    "; a pattern's fields need a scenario with a pattern"))
+            if entry is None:
+                continue
+            if len(shapes[field]) > 1 and field not in MATRIX_FIELDS:
+                raise UncertaintyError(f"{name}: {field} has shape {shapes[field]}; an index "
+                                       f"addresses an entry of a vector or the diagonal of a "
+                                       f"matrix gain")
+            size = _axis_size(field, shapes)
+            if size == 0:
+                raise UncertaintyError(f"{name}: {field} is a scalar and takes no index")
+            if entry >= size:
+                raise UncertaintyError(f"{name}: index {entry} out of range for {field} (size "
+                                       f"{size}: indices 0 to {size - 1})")
         for name, d in self.dists.items():
-            shape = np.shape(get_field(base, name))
+            shape = np.shape(get_value(base, name))
             for f in dataclasses.fields(d):
                 p = getattr(d, f.name)
                 if p is None:
@@ -350,12 +438,12 @@ class UncertaintyModel:
             return batch
         key = _seed_key(key)
         if self.design != "random":
-            batch = self.from_unit(base, self.design_points(key, indices))
+            batch = self.from_unit(base, self.design_points(key, indices, base))
             if self.start_margin is not None:
                 batch = self._start_outside_zone(batch, base, key, indices)
             return batch
         names = sorted(k for k, d in self.dists.items() if not isinstance(d, Fixed))
-        shapes = {k: np.shape(get_field(base, k)) for k in self.dists}
+        shapes = {k: np.shape(get_value(base, k)) for k in self.dists}
         std = (_sampler(tuple((k, self.dists[k].standard, shapes[k]) for k in names))(
             key, indices.astype(np.uint32)) if names else {})
         for k, d in self.dists.items():
@@ -363,8 +451,8 @@ class UncertaintyModel:
                 v = np.broadcast_to(np.asarray(d.value, np.float64), (n, *shapes[k])).copy()
             else:
                 v = d.transform(np.asarray(std[k], np.float64),
-                                np.asarray(get_field(base, k), np.float64))
-            batch = set_field(batch, k, v)
+                                np.asarray(get_value(base, k), np.float64))
+            batch = set_value(batch, k, v)
         if self.start_margin is not None:
             batch = self._start_outside_zone(batch, base, key, indices)
         return batch
@@ -398,8 +486,9 @@ class UncertaintyModel:
             first += _ATTEMPT_BLOCK
         return batch.replace(q0=q0)
 
-    def describe(self):
-        """A JSON-able description (for configs and resume checks)."""
+    def describe(self, base=None):
+        """A JSON-able description (for configs and resume checks); a design's dimensions in
+        the shapes of ``base`` (the paper's without)."""
         out = {k: {"dist": type(d).__name__, **{f.name: _jsonable(getattr(d, f.name))
                                                 for f in dataclasses.fields(d)}}
                for k, d in sorted(self.dists.items())}
@@ -408,7 +497,7 @@ class UncertaintyModel:
                                          "max_attempts": MAX_START_ATTEMPTS}
         if self.design != "random":
             out["design"] = {"kind": self.design, "n_design": int(self.n_design),
-                             "dimensions": self.dimension_labels(),
+                             "dimensions": self.dimension_labels(base),
                              "generator": ("scipy.stats.qmc.LatinHypercube" if self.design ==
                                            "lhs" else "scipy.stats.qmc.Sobol(scramble=True)")}
         return out
