@@ -35,27 +35,28 @@ def loss_figure(history, grid=None):
 
 
 def before_after_figure(runs):
-    """Image-error norm and the two joint torques against time of the nominal runs
-    ``runs`` (``{label: Rollout}``, unbatched); torque limits robust to brief peaks (the
-    0.5 and 99.5 percentiles, padded)."""
-    fig = figure(figsize=(7.0, 7.0), layout="constrained")
-    axes = fig.subplots(3, 1, sharex=True)
-    taus = ([], [])
+    """Image-error norm and the joint torques (two on the paper's arm, n on a planar n-link
+    arm) against time of the nominal runs ``runs`` (``{label: Rollout}``, unbatched); torque
+    limits robust to brief peaks (the 0.5 and 99.5 percentiles, padded)."""
+    n = int(np.shape(next(iter(runs.values())).tau)[-1])
+    fig = figure(figsize=(7.0, 7.0 if n <= 2 else 7.0 + 1.8 * (n - 2)), layout="constrained")
+    axes = fig.subplots(1 + n, 1, sharex=True)
+    taus = tuple([] for _ in range(n))
     for (label, r), color in zip(runs.items(), ("C0", "C3", "C2")):
         t = np.asarray(r.t)
         axes[0].semilogy(t, np.linalg.norm(np.asarray(r.xi_err), axis=-1) + 1e-3, color=color,
                          label=label)
         tau = np.asarray(r.tau)
-        for j in range(2):
+        for j in range(n):
             peak = np.nanmax(np.abs(tau[:, j]))
             axes[1 + j].plot(t, tau[:, j], color=color, label=f"{label} (max |tau| {peak:.0f})")
             taus[j].append(tau[:, j])
     axes[0].set_ylabel("|image error| (px)")
-    axes[1].set_ylabel("tau1 (N m)")
-    axes[2].set_ylabel("tau2 (N m)")
-    axes[2].set_xlabel("t (s)")
+    for j in range(n):
+        axes[1 + j].set_ylabel(f"tau{j + 1} (N m)")
+    axes[n].set_xlabel("t (s)")
     axes[0].set_title("Nominal scenario before and after tuning")
-    for j in range(2):  # robust limits: brief peaks at the r-zone entry/exit are clipped
+    for j in range(n):  # robust limits: brief peaks at the r-zone entry/exit are clipped
         a = np.concatenate(taus[j])
         lo, hi = np.nanpercentile(a, [0.5, 99.5])
         pad = 0.5 * (hi - lo)

@@ -4,9 +4,12 @@ a smooth map from an unconstrained parameter.
 Tunable gains (:data:`TUNABLE`, read off :data:`jaxvs.studies.axes.GAIN_SHAPES`): the diagonals of
 the matrices ``Lambda``, ``K`` (2), ``Gamma``, ``L`` (7), the impedance diagonals ``Mm``,
 ``Bb``, ``Kk`` (2) and the velocity-filter scalars ``b0``, ``b1`` (size 1); off-diagonal
-entries stay as in the scenario. Each is switched on by naming it, kept positive by a ``log``
-(default) or ``softplus`` map with optional positive bounds, and may be ``shared`` (one scalar
-for the whole diagonal). See :class:`GainSpec`.
+entries stay as in the scenario. The sizes are those of the scenario the parametrisation is
+built from (:func:`parametrize`; :attr:`GainParametrization.sizes`): on a planar n-link arm
+(docs/model.md §14) ``K`` has n diagonal entries and ``Gamma``, ``L`` 3n (3 and 9 for the
+three-link preset); :data:`TUNABLE` holds the paper's. Each is switched on by naming it,
+kept positive by a ``log`` (default) or ``softplus`` map with optional positive bounds, and
+may be ``shared`` (one scalar for the whole diagonal). See :class:`GainSpec`.
 
 The velocity filter ``z'' = b0 (s - z) - b1 z'`` must stay inside the fixed-step
 integrator's stability region (docs/model.md §8.3). Built from a scenario with the RK4
@@ -154,10 +157,17 @@ def _unsquash(w, a, b):
 class GainParametrization:
     """Maps unconstrained parameters ``{name: u (k,)}`` (``k`` = 1 if shared, else the
     diagonal size) to :class:`~jaxvs.Gains` and back. ``init`` holds the parameters of the
-    starting gains (those of the scenario(s) the parametrisation was built from)."""
+    starting gains (those of the scenario(s) the parametrisation was built from); ``sizes``
+    ``((name, diagonal size), ...)`` the tuned gains' sizes in that scenario (a three-link
+    arm's ``K`` has 3; empty: the paper's, :data:`TUNABLE`)."""
 
     specs: tuple
     init: dict = dataclasses.field(compare=False)  # hash/eq by specs: a static jit argument
+    sizes: tuple = ()  # part of hash/eq: the same specs on another arm are another program
+
+    def size_of(self, name) -> int:
+        """Diagonal entries of the tuned gain ``name`` (1 for ``b0``, ``b1``)."""
+        return dict(self.sizes).get(name, TUNABLE[name][1])
 
     @property
     def names(self):
@@ -173,7 +183,7 @@ class GainParametrization:
         out = {}
         for s in self.specs:
             v = s.forward(params[s.name])
-            out[s.name] = jnp.broadcast_to(v, (TUNABLE[s.name][1],))
+            out[s.name] = jnp.broadcast_to(v, (self.size_of(s.name),))
         return out
 
     def apply(self, params, gains: Gains) -> Gains:
@@ -197,7 +207,7 @@ class GainParametrization:
         out = {}
         for s in self.specs:
             v = np.asarray(values[s.name], np.float64)
-            v = v.reshape(-1)[:1] if s.shared else np.broadcast_to(v, (TUNABLE[s.name][1],))
+            v = v.reshape(-1)[:1] if s.shared else np.broadcast_to(v, (self.size_of(s.name),))
             out[s.name] = jnp.asarray(s.inverse(v), dtype)
         return out
 
@@ -214,7 +224,8 @@ def parametrize(tune, base: Gains | Scenario | None = None, *, transform: str = 
     ``tune``: ``"Lambda,K"``, ``"b0,b1,Lambda,K,Mm,Bb,Kk"``, a sequence of names and/or
     :class:`GainSpec`, or a mapping ``{name: GainSpec kwargs}``. ``base``: the starting gains
     (a :class:`~jaxvs.Gains`, or a scenario, possibly batched, whose first run's gains are
-    used; default the paper's). ``transform``, ``bounds`` (``{name: (lower, upper)}``,
+    used; default the paper's); the tuned diagonals have its sizes (``K`` 3 entries on a
+    three-link arm, docs/model.md §14). ``transform``, ``bounds`` (``{name: (lower, upper)}``,
     either may be None) and ``shared`` apply to the names given as strings. ``b0``/``b1``
     given as strings get :func:`filter_bounds` on each side their ``bounds`` leave open,
     for the scenario's step
@@ -259,13 +270,14 @@ def parametrize(tune, base: Gains | Scenario | None = None, *, transform: str = 
         base = base.gains
         if np.ndim(base.Mm) == 2:  # batched scenario: start from the first run's gains
             base = take(base, 0)
-    init = {}
+    init, sizes = {}, []
     for s in specs:
         d = np.atleast_1d(diagonal(base, s.name))
+        sizes.append((s.name, int(d.size)))
         if s.shared:
             if not np.allclose(d, d[0], rtol=1e-12, atol=0):
                 raise TuningError(f"{s.name}: shared=True needs a uniform diagonal, got "
                                   f"{d.tolist()}")
             d = d[:1]
         init[s.name] = jnp.asarray(s.inverse(d), dtype)
-    return GainParametrization(tuple(specs), init)
+    return GainParametrization(tuple(specs), init, tuple(sizes))
