@@ -3,7 +3,8 @@ name to the function of :mod:`jaxvs` that builds it (``--scenario NAME`` of ever
 ``sweeps/``: ``getattr(jaxvs, SCENARIOS[NAME])(**changes)``), so a preset added to
 :mod:`jaxvs` later is one line of the table. The presets are docs/model.md's: ``paper``
 (§2–§8, the paper's Section 6 run), ``realistic`` (§11), ``contour`` and ``wall`` (§5),
-``pattern`` (§10). Also: a task of the continuous loop on the realistic preset's hardware
+``pattern`` (§10), ``three_link`` (§14, a planar three-link arm; :data:`ARM_SCENARIOS`).
+Also: a task of the continuous loop on the realistic preset's hardware
 (:func:`with_hardware`) and the digital controller's update form (:func:`control_update`,
 §11, :data:`CONTROL_UPDATES`)."""
 
@@ -18,7 +19,14 @@ SCENARIOS = {
     "contour": "contour_scenario",      # §5: contour tracking around a circular obstacle
     "wall": "wall_scenario",            # §5: contour tracking along a straight wall
     "pattern": "pattern_scenario",      # §10: four feature points, least-squares law
+    "three_link": "three_link_scenario",  # §14: a planar three-link arm, two feature points
 }
+
+# The presets whose plant is a planar n-link arm (docs/model.md §14): their joint-sized leaves
+# (q0, K, Gamma, L, theta_hat0, the plant's link arrays) follow n, so names and sizes are
+# checked against the built scenario; the realistic preset's hardware (with_hardware) is the
+# paper's two joints' and does not fit them.
+ARM_SCENARIOS = ("three_link",)
 
 
 def pattern_scenario(**changes):
@@ -50,14 +58,34 @@ def with_hardware(sc):
     """``sc`` (a preset of the continuous loop) on the realistic preset's hardware
     (docs/model.md §11): its digital controller period, camera timing, noise, quantisation and
     field of view, torque limits and joint friction; every other field kept.
-    ``with_hardware(paper_scenario(**kw))`` is ``realistic_scenario(**kw)``. Validated."""
+    ``with_hardware(paper_scenario(**kw))`` is ``realistic_scenario(**kw)``. Validated. A
+    planar arm's scenario (docs/model.md §14) is refused (:class:`~jaxvs.ScenarioError`): the
+    preset's torque limits and friction are the paper's two joints', with no n-link form."""
     import jaxvs
 
+    check_paper_arm(sc, "the realistic hardware")
     r = jaxvs.realistic_scenario(duration=sc.duration, dt=sc.dt, dtype=sc.dtype)
     return jaxvs.validate(sc.replace(
         control_period=r.control_period, hardware=True, sensor=r.sensor, actuator=r.actuator,
         plant=sc.plant.replace(friction_viscous=r.plant.friction_viscous,
                                friction_coulomb=r.plant.friction_coulomb)))
+
+
+def check_paper_arm(sc, what):
+    """Raise :class:`~jaxvs.ScenarioError` when ``sc``'s plant is a planar n-link arm:
+    ``what`` (e.g. the realistic hardware, docs/model.md §11) is defined for the paper's
+    two-joint arm only."""
+    import jaxvs
+    from .model.arm import arm_n
+    from .sim.scenario import is_arm
+
+    if is_arm(sc.plant):
+        raise jaxvs.ScenarioError(
+            f"{what} (docs/model.md §11: torque limits (250, 100) N m and joint friction of the "
+            f"paper's two joints) is defined for the paper's arm only; this scenario's plant is "
+            f"a planar {arm_n(sc.plant)}-link arm (docs/model.md §14), which has no such "
+            f"preset: set its sensor, actuator and friction fields instead")
+    return sc
 
 
 def control_update(sc, form, what="control_update", name=None):

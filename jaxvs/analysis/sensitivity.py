@@ -3,15 +3,17 @@ study metrics, and the quantities that separate failed from healthy runs.
 
 Quantities are the dimensions of an :class:`~jaxvs.studies.uncertainty.UncertaintyModel`: one per
 scalar component of every sampled field (``"plant.m1"``, ``"q0[0]"``, …,
-:meth:`~jaxvs.studies.uncertainty.UncertaintyModel.dimension_labels`).
+:meth:`~jaxvs.studies.uncertainty.UncertaintyModel.dimension_labels`), in the shapes of the
+base scenario: on a planar n-link arm (docs/model.md §14) ``"plant.m[2]"``, ``"q0[2]"``,
+``"theta_hat0[8]"``.
 
 * **Global**: :func:`sobol_indices` wraps ``scipy.stats.sobol_indices`` (Saltelli 2010
   estimator of first-order ``S1`` and total ``ST`` indices on scipy's scrambled Sobol' A/B
   matrices, ``n (d + 2)`` evaluations) and its BCa bootstrap for confidence intervals; it
   takes any ``func`` of points of the unit hypercube. :func:`sobol_study` gives it a ``func``
   that maps the points through the model's distributions
-  (:meth:`~jaxvs.studies.uncertainty.UncertaintyModel.from_unit`) and runs the whole sample matrix of
-  each call through the study engine (:func:`~jaxvs.studies.run_study`: chunked, sharded,
+  (:meth:`~jaxvs.studies.uncertainty.UncertaintyModel.from_unit`) and runs the whole sample
+  matrix of each call through the study engine (:func:`~jaxvs.studies.run_study`: chunked, sharded,
   vmapped). The estimator needs a deterministic function of independent inputs: the model's
   start conditioning (``start_margin``) is kept by redrawing ``q0`` from the point's own
   ``q0`` uniforms (:func:`sobol_study`). Diverged runs have no meaningful metrics (they stop
@@ -52,7 +54,7 @@ from ..sim.batch import pad, take, validate_batch
 from ..errors import StudyError
 from ..sim.rollout import simulate
 from ..sim.scenario import Scenario, validate
-from ..studies.uncertainty import UncertaintyModel, get_field, set_field
+from ..studies.uncertainty import UncertaintyModel, get_value, set_value
 from ..model.workspace import start_clearance
 from ..studies.engine import check_chunk, run_study
 from ..studies.monte_carlo import MonteCarlo, check_base, check_seed
@@ -254,7 +256,7 @@ def sobol_study(base: Scenario, model: UncertaintyModel, n, *, seed=0,
         model = UncertaintyModel(model)
     model.check_shapes(base)
     validate(base)
-    labels = model.dimension_labels()
+    labels = model.dimension_labels(base)
     if not labels:
         raise StudyError("the uncertainty model samples no quantity (only Fixed fields)")
     unknown = [k for k in metrics if k not in SOBOL_METRICS]
@@ -356,31 +358,32 @@ def sobol_study(base: Scenario, model: UncertaintyModel, n, *, seed=0,
 
 # ----------------------------------------------------------------------------- local
 
-def _spec(model):
-    """``((name, shape), …)`` of the sampled fields, in the order of the dimensions."""
+def _spec(model, base=None):
+    """``((name, shape), …)`` of the sampled fields (or entries, ``"plant.m[2]"``), in the
+    order of the dimensions, with the shapes of the scenario ``base`` (the paper's
+    without)."""
     names = []
-    for name, _ in model.dimensions():
+    for name, _ in model.dimensions(base):
         if name not in names:
             names.append(name)
-    from ..sim.scenario import FIELD_SHAPES
-
-    return tuple((k, FIELD_SHAPES[k]) for k in names)
+    return tuple((k, model.shape(k, base)) for k in names)
 
 
 def quantity_values(model: UncertaintyModel, batch: Scenario):
     """The values ``x`` (n, D) of the model's quantities in a batch (columns in the order
-    of :meth:`~jaxvs.studies.uncertainty.UncertaintyModel.dimensions`)."""
+    of :meth:`~jaxvs.studies.uncertainty.UncertaintyModel.dimensions`, the batch's shapes)."""
     n = int(np.shape(batch.q0)[0])
-    cols = [np.asarray(get_field(batch, k), np.float64).reshape(n, -1) for k, _ in _spec(model)]
+    cols = [np.asarray(get_value(batch, k), np.float64).reshape(n, -1)
+            for k, _ in _spec(model, batch)]
     return np.concatenate(cols, 1) if cols else np.zeros((n, 0))
 
 
 def _insert(sc, x, spec):
-    """``sc`` with the quantities set from ``x`` (D,)."""
+    """``sc`` with the quantities set from ``x`` (D,) (a field, or one entry of it)."""
     c = 0
     for name, shape in spec:
         size = int(np.prod(shape, dtype=np.int64))
-        sc = set_field(sc, name, x[c:c + size].reshape(shape))
+        sc = set_value(sc, name, x[c:c + size].reshape(shape))
         c += size
     return sc
 
@@ -520,7 +523,7 @@ def local_sensitivities(base: Scenario, model: UncertaintyModel, n_runs, *, seed
         raise StudyError(f"unknown metrics {unknown}; choose from {GRADIENT_METRICS}")
     mc = MonteCarlo(base, model, seed)
     model = mc.model
-    if not model.dimensions():
+    if not model.dimensions(base):
         raise StudyError("the uncertainty model samples no quantity (only Fixed fields)")
     t0 = time.perf_counter()
     idx = np.arange(n_runs)
@@ -530,9 +533,9 @@ def local_sensitivities(base: Scenario, model: UncertaintyModel, n_runs, *, seed
     if np.any(np.asarray(batch.sensor.pixel_noise) > 0):
         k0 = jax.random.PRNGKey(seed + 1)
         keys = np.asarray(jax.vmap(lambda i: jax.random.fold_in(k0, i))(idx))
-    values, jac, status = run_jacobians(batch, x, _spec(model), metrics, keys=keys,
+    values, jac, status = run_jacobians(batch, x, _spec(model, base), metrics, keys=keys,
                                         chunk=chunk, progress=progress)
-    return LocalSensitivities(inputs=model.dimension_labels(), metrics=list(metrics), x=x,
+    return LocalSensitivities(inputs=model.dimension_labels(base), metrics=list(metrics), x=x,
                               values=values, jac=jac, status=status, design=model.design,
                               seed=int(seed), timings={"total_s": time.perf_counter() - t0})
 

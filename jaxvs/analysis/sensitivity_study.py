@@ -35,9 +35,14 @@ def preset(name, *, task=None, duration=8.0, dt=1e-3, dtype="float32", spread=1.
     ``filter``: ``(b0 1/s², b1 1/s)`` of the realistic preset's velocity filter;
     ``control_update``: the realistic preset's update form (static, docs/model.md §11;
     ``None``: the preset's, ``"rk4"``). A :class:`~jaxvs.ScenarioError` names the options
-    (``--duration/--dt (NAME preset): ...``)."""
+    (``--duration/--dt (NAME preset): ...``). A planar arm's task (``three_link``,
+    docs/model.md §14) takes the paper preset with :func:`jaxvs.studies.default_model`'s arm
+    form (:func:`jaxvs.studies.arm_default_model`); its realistic preset is refused
+    (:class:`~jaxvs.StudyError`): the realistic hardware is the paper's two joints'."""
     import jaxvs
-    from ..presets import control_update as set_update, hardware_scenario, with_hardware
+    from ..presets import (check_paper_arm, control_update as set_update, hardware_scenario,
+                           with_hardware)
+    from ..sim.scenario import is_arm
     from ..studies import default_model
     from ..studies.uncertainty import UncertaintyModel, Uniform
 
@@ -47,14 +52,23 @@ def preset(name, *, task=None, duration=8.0, dt=1e-3, dtype="float32", spread=1.
     common = dict(duration=duration, dt=dt, dtype=dtype)
     try:  # the options' scenario of each preset, validated (named by the options)
         sc = task(**common)
-        if name == "realistic":
-            with_hardware(sc)
     except jaxvs.ScenarioError as exc:
         raise jaxvs.ScenarioError(f"--duration/--dt ({name} preset): {exc}") from exc
-    model = default_model(spread)
+    if name == "realistic":
+        try:
+            check_paper_arm(sc, "the realistic preset's hardware")
+        except jaxvs.ScenarioError as exc:
+            raise jaxvs.StudyError(f"{exc}; give the paper preset alone") from exc
+        try:
+            with_hardware(sc)
+        except jaxvs.ScenarioError as exc:
+            raise jaxvs.ScenarioError(f"--duration/--dt ({name} preset): {exc}") from exc
+    model = default_model(spread, base=sc)
     what = "" if task is jaxvs.paper_scenario else f" ({task.__name__}'s task)"
     if name == "paper":
-        return sc, model, f"jaxvs.{task.__name__}() under jaxvs.studies.default_model()"
+        which = ("arm_default_model(base)" if is_arm(sc.plant)
+                 else "default_model()")
+        return sc, model, f"jaxvs.{task.__name__}() under jaxvs.studies.{which}"
     b0, b1 = filter
     base = hardware_scenario(task, **common, gains=sc.gains.replace(b0=np.float64(b0),
                                                                     b1=np.float64(b1)))
