@@ -134,7 +134,7 @@ def _paper(args) -> int:
     paths = paper_figures(ro, sc, out)
 
     span = "" if status == 0 else f" up to the failure at {t_fail:g} s"
-    print(f"jaxvs {__version__} paper scenario: {sc.duration:g} s, dt {sc.dt:g} s "
+    print(f"jaxvs {__version__} {args.scenario} scenario: {sc.duration:g} s, dt {sc.dt:g} s "
           f"{sc.integrator.upper()}, {sc.dtype}, force {sc.force_mode}; "
           f"compile {t1 - t0:.1f} s, run {t2 - t1:.2f} s (model: docs/model.md)")
     print(f"  status               {metrics['status_text']} (code {status})")
@@ -195,12 +195,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fictitious force of eq. 1 (docs/model.md §5; default refractory, "
                         "attractive for --scenario contour and wall)")
     p.add_argument("--scenario", default="paper",
-                   choices=("paper", "pattern", "contour", "wall"),
+                   choices=("paper", "pattern", "contour", "wall", "three_link"),
                    help="paper: the Section 6 run; pattern: four feature points in a 4 cm "
                         "square and the least-squares law (docs/model.md §10); contour: "
                         "contour tracking with the attractive force around a circular "
                         "obstacle of radius 0.12 m; wall: contour tracking along a straight "
-                        "wall, the object moving back and forth along it (docs/model.md §5) "
+                        "wall, the object moving back and forth along it (docs/model.md §5); "
+                        "three_link: the paper's task on a planar three-link arm with two "
+                        "feature points (docs/model.md §14; the path figure draws the links) "
                         "(default paper)")
     p.set_defaults(func=_paper)
     return parser

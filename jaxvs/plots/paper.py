@@ -1,5 +1,10 @@
 """Figures of one run: the paper's Fig. 2–5 and the joint torques.
 
+They serve the paper's arm and a planar n-link arm (:class:`~jaxvs.PlanarArm`, docs/model.md
+§14) alike: on an arm the path figure also draws the links at the start, at the closest
+approach to the obstacle and at the end (:func:`draw_arm`), the parameter figures label the
+3n entries ``m_i lc_i² + I_i, m_i lc_i, m_i`` per link, and the torque figure has n curves.
+
 The functions draw on ``matplotlib.figure.Figure`` objects, so they need no pyplot state and
 no backend choice (importing this module changes nothing in matplotlib). They cope with
 diverged runs, whose trajectory samples after the failure are NaN (docs/model.md §8.5): what
@@ -18,6 +23,42 @@ from . import figure
 
 THETA_LABELS = (r"$m_1 l_{c1}^2$", r"$m_1 l_{c1}$", r"$m_2 l_{c2}^2$", r"$m_2 l_{c2}$", r"$m_2$",
                 r"$I_1$", r"$I_2$")
+
+
+def theta_labels(size: int):
+    """Labels of the ``size`` entries of ``theta``: the paper's 7 (:data:`THETA_LABELS`), or
+    the 3n of a planar arm (docs/model.md §14), ``m_i lc_i² + I_i, m_i lc_i, m_i`` per link."""
+    if size == len(THETA_LABELS):
+        return THETA_LABELS
+    out = []
+    for i in range(1, size // 3 + 1):
+        out += [rf"$m_{i} l_{{c{i}}}^2 + I_{i}$", rf"$m_{i} l_{{c{i}}}$", rf"$m_{i}$"]
+    return tuple(out)
+
+
+def joint_positions(plant, q):
+    """The base, the joints and the tip, ``(n + 1, 2)`` m, of the arm ``plant`` (the paper's
+    :class:`~jaxvs.Plant` or a :class:`~jaxvs.PlanarArm`) at the joint angles ``q`` (n,) rad
+    (docs/model.md §1: ``q1`` from the downward vertical, absolute angles the running sums)."""
+    from ..model.arm import PlanarArm
+
+    if isinstance(plant, PlanarArm):
+        lengths = np.asarray(plant.l, np.float64)
+    else:
+        lengths = np.array([float(plant.l1), float(plant.l2)])
+    phi = np.cumsum(np.asarray(q, np.float64))
+    steps = lengths[:, None] * np.stack([np.sin(phi), -np.cos(phi)], -1)
+    return np.concatenate([np.zeros((1, 2)), np.cumsum(steps, 0)])
+
+
+def draw_arm(ax, plant, q, *, color="0.3", label=None, alpha=1.0):
+    """The links of ``plant`` at the joint angles ``q`` on ``ax``: a line from the base
+    through the joints to the tip (the camera), joints as dots, the base as a square."""
+    pts = joint_positions(plant, q)
+    ax.plot(pts[:, 0], pts[:, 1], "-o", color=color, lw=2.0, ms=4, alpha=alpha, zorder=5,
+            label=label)
+    ax.plot(0.0, 0.0, "s", color="k", ms=7, zorder=6)
+    return pts
 FIGSIZE = {"path": (5.5, 5), "time": (6, 3.5)}
 
 
@@ -103,11 +144,36 @@ def _at_least_square(ax, ratio=0.6):
         ax.set_ylim(m - span / 2, m + span / 2)
 
 
-def plot_path(rollout, scenario, ax=None):
+def _arm_poses(rollout):
+    """``[(sample index, label)]`` of the poses the path figure draws: the start, the
+    closest approach to the obstacle (the arm bent round it) and the last finite sample."""
+    q = np.asarray(rollout.q, np.float64)
+    ok = _finite_rows(q)
+    if not ok.any():
+        return []
+    t = np.asarray(rollout.t, np.float64)
+    first, last = int(np.argmax(ok)), len(ok) - 1 - int(np.argmax(ok[::-1]))
+    out = [(first, f"arm at t = {t[first]:.3g} s")]
+    clr = np.asarray(getattr(rollout, "clearance", np.full(len(q), np.nan)), np.float64)
+    clr = np.where(ok & np.isfinite(clr), clr, np.inf)
+    if np.isfinite(clr).any():
+        k = int(np.argmin(clr))
+        if k not in (first, last):
+            out.append((k, f"arm at t = {t[k]:.3g} s (closest to the obstacle)"))
+    if last != first:
+        out.append((last, f"arm at t = {t[last]:.3g} s"))
+    return out
+
+
+def plot_path(rollout, scenario, ax=None, *, links=None):
     """Fig. 2: end-effector and object paths in the work plane, the obstacle (a circle, or a
     wall drawn as a line), its r-zone and the start point. The object path is drawn dashed on
-    top of the end-effector line so that it stays visible where the two coincide."""
+    top of the end-effector line so that it stays visible where the two coincide. ``links``
+    (default: on a planar n-link arm only, docs/model.md §14): also draw the arm's links at
+    the start, at the closest approach to the obstacle and at the end (:func:`draw_arm`)."""
     from matplotlib.patches import Circle
+
+    from ..model.arm import PlanarArm
 
     ax = ax or new_axes(FIGSIZE["path"])
     ee, tg = np.asarray(rollout.ee, np.float64), np.asarray(rollout.target, np.float64)
@@ -134,6 +200,12 @@ def plot_path(rollout, scenario, ax=None):
         ax.add_patch(Circle(c, max(rho, 0.004), color="C3", zorder=1,
                             label="obstacle" + (f" (radius {rho:g} m)" if rho > 0
                                                 else " (a point)")))
+    if links is None:
+        links = isinstance(scenario.plant, PlanarArm)
+    if links:
+        for k, (i, label) in enumerate(_arm_poses(rollout)):
+            draw_arm(ax, scenario.plant, np.asarray(rollout.q)[i], label=label,
+                     color=("0.55", "C2", "0.15")[min(k, 2)])
     ax.set_aspect("equal")
     ax.autoscale_view()
     if wall:
@@ -149,9 +221,10 @@ def plot_path(rollout, scenario, ax=None):
 
 
 def _time_pair(ax, t, y, labels, ylabel, title):
-    """Two components of ``y`` (n, 2) against time ``t`` (s) on ``ax`` (or a new one)."""
+    """The components of ``y`` (n, k) (two on the paper's arm) against time ``t`` (s) on
+    ``ax`` (or a new one), one label each."""
     ax = ax or new_axes(FIGSIZE["time"])
-    for k in range(2):
+    for k in range(len(labels)):
         _series(ax, t, y[:, k], label=labels[k])
     _time_axis(ax, t)
     ax.set_xlabel("t [s]")
@@ -189,8 +262,9 @@ def plot_parameters(rollout, scenario, indices, ax=None):
     ax = ax or new_axes(FIGSIZE["time"])
     t, th = np.asarray(rollout.t), np.asarray(rollout.theta_hat)
     true = np.asarray(theta_from_plant(scenario.plant))
+    labels = theta_labels(th.shape[-1])
     for k, i in enumerate(indices):
-        _series(ax, t, th[:, i], color=f"C{k}", label=THETA_LABELS[i])
+        _series(ax, t, th[:, i], color=f"C{k}", label=labels[i])
         ax.axhline(true[i], color=f"C{k}", ls="--", lw=0.8)
     _time_axis(ax, t)
     _mark_failure(ax, rollout)
@@ -203,14 +277,15 @@ def plot_parameters(rollout, scenario, indices, ax=None):
 
 
 def plot_torques(rollout, ax=None):
-    """Joint torques (N m) against time, at the saved samples. The true peak over every step
-    (``metrics.max_tau``) is marked by dotted lines at ``±max |tau|``: with ``save_every > 1``
-    the saved samples can miss it."""
+    """Joint torques (N m, one curve per joint) against time, at the saved samples. The true
+    peak over every step (``metrics.max_tau``) is marked by dotted lines at ``±max |tau|``:
+    with ``save_every > 1`` the saved samples can miss it."""
     t, tau = np.asarray(rollout.t, np.float64), np.asarray(rollout.tau, np.float64)
     title = "Joint torques"
     if len(t) > 1:
         title += f" (samples every {1000 * (t[1] - t[0]):.3g} ms)"
-    ax = _time_pair(ax, t, tau, (r"$\tau_1$", r"$\tau_2$"), "torque [N m]", title)
+    labels = tuple(rf"$\tau_{j + 1}$" for j in range(tau.shape[-1]))
+    ax = _time_pair(ax, t, tau, labels, "torque [N m]", title)
     peak = None
     try:
         peak = float(np.asarray(rollout.metrics.max_tau))
@@ -227,14 +302,19 @@ def plot_torques(rollout, ax=None):
 
 
 def paper_figures(rollout, scenario, out_dir) -> list[Path]:
-    """Write Fig. 2–5 and the torques as PNG files into ``out_dir``; returns their paths."""
+    """Write Fig. 2–5 and the torques as PNG files into ``out_dir``; returns their paths.
+    On a planar n-link arm (docs/model.md §14) Fig. 2 draws the links (:func:`plot_path`),
+    Fig. 4 holds the parameters of links 1 to n - 1 and Fig. 5 those of link n."""
     out_dir = Path(out_dir)
     transient = float(np.asarray(getattr(scenario, "transient", 2.0)))
+    p = int(np.shape(rollout.theta_hat)[-1])
+    first, second = ((0, 1, 2, 3), (4, 5, 6)) if p == 7 else (tuple(range(p - 3)),
+                                                              tuple(range(p - 3, p)))
     figs = {
         "fig2_path.png": lambda ax: plot_path(rollout, scenario, ax),
         "fig3_image_error.png": lambda ax: plot_image_error(rollout, ax, transient=transient),
-        "fig4_parameters.png": lambda ax: plot_parameters(rollout, scenario, (0, 1, 2, 3), ax),
-        "fig5_parameters.png": lambda ax: plot_parameters(rollout, scenario, (4, 5, 6), ax),
+        "fig4_parameters.png": lambda ax: plot_parameters(rollout, scenario, first, ax),
+        "fig5_parameters.png": lambda ax: plot_parameters(rollout, scenario, second, ax),
         "torques.png": lambda ax: plot_torques(rollout, ax),
     }
     paths = []
