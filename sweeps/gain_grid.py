@@ -3,8 +3,10 @@
 Monte Carlo sample at every point.
 
 Axes are NAME=RANGE: NAME one of Lambda, K, Gamma, L (value times identity, or one diagonal
-entry as K[0]), Mm, Bb, Kk (both entries, or Kk[1]), b0, b1; RANGE a:b:n (linspace),
-log:a:b:n (logspace) or v1,v2,... Failed runs are re-run at dt/F and classed
+entry as K[0]), Mm, Bb, Kk (both entries, or Kk[1]), b0, b1, or a dotted field of the
+scenario (sensor.latency, actuator.tau_max[0]; on a planar arm, --scenario three_link,
+plant.m[2] for the mass of link 3, plant.m for every link, K[2], Gamma[8]); RANGE a:b:n
+(linspace), log:a:b:n (logspace) or v1,v2,... Failed runs are re-run at dt/F and classed
 (controller_divergence, step_limited, started_in_zone, unreachable, not_checked;
 jaxvs.studies.failures). Writes into --out: summary.json (best point under the stated
 criterion, headline figures and failure classes; host/device facts and timings under
@@ -20,6 +22,8 @@ study_config.json and chunks/ (resume data).
         --axis K=log:10:1000:30 --mc-runs 64 --chunk 2048
     python sweeps/gain_grid.py --out results/grid_held --scenario realistic \\
         --control-update rk4_held --axis b0=log:400:40000:8 --axis b1=log:40:400:8
+    python sweeps/gain_grid.py --out results/grid3 --scenario three_link \\
+        --axis Lambda=log:5:60:4 --axis K=log:30:300:4
 """
 
 import sys
@@ -28,6 +32,7 @@ import time
 import jaxvs
 from jaxvs import studies
 from jaxvs.cli import args as cli
+from jaxvs.presets import ARM_SCENARIOS
 from jaxvs.studies import reports
 
 DEFAULT_AXES = ["Lambda=log:2:200:16", "K=log:10:1000:16"]
@@ -35,7 +40,7 @@ DEFAULT_AXES = ["Lambda=log:2:200:16", "K=log:10:1000:16"]
 
 def build_parser():
     p = cli.parser("gain_grid.py", __doc__, out="results/gain_grid", chunk=200,
-                   scenarios=("paper", "realistic", "contour", "wall", "pattern"),
+                   scenarios=("paper", "realistic", "contour", "wall", "pattern", "three_link"),
                    options=(*cli.STUDY, "control-update"))
     p.add_argument("--axis", action="append", default=None, metavar="NAME=RANGE",
                    help=f"a grid axis (repeat for more; default: {' '.join(DEFAULT_AXES)})")
@@ -55,8 +60,10 @@ def build_parser():
 
 
 def checks(a):
-    try:  # names, ranges, axes that set the same entry, non-finite values
-        a.axes = studies.parse_axes(a.axis or DEFAULT_AXES, a.mode)
+    try:  # names, ranges, axes that set the same entry, non-finite values (a planar arm's
+        # names and sizes: against the scenario once it is built, in main)
+        a.axes = studies.parse_axes(a.axis or DEFAULT_AXES, a.mode,
+                                    check_names=a.scenario not in ARM_SCENARIOS)
     except studies.StudyError as exc:
         return [(True, f"argument --axis: {exc}")]
     return [(a.mc_runs == 0 and a.spread != 1.0,
@@ -70,11 +77,14 @@ def main(argv=None):
     t0 = time.perf_counter()
     with cli.errors(args):
         base = cli.scenario(args)
-        try:  # every grid point a valid scenario (NumPy checks, nothing compiled)
-            studies.GainGrid(base, args.axes, args.mode)
+        args.axes = cli.named("--axis", studies.parse_axes, args.axis or DEFAULT_AXES,
+                              args.mode, base)  # the names and sizes of this scenario
+        model = studies.default_model(args.spread, base=base) if args.mc_runs else None
+        try:  # every grid point a valid scenario (NumPy checks, nothing compiled), no axis
+            # on a field the model samples
+            studies.GainGrid(base, args.axes, args.mode, model, args.mc_runs)
         except jaxvs.ScenarioError as exc:
             raise jaxvs.ScenarioError(f"--axis: {exc}") from exc
-        model = studies.default_model(args.spread) if args.mc_runs else None
         out = cli.prepare_out(args)
         grid, res = studies.gain_grid(base, args.axes, mode=args.mode, model=model,
                                       mc_runs=args.mc_runs, **cli.study_options(args))

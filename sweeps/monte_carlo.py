@@ -17,6 +17,7 @@ chunks/ (resume data).
     python sweeps/monte_carlo.py --out results/mc100k --runs 100000 --chunk 4096
     python sweeps/monte_carlo.py --out results/mc_euler --scenario realistic \\
         --control-update euler
+    python sweeps/monte_carlo.py --out results/mc3 --scenario three_link --runs 256
 """
 
 import sys
@@ -29,9 +30,11 @@ from jaxvs.studies import reports
 
 def build_parser():
     p = cli.parser("monte_carlo.py", __doc__, out="results/monte_carlo", chunk=250,
-                   scenarios=("paper", "realistic", "contour", "wall", "pattern"),
+                   scenarios=("paper", "realistic", "contour", "wall", "pattern", "three_link"),
                    options=(*cli.STUDY, "control-update"),
-                   epilog="Uncertainty model: " + studies.default_model_text())
+                   epilog="Uncertainty model: " + studies.default_model_text() + "\n\nOn a "
+                          "planar arm (--scenario three_link): " + studies.default_model_text(
+                              arm=True))
     p.add_argument("--runs", type=cli.integer(1), default=1000,
                    help="number of runs (default: %(default)s)")
     p.add_argument("--spread", type=cli.nonnegative, default=1.0,
@@ -62,7 +65,7 @@ def main(argv=None):
     is_main = cli.start(args)
     with cli.errors(args):
         base = cli.scenario(args)
-        model = studies.default_model(args.spread)
+        model = studies.default_model(args.spread, base=base)
         out = cli.prepare_out(args)
         t0 = time.perf_counter()
         mc, res = studies.monte_carlo(base, model, args.runs, **cli.study_options(args))
@@ -84,7 +87,7 @@ def main(argv=None):
                 out, mc, res, failures, zone_margin=args.zone_margin, worst=worst,
                 traj_runs=args.traj_runs, nominal=nominal, trajs=trajs,
                 plots=not args.no_plots, info=info,
-                model_text=studies.default_model_text())))
+                model_text=studies.default_model_text(base))))
     return 0
 
 

@@ -36,6 +36,11 @@ indices).
     python sweeps/sensitivity.py --out results/sens256 --runs 256 --seed 0
     python sweeps/sensitivity.py --out results/sens_paper --preset paper --duration 20
     python sweeps/sensitivity.py --out results/sens_euler --realistic --control-update euler
+    python sweeps/sensitivity.py --out results/sens3 --scenario three_link --runs 32
+
+A planar arm (--scenario three_link, docs/model.md §14) has the paper preset only (the
+realistic hardware is the paper's two joints'), under the default model in the arm's fields
+(jaxvs.studies.arm_default_model).
 """
 
 import sys
@@ -43,6 +48,7 @@ import time
 
 from jaxvs.analysis import sensitivity_study as study
 from jaxvs.cli import args as cli
+from jaxvs.presets import ARM_SCENARIOS
 
 PRESETS = study.PRESETS
 
@@ -50,12 +56,13 @@ PRESETS = study.PRESETS
 def build_parser():
     p = cli.parser(
         "sensitivity.py", __doc__, out="results/sensitivity",
-        scenarios=("paper", "contour", "wall"), duration=8.0, chunk=128,
+        scenarios=("paper", "contour", "wall", "three_link"), duration=8.0, chunk=128,
         options=("seed", "duration", "dt", "dtype", "chunk", "no-progress", "no-plots",
                  "host-devices", "control-update"),
         help={"seed": f"seed of the Sobol' design, the bootstrap, the Monte Carlo sample and "
                       f"the pixel noise, 0 to {cli.SEED_MAX} (default: 0)",
-              "scenario": "the task of both presets: paper, contour or wall (default: paper)",
+              "scenario": "the task of both presets: paper, contour, wall, or three_link "
+                          "(a planar arm: the paper preset only) (default: paper)",
               "duration": "simulated time per run, s (default: 8 s, the first obstacle pass "
                           "and the start of the second lap; the paper runs 20 s)",
               "chunk": "runs per compiled call of the Sobol' runs (default: %(default)s)",
@@ -69,8 +76,9 @@ def build_parser():
                    help="sampling design of the gradient sample: keyed random draws, Latin "
                         "hypercube or scrambled Sobol' (default: sobol)")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--preset", choices=(*PRESETS, "both"), default="both",
-                   help="which scenario(s) to analyse (default: both)")
+    g.add_argument("--preset", choices=(*PRESETS, "both"), default=None,
+                   help="which scenario(s) to analyse (default: both; paper for --scenario "
+                        "three_link)")
     g.add_argument("--realistic", action="store_const", const="realistic", dest="preset",
                    help="the realistic preset only (same as --preset realistic)")
     p.add_argument("--realistic-filter", default="2500,100", metavar="B0,B1",
@@ -92,14 +100,22 @@ def build_parser():
 
 
 def checks(a):
+    arm = a.scenario in ARM_SCENARIOS
+    if a.preset is None:
+        a.preset = "paper" if arm else "both"
     a.presets = PRESETS if a.preset == "both" else (a.preset,)
     n, a.filter = a.runs, None
-    out = [(n & (n - 1) != 0,
+    out = [("realistic" in a.presets and arm,
+            f"argument --preset: the realistic preset puts the paper arm's hardware (torque "
+            f"limits and friction of two joints, docs/model.md §11) on the task, and "
+            f"--scenario {a.scenario} is a planar arm (docs/model.md §14); give --preset paper"),
+           (n & (n - 1) != 0,
             f"argument --runs: must be a power of two >= 2 (Sobol' balance), got {n}"),
            (a.confidence >= 1, f"argument --confidence: must lie in (0, 1), got {a.confidence:g}"),
            (a.control_update is not None and "realistic" not in a.presets,
             "argument --control-update: the paper preset runs the continuous loop; give "
-            "--preset realistic or both")]
+            + (f"another --scenario (--scenario {a.scenario}, a planar arm, has the paper "
+               f"preset only)" if arm else "--preset realistic or both"))]
     try:
         a.filter = tuple(float(v) for v in a.realistic_filter.split(","))
         b0, b1 = a.filter

@@ -18,6 +18,10 @@ anything is simulated (docs/bad_inputs.md; exit 2).
 Example::
 
     python sweeps/tune_gains.py --out results/tune --seed 0 --iters 40
+    python sweeps/tune_gains.py --out results/tune3 --scenario three_link --iters 10
+
+On a planar arm (--scenario three_link, docs/model.md §14) the plants vary every link's mass,
+centre of mass and inertia, and the tuned diagonals have the arm's sizes (K 3, Gamma and L 9).
 """
 
 import sys
@@ -33,7 +37,7 @@ SEED_MAX = 2**31 - 1
 def build_parser():
     seed = cli.integer(0, SEED_MAX)
     p = cli.parser("tune_gains.py", __doc__, out="results/tune_gains", epilog="",
-                   scenarios=("paper", "contour", "wall"), options=())
+                   scenarios=("paper", "contour", "wall", "three_link"), options=())
     p.add_argument("--seed", type=seed, default=0,
                    help="seed of the training plants (default: %(default)s)")
     p.add_argument("--heldout-seed", type=seed, default=None,

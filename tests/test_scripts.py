@@ -152,6 +152,32 @@ CASES = [
      "gain_grid.py: error: argument --check-step: must be an integer >= 2 or 0, got '1'"),
     ("grid zone-margin nan", "gain_grid", GG + ["--zone-margin", "nan"],
      "gain_grid.py: error: argument --zone-margin: must be a finite number, got 'nan'"),
+    ("grid arm index out of range", "gain_grid",
+     GG + ["--scenario", "three_link", "--axis", "K[3]=1,2"],
+     "error: --axis: index 3 out of range for K (size 3: indices 0 to 2) in 'K[3]'"),
+    ("grid arm paper field", "gain_grid",
+     GG + ["--scenario", "three_link", "--axis", "plant.m1=20,25"],
+     "error: --axis: unknown field name 'plant.m1': give a gain (Lambda, K, Gamma, L, Mm, Bb, "
+     "Kk, b0, b1, matrices and vectors also as e.g. 'K[0]', 'Kk[1]') or an array leaf of the "
+     "scenario by its dotted name (e.g. 'sensor.frame_rate', 'sensor.latency', "
+     "'actuator.tau_max[0]', 'plant.m[2]'); plant.m1 is a field of the paper's 2-link Plant: "
+     "this scenario's plant is a 3-link PlanarArm, whose fields are plant.l, plant.m, "
+     "plant.lc, plant.I, plant.gravity, plant.payload, plant.payload_step, plant.payload_time, "
+     "plant.friction_viscous, plant.friction_coulomb (plant.l, plant.m, plant.lc, plant.I and "
+     "the friction have 3 entries: e.g. 'plant.m[2]' for link 3, 'plant.m' for every link)"),
+    ("grid paper arm field", "gain_grid", GG + ["--axis", "plant.m[2]=1,2"],
+     "gain_grid.py: error: argument --axis: unknown field name 'plant.m[2]': give a gain "
+     "(Lambda, K, Gamma, L, Mm, Bb, Kk, b0, b1, matrices and vectors also as e.g. 'K[0]', "
+     "'Kk[1]') or an array leaf of the scenario by its dotted name (e.g. 'sensor.frame_rate', "
+     "'sensor.latency', 'actuator.tau_max[0]', 'plant.m1'); plant.m is a field of a planar "
+     "n-link arm (jaxvs.PlanarArm, docs/model.md §14): this scenario's plant is the paper's "
+     "Plant, whose fields are plant.m1, plant.m2, plant.lc1, plant.lc2, plant.I1, plant.I2, "
+     "plant.l1, plant.l2, plant.gravity, plant.payload, plant.payload_step, "
+     "plant.payload_time, plant.friction_viscous, plant.friction_coulomb"),
+    ("grid arm axis sampled", "gain_grid",
+     GG + ["--scenario", "three_link", "--axis", "plant.m[2]=2,3", "--mc-runs", "2"],
+     "error: grid axis 'plant.m[2]' sets plant.m, which the uncertainty model samples: drop "
+     "one of them"),
     ("grid out is a file", "gain_grid", ["--host-devices", "1", "--out", "FILE"],
      "error: --out FILE: exists and is not a folder"),
     ("grid out read-only", "gain_grid", ["--host-devices", "1", "--out", "RO"],
@@ -298,7 +324,7 @@ CASES = [
     # --scenario and the update form of the digital controller (docs/model.md §11)
     ("mc unknown scenario", "monte_carlo", MC + ["--scenario", "lab"],
      "monte_carlo.py: error: argument --scenario: invalid choice: 'lab' (choose from 'paper', "
-     "'realistic', 'contour', 'wall', 'pattern')"),
+     "'realistic', 'contour', 'wall', 'pattern', 'three_link')"),
     ("mc unknown control-update", "monte_carlo", MC + ["--control-update", "rk5"],
      "monte_carlo.py: error: argument --control-update: invalid choice: 'rk5' (choose from "
      "'rk4', 'rk4_held', 'euler')"),
@@ -319,7 +345,7 @@ CASES = [
      "docs/model.md §11)"),
     ("tune scenario realistic", "tune_gains", TG + ["--scenario", "realistic"],
      "tune_gains.py: error: argument --scenario: invalid choice: 'realistic' (choose from "
-     "'paper', 'contour', 'wall')"),
+     "'paper', 'contour', 'wall', 'three_link')"),
     ("camera unknown control-updates", "camera_study", MC + ["--control-updates", "rk4,rk5"],
      "camera_study.py: error: argument --control-updates: must be a comma-separated list of "
      "distinct names from rk4, rk4_held, euler, got 'rk4,rk5'"),
@@ -345,6 +371,16 @@ CASES = [
     ("sensitivity unknown control-update", "sensitivity", MC + ["--control-update", "rk5"],
      "sensitivity.py: error: argument --control-update: invalid choice: 'rk5' (choose from "
      "'rk4', 'rk4_held', 'euler')"),
+    ("sensitivity arm realistic preset", "sensitivity",
+     MC + ["--scenario", "three_link", "--preset", "realistic"],
+     "sensitivity.py: error: argument --preset: the realistic preset puts the paper arm's "
+     "hardware (torque limits and friction of two joints, docs/model.md §11) on the task, and "
+     "--scenario three_link is a planar arm (docs/model.md §14); give --preset paper"),
+    ("sensitivity arm control-update", "sensitivity",
+     MC + ["--scenario", "three_link", "--control-update", "euler"],
+     "sensitivity.py: error: argument --control-update: the paper preset runs the continuous "
+     "loop; give another --scenario (--scenario three_link, a planar arm, has the paper preset "
+     "only)"),
     ("tune_realistic unknown control-update", "tune_realistic",
      TG + ["--control-update", "midpoint"],
      "tune_realistic.py: error: argument --control-update: invalid choice: 'midpoint' "

@@ -257,7 +257,8 @@ def parser(prog: str, doc: str, *, out: str, options=STUDY, scenarios=None, epil
         p.add_argument("--scenario", choices=tuple(scenarios), default=scenarios[0],
                        help=help.pop("scenario", None) or (
                            "the scenario preset (docs/model.md: paper §2–§8, realistic §11, "
-                           "contour and wall §5, pattern §10) (default: %(default)s)"))
+                           "contour and wall §5, pattern §10, three_link §14) (default: "
+                           "%(default)s)"))
     for name in options:
         OPTIONS[name](p, defaults.pop(name.replace("-", "_"), None), help.pop(name, None))
     if defaults or help:
@@ -492,7 +493,8 @@ def plant_options(p, *, batch, heldout):
                    help="held-out plants (default: %(default)s)")
     p.add_argument("--spread", type=number(0, hi=99.0), default=20.0,
                    help="plant uncertainty, percent, 0 to 99 (uniform on m1, m2, lc1, lc2, I1, "
-                        "I2) (default: %(default)g)")
+                        "I2; on a planar arm on every entry of plant.m, plant.lc, plant.I) "
+                        "(default: %(default)g)")
 
 
 def optimizer_options(p, units="log-gain units"):
