@@ -135,8 +135,9 @@ def test_every_preset_a_script_offers_builds_valid_studies():
         p = script_namespace(name)["build_parser"]()
         offered[name] = next(a.choices for a in p._actions if a.dest == "scenario")
     assert offered["monte_carlo"] == tuple(cli.SCENARIOS) == offered["gain_grid"]
-    for name in offered["monte_carlo"]:
-        mc = studies.MonteCarlo(cli.make_scenario(name, duration=0.1), studies.default_model())
+    for name in offered["monte_carlo"]:  # the default model in the scenario's fields
+        sc = cli.make_scenario(name, duration=0.1)
+        mc = studies.MonteCarlo(sc, studies.default_model(base=sc))
         validate_batch(mc.build(np.arange(4)))
     for name in offered["camera_study"]:
         for hw in camera.HARDWARE:
@@ -150,8 +151,9 @@ def test_every_preset_a_script_offers_builds_valid_studies():
     for name in offered["theory_check"]:
         theory_study.sweep_batches(cli.make_scenario(name, duration=4.2, dtype="float64"),
                                    studies.plant_model(), 2)
-    for name in offered["sensitivity"]:
-        for which in sensitivity_study.PRESETS:
+    for name in offered["sensitivity"]:  # a planar arm: the paper preset only
+        for which in (("paper",) if name in presets.ARM_SCENARIOS
+                      else sensitivity_study.PRESETS):
             sensitivity_study.preset(which, task=cli.preset(name), duration=0.1)
     for name in offered["tune_realistic"]:
         validate_batch(jaxvs.tuning.plant_batch(
