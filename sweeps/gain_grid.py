@@ -23,7 +23,7 @@ study_config.json and chunks/ (resume data).
     python sweeps/gain_grid.py --out results/grid_held --scenario realistic \\
         --control-update rk4_held --axis b0=log:400:40000:8 --axis b1=log:40:400:8
     python sweeps/gain_grid.py --out results/grid3 --scenario three_link \\
-        --axis Lambda=log:5:60:4 --axis K=log:30:300:4
+        --axis Lambda=log:7.5:60:4 --axis K=log:25:200:4
 """
 
 import sys
