@@ -259,18 +259,7 @@ def set_axis(batch, name, values, keep=None):
         raise StudyError(f"axis {name!r}: {v.size} values for a batch of {old.shape[0]} runs")
     if keep is not None:
         v = np.where(keep, 0.0, v)
-    a = old.copy()
-    if old.ndim == 1:
-        a = v.copy()
-    elif i is not None:
-        if field in MATRIX_FIELDS:
-            a[:, i, i] = v
-        else:
-            a[:, i] = v
-    elif field in MATRIX_FIELDS:
-        a = v[:, None, None] * np.eye(old.shape[-1])
-    else:
-        a = np.repeat(v[:, None], old.shape[-1], 1)
+    a = _with_values(old, v, i, field in MATRIX_FIELDS, scalar=old.ndim == 1)
     if keep is not None:
         a = np.where(np.reshape(keep, (-1,) + (1,) * (a.ndim - 1)), old, a)
     return set_field(batch, field, a)
@@ -283,20 +272,23 @@ def set_gain(gains, name, values):
     sizes = {k: (np.shape(getattr(gains, k))[-1] if s else 0) for k, s in GAIN_SHAPES.items()}
     g, i = _parse_gain(name, sizes)
     v = np.asarray(values, np.float64)
-    a = np.array(getattr(gains, g), np.float64)
-    size = sizes[g]
-    if size == 0:
-        a = v.copy()
-    elif i is not None:
-        if g in MATRIX_GAINS:
-            a[:, i, i] = v
-        else:
-            a[:, i] = v
-    elif g in MATRIX_GAINS:
-        a = v[:, None, None] * np.eye(size)
-    else:
-        a = np.repeat(v[:, None], size, 1)
+    a = _with_values(getattr(gains, g), v, i, g in MATRIX_GAINS, scalar=sizes[g] == 0)
     return gains.replace(**{g: a})
+
+
+def _with_values(old, v, i, matrix, scalar):
+    """A float64 copy of the batched leaf ``old`` ((n,), (n, k) or (n, k, k)) with the values
+    ``v`` (n,) put in: ``v`` itself for a ``scalar`` field, entry ``i`` (the diagonal entry of a
+    matrix), or with ``i`` None every entry (a matrix: ``v`` times the identity)."""
+    if scalar:
+        return v.copy()
+    a = np.array(old, np.float64)
+    if i is not None:
+        a[(slice(None), i, i) if matrix else (slice(None), i)] = v
+        return a
+    if matrix:
+        return v[:, None, None] * np.eye(a.shape[-1])
+    return np.repeat(v[:, None], a.shape[-1], 1)
 
 
 def diagonal(gains, name: str):
