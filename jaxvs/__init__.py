@@ -27,9 +27,19 @@ names re-exported from them load on first use.
 
 import importlib as _importlib
 
+from . import control as control
 from . import model as model
 from . import sim as sim
+from ._pytree import array_field as array_field
+from ._pytree import static_field as static_field
 from ._speed import compiler_options as compiler_options
+from .control import AdaptiveLaw as AdaptiveLaw
+from .control import AdaptiveState as AdaptiveState
+from .control import Controller as Controller
+from .control import IBVS as IBVS
+from .control import Observation as Observation
+from .control import reference_rates as reference_rates
+from .errors import ControllerError as ControllerError
 from .errors import JaxvsError as JaxvsError
 from .errors import ScenarioError as ScenarioError
 from .errors import StatusError as StatusError
@@ -53,11 +63,16 @@ from .model.dynamics import Plant as Plant
 from .model.dynamics import theta_from_plant as theta_from_plant
 from .model.features import Pattern as Pattern
 from .model.features import square_pattern as square_pattern
+from .model.impedance import ForceMode as ForceMode
 from .model.impedance import Obstacle as Obstacle
+from .model.impedance import Wall as Wall
 from .model.sensor import Sensor as Sensor
 from .model.target import CirclePath as CirclePath
+from .model.target import LinePath as LinePath
 from .model.target import line_path as line_path
 from .sim.closed_loop import State as State
+from .sim.digital import ControlUpdate as ControlUpdate
+from .sim.integrators import Integrator as Integrator
 from .sim.rollout import Metrics as Metrics
 from .sim.rollout import Rollout as Rollout
 from .sim.rollout import simulate as simulate

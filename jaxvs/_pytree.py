@@ -17,20 +17,41 @@ def pytree_dataclass(cls):
     """Make ``cls`` a frozen dataclass registered as a pytree with a ``.replace`` method.
 
     Fields created with :func:`static_field` are metadata (hashable, change the compiled
-    program); every other field is a child (array leaf or nested pytree).
+    program); every other field is a child (array leaf or nested pytree). Idempotent: a class
+    that is already one (a subclass of :class:`Module`, or decorated twice) is returned as is.
     """
+    if cls.__dict__.get("_jaxvs_pytree"):
+        return cls
+    for name, value in list(cls.__dict__.items()):  # a NumPy or list default: a fresh copy
+        if name in cls.__dict__.get("__annotations__", {}) and isinstance(
+                value, (np.ndarray, list)):
+            setattr(cls, name, array_field(value))
     cls = dataclasses.dataclass(frozen=True)(cls)
     data, meta = [], []
     for f in dataclasses.fields(cls):
         (meta if f.metadata.get("static") else data).append(f.name)
     jax.tree_util.register_dataclass(cls, data_fields=data, meta_fields=meta)
+    cls._jaxvs_pytree = True
 
-    def replace(self, **changes):
-        """A copy with the named fields changed (``dataclasses.replace``)."""
-        return dataclasses.replace(self, **changes)
+    if "replace" not in cls.__dict__:
+        def replace(self, **changes):
+            """A copy with the named fields changed (``dataclasses.replace``)."""
+            return dataclasses.replace(self, **changes)
 
-    cls.replace = replace
+        cls.replace = replace
     return cls
+
+
+class Module:
+    """Base of the objects a user subclasses (a controller): every subclass becomes a frozen
+    dataclass pytree when it is defined (:func:`pytree_dataclass`), as an ``equinox.Module``
+    does, so ``class MyLaw(jaxvs.Controller): Kp: float = 10.0`` needs no decorator. Its
+    fields are array leaves unless made with :func:`static_field`; a NumPy or list default
+    becomes a fresh float64 array per instance."""
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        pytree_dataclass(cls)
 
 
 def array_field(value):
@@ -46,3 +67,9 @@ def components(a, rank):
         return a
     return tuple(components(a[(Ellipsis, i) + (slice(None),) * (rank - 1)], rank - 1)
                  for i in range(a.shape[a.ndim - rank]))
+
+
+def pairs(v):
+    """The components of the trailing axis of ``v`` as a tuple (``v[..., i]``): the loop's
+    form of a vector leaf."""
+    return tuple(v[..., i] for i in range(np.shape(v)[-1]))

@@ -12,6 +12,12 @@ class ScenarioError(JaxvsError):
     """An invalid scenario; the message names the field and the valid range."""
 
 
+class ControllerError(ScenarioError):
+    """A control law that does not fit the interface (docs/guides/custom_controller.md): a
+    torque of the wrong shape or dtype, a state rate that does not match the state, a gain
+    that is not an array, a read of something the observation does not have."""
+
+
 class UncertaintyError(JaxvsError):
     """A badly stated uncertainty model (unknown field, negative spread, bad bounds)."""
 

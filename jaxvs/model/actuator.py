@@ -16,6 +16,10 @@ class Actuator:
 
     tau_max: ArrayLike = array_field((float("inf"), float("inf")))
 
+    SHAPES = {"tau_max": ("n",)}
+    RULES = {"tau_max": "positive"}
+    INFINITE = ("tau_max",)  # +inf: no limit
+
 
 def saturate_terms(tau_max, tau):
     """The applied torques (a pair, or an n-tuple): each joint clipped to

@@ -50,6 +50,7 @@ from .._pytree import array_field, pytree_dataclass
 from .camera import rotate, rotate_t
 from ..errors import ScenarioError
 from .._speed import sincos
+from .robot import Arm
 
 FRICTION_SCALE = _dyn.FRICTION_SCALE  # rad/s: width of the tanh that smooths Coulomb friction
 
@@ -59,7 +60,7 @@ THREE_LINK = dict(l=(0.45, 0.35, 0.20), m=(23.9, 6.0, 2.5), lc=(0.091, 0.15, 0.0
 
 
 @pytree_dataclass
-class PlanarArm:
+class PlanarArm(Arm):
     """True physical parameters of a planar n-link arm (docs/model.md §14). SI units.
 
     ``l``, ``m``, ``lc``, ``I`` (n,): link lengths (m), masses (kg), distances of the centres
@@ -85,10 +86,35 @@ class PlanarArm:
     friction_viscous: ArrayLike = array_field((0.0, 0.0, 0.0))
     friction_coulomb: ArrayLike = array_field((0.0, 0.0, 0.0))
 
+    SHAPES = {k: ("n",) for k in ("l", "m", "lc", "I", "friction_viscous",
+                                  "friction_coulomb")}
+    RULES = {**{k: "positive" for k in ("l", "m", "lc", "I")},
+             **{k: "nonnegative" for k in ("gravity", "payload", "payload_step",
+                                           "payload_time", "friction_viscous",
+                                           "friction_coulomb")}}
+
     @property
     def n(self) -> int:
         """Number of links, the trailing axis of ``l`` (a Python int, also under jit/vmap)."""
         return arm_n(self)
+
+    @property
+    def n_params(self) -> int:
+        """Length of ``theta``: 3n (docs/model.md §14)."""
+        return 3 * self.n
+
+    def theta_terms(self):
+        """The 3n components of ``theta`` (:func:`theta_components`)."""
+        return theta_components(self)
+
+    def theta_step_terms(self):
+        """The 3n components after the payload step (:func:`theta_after_step`)."""
+        return theta_after_step(self)
+
+    def model(self):
+        """The :class:`~jaxvs.model.planar_model.PlanarModel` (link lengths, gravity)."""
+        from .planar_model import PlanarModel  # lazy: it imports this module
+        return PlanarModel(l=_parts(jnp.asarray(self.l)), g=self.gravity)
 
 
 def arm_n(arm) -> int:

@@ -34,6 +34,9 @@ class Camera:
     scale: ArrayLike = 72727.0
     depth: ArrayLike = 0.5
 
+    SHAPES = {}
+    RULES = {"focal": "positive", "scale": "positive", "depth": "positive"}
+
     @property
     def kc(self):
         """Image gain ``alpha f / Z`` in px per metre of in-plane offset."""

@@ -17,10 +17,8 @@ pair. The public functions take arrays and wrap the same stages.
 from __future__ import annotations
 from jax.typing import ArrayLike
 
-import dataclasses
 
 import jax.numpy as jnp
-import numpy as np
 
 from .._pytree import array_field, components, pytree_dataclass
 from . import arm
@@ -31,34 +29,46 @@ from .kinematics import Trig, trig
 
 @pytree_dataclass
 class Gains:
-    """Controller, impedance and filter gains (paper Sec. 6).
+    """The filters' gains (paper Sec. 6), the harness's part of the loop: ``Mm``, ``Bb``,
+    ``Kk`` (2,) the diagonals of the impedance matrices (0.01, 1, 30; eq. 10); ``b0`` 1/s²,
+    ``b1`` 1/s the velocity filter (4e4, 400; eq. 13). The control law's gains (``Lambda``,
+    ``K``, ``Gamma``, ``L``, ``theta_hat0``) are fields of the law, ``Scenario.controller``
+    (:class:`jaxvs.AdaptiveLaw`)."""
 
-    ``Lambda`` (2, 2) 1/s and ``K`` (2, 2) N m s/rad: positive definite (paper: ``15 I``,
-    ``100 I``). ``Gamma`` (7, 7) and ``L`` (7, 7) 1/s: adaptation gains, positive definite and
-    positive semidefinite (``0.9 I``, ``0.00025 I``). ``Mm``, ``Bb``, ``Kk`` (2,): diagonals
-    of the impedance matrices (0.01, 1, 30). ``b0`` 1/s², ``b1`` 1/s: velocity filter (4e4,
-    400).
-    """
-
-    Lambda: ArrayLike = array_field(15.0 * np.eye(2))
-    K: ArrayLike = array_field(100.0 * np.eye(2))
-    Gamma: ArrayLike = array_field(0.9 * np.eye(7))
-    L: ArrayLike = array_field(0.00025 * np.eye(7))
     Mm: ArrayLike = array_field((0.01, 0.01))
     Bb: ArrayLike = array_field((1.0, 1.0))
     Kk: ArrayLike = array_field((30.0, 30.0))
     b0: ArrayLike = 4.0e4
     b1: ArrayLike = 400.0
 
+    SHAPES = {"Mm": (2,), "Bb": (2,), "Kk": (2,)}
+    RULES = {k: "positive" for k in ("Mm", "Bb", "Kk", "b0", "b1")}
 
-# Control laws (static: ``Scenario.controller``): the paper's adaptive law, and kinematic
-# image-based visual servoing with gravity compensation from the controller's model
-# (docs/model.md §12).
-CONTROLLERS = ("adaptive", "ibvs")
 
-# The one table of gain shapes, read off the dataclass defaults: {name: shape}.
-GAIN_SHAPES = {f.name: np.shape(f.default_factory() if f.default is dataclasses.MISSING
-                                else f.default) for f in dataclasses.fields(Gains)}
+# The law's gains that were fields of Gains before the controller interface (docs/changelog).
+MOVED_GAINS = ("Lambda", "K", "Gamma", "L")
+
+
+def _gains_init(init):
+    def __init__(self, *args, **kwargs):
+        moved = [k for k in kwargs if k in MOVED_GAINS]
+        if moved:
+            from ..errors import ScenarioError
+            raise ScenarioError(
+                f"Gains has no field {moved[0]}: the control law's gains are fields of the law, "
+                f"Scenario.controller (the paper's: jaxvs.AdaptiveLaw({moved[0]}=...)); Gains "
+                f"holds the filters' Mm, Bb, Kk, b0, b1")
+        init(self, *args, **kwargs)
+    __init__.__doc__ = init.__doc__
+    return __init__
+
+
+Gains.__init__ = _gains_init(Gains.__init__)
+
+# The gains by their short names (study axes and the tuner): the paper's law's (shapes on the
+# paper's arm) and the filters'.
+GAIN_SHAPES = {"Lambda": (2, 2), "K": (2, 2), "Gamma": (7, 7), "L": (7, 7), "Mm": (2,),
+               "Bb": (2,), "Kk": (2,), "b0": (), "b1": ()}
 
 
 # --- stages of the closed loop (scalar form) --------------------------------------------------

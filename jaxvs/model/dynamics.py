@@ -17,10 +17,11 @@ import jax.numpy as jnp
 
 from .._pytree import array_field, pytree_dataclass
 from .kinematics import trig
+from .robot import Arm
 
 
 @pytree_dataclass
-class Plant:
+class Plant(Arm):
     """True physical parameters of the arm (Table I). SI units: m, kg, kg m², m/s².
 
     ``payload`` is a point mass (kg) at the tip of link 2 (distance ``l2`` from joint 2); it is
@@ -45,6 +46,37 @@ class Plant:
     payload_time: ArrayLike = 0.0
     friction_viscous: ArrayLike = array_field((0.0, 0.0))
     friction_coulomb: ArrayLike = array_field((0.0, 0.0))
+
+    SHAPES = {"friction_viscous": (2,), "friction_coulomb": (2,)}  # the rest scalars
+    # value rules of jaxvs.sim.validation: > 0, >= 0
+    RULES = {**{k: "positive" for k in ("m1", "m2", "lc1", "lc2", "I1", "I2", "l1", "l2")},
+             **{k: "nonnegative" for k in ("gravity", "payload", "payload_step",
+                                           "payload_time", "friction_viscous",
+                                           "friction_coulomb")}}
+
+    @property
+    def n(self) -> int:
+        """Number of joints: 2."""
+        return 2
+
+    @property
+    def n_params(self) -> int:
+        """Length of ``theta``: 7 (Sec. 6)."""
+        return 7
+
+    def theta_terms(self):
+        """The 7 components of ``theta`` (:func:`theta_components`)."""
+        return theta_components(self)
+
+    def theta_step_terms(self):
+        """The 7 components after the payload step (:func:`theta_after_step`)."""
+        return theta_after_step(self)
+
+    def model(self):
+        """The closed-form :class:`~jaxvs.model.two_link.TwoLinkModel` (``l1``, ``l2``,
+        gravity)."""
+        from .two_link import TwoLinkModel  # lazy: it imports this module
+        return TwoLinkModel(l1=self.l1, l2=self.l2, g=self.gravity)
 
 
 def effective_link2(plant: Plant):

@@ -40,6 +40,8 @@ class Pattern:
     xi_d: ArrayLike
     m: int = static_field(default=4)
 
+    SHAPES = {"offsets": ("m", 2), "xi_d": ("m", 2)}
+
 
 def square_pattern(scenario, side=0.04) -> Pattern:
     """A square of 4 points, ``side`` m wide, centred on the object, with the desired images

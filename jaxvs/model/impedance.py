@@ -5,41 +5,158 @@
     attractive (contour tracking):    F = k (|d| - r) d_hat  always
     M_m xi_o'' + B_b xi_o' + K_k xi_o = -J_o F                       (eq. 10–11)
 
-``d`` runs from the end effector to the nearest point of the obstacle: a circle (the default)
-or a straight wall (``Obstacle.kind = "wall"``).
+``d`` runs from the end effector to the nearest point of the obstacle, an object with its own
+methods (:class:`Shape`): a circle (:class:`Obstacle`, the paper's) or a straight wall
+(:class:`Wall`). The force's mode is a :class:`ForceMode`.
 """
 
 from __future__ import annotations
 from jax.typing import ArrayLike
 
+import enum
+
 import jax.numpy as jnp
 import numpy as np
 
-from .._pytree import array_field, pytree_dataclass, static_field
+from .._pytree import array_field, pairs, pytree_dataclass
 
-FORCE_MODES = ("refractory", "attractive", "off")
-OBSTACLE_KINDS = ("circle", "wall")
+class ForceMode(str, enum.Enum):
+    """How the fictitious force of eq. (1) acts (static ``Scenario.force_mode``; its string
+    value is accepted wherever a mode is given):
+
+    - ``REFRACTORY`` (``"refractory"``, the default): obstacle avoidance, a force only inside
+      the r-zone;
+    - ``ATTRACTIVE`` (``"attractive"``): contour tracking, the same law everywhere;
+    - ``OFF`` (``"off"``): no force.
+    """
+
+    REFRACTORY = "refractory"
+    ATTRACTIVE = "attractive"
+    OFF = "off"
+
+    __str__ = str.__str__
+    __format__ = str.__format__
+
+    def force_terms(self, r, stiffness, dist, ux, uy):
+        """Workspace force ``F`` (eq. 1) given ``|d|`` and ``d_hat`` (a pair)."""
+        if self is ForceMode.OFF:
+            return jnp.zeros_like(dist), jnp.zeros_like(dist)
+        mag = stiffness * (dist - r)
+        if self is ForceMode.REFRACTORY:
+            mag = jnp.where(dist < r, mag, 0.0)
+        return mag * ux, mag * uy
+
+
+FORCE_MODES = tuple(m.value for m in ForceMode)
+
+
+class Shape:
+    """The interface of an obstacle: its distance to the end effector and the force's
+    direction (:meth:`distance_terms`), on the loop form (:meth:`loop`: vector leaves as
+    pairs). Every obstacle has the activation distance ``r`` (m) and the force stiffness
+    ``stiffness`` of eq. (1)."""
+
+    VECTORS = ("center",)
+    SHAPES = {"center": (2,)}  # one run's shapes (jaxvs.sim.fields); the rest scalars
+    KIND = "obstacle"
+
+    def loop(self):
+        """This obstacle with its vector leaves as pairs of components."""
+        return self.replace(**{k: pairs(jnp.asarray(getattr(self, k))) for k in self.VECTORS})
+
+    def distance_terms(self, p):
+        """``(|d|, d_hat_x, d_hat_y)`` at the end effector ``p`` (pair, m), loop form."""
+        raise NotImplementedError
+
+    def distance(self, p):
+        """``(|d|, d_hat)``: the distance (m, ``(...)``) from an end effector at ``p`` (..., 2)
+        m to the obstacle's surface and the unit vector towards it ``(..., 2)``."""
+        p = jnp.asarray(p)
+        dist, ux, uy = jnp.broadcast_arrays(*self.loop().distance_terms((p[..., 0], p[..., 1])))
+        return dist, jnp.stack([ux, uy], -1)
+
+    def distance_np(self, p):
+        """``|d|`` (m) of end-effector positions ``p`` (..., 2) in float64 NumPy."""
+        raise NotImplementedError
+
+    def equilibrium_np(self, s, mode, kk):
+        """Host-side: the points ``s`` (runs, k, 2) moved to the impedance filter's static
+        equilibrium under the force (docs/model.md §5; ``kk`` the mean impedance stiffness per
+        run). See :mod:`jaxvs.model.workspace`."""
+        raise NotImplementedError
 
 
 @pytree_dataclass
-class Obstacle:
-    """The obstacle: ``center`` (2,) m, ``radius`` rho m **[chosen: 0]**, activation distance
-    ``r`` m, force stiffness ``stiffness`` k **[chosen: 300]**.
-
-    ``kind`` (static) picks the shape: ``"circle"`` (default), a disc of radius ``radius``
-    round ``center``; ``"wall"`` **[chosen form]**, the straight line through ``center``
-    perpendicular to ``normal`` (2,), which points from the wall into the free side (any
-    non-zero length; it is normalised). For a wall ``|d|`` is the signed distance
-    ``n_hat . (p - center)`` (negative behind the wall) and ``d_hat = -n_hat``; ``radius``
-    must be 0. ``normal`` is not used by a circle.
-    """
+class Obstacle(Shape):
+    """A circular obstacle (the paper's): ``center`` (2,) m, ``radius`` rho m **[chosen:
+    0]**, activation distance ``r`` m, force stiffness ``stiffness`` k **[chosen: 300]**;
+    ``d`` runs from the end effector to the nearest point of the disc."""
 
     center: ArrayLike = array_field((0.67, -0.6))
     radius: ArrayLike = 0.0
     r: ArrayLike = 0.1
     stiffness: ArrayLike = 300.0
+
+    KIND = "circle"
+    RULES = {"r": "positive", "radius": "nonnegative", "stiffness": "nonnegative"}
+
+    def distance_terms(self, p):
+        return obstacle_distance_terms(self.center, self.radius, p)
+
+    def distance_np(self, p):
+        c = np.asarray(self.center, np.float64)
+        return np.linalg.norm(np.asarray(p, np.float64) - c, axis=-1) - np.asarray(
+            self.radius, np.float64)
+
+    def equilibrium_np(self, s, mode, kk):
+        o = np.asarray(self.center, np.float64)[:, None, :]
+        rho = np.asarray(self.radius, np.float64)[:, None]
+        r = np.asarray(self.r, np.float64)[:, None]
+        k = np.asarray(self.stiffness, np.float64)
+        d = s - o
+        dn = np.maximum(np.linalg.norm(d, axis=-1), 1e-12)
+        a = dn - rho
+        eq = a + (r - a) * (k / (k + kk))[:, None]
+        moved = np.where(a < r, eq, a) if mode == ForceMode.REFRACTORY else eq
+        return o + ((rho + moved) / dn)[..., None] * d
+
+
+@pytree_dataclass
+class Wall(Shape):
+    """**[chosen form]** A straight wall: the line through ``center`` (2,) m perpendicular to
+    ``normal`` (2,), which points from the wall into the free side (any non-zero length; it is
+    normalised); ``|d|`` is the signed distance ``n_hat . (p - center)`` (negative behind the
+    wall) and ``d_hat = -n_hat``. Activation distance ``r`` m, stiffness ``stiffness``."""
+
+    VECTORS = ("center", "normal")
+    SHAPES = {"center": (2,), "normal": (2,)}
+    KIND = "wall"
+    RULES = {"r": "positive", "stiffness": "nonnegative", "normal": "direction"}
+
+    center: ArrayLike = array_field((0.5, -0.53))
     normal: ArrayLike = array_field((0.0, 1.0))
-    kind: str = static_field(default="circle")
+    r: ArrayLike = 0.1
+    stiffness: ArrayLike = 300.0
+
+    def distance_terms(self, p):
+        return wall_distance_terms(self.center, self.normal, p)
+
+    def distance_np(self, p):
+        n = np.asarray(self.normal, np.float64)
+        n = n / np.hypot(n[..., :1], n[..., 1:])
+        return np.sum(n * (np.asarray(p, np.float64) - np.asarray(self.center, np.float64)),
+                      -1)
+
+    def equilibrium_np(self, s, mode, kk):
+        n = np.asarray(self.normal, np.float64)
+        n = (n / np.hypot(n[..., :1], n[..., 1:]))[:, None, :]
+        o = np.asarray(self.center, np.float64)[:, None, :]
+        r = np.asarray(self.r, np.float64)[:, None]
+        k = np.asarray(self.stiffness, np.float64)
+        a = np.sum(n * (s - o), -1)
+        eq = a + (r - a) * (k / (k + kk))[:, None]
+        moved = np.where(a < r, eq, a) if mode == ForceMode.REFRACTORY else eq
+        return s + (moved - a)[..., None] * n
 
 
 # --- stages of the closed loop (scalar form) --------------------------------------------------
@@ -63,17 +180,10 @@ def wall_distance_terms(center, normal, p):
     return nx * (p[0] - center[0]) + ny * (p[1] - center[1]), -nx, -ny
 
 
-def fictitious_force_terms(mode: str, r, stiffness, dist, ux, uy):
+def fictitious_force_terms(mode, r, stiffness, dist, ux, uy):
     """Workspace force ``F`` (eq. 1, N-like units of ``stiffness`` m) given ``|d|`` and
-    ``d_hat``; ``mode`` is static."""
-    if mode == "off":
-        return jnp.zeros_like(dist), jnp.zeros_like(dist)
-    mag = stiffness * (dist - r)
-    if mode == "refractory":
-        mag = jnp.where(dist < r, mag, 0.0)
-    elif mode != "attractive":
-        raise ValueError(f"force_mode must be one of {FORCE_MODES}, got {mode!r}")
-    return mag * ux, mag * uy
+    ``d_hat``; ``mode`` (static) a :class:`ForceMode` or its string value."""
+    return ForceMode(mode).force_terms(r, stiffness, dist, ux, uy)
 
 
 def impedance_accel(Mm, Bb, Kk, f_img, xo, dxo):
@@ -83,29 +193,18 @@ def impedance_accel(Mm, Bb, Kk, f_img, xo, dxo):
 
 # --- public vector functions ------------------------------------------------------------------
 
-def _distance_terms(obstacle: Obstacle, p):
-    c, p = jnp.asarray(obstacle.center), jnp.asarray(p)
-    c, p = (c[..., 0], c[..., 1]), (p[..., 0], p[..., 1])
-    if obstacle.kind == "wall":
-        n = jnp.asarray(obstacle.normal)
-        return wall_distance_terms(c, (n[..., 0], n[..., 1]), p)
-    if obstacle.kind != "circle":
-        raise ValueError(f"obstacle.kind must be one of {OBSTACLE_KINDS}, got {obstacle.kind!r}")
-    return obstacle_distance_terms(c, obstacle.radius, p)
-
-
-def obstacle_distance(obstacle: Obstacle, p):
+def obstacle_distance(obstacle: Shape, p):
     """``(|d|, d_hat)``: the distance (m, ``(...)``; signed for a wall) from an end effector at
     ``p`` (..., 2) m to the obstacle's surface and the unit vector towards it ``(..., 2)``."""
-    dist, ux, uy = jnp.broadcast_arrays(*_distance_terms(obstacle, p))
-    return dist, jnp.stack([ux, uy], -1)
+    return obstacle.distance(p)
 
 
-def fictitious_force(obstacle: Obstacle, mode: str, p):
+def fictitious_force(obstacle: Shape, mode, p):
     """Workspace force ``F`` (eq. 1) on an end effector at ``p`` (..., 2) m; ``(..., 2)``."""
-    dist, ux, uy = _distance_terms(obstacle, p)
-    return jnp.stack(jnp.broadcast_arrays(*fictitious_force_terms(
-        mode, obstacle.r, obstacle.stiffness, dist, ux, uy)), -1)
+    p = jnp.asarray(p)
+    dist, ux, uy = obstacle.loop().distance_terms((p[..., 0], p[..., 1]))
+    return jnp.stack(jnp.broadcast_arrays(*ForceMode(mode).force_terms(
+        obstacle.r, obstacle.stiffness, dist, ux, uy)), -1)
 
 
 def impedance_poles(Mm, Bb, Kk, xp=np):

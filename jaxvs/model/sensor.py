@@ -31,6 +31,11 @@ class Sensor:
     quantize: ArrayLike = 0.0
     image_size: ArrayLike = array_field((float("inf"), float("inf")))
 
+    SHAPES = {"image_size": (2,)}
+    RULES = {"image_size": "positive", "frame_rate": "nonnegative", "latency": "nonnegative",
+             "pixel_noise": "nonnegative"}
+    INFINITE = ("image_size",)  # +inf: unbounded
+
 
 def round_half_away(x):
     """Nearest whole number, halves away from zero."""

@@ -2,16 +2,21 @@
 
 At each tick ``t_k = k Tc`` the controller reads the joints and the newest camera frame that
 has arrived, computes ``tau_k`` (§6) and holds it (zero-order hold) until the next tick; its
-own states ``z, z', xi_o, xi_o', theta^`` advance over ``[t_k, t_k + Tc]`` with the tick's
-joints, frame and ``F_img`` held, in one of three forms (``Scenario.control_update``,
-:data:`CONTROL_UPDATES`):
+own states (the filters' ``z, z', xi_o, xi_o'`` and the law's own state, for the paper's
+law ``theta^``) advance over ``[t_k, t_k + Tc]`` with the tick's joints, frame and ``F_img``
+held, in one of three forms (``Scenario.control_update``, a :class:`ControlUpdate`):
 
 - ``"rk4"``: one RK4 step of the controller's equations, the law (``Y``, ``nu'``, the
   adaptation input) re-evaluated at every stage from the stage's own controller states;
-- ``"rk4_held"``: one RK4 step with the adaptation input ``Gamma Y^T nu'`` held at its tick
-  value (only ``-L theta^`` and the filters' own dynamics evolve inside the step);
+- ``"rk4_held"``: one RK4 step with the law's input held at its tick value (the law's
+  :meth:`~jaxvs.Controller.derivative` minus its :meth:`~jaxvs.Controller.drift`; for the
+  paper's law the adaptation input ``Gamma Y^T nu'``, so that only ``-L theta^`` and the
+  filters' own dynamics evolve inside the step);
 - ``"euler"``: one forward-Euler step, every state advanced by ``Tc`` times its derivative
   at the tick.
+
+A discrete-time law (``Controller.discrete``) advances its own state by its
+:meth:`~jaxvs.Controller.update` once per tick instead, the filters by the form.
 
 The plant integrates at ``dt`` under the held, saturated torque (``Tc / dt`` substeps, with
 the scenario's integrator).
@@ -26,12 +31,12 @@ reconstructed with the frame's own joints; the control law uses the frame's imag
 current joints. With a pattern of feature points (docs/model.md §10) a frame holds every
 point's image (the same noise pair added to each), the filter is fed the mean of their
 reconstructions minus the mean offset, and the frame is in view when every point is. On a
-planar n-link arm (§14) the kinematics are the arm's (:func:`jaxvs.sim.closed_loop.joint_trig`
-and the other dispatch functions there).
+planar n-link arm (§14) the kinematics are the arm's model's (``Params.arm``).
 """
 
 from __future__ import annotations
 
+import enum
 from typing import NamedTuple
 
 import jax
@@ -40,18 +45,12 @@ from jax import lax
 
 from .._speed import finite_cotangents, materialize
 from ..model.actuator import saturate_terms
-from ..model.adaptation import arm_leakage_terms, leakage_terms
 from ..model.features import mean_pair, project_points, reconstruct_mean, rms_pair
-from .closed_loop import (Outputs, Params, State, control_law, det_relative, filter_accels,
-                          image_of, joint_trig, measure, object_position, plant_accel,
-                          plant_step, rebuild_of, sense_obstacle, tip)
+from .closed_loop import (Outputs, Params, State, control, filter_accels, measure,
+                          object_position, plant_accel, plant_step, reading, sense_obstacle)
 from .integrators import euler, rk4
 from ..model.sensor import in_view_terms
 from .status import all_finite
-
-
-# How the controller's states advance over a tick (static ``Scenario.control_update``).
-CONTROL_UPDATES = ("rk4", "rk4_held", "euler")
 
 
 class Frame(NamedTuple):
@@ -64,12 +63,12 @@ class Frame(NamedTuple):
 
 def capture(P: Params, q, t, noise) -> Frame:
     """The frame taken at time ``t`` with the arm at ``q`` (true camera, ``noise`` px)."""
-    tr = joint_trig(P, q)
-    p = tip(P, tr)
+    tr = P.arm.trig(q)
+    p = P.arm.tip(tr)
     if P.n_points:  # every point of the pattern, the same noise pair on each (§10)
-        xts = project_points(P.kc, tr, p, object_position(P, t), P.points, image_of(P))
+        xts = project_points(P.kc, tr, p, object_position(P, t), P.points, P.arm.project)
         return Frame(tuple(measure(P, (a + noise[0], b + noise[1])) for a, b in xts), tuple(q))
-    xt = image_of(P)(P.kc, tr, p, object_position(P, t))
+    xt = P.arm.project(P.kc, tr, p, object_position(P, t))
     return Frame(measure(P, (xt[0] + noise[0], xt[1] + noise[1])), tuple(q))
 
 
@@ -99,70 +98,104 @@ def initial_buffer(P: Params, q0, n_slots, noise0) -> tuple:
 def frame_object(P: Params, frame: Frame):
     """The object position (pair, m) reconstructed from a frame with its own joints (for a
     pattern the mean of the points' reconstructions minus the mean offset)."""
-    ftr = joint_trig(P, frame.q)
+    ftr = P.arm.trig(frame.q)
     if P.n_points:
-        return reconstruct_mean(P.kc_hat, ftr, tip(P, ftr), frame.xi, P.points, rebuild_of(P))
-    return rebuild_of(P)(P.kc_hat, ftr, tip(P, ftr), frame.xi)
+        return reconstruct_mean(P.kc_hat, ftr, P.arm.tip(ftr), frame.xi, P.points,
+                                P.arm.reconstruct)
+    return P.arm.reconstruct(P.kc_hat, ftr, P.arm.tip(ftr), frame.xi)
 
 
-def controller_rhs(P: Params, tr, dq, c: State, frame: Frame, f_img, split=False):
-    """Derivative of the controller's own states (``z, z', xi_o, xi_o', theta^``, in a
-    :class:`State` whose ``q, dq`` are the held joint readings) with the tick's inputs held.
-    Returns ``(dc, tau, det J)``; with ``split`` (the ``"rk4_held"`` form) ``dc.theta_hat``
-    is the adaptation input ``Gamma Y^T nu'`` alone (:func:`jaxvs.sim.closed_loop.control_law`)."""
+def controller_rhs(P: Params, tr, dq, c: State, frame: Frame, f_img, t, held=False):
+    """Derivative of the controller's own states (the filters' and the law's, in a
+    :class:`State` whose ``q, dq`` are the held joint readings) at time ``t`` with the tick's
+    inputs held. Returns ``(dc, tau, det J)``; with ``held`` (the ``"rk4_held"`` form) the
+    law's rate is its held part (:meth:`jaxvs.Controller.step_terms`)."""
     s_meas = frame_object(P, frame)
     ddz, ddxo = filter_accels(P, c, s_meas, f_img)
-    tau, dth, det = control_law(P, tr, c, frame.xi, ddxo, ddz, split=split)
+    tau, dlaw, det = control(P, reading(P, t, c.q, c.dq, tr, frame.xi, c, ddxo, ddz, f_img),
+                             c.controller, held)
     # The stage's derivative is a fusion point (one kernel, ``jaxvs._speed.fusion``), as the
     # continuous loop's ``dx`` is; without it the realistic preset ran 2.7x slower, its four
     # largest kernels 2-3x longer (``benchmarks/README.md``).
-    dth, ddz, ddxo = materialize((tuple(dth), ddz, ddxo))
+    dlaw, ddz, ddxo = materialize((dlaw, ddz, ddxo))
     zero = tuple(jnp.zeros_like(d) for d in dq)
-    dc = State(q=zero, dq=zero, theta_hat=tuple(dth), z=c.dz, dz=ddz, xi_o=c.dxi_o, dxi_o=ddxo)
+    dc = State(q=zero, dq=zero, controller=dlaw, z=c.dz, dz=ddz, xi_o=c.dxi_o, dxi_o=ddxo)
     return dc, tau, det
 
 
 # The controller's and the plant's right-hand sides, traced once for the integrator's stages
 # (a nested ``jit``: XLA inlines it, the program is the same).
 # Their inputs' cotangents are kept finite (``jaxvs._speed.guard``).
-_controller_rhs = jax.jit(lambda P, tr, dq, c, frame, f_img, split=False: controller_rhs(
-    *finite_cotangents((P, tr, dq, c, frame, f_img)), split), static_argnums=6)
+_controller_rhs = jax.jit(lambda P, tr, dq, c, frame, f_img, t, held=False: controller_rhs(
+    *finite_cotangents((P, tr, dq, c, frame, f_img)), t, held), static_argnums=7)
 
 
-def held_rhs(P: Params, c: State, s_meas, f_img, u):
+def held_rhs(P: Params, c: State, s_meas, f_img, drive):
     """Derivative of the controller's states in the ``"rk4_held"`` form: the filters' own
-    dynamics (eq. 13, eq. 10, fed the tick's ``s_meas`` and ``F_img``) and ``theta^' = u -
-    L theta^`` with the tick's adaptation input ``u = Gamma Y^T nu'`` (7 components; 3n on a
-    planar arm)."""
+    dynamics (eq. 13, eq. 10, fed the tick's ``s_meas`` and ``F_img``) and the law's held
+    ``drive`` plus its :meth:`~jaxvs.Controller.drift` (for the paper's law ``theta^' = u -
+    L theta^`` with the tick's adaptation input ``u = Gamma Y^T nu'``)."""
     ddz, ddxo = filter_accels(P, c, s_meas, f_img)
-    leak = (arm_leakage_terms if P.n_links else leakage_terms)(P.L, c.theta_hat)
+    rate = P.law.held_rate_terms(drive, c.controller, P.arm)
     zero = tuple(jnp.zeros_like(d) for d in c.dq)
-    return State(q=zero, dq=zero, theta_hat=tuple(a - b for a, b in zip(u, leak)), z=c.dz,
-                 dz=ddz, xi_o=c.dxi_o, dxi_o=ddxo)
+    return State(q=zero, dq=zero, controller=rate, z=c.dz, dz=ddz, xi_o=c.dxi_o, dxi_o=ddxo)
 
 
 _held_rhs = jax.jit(lambda P, c, s_meas, f_img, u: held_rhs(
     *finite_cotangents((P, c, s_meas, f_img, u))))
 
 
-def advance_controller(P: Params, update: str, tr, x: State, frame: Frame, f_img, t, tc):
-    """The controller's states after the tick ``[t, t + tc]`` in the form ``update``
-    (:data:`CONTROL_UPDATES`), and the tick's ``(tau, det J)``."""
+class ControlUpdate(str, enum.Enum):
+    """How a digital controller's states advance over a tick (static
+    ``Scenario.control_update``; its string value is accepted wherever one is given;
+    docs/model.md §11): ``RK4`` (``"rk4"``, the default: the law re-evaluated at every RK4
+    stage), ``RK4_HELD`` (``"rk4_held"``: the law's input held at its tick value) or
+    ``EULER`` (``"euler"``: one forward-Euler step). Irrelevant in the continuous loop."""
 
-    def f(c, s):
-        dc, tau, det = _controller_rhs(P, tr, x.dq, c, frame, f_img)
-        return dc, (tau, det)
+    RK4 = "rk4"
+    RK4_HELD = "rk4_held"
+    EULER = "euler"
 
-    if update == "rk4":
-        return rk4(f, x, t, tc)
-    if update == "euler":
-        return euler(f, x, t, tc)
-    if update != "rk4_held":
-        raise ValueError(f"control_update must be one of {CONTROL_UPDATES}, got {update!r}")
-    du, tau, det = _controller_rhs(P, tr, x.dq, x, frame, f_img, True)
-    s_meas = frame_object(P, frame)
-    c_next, _ = rk4(lambda c, s: (_held_rhs(P, c, s_meas, f_img, du.theta_hat), None), x, t,
-                    tc)
+    __str__ = str.__str__
+    __format__ = str.__format__
+
+    @property
+    def filter_method(self) -> str:
+        """The method the filters step with in this form (``"rk4"`` or ``"euler"``)."""
+        return "euler" if self is ControlUpdate.EULER else "rk4"
+
+    def advance(self, P: Params, tr, x: State, frame: Frame, f_img, t, tc):
+        """The controller's states after the tick ``[t, t + tc]`` in this form, and the
+        tick's ``(tau, det J)``."""
+
+        def f(c, s):
+            dc, tau, det = _controller_rhs(P, tr, x.dq, c, frame, f_img, s)
+            return dc, (tau, det)
+
+        if self is ControlUpdate.RK4:
+            return rk4(f, x, t, tc)
+        if self is ControlUpdate.EULER:
+            return euler(f, x, t, tc)
+        du, tau, det = _controller_rhs(P, tr, x.dq, x, frame, f_img, t, True)
+        s_meas = frame_object(P, frame)
+        c_next, _ = rk4(lambda c, s: (_held_rhs(P, c, s_meas, f_img, du.controller), None), x,
+                        t, tc)
+        return c_next, (tau, det)
+
+
+CONTROL_UPDATES = tuple(u.value for u in ControlUpdate)
+
+
+def advance_controller(P: Params, update, tr, x: State, frame: Frame, f_img, t, tc):
+    """The controller's states after the tick ``[t, t + tc]`` in the form ``update`` (a
+    :class:`ControlUpdate` or its string value), and the tick's ``(tau, det J)``. A
+    discrete-time law's own state takes its :meth:`~jaxvs.Controller.update` instead."""
+    c_next, (tau, det) = ControlUpdate(update).advance(P, tr, x, frame, f_img, t, tc)
+    if P.law.discrete:
+        s_meas = frame_object(P, frame)
+        ddz, ddxo = filter_accels(P, x, s_meas, f_img)
+        rd = reading(P, t, x.q, x.dq, tr, frame.xi, x, ddxo, ddz, f_img)
+        c_next = c_next.replace(controller=P.law.update_terms(rd, x.controller, tc))
     return c_next, (tau, det)
 
 
@@ -178,18 +211,18 @@ def observe_plant(P: Params, y: PlantState, xi_o, tau_a, t) -> Outputs:
     applied torque ``tau_a``, end effector, object and clearance (``det_rel``, ``xi_meas``:
     NaN, they belong to the tick). For a pattern, the mean image and the RMS error pair
     over the points (docs/model.md §10)."""
-    tr = joint_trig(P, y.q)
-    p = tip(P, tr)
+    tr = P.arm.trig(y.q)
+    p = P.arm.tip(tr)
     s_o = object_position(P, t)
     if P.n_points:
-        xts = project_points(P.kc, tr, p, s_o, P.points, image_of(P))
+        xts = project_points(P.kc, tr, p, s_o, P.points, P.arm.project)
         dist, _ = sense_obstacle(P, tr, p)
         e = rms_pair(tuple((d[0] + xi_o[0] - a, d[1] + xi_o[1] - b)
                            for d, (a, b) in zip(P.points_xi_d, xts)))
         nan = jnp.full_like(dist, jnp.nan)
         return Outputs(xi=mean_pair(xts), e=e, tau=tau_a, ee=p, target=s_o, clearance=dist,
                        det_rel=nan, xi_meas=(nan, nan))
-    xt = image_of(P)(P.kc, tr, p, s_o)
+    xt = P.arm.project(P.kc, tr, p, s_o)
     dist, _ = sense_obstacle(P, tr, p)
     xd1, xd2 = P.xi_d
     e = (xd1 + xi_o[0] - xt[0], xd2 + xi_o[1] - xt[1])
@@ -201,14 +234,14 @@ def observe_plant(P: Params, y: PlantState, xi_o, tau_a, t) -> Outputs:
 @jax.jit
 def _plant_ddq(P: Params, y: PlantState, tau_a):
     P, y, tau_a = finite_cotangents((P, y, tau_a))
-    return plant_accel(P, joint_trig(P, y.q), y.dq, tau_a)[1]
+    return plant_accel(P, P.arm.trig(y.q), y.dq, tau_a)[1]
 
 
 def tick(P: Params, integrate, update, tc, dt, substeps, x: State, buf, k, noise_of, fold,
          acc):
     """One control tick from state ``x`` (component view) and frame buffer ``buf`` at tick
-    index ``k`` (int32). ``integrate`` is the plant's integrator, ``update`` the controller's
-    form (:data:`CONTROL_UPDATES`). ``noise_of(j)`` is the noise pair of frame ``j``
+    index ``k`` (int32). ``integrate`` is the plant's integrator step, ``update`` the
+    controller's form (:class:`ControlUpdate`). ``noise_of(j)`` is the noise pair of frame ``j``
     (``None``: no noise); ``fold(acc, out, t, ok=True)`` folds a plant step's observation
     into the metrics ``acc`` (weighted zero where not ``ok``).
 
@@ -241,8 +274,8 @@ def tick(P: Params, integrate, update, tc, dt, substeps, x: State, buf, k, noise
     in_view = ((phase != 0) | _frame_in_view(P, taken.xi) if P.hardware else True)
 
     # Controller: tau_k from the tick's readings; its states advance over [t, t + tc].
-    tr = joint_trig(P, x.q)
-    _, f_img = sense_obstacle(P, tr, tip(P, tr))
+    tr = P.arm.trig(x.q)
+    _, f_img = sense_obstacle(P, tr, P.arm.tip(tr))
     c_next, (tau, det) = advance_controller(P, update, tr, x, frame, f_img, t, tc)
     tau_a = saturate_terms(P.tau_max, tau) if P.hardware else tau
 
@@ -278,7 +311,7 @@ def tick(P: Params, integrate, update, tc, dt, substeps, x: State, buf, k, noise
     # (``benchmarks/README.md``).
     y = materialize(y)
     x_next = c_next.replace(q=y.q, dq=y.dq)
-    return x_next, buf, acc, det_relative(P, det), in_view
+    return x_next, buf, acc, P.arm.det_relative(det, P.kc_hat), in_view
 
 
 def _frame_in_view(P: Params, xi):

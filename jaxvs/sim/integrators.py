@@ -7,6 +7,8 @@ observation at the start of the step). As MJX's ``rungekutta4``, they map over t
 
 from __future__ import annotations
 
+import enum
+
 import jax
 
 
@@ -31,4 +33,25 @@ def euler(f, x, t, dt):
     return _axpy(dt, x, k1), aux
 
 
-INTEGRATORS = {"rk4": rk4, "euler": euler}
+class Integrator(str, enum.Enum):
+    """The plant's fixed-step integrator (static ``Scenario.integrator``; its string value is
+    accepted wherever one is given): ``RK4`` (``"rk4"``, the default) or ``EULER``
+    (``"euler"``). :meth:`step` is the method's one step."""
+
+    RK4 = "rk4"
+    EULER = "euler"
+
+    __str__ = str.__str__
+    __format__ = str.__format__
+
+    def step(self, f, x, t, dt):
+        """One step of ``f(x, t) -> (dx, aux)`` from ``x`` at ``t`` over ``dt``."""
+        return (rk4 if self is Integrator.RK4 else euler)(f, x, t, dt)
+
+    @property
+    def order(self) -> int:
+        """The method's order of accuracy."""
+        return 4 if self is Integrator.RK4 else 1
+
+
+INTEGRATORS = {m.value: m.step for m in Integrator}

@@ -11,6 +11,7 @@ from jax import Array
 
 import dataclasses
 import functools
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -22,12 +23,11 @@ from .._speed import NAME, TILE, finite_cotangents, materialize_step, spread, ti
 from ..errors import ScenarioError
 from ..model.actuator import saturate_terms
 from ..model.sensor import in_view_terms
-from .closed_loop import (State, derive, initial_state, joint_trig, plant_step, rhs,
-                          sense_obstacle, tip)
+from .closed_loop import State, derive, initial_state, plant_step, rhs, sense_obstacle
 from .digital import (PlantState, controller_rhs, initial_buffer, observe_plant, read_frame,
                       tick)
-from .integrators import INTEGRATORS
-from .scenario import Scenario, is_arm
+from .integrators import Integrator
+from .scenario import Scenario
 from .status import Status, all_finite, describe_status  # noqa: F401 (re-exported)
 from .validation import check_simulate_args, check_unbatched, is_concrete, traced_validity, \
     validate, validate_static
@@ -73,8 +73,10 @@ METRIC_NAMES = tuple(f.name for f in dataclasses.fields(Metrics))
 class Rollout:
     """Result of :func:`simulate`. Trajectory fields have a leading axis over saved times
     ``t = 0, k dt, 2k dt, …`` (``k = save_every``; length 0 when ``save_every=0``); samples
-    after a failure are NaN. ``q``, ``dq`` (rad, rad/s; n joints), ``theta_hat`` (7; 3n for a
-    planar arm, docs/model.md §14), ``xi`` image (px; the mean over a pattern's points),
+    after a failure are NaN. ``q``, ``dq`` (rad, rad/s; n joints), ``theta_hat`` the law's
+    parameter estimate (:meth:`jaxvs.Controller.estimate`: 7 entries, 3n for a planar arm,
+    docs/model.md §14; none, shape ``(T, 0)``, for a law without one), ``controller`` the law's
+    own state (its pytree with a leading time axis), ``xi`` image (px; the mean over a pattern's points),
     ``xi_err`` image error ``xi_r - xi`` (px; the RMS pair over a pattern's points),
     ``xi_o`` impedance output (px), ``ee`` end effector and ``target`` object positions (m),
     ``tau`` (N m, n joints), ``clearance`` ``|d|`` (m),
@@ -86,6 +88,7 @@ class Rollout:
     q: Array
     dq: Array
     theta_hat: Array
+    controller: Any
     xi: Array
     xi_err: Array
     xi_o: Array
@@ -101,12 +104,13 @@ class Rollout:
 
     def states(self) -> State:
         """The saved states as a :class:`~jaxvs.State` (vector view, leading time axis)."""
-        return State(q=self.q, dq=self.dq, theta_hat=self.theta_hat, z=self.z, dz=self.dz,
+        return State(q=self.q, dq=self.dq, controller=self.controller, z=self.z, dz=self.dz,
                      xi_o=self.xi_o, dxi_o=self.dxi_o)
 
 
+# The trajectory's arrays (the law's own state, a pytree, is ``Rollout.controller``).
 TRAJECTORY_FIELDS = tuple(f.name for f in dataclasses.fields(Rollout)
-                          if f.name not in ("final", "metrics"))
+                          if f.name not in ("final", "metrics", "controller"))
 
 
 def _cast(sc: Scenario) -> Scenario:
@@ -152,7 +156,7 @@ def simulate(scenario: Scenario, *, save_every: int = 1, key=None, checkpoint_ev
         raise ScenarioError(f"checkpoint_every must be an integer >= 0, got "
                             f"{checkpoint_every!r}")
     if tile is None:
-        tile = ARM_TILE if is_arm(scenario.plant) else TILE
+        tile = TILE if scenario.plant.n_params == 7 else ARM_TILE
     if not is_integer(tile) or tile < 1:
         raise ScenarioError(f"tile must be an integer >= 1 (runs per tile), got {tile!r}")
     save_every, checkpoint_every, tile = int(save_every), int(checkpoint_every), int(tile)
@@ -184,7 +188,7 @@ TRACE_COUNT = [0]  # number of times the closed loop was traced (for recompilati
 
 def _continuous(sc, params, key, dtype, x0):
     """The paper's continuous loop: one RK4 step of :func:`rhs` per index ``i``."""
-    integrate = INTEGRATORS[sc.integrator]
+    integrate = Integrator(sc.integrator).step
     dt = sc.dt
 
     def noise_at(i):
@@ -220,7 +224,7 @@ _rhs_stage = jax.jit(lambda P, x, t, noise: rhs(*finite_cotangents((P, x)), t,
 
 def _digital(sc, params, key, dtype, x0):
     """A digital controller: one control tick (``substeps`` plant steps) per index ``k``."""
-    integrate = INTEGRATORS[sc.integrator]
+    integrate = Integrator(sc.integrator).step
     tc, dt, m = sc.control_period, sc.dt, sc.substeps
 
     def noise_of(j):
@@ -243,7 +247,7 @@ def _digital(sc, params, key, dtype, x0):
     def observe(xb, k):
         x, buf = xb
         t = k.astype(dtype) * tc
-        tr_tau = _tick_torque(params, x, buf, k)
+        tr_tau = _tick_torque(params, x, buf, k, t)
         y = PlantState(x.q, x.dq)
         return observe_plant(params, y, x.xi_o, tr_tau, t), t
 
@@ -251,14 +255,14 @@ def _digital(sc, params, key, dtype, x0):
                 state=lambda xb: xb[0])
 
 
-def _tick_torque(P, x, buf, k):
-    """The applied torque of tick ``k`` (for trajectory samples): one evaluation of the
-    controller on the frame it would hold (no noise of a new capture)."""
+def _tick_torque(P, x, buf, k, t):
+    """The applied torque of tick ``k`` at time ``t`` (for trajectory samples): one evaluation
+    of the controller on the frame it would hold (no noise of a new capture)."""
     j_del = jnp.maximum(k - P.latency_ticks, 0) // P.frame_ticks
     frame = read_frame(buf, j_del % len(buf))
-    tr = joint_trig(P, x.q)
-    _, f_img = sense_obstacle(P, tr, tip(P, tr))
-    _, tau, _ = controller_rhs(P, tr, x.dq, x, frame, f_img)
+    tr = P.arm.trig(x.q)
+    _, f_img = sense_obstacle(P, tr, P.arm.tip(tr))
+    _, tau, _ = controller_rhs(P, tr, x.dq, x, frame, f_img, t)
     return saturate_terms(P.tau_max, tau) if P.hardware else tau
 
 
@@ -304,7 +308,11 @@ def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Roll
         m = lambda v: jnp.where(alive, v, nan)  # noqa: E731
         vec = lambda c: jnp.stack([m(a) for a in c], -1)  # noqa: E731
         x = state_of(x)
-        return dict(t=t, q=vec(x.q), dq=vec(x.dq), theta_hat=vec(x.theta_hat), xi=vec(out.xi),
+        est = params.law.estimate_terms(x.controller)
+        est = jnp.zeros((0,), dtype) if est is None else m(est)
+        law = jax.tree_util.tree_map(m, params.law.state_view(x.controller))
+        return dict(t=t, q=vec(x.q), dq=vec(x.dq), theta_hat=est, controller=law,
+                    xi=vec(out.xi),
                     xi_err=vec(out.e), xi_o=vec(x.xi_o), ee=vec(out.ee),
                     target=vec(out.target), tau=vec(out.tau), clearance=m(out.clearance),
                     z=vec(x.z), dz=vec(x.dz), dxi_o=vec(x.dxi_o))
@@ -365,15 +373,16 @@ def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Roll
     acc = _accumulate(acc, out_end, t_end, 0.0, alive_end, sc)
 
     theta = jnp.stack(params.theta)
-    theta_hat = jnp.stack(x.theta_hat)
+    theta_hat = params.law.estimate_terms(x.controller)
     m2 = acc.pop("max_err2")
     max_err = jnp.where(m2 >= 0, jnp.sqrt(jnp.maximum(m2, 0.0)), jnp.nan)
-    metrics = Metrics(param_error=jnp.linalg.norm(theta_hat - theta) / jnp.linalg.norm(theta),
-                      max_err=max_err, **acc)
+    param_error = (jnp.full((), jnp.nan, dtype) if theta_hat is None else
+                   jnp.linalg.norm(theta_hat - theta) / jnp.linalg.norm(theta))
+    metrics = Metrics(param_error=param_error, max_err=max_err, **acc)
     nan = jnp.asarray(jnp.nan, dtype)
     metrics = metrics.replace(**{k: jnp.where(valid, getattr(metrics, k), nan)
                                  for k in METRIC_NAMES if k not in ("status", "t_fail")})
-    return Rollout(final=x.stacked(), metrics=metrics, **traj)
+    return Rollout(final=x.stacked(params.law), metrics=metrics, **traj)
 
 
 def _accumulate(acc, out, t, dt, alive, sc):

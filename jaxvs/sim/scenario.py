@@ -1,13 +1,13 @@
 """Everything one closed-loop run needs, as one pytree, and its validation (docs/model.md).
 
 Array leaves (vmappable, differentiable): the plant, the true camera and the controller's
-camera model, the object path, the obstacle, the gains, ``theta_hat0``, the initial joint
-state, the desired image point, the pixel-noise level and the metric settings. Static
-(part of the compiled program): ``dt``, ``duration``, ``force_mode``, ``integrator``,
-``controller``, ``dtype``, and the shapes ``obstacle.kind`` (circle or wall) and ``path.kind``
-(circle or line). The plant is the paper's :class:`~jaxvs.Plant` or a planar n-link arm
-(:class:`~jaxvs.PlanarArm`, n = 2 or 3, docs/model.md §14); its kind and n are static, and
-the shapes of the joint-sized leaves follow n (:func:`field_shapes`).
+camera model, the object path, the obstacle, the control law's gains, the filters' gains, the
+initial joint state, the desired image point, the sensor and actuator, and the metric
+settings. Static (part of the compiled program): ``dt``, ``duration``, ``force_mode``,
+``integrator``, ``control_period``, ``control_update``, ``dtype``, and the kinds: the plant's
+(the paper's :class:`~jaxvs.Plant` or a planar n-link :class:`~jaxvs.PlanarArm`, n = 2 or 3,
+docs/model.md §14, and its n), the path's, the obstacle's and the law's classes. The shapes of
+the joint-sized leaves follow n (:func:`field_shapes`).
 """
 
 from __future__ import annotations
@@ -19,63 +19,72 @@ import math
 import numpy as np
 
 from .._pytree import array_field, pytree_dataclass, static_field
+from ..control.interface import Controller
+from ..control.paper import AdaptiveLaw
 from ..model.actuator import Actuator
-from ..model.arm import PlanarArm, arm_n, theta_from_arm
+from ..model.arm import PlanarArm, theta_from_arm
 from ..model.camera import Camera
 from ..model.controller import Gains
-from ..model.dynamics import Plant, theta_components
+from ..model.dynamics import Plant
 from ..errors import ScenarioError  # noqa: F401 (re-exported)
 from ..model.features import Pattern, centred_pattern
-from ..model.impedance import Obstacle
+from ..model.impedance import ForceMode, Obstacle, Shape, Wall
+from ..model.robot import Arm
 from ..model.sensor import Sensor
-from ..model.target import CirclePath, line_path
+from ..model.target import CirclePath, Path, line_path
+from . import fields as _fields
+from .digital import ControlUpdate
+from .integrators import Integrator
 
 DTYPES = ("float32", "float64")
 
-
-def _default_theta_hat0():
-    # [chosen] all seven parameters 40 % low (the paper: "uncertainties of about 40 %").
-    return 0.6 * np.array(theta_components(Plant()), dtype=np.float64)
+# Static options given by their string values are turned into their kinds (command lines and
+# saved configs give strings).
+_OPTIONS = {"force_mode": ForceMode, "integrator": Integrator, "control_update": ControlUpdate}
 
 
 @pytree_dataclass
 class Scenario:
     """One run of the closed loop. Defaults are the paper's Section 6 simulation.
 
-    ``plant`` is the true plant: the paper's :class:`~jaxvs.Plant` (7 parameters) or a
-    :class:`~jaxvs.PlanarArm` of n = 2 or 3 links (3n parameters; docs/model.md §14, e.g.
-    :func:`three_link_scenario`); ``q0``, ``dq0``, ``actuator.tau_max`` then have n entries,
-    ``gains.K`` is n × n, ``gains.Gamma``, ``gains.L`` 3n × 3n and ``theta_hat0`` 3n
-    (:func:`field_shapes`). ``theta_hat0`` (7,) is the controller's initial estimate; it is
-    stored here, not derived from ``plant``, so replacing the true plant (a Monte Carlo) keeps
-    the controller's prior.
-    ``camera`` is the true camera, ``camera_model`` the one the controller assumes
-    (calibration error when they differ). ``sensor`` (:class:`~jaxvs.model.sensor.Sensor`): frame
-    rate, latency, pixel noise (px std; per step in the continuous loop, per frame in sampled
-    mode, drawn when :func:`jaxvs.simulate` is given a key), quantisation, field of view;
-    ``actuator`` (:class:`~jaxvs.model.actuator.Actuator`): torque limits. ``control_period``
-    (static, s; 0 = the paper's continuous loop): a digital controller ticking every
-    ``control_period`` with a zero-order hold (docs/model.md §11); ``control_update``
-    (static): how its states advance over a tick, ``"rk4"`` (the law re-evaluated at every
-    RK4 stage), ``"rk4_held"`` (the adaptation input held at its tick value) or ``"euler"``
-    (one forward-Euler step), docs/model.md §11; ``frame_buffer`` (static):
-    frames the latency buffer holds. ``pattern`` (:class:`~jaxvs.model.features.Pattern`, default
-    None: the paper's single point): ``m`` feature points and the least-squares law of
-    docs/model.md §10. ``hardware`` (static): model image quantisation and field
-    of view, torque limits, friction and the payload step (off: the paper's ideal loop, and
-    those fields must keep their defaults). ``controller`` (static): ``"adaptive"`` or ``"ibvs"``.
-    ``transient`` (s) starts the window of the ``max_err`` metric. A run is flagged diverged
-    when ``|q'|`` exceeds ``max_joint_speed`` (rad/s), ``|det J| / (k_c² l1 l2)`` falls below
+    ``plant`` is the true plant, an :class:`~jaxvs.model.robot.Arm`: the paper's
+    :class:`~jaxvs.Plant` (7 parameters) or a :class:`~jaxvs.PlanarArm` of n = 2 or 3 links
+    (3n parameters; docs/model.md §14, e.g. :func:`three_link_scenario`); ``q0``, ``dq0``,
+    ``actuator.tau_max`` then have n entries. ``controller`` is the control law, a
+    :class:`~jaxvs.Controller` (default the paper's :class:`~jaxvs.AdaptiveLaw`, whose ``K``
+    is n × n, ``Gamma``, ``L`` p × p and ``theta_hat0`` (p,) the initial estimate; any law of
+    your own, docs/guides/custom_controller.md). ``gains`` are the filters' gains (impedance
+    ``Mm``, ``Bb``, ``Kk``, velocity filter ``b0``, ``b1``). ``camera`` is the true camera,
+    ``camera_model`` the one the controller assumes (calibration error when they differ).
+    ``path`` the object's path (:class:`~jaxvs.CirclePath`, :class:`~jaxvs.LinePath`),
+    ``obstacle`` the obstacle (:class:`~jaxvs.Obstacle`, a circle, or :class:`~jaxvs.Wall`).
+    ``sensor`` (:class:`~jaxvs.model.sensor.Sensor`): frame rate, latency, pixel noise (px
+    std; per step in the continuous loop, per frame in sampled mode, drawn when
+    :func:`jaxvs.simulate` is given a key), quantisation, field of view; ``actuator``
+    (:class:`~jaxvs.model.actuator.Actuator`): torque limits. ``control_period`` (static, s; 0
+    = the paper's continuous loop): a digital controller ticking every ``control_period`` with
+    a zero-order hold (docs/model.md §11); ``control_update`` (static, a
+    :class:`~jaxvs.ControlUpdate` or its string): how its states advance over a tick,
+    ``"rk4"`` (the law re-evaluated at every RK4 stage), ``"rk4_held"`` (the law's input held
+    at its tick value) or ``"euler"`` (one forward-Euler step); ``frame_buffer`` (static):
+    frames the latency buffer holds. ``pattern`` (:class:`~jaxvs.model.features.Pattern`,
+    default None: the paper's single point): ``m`` feature points and the least-squares law
+    of docs/model.md §10. ``hardware`` (static): model image quantisation and field of view,
+    torque limits, friction and the payload step (off: the paper's ideal loop, and those
+    fields must keep their defaults). ``force_mode`` (a :class:`~jaxvs.ForceMode` or its
+    string), ``integrator`` (a :class:`~jaxvs.Integrator` or its string). ``transient`` (s)
+    starts the window of the ``max_err`` metric. A run is flagged diverged when ``|q'|``
+    exceeds ``max_joint_speed`` (rad/s), ``|det J| / (k_c² l1 l2)`` falls below
     ``min_det_rel``, or the state stops being finite.
     """
 
-    plant: Plant | PlanarArm = dataclasses.field(default_factory=Plant)
+    plant: Arm = dataclasses.field(default_factory=Plant)
     camera: Camera = dataclasses.field(default_factory=Camera)
     camera_model: Camera = dataclasses.field(default_factory=Camera)
-    path: CirclePath = dataclasses.field(default_factory=CirclePath)
-    obstacle: Obstacle = dataclasses.field(default_factory=Obstacle)
+    path: Path = dataclasses.field(default_factory=CirclePath)
+    obstacle: Shape = dataclasses.field(default_factory=Obstacle)
+    controller: Controller = dataclasses.field(default_factory=AdaptiveLaw)
     gains: Gains = dataclasses.field(default_factory=Gains)
-    theta_hat0: ArrayLike = dataclasses.field(default_factory=_default_theta_hat0)
     q0: ArrayLike = array_field(np.radians([30.0, 45.0]))
     dq0: ArrayLike = array_field((0.0, 0.0))
     xi_d: ArrayLike = array_field((0.0, 0.0))
@@ -87,14 +96,28 @@ class Scenario:
     min_det_rel: ArrayLike = 1e-3
     dt: float = static_field(default=1e-3)
     duration: float = static_field(default=20.0)
-    force_mode: str = static_field(default="refractory")
-    integrator: str = static_field(default="rk4")
+    force_mode: ForceMode = static_field(default=ForceMode.REFRACTORY)
+    integrator: Integrator = static_field(default=Integrator.RK4)
     dtype: str = static_field(default="float32")
-    controller: str = static_field(default="adaptive")
     control_period: float = static_field(default=0.0)
-    control_update: str = static_field(default="rk4")
+    control_update: ControlUpdate = static_field(default=ControlUpdate.RK4)
     frame_buffer: int = static_field(default=4)
     hardware: bool = static_field(default=False)
+
+    SHAPES = {"q0": ("n",), "dq0": ("n",), "xi_d": (2,)}  # one run's shapes; the rest scalars
+    RULES = {"max_joint_speed": "positive", "transient": "nonnegative",
+             "min_det_rel": "nonnegative"}
+
+    def __post_init__(self):
+        for name, kind in _OPTIONS.items():
+            v = getattr(self, name)
+            if not isinstance(v, kind) and isinstance(v, str):
+                try:
+                    object.__setattr__(self, name, kind(v))
+                except ValueError:
+                    raise ScenarioError(
+                        f"{name} must be one of {tuple(k.value for k in kind)} (a "
+                        f"jaxvs.{kind.__name__}), got {v!r}") from None
 
     @property
     def n_steps(self) -> int:
@@ -159,7 +182,8 @@ def wall_scenario(**changes) -> Scenario:
     sc = base.replace(force_mode="attractive", q0=_inverse_kinematics(base.plant, start),
                       path=line_path(c, u, base.path.radius, base.path.omega,
                                      base.path.phase),
-                      obstacle=base.obstacle.replace(kind="wall", center=wall, normal=n))
+                      obstacle=Wall(center=wall, normal=n, r=base.obstacle.r,
+                                    stiffness=base.obstacle.stiffness))
     sc = sc.replace(**changes)
     validate(sc)
     return sc
@@ -184,9 +208,8 @@ def three_link_scenario(**changes) -> Scenario:
     plant = PlanarArm()
     theta = np.asarray(theta_from_arm(plant), np.float64)
     base = Scenario(plant=plant, q0=np.array(THREE_LINK_Q0), dq0=np.zeros(3),
-                    theta_hat0=0.6 * theta,
-                    gains=Gains(K=100.0 * np.eye(3), Gamma=0.9 * np.eye(9),
-                                L=0.00025 * np.eye(9)),
+                    controller=AdaptiveLaw(K=100.0 * np.eye(3), Gamma=0.9 * np.eye(9),
+                                           L=0.00025 * np.eye(9), theta_hat0=0.6 * theta),
                     actuator=Actuator(tau_max=np.full(3, np.inf)))
     sc = base.replace(pattern=centred_pattern(base, THREE_LINK_OFFSETS)).replace(**changes)
     validate(sc)
@@ -222,29 +245,19 @@ def realistic_scenario(**changes) -> Scenario:
 
 
 def _field_values(sc):
-    """``(dotted field name, value)`` for every array leaf of the scenario."""
-    out = []
-    for f in dataclasses.fields(sc):
-        if f.metadata.get("static"):
-            continue
-        v = getattr(sc, f.name)
-        if v is None:  # an optional group that is absent (pattern)
-            continue
-        if dataclasses.is_dataclass(v):
-            out.extend((f"{f.name}.{g.name}", getattr(v, g.name)) for g in dataclasses.fields(v)
-                       if not g.metadata.get("static"))
-        else:
-            out.append((f.name, v))
-    return out
+    """``(dotted field name, value)`` for every array leaf of the scenario
+    (:func:`jaxvs.sim.fields.leaves`)."""
+    return _fields.leaves(sc)
 
 
-# The shape of every array leaf, read off the defaults (one table: gains, centres, q0, ...).
+# The shape of every array leaf of the paper scenario, read off the defaults.
 FIELD_DEFAULTS = {name: np.asarray(v, np.float64) for name, v in _field_values(Scenario())}
-FIELD_SHAPES = {name: v.shape for name, v in FIELD_DEFAULTS.items()}
+FIELD_SHAPES = _fields.shapes(Scenario())
 
 # Leaves whose shape follows the arm (docs/model.md §14): "n" joints, "p" = 3n parameters.
-JOINT_FIELDS = {"q0": ("n",), "dq0": ("n",), "theta_hat0": ("p",), "gains.K": ("n", "n"),
-                "gains.Gamma": ("p", "p"), "gains.L": ("p", "p"), "actuator.tau_max": ("n",)}
+JOINT_FIELDS = {"q0": ("n",), "dq0": ("n",), "controller.theta_hat0": ("p",),
+                "controller.K": ("n", "n"), "controller.Gamma": ("p", "p"),
+                "controller.L": ("p", "p"), "actuator.tau_max": ("n",)}
 ARM_LINK_FIELDS = ("l", "m", "lc", "I", "friction_viscous", "friction_coulomb")  # (n,) each
 
 
@@ -256,42 +269,30 @@ def is_arm(plant) -> bool:
 
 def field_shapes(sc: Scenario) -> dict:
     """``{dotted name: shape}`` of one run's array leaves for the scenario ``sc`` (static: read
-    from its plant kind, ``n`` and its pattern's ``m``), in field order. The paper's arm gives
-    :data:`FIELD_SHAPES` (plus ``pattern.offsets``, ``pattern.xi_d`` (m, 2) with a pattern); a
-    planar arm of n links has its own ``plant.*`` leaves (``plant.l``, ``plant.m``,
-    ``plant.lc``, ``plant.I`` and the friction (n,), the rest scalars) and the leaves of
-    :data:`JOINT_FIELDS` sized by n (``p = 3n``). Every leaf is addressable by its dotted name
-    and index (``plant.m[2]``, ``gains.K[1]``)."""
-    if is_arm(sc.plant):
-        n = arm_n(sc.plant)
-        size = {"n": n, "p": 3 * n}
-    out = {}
-    for name, _ in _field_values(sc):
-        if name.startswith("pattern."):
-            out[name] = (sc.pattern.m, 2)
-        elif not is_arm(sc.plant):
-            out[name] = FIELD_SHAPES[name]
-        elif name.startswith("plant."):
-            out[name] = (n,) if name[len("plant."):] in ARM_LINK_FIELDS else ()
-        elif name in JOINT_FIELDS:
-            out[name] = tuple(size[k] for k in JOINT_FIELDS[name])
-        else:
-            out[name] = FIELD_SHAPES[name]
-    return out
+    from its kinds' shape tables, n, p = 3n and its pattern's ``m``), in field order
+    (:func:`jaxvs.sim.fields.shapes`). Every leaf is addressable by its dotted name and index
+    (``plant.m[2]``, ``controller.K[1]``)."""
+    return _fields.shapes(sc)
 
 
 def scenario_to_dict(sc: Scenario) -> dict:
     """A JSON-able record of a scenario (for the files beside results): every array leaf under
-    its dotted field name (``"plant.m1"``) as nested lists, and every static field (those of
-    a group under their dotted name: ``"obstacle.kind"``)."""
+    its dotted field name (``"plant.m1"``, ``"controller.K"``) as nested lists, every static
+    field (its string value; those of a group under their dotted name) and the kinds
+    (``"path.kind"``, ``"obstacle.kind"``: ``"circle"``, ``"line"``, ``"wall"``;
+    ``"controller.kind"``: the law's class)."""
     out = {name: np.asarray(v, np.float64).tolist() for name, v in _field_values(sc)}
     for f in dataclasses.fields(sc):
         v = getattr(sc, f.name)
         if f.metadata.get("static"):
-            out[f.name] = v
+            out[f.name] = v.value if isinstance(v, (ForceMode, Integrator, ControlUpdate)) else v
         elif dataclasses.is_dataclass(v):
             out.update((f"{f.name}.{g.name}", getattr(v, g.name))
                        for g in dataclasses.fields(v) if g.metadata.get("static"))
+    for name in ("path", "obstacle"):
+        out[f"{name}.kind"] = type(getattr(sc, name)).KIND
+    law = type(sc.controller)
+    out["controller.kind"] = f"{law.__module__}.{law.__qualname__}"
     return out
 
 

@@ -13,42 +13,36 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..model.controller import CONTROLLERS
-from .digital import CONTROL_UPDATES
-from ..errors import ScenarioError
+from ..control.interface import Controller
+from ..errors import ControllerError, ScenarioError
 from ..model.filters import velocity_filter_poles
-from ..model.impedance import FORCE_MODES, OBSTACLE_KINDS, impedance_poles
-from .integrators import INTEGRATORS
+from ..model.impedance import FORCE_MODES, ForceMode, Shape, impedance_poles
+from ..model.robot import Arm
+from ..model.target import Path
+from . import fields as _fields
+from .digital import CONTROL_UPDATES, ControlUpdate
+from .integrators import INTEGRATORS, Integrator
 from ..model.arm import arm_n, validate_arm
 from .scenario import (DTYPES, FIELD_DEFAULTS, FIELD_SHAPES, JOINT_FIELDS, Scenario,  # noqa: F401
                        _field_values, field_shapes, is_arm)
-from ..model.target import PATH_KINDS
 
 # Effects of real hardware (docs/model.md §11), modelled only when Scenario.hardware is on.
 _HARDWARE = ("sensor.quantize", "sensor.image_size", "actuator.tau_max",
              "plant.friction_viscous", "plant.friction_coulomb", "plant.payload_step")
-_POSITIVE = ("plant.m1", "plant.m2", "plant.lc1", "plant.lc2", "plant.I1", "plant.I2",
-             "plant.l1", "plant.l2", "camera.focal", "camera.scale", "camera.depth",
-             "camera_model.focal", "camera_model.scale", "camera_model.depth", "obstacle.r",
-             "gains.Mm", "gains.Bb", "gains.Kk", "gains.b0", "gains.b1", "max_joint_speed",
-             "sensor.image_size", "actuator.tau_max")
-_NONNEGATIVE = ("plant.gravity", "plant.payload", "plant.payload_step", "plant.payload_time",
-                "plant.friction_viscous", "plant.friction_coulomb", "path.radius",
-                "obstacle.radius", "obstacle.stiffness", "sensor.frame_rate", "sensor.latency",
-                "sensor.pixel_noise", "transient", "min_det_rel")
-_MAY_BE_INF = ("sensor.image_size", "actuator.tau_max")  # +inf: unbounded
-_POS_DEF = ("gains.Lambda", "gains.K")
-_POS_SEMIDEF = ("gains.Gamma", "gains.L")  # Gamma = 0: no adaptation (jaxvs.model.baselines)
 MIN_DIRECTION = 1e-6  # smallest |obstacle.normal| of a wall, |path.direction| of a line path
 ARM_LINKS = (2, 3)  # the closed loop's planar arms (docs/model.md §14)
-_ARM_POSITIVE = ("plant.l", "plant.m", "plant.lc", "plant.I")
 
 
-def _positive(sc):
-    """The leaves that must be > 0: the paper's link parameters, or a planar arm's."""
-    if not is_arm(sc.plant):
-        return _POSITIVE
-    return _ARM_POSITIVE + tuple(n for n in _POSITIVE if not n.startswith("plant."))
+def _rules(sc):
+    """``[(dotted name, rule, may be +inf)]`` of every leaf with a value rule: the kinds'
+    ``RULES`` tables (``"positive"``, ``"nonnegative"``, ``"posdef"``, ``"psd"``,
+    ``"direction"``) and ``INFINITE`` (leaves where +inf means unbounded)."""
+    out = []
+    for name, _, owner, field in _fields.walk(sc):
+        rule = getattr(type(owner), "RULES", {}).get(field)
+        inf = field in getattr(type(owner), "INFINITE", ())
+        out.append((name, rule, inf))
+    return out
 
 
 def _hardware_default(sc, name):
@@ -76,33 +70,30 @@ def _check_arm(sc):
             f"pattern: a three-link arm needs m >= 2 feature points (Scenario.pattern, "
             f"docs/model.md §10), got {got}: with one point J is 2 x 3 and cannot have full "
             f"column rank (the camera angle is not seen)")
+
+
+def _check_shapes(sc):
+    """Every leaf of a kind with a shape table has that shape (plus leading batch axes)."""
     shapes = field_shapes(sc)
-    for name, v in _field_values(sc):
-        if name in JOINT_FIELDS:
-            want, got = shapes[name], np.shape(v)
-            if got[len(got) - len(want):] != want or len(got) < len(want):
-                raise ScenarioError(
-                    f"{name} must have shape {want} (plus leading batch axes) for a planar arm "
-                    f"of n = {n} links (3n = {3 * n} parameters), got shape {got}")
+    for name, v, owner, _ in _fields.walk(sc):
+        if getattr(type(owner), "SHAPES", None) is None:
+            continue
+        want, got = shapes[name], np.shape(v)
+        if len(got) < len(want) or got[len(got) - len(want):] != want:
+            extra = ""
+            if is_arm(sc.plant) and (name in JOINT_FIELDS or name.startswith("plant.")):
+                n = arm_n(sc.plant)
+                extra = f" for a planar arm of n = {n} links (3n = {3 * n} parameters)"
+            raise ScenarioError(f"{name} must have shape {want} (plus leading batch axes)"
+                                f"{extra}, got shape {got}")
 
 
 def _directions(sc):
-    """``[(field, what)]`` of the direction vectors the scenario's shapes use (normalised in
+    """``[(field, what)]`` of the direction vectors the scenario's kinds use (normalised in
     the loop, so they must not vanish)."""
-    out = []
-    if sc.obstacle.kind == "wall":
-        out.append(("obstacle.normal", "the wall's normal (obstacle.kind='wall')"))
-    if sc.path.kind == "line":
-        out.append(("path.direction", "the line path's direction (path.kind='line')"))
-    return out
-
-
-def _unused(sc):
-    """Leaves the scenario's static shapes do not read (a circle's ``obstacle.normal``, a
-    circle path's ``path.direction``): their values are not checked, so the default
-    program is the one without them."""
-    return ({"obstacle.normal"} if sc.obstacle.kind != "wall" else set()) | (
-        {"path.direction"} if sc.path.kind != "line" else set())
+    return [(name, f"a direction of the {type(owner).__name__}")
+            for name, _, owner, field in _fields.walk(sc)
+            if getattr(type(owner), "RULES", {}).get(field) == "direction"]
 
 
 def is_concrete(tree) -> bool:
@@ -126,24 +117,28 @@ def _real_number(v):
             and math.isfinite(float(v)))
 
 
+_KINDS = (("plant", Arm, "an arm: jaxvs.Plant() (the paper's) or jaxvs.PlanarArm(...)"),
+          ("path", Path, "a path: jaxvs.CirclePath(...) or jaxvs.LinePath(...)"),
+          ("obstacle", Shape, "an obstacle: jaxvs.Obstacle(...) (a circle) or jaxvs.Wall(...)"),
+          ("controller", Controller, "a control law: a jaxvs.Controller such as "
+                                     "jaxvs.AdaptiveLaw() (docs/guides/custom_controller.md)"))
+
+
 def validate_static(sc: Scenario) -> Scenario:
-    """Check the static fields (always possible, also under ``jit``/``vmap``); raise
-    :class:`ScenarioError` naming the field. Returns ``sc``."""
+    """Check the static fields and the kinds (always possible, also under ``jit``/``vmap``);
+    raise :class:`ScenarioError` naming the field. Returns ``sc``."""
     if sc.dtype not in DTYPES:
         raise ScenarioError(f"dtype must be one of {DTYPES}, got {sc.dtype!r}")
-    if sc.force_mode not in FORCE_MODES:
+    for name, kind, what in _KINDS:
+        v = getattr(sc, name)
+        if not isinstance(v, kind):
+            raise ScenarioError(f"{name} must be {what}, got {type(v).__name__} {v!r:.80}")
+    if not isinstance(sc.force_mode, ForceMode):
         raise ScenarioError(f"force_mode must be one of {FORCE_MODES}, got {sc.force_mode!r}")
-    if sc.obstacle.kind not in OBSTACLE_KINDS:
-        raise ScenarioError(f"obstacle.kind is static: one of {OBSTACLE_KINDS}, "
-                            f"got {sc.obstacle.kind!r}")
-    if sc.path.kind not in PATH_KINDS:
-        raise ScenarioError(f"path.kind is static: one of {PATH_KINDS}, got {sc.path.kind!r}")
-    if sc.controller not in CONTROLLERS:
-        raise ScenarioError(f"controller must be one of {CONTROLLERS}, got {sc.controller!r}")
-    if sc.integrator not in INTEGRATORS:
+    if not isinstance(sc.integrator, Integrator):
         raise ScenarioError(f"integrator must be one of {tuple(INTEGRATORS)}, "
                             f"got {sc.integrator!r}")
-    if sc.control_update not in CONTROL_UPDATES:
+    if not isinstance(sc.control_update, ControlUpdate):
         raise ScenarioError(f"control_update is static: one of {CONTROL_UPDATES} (how a "
                             f"digital controller's states advance over a tick, docs/model.md "
                             f"§11), got {sc.control_update!r}")
@@ -172,9 +167,16 @@ def validate_static(sc: Scenario) -> Scenario:
             raise ScenarioError(f"pattern.m is static: an integer >= 1 (points), got {m!r}")
     if is_arm(sc.plant):
         _check_arm(sc)
+    _check_shapes(sc)
     fb = sc.frame_buffer
     if isinstance(fb, bool) or not isinstance(fb, (int, np.integer)) or fb < 1:
         raise ScenarioError(f"frame_buffer is static: an integer >= 1 (frames), got {fb!r}")
+    if sc.controller.discrete and not sc.control_period:
+        raise ControllerError(f"{type(sc.controller).__name__} is a discrete-time law "
+                              f"(discrete = True): it needs a digital controller, "
+                              f"control_period > 0 (s)")
+    from .law_checks import check_controller  # the law's shapes, traced once per structure
+    check_controller(sc)
     return sc
 
 
@@ -288,23 +290,20 @@ def validate(sc: Scenario) -> Scenario:
     """Check a concrete scenario (leaves may carry leading batch axes); raise
     :class:`ScenarioError` naming the first bad field and its valid range. Returns ``sc``."""
     validate_static(sc)
-    vals, skip = {}, _unused(sc)
+    vals = {}
     limit = float(np.finfo(sc.dtype).max)  # a value the run casts to +-inf is refused here
-    for name, v in _field_values(sc):
+    rules = _rules(sc)
+    for (name, v), (_, rule, may_inf) in zip(_field_values(sc), rules):
         try:
             a = np.asarray(v, dtype=np.float64)
         except (TypeError, ValueError) as exc:
-            raise ScenarioError(f"{name} must be a real number or array, got {v!r}") from exc
-        shape = _shape(sc, name)
-        if a.ndim < len(shape) or a.shape[a.ndim - len(shape):] != shape:
-            raise ScenarioError(f"{name} must have shape {shape} (plus leading batch axes), "
-                                f"got shape {a.shape}")
-        finite = np.isfinite(a) | ((a == np.inf) & (name in _MAY_BE_INF))
-        if name not in skip and not np.all(finite):
-            raise ScenarioError(f"{name} must be finite{' or +inf' if name in _MAY_BE_INF else ''}"
+            raise ScenarioError(f"{name} must be a real number or array, got {v!r:.80}") from exc
+        finite = np.isfinite(a) | ((a == np.inf) & may_inf)
+        if not np.all(finite):
+            raise ScenarioError(f"{name} must be finite{' or +inf' if may_inf else ''}"
                                 f", got {a}")
         big = np.isfinite(a) & (np.abs(a) > limit)
-        if name not in skip and np.any(big):
+        if np.any(big):
             raise ScenarioError(f"{name} = {np.abs(a[big]).max():g} overflows {sc.dtype}, the "
                                 f"scenario's dtype (largest finite value {limit:.4g}): give a "
                                 f"smaller value or dtype='float64'")
@@ -319,29 +318,26 @@ def validate(sc: Scenario) -> Scenario:
                 raise ScenarioError(f"{name} needs Scenario.hardware=True (static; the ideal "
                                     f"loop keeps {keep.tolist()}), got "
                                     f"{np.unique(vals[name]).tolist()}")
-    for name in _positive(sc):
-        if np.any(vals[name] <= 0):
-            raise ScenarioError(f"{name} must be > 0, got min {vals[name].min():g}")
-    for name in _NONNEGATIVE:
-        if np.any(vals[name] < 0):
-            raise ScenarioError(f"{name} must be >= 0, got min {vals[name].min():g}")
-    for name, what in _directions(sc):
-        n = np.hypot(vals[name][..., 0], vals[name][..., 1])
-        if np.any(n < MIN_DIRECTION):
-            raise ScenarioError(f"{name} ({what}) must be a non-zero vector, |{name}| >= "
-                                f"{MIN_DIRECTION:g} (it is normalised), got min length {n.min():g}")
-    if sc.obstacle.kind == "wall" and np.any(vals["obstacle.radius"] != 0):
-        raise ScenarioError(f"obstacle.radius must be 0 for a wall (obstacle.kind='wall' is the "
-                            f"line through obstacle.center), got "
-                            f"{np.unique(vals['obstacle.radius']).tolist()}")
-    for name in _POS_DEF + _POS_SEMIDEF:
+    for name, rule, _ in rules:
         a = vals[name]
-        ev = np.linalg.eigvalsh(0.5 * (a + np.swapaxes(a, -1, -2))).min()
-        if (ev <= 0) if name in _POS_DEF else (ev < 0):
-            kind = "positive definite" if name in _POS_DEF else "positive semidefinite"
-            raise ScenarioError(f"{name} must be {kind} (eigenvalues of its symmetric part "
-                                f"{'>' if name in _POS_DEF else '>='} 0), got min eigenvalue "
-                                f"{ev:g}")
+        if rule == "positive" and np.any(a <= 0):
+            raise ScenarioError(f"{name} must be > 0, got min {a.min():g}")
+        if rule == "nonnegative" and np.any(a < 0):
+            raise ScenarioError(f"{name} must be >= 0, got min {a.min():g}")
+        if rule == "direction":
+            n = np.hypot(a[..., 0], a[..., 1])
+            if np.any(n < MIN_DIRECTION):
+                raise ScenarioError(f"{name} (a direction, normalised in the loop) must be a "
+                                    f"non-zero vector, |{name}| >= {MIN_DIRECTION:g}, got min "
+                                    f"length {n.min():g}")
+        if rule in ("posdef", "psd"):
+            ev = np.linalg.eigvalsh(0.5 * (a + np.swapaxes(a, -1, -2))).min()
+            strict = rule == "posdef"
+            if (ev <= 0) if strict else (ev < 0):
+                kind = "positive definite" if strict else "positive semidefinite"
+                raise ScenarioError(f"{name} must be {kind} (eigenvalues of its symmetric "
+                                    f"part {'>' if strict else '>='} 0), got min eigenvalue "
+                                    f"{ev:g}")
 
     # The filters' step (dt, or control_period for a digital controller, whose states step
     # once per tick) must be inside the integrator's stability region for their poles.
@@ -366,18 +362,12 @@ def validate(sc: Scenario) -> Scenario:
     # The image Jacobian must be invertible at the start (Assumption 4.2).
     with jax.ensure_compile_time_eval():  # concrete values, also inside a caller's jit
         det = np.asarray(start_det_rel(sc))
-    if is_arm(sc.plant):
-        thr = max(1e-3, float(vals["min_det_rel"].max()))
-        if not np.all(np.abs(det) >= thr):
-            raise ScenarioError(
-                f"q0 starts at a singular image Jacobian: the Jacobian measure det_rel "
-                f"(docs/model.md §14) is {np.abs(det).min():.3g}; it must be >= max(1e-3, "
-                f"min_det_rel) (J is singular at q2 = 0 or ±pi)")
-    elif np.any(np.abs(det) < max(1e-3, float(vals["min_det_rel"].max()))):
+    if np.any(np.abs(det) < max(1e-3, float(vals["min_det_rel"].max()))):
         raise ScenarioError(
-            f"q0 starts at a singular image Jacobian: |det J| / (k_c^2 l1 l2) = "
-            f"{np.abs(det).min():.3g}; it must be >= max(1e-3, min_det_rel) "
-            f"(J is singular at q2 = 0 or ±pi when the object is centred)")
+            f"q0 starts at a singular image Jacobian: the Jacobian measure det_rel "
+            f"(|det J| / (k_c^2 l1 l2) for the paper's arm, docs/model.md §3, §14) is "
+            f"{np.abs(det).min():.3g}; it must be >= max(1e-3, min_det_rel) (J is singular at "
+            f"q2 = 0 or ±pi when the object is centred)")
     return sc
 
 
@@ -390,8 +380,8 @@ def _filter_method(sc):
     """The method the filters are integrated with: the scenario's integrator in the continuous
     loop, the controller's update form (RK4 or Euler) with a digital controller."""
     if not sc.control_period:
-        return sc.integrator
-    return "euler" if sc.control_update == "euler" else "rk4"
+        return Integrator(sc.integrator).value
+    return ControlUpdate(sc.control_update).filter_method
 
 
 def _filter_poles(v, xp):
@@ -407,52 +397,27 @@ def _pattern_spread(offsets, xp):
     return xp.sum(d * d, axis=(-2, -1))
 
 
-def _arm_start_det_rel(sc: Scenario):
-    """The planar arm's Jacobian measure at the start (docs/model.md §14; as the closed loop
-    records it: :func:`jaxvs.sim.closed_loop.det_relative`), with the true images of the
-    pattern's points (or the object point) and the controller's camera model."""
-    from .._pytree import components
-    from ..model import arm
-    from ..model.features import arm_det_scale, arm_reference_terms
-    from ..model.target import position
-
-    q0 = jnp.asarray(sc.q0)
-    parts = lambda a: tuple(a[..., i] for i in range(a.shape[-1]))  # noqa: E731
-    lengths = parts(jnp.asarray(sc.plant.l))
-    tr = arm.arm_trig(parts(q0))
-    p = arm.end_effector_terms(lengths, tr)
-    s_o = parts(position(sc.path, 0.0))
-    offs = (() if sc.pattern is None else
-            tuple(parts(jnp.asarray(sc.pattern.offsets)[..., j, :]) for j in range(sc.pattern.m)))
-    xis = tuple(arm.project_terms(sc.camera.kc, tr, p, (s_o[0] + d[0], s_o[1] + d[1]))
-                for d in (offs or ((0.0, 0.0),)))
-    zero = jnp.zeros_like(q0[..., 0])
-    z2 = (zero, zero)
-    kh = sc.camera_model.kc
-    _, _, det = arm_reference_terms(components(jnp.asarray(sc.gains.Lambda), 2), kh, lengths, tr,
-                                    tuple(zero for _ in lengths), xis, (z2,) * len(xis), z2,
-                                    z2, z2, z2)
-    if 2 * len(xis) != len(lengths):
-        det = jnp.sqrt(jnp.abs(det))
-    return det / arm_det_scale(kh, lengths, offs)
-
-
 def start_det_rel(sc: Scenario):
-    """``det J / (k_c² l1 l2)`` at the initial state (the controller's camera model, the true
-    image; leaves may carry batch axes); for a planar arm its own measure
-    (:func:`_arm_start_det_rel`)."""
-    from ..model.camera import image_jacobian_terms, project
-    from ..model.target import position
+    """The Jacobian measure ``det_rel`` at the initial state (docs/model.md §8.5, §14: as the
+    closed loop records it), with the true images of the pattern's points (or the object
+    point) and the controller's camera model; leaves may carry batch axes. For the paper's
+    arm and one point, ``det J / (k_c² l1 l2)``."""
+    from .._pytree import pairs
+    from ..model.features import arm_det_scale
 
-    if is_arm(sc.plant):
-        return _arm_start_det_rel(sc)
-
+    arm = sc.plant.model()
     q0 = jnp.asarray(sc.q0)
-    xi = project(sc.plant, sc.camera, q0, position(sc.path, 0.0))
-    kh, l1, l2 = sc.camera_model.kc, sc.plant.l1, sc.plant.l2
-    j11, j12, j21, j22 = image_jacobian_terms(kh, l1, l2, jnp.cos(q0[..., 1]),
-                                              jnp.sin(q0[..., 1]), xi[..., 0], xi[..., 1])
-    return (j11 * j22 - j12 * j21) / (kh**2 * l1 * l2)
+    tr = arm.trig(pairs(q0))
+    p = arm.tip(tr)
+    s_o = pairs(sc.path.position(0.0))
+    offs = (() if sc.pattern is None else
+            tuple(pairs(jnp.asarray(sc.pattern.offsets)[..., j, :]) for j in range(sc.pattern.m)))
+    xis = tuple(arm.project(sc.camera.kc, tr, p, (s_o[0] + d[0], s_o[1] + d[1]))
+                for d in (offs or ((0.0, 0.0),)))
+    kh = sc.camera_model.kc
+    if hasattr(arm, "det_scale"):
+        arm = arm.replace(det_scale=arm_det_scale(kh, arm.l, offs))
+    return arm.det_relative(arm.jacobian_det(kh, tr, xis), kh)
 
 
 def _definite(a, strict):
@@ -482,27 +447,27 @@ def traced_validity(sc: Scenario):
     """The value checks of :func:`validate` as one traced boolean (True: valid), for use
     under ``jit``/``vmap`` where values cannot raise; inputs are not differentiated."""
     v = jax.tree_util.tree_map(jax.lax.stop_gradient, dict(_field_values(sc)))
+    rules = _rules(sc)
     ok = jnp.asarray(True)
-    for name, a in v.items():
-        if name in _unused(sc):
-            continue
-        ok &= jnp.all(jnp.isfinite(a) | ((a == jnp.inf) & (name in _MAY_BE_INF)))
+    for name, _, may_inf in rules:
+        a = v[name]
+        ok &= jnp.all(jnp.isfinite(a) | ((a == jnp.inf) & may_inf))
     q = v["sensor.quantize"]
     ok &= jnp.all((q == 0) | (q == 1))
     ok &= _timing_ok(sc, v)
     if not sc.hardware:
         for name in _HARDWARE:
             ok &= jnp.all(v[name] == _hardware_default(sc, name))
-    for name in _positive(sc):
-        ok &= jnp.all(v[name] > 0)
-    for name in _NONNEGATIVE:
-        ok &= jnp.all(v[name] >= 0)
-    for name, _ in _directions(sc):
-        ok &= jnp.all(jnp.hypot(v[name][..., 0], v[name][..., 1]) >= MIN_DIRECTION)
-    if sc.obstacle.kind == "wall":
-        ok &= jnp.all(v["obstacle.radius"] == 0)
-    for name in _POS_DEF + _POS_SEMIDEF:
-        ok &= jnp.all(_definite(v[name], strict=name in _POS_DEF))
+    for name, rule, _ in rules:
+        a = v[name]
+        if rule == "positive":
+            ok &= jnp.all(a > 0)
+        elif rule == "nonnegative":
+            ok &= jnp.all(a >= 0)
+        elif rule == "direction":
+            ok &= jnp.all(jnp.hypot(a[..., 0], a[..., 1]) >= MIN_DIRECTION)
+        elif rule in ("posdef", "psd"):
+            ok &= jnp.all(_definite(a, strict=rule == "posdef"))
     stable = _STABLE[_filter_method(sc)]
     for _, poles in _filter_poles(v, jnp):
         ok &= jnp.all(stable(_filter_step(sc)[0] * poles, jnp))
@@ -511,5 +476,3 @@ def traced_validity(sc: Scenario):
     det = jax.lax.stop_gradient(start_det_rel(sc))
     ok &= jnp.abs(det) >= jnp.maximum(1e-3, v["min_det_rel"])
     return ok
-
-
