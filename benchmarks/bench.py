@@ -13,8 +13,10 @@ step of one closed loop (docs/model.md §8), so throughput is
 machine may be shared.
 
 Before its time counts, every implementation is checked against jaxvs: the NumPy batch
-version (``reference_numpy.simulate_rk4``, same dt and steps) and ``scipy.integrate.solve_ivp``
-(one run at a time, as python-control's ``input_output_response`` does).
+version (``reference_numpy.simulate_rk4``, same dt and steps), the C loop
+(``reference_c.c``, hand-vectorised over the batch, ``gcc -O3 -march=native``; skipped
+without gcc) and ``scipy.integrate.solve_ivp`` (one run at a time, as python-control's
+``input_output_response`` does).
 
 On CPU the process asks XLA for ``--host-devices`` host devices (default: the usable cores)
 with ``--xla_force_host_platform_device_count`` so that the "sharded" rows can split a batch
@@ -72,6 +74,7 @@ import jaxvs  # noqa: E402
 from jaxvs._io import write_json  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import reference_c as rc  # noqa: E402
 import reference_numpy as ref  # noqa: E402
 
 DT = 1e-3
@@ -138,6 +141,7 @@ def rel_err(a, b):
 
 _JAXVS_FINAL = {}   # (dtype, n_steps) -> final flat state (19,) of one paper run
 _FINALS = {}        # (dtype, batch, n_steps) -> final states (B, 19) of the timed jaxvs runs
+_ISE = {}           # (dtype, batch, n_steps) -> ISE (B,) of the timed jaxvs runs
 _COMPILED = {}      # (dtype, batch, n_steps, devices) -> (compiled forward, compile seconds)
 
 
@@ -159,6 +163,14 @@ def jaxvs_final(dtype, n_steps):
         r = jaxvs.simulate(scenario(dtype, n_steps), save_every=0)
         _JAXVS_FINAL[key] = np.asarray(r.final.flat(), np.float64)
     return _JAXVS_FINAL[key]
+
+
+def jaxvs_ise(dtype, n_steps):
+    """ISE of one paper run of ``n_steps`` steps (a timed forward row's, else one run)."""
+    for (dt_, b, n), v in _ISE.items():
+        if (dt_, n) == (dtype, n_steps):
+            return float(v[0])
+    return float(jaxvs.simulate(scenario(dtype, n_steps), save_every=0).metrics.ise)
 
 
 def hlo_stats(compiled):
@@ -233,9 +245,10 @@ def forward_throughput(quick, reps, max_batch, host_devices):
             for form, devs in forms:
                 sc = batched(scenario(dtype, n), b)
                 c, tc = compiled_forward(dtype, b, n, devs)
-                tr, (flat, _) = best_time(c, sc, reps=reps)
+                tr, (flat, m) = best_time(c, sc, reps=reps)
                 xf = final_np(flat)
                 _FINALS.setdefault((dtype, b, n), xf)
+                _ISE.setdefault((dtype, b, n), np.asarray(m.ise, np.float64))
                 # every run of the batch is the paper run: all rows must agree (to rounding)
                 err = rel_err(xf, xf[:1])
                 rec = dict(dtype=dtype, batch=b, form=form, n_steps=n, compile_s=tc,
@@ -298,6 +311,77 @@ def numpy_baseline(quick, reps, fwd):
           ["dtype", "batch", "steps", "run-steps/s", "err vs jaxvs", "agree",
            "jaxvs 1-dev / NumPy", "jaxvs best / NumPy"], rows)
     return out
+
+
+def c_reference(quick, reps):
+    """The C loop (reference_c.c: the paper loop hand-vectorised over the batch, gcc -O3
+    -march=native) at the dtype, batch and steps of the jaxvs forward rows, on one thread
+    and on every core; checked against jaxvs first, timed alternately with the jaxvs
+    programs of the same batch. Without gcc the row says "skipped" (never a failure)."""
+    title = "C reference (-O3 -march=native)"
+    why = rc.available()
+    if why is None:
+        try:
+            lib = rc.build(force=True)   # a fresh compile, timed
+        except RuntimeError as e:
+            why = f"gcc failed: {e}"
+    if why is not None:
+        print(f"\n{title}: skipped: {why}")
+        return dict(skipped=why, rows=[])
+    batches = [256] if quick else [1, 64, 1024, 4096, 16384]
+    threads = [1] + ([CORES] if CORES > 1 else [])
+    rows, out = [], []
+    for dtype in ("float32", "float64"):
+        for b in batches:
+            progs = {k: (c, k[2]) for k, (c, _) in _COMPILED.items()
+                     if k[0] == dtype and k[1] == b}
+            steps = sorted({n for _, n in progs.values()}) or [100 if b >= 256 else 400]
+            n = steps[-1]
+            jx = {("1 device" if k[3] == 1 else f"sharded x{k[3]}"): (c, batched(
+                scenario(dtype, k[2]), b), k[2]) for k, (c, kn) in progs.items() if kn == n}
+            for th in threads:
+                rc.simulate(2, batch=b, dtype=dtype, threads=th, lib=lib)  # warm-up
+            best = {th: float("inf") for th in threads}
+            jbest = {k: float("inf") for k in jx}
+            for _ in range(reps):
+                for th in threads:  # (the results do not depend on the threads)
+                    r = rc.simulate(n, batch=b, dtype=dtype, threads=th, lib=lib)
+                    best[th] = min(best[th], r["run_s"])
+                for k, (c, sc, _) in jx.items():
+                    t0 = time.perf_counter()
+                    jax.block_until_ready(c(sc))
+                    jbest[k] = min(jbest[k], time.perf_counter() - t0)
+            tol = 1e-4 if dtype == "float32" else 1e-8
+            jx_final = _FINALS.get((dtype, b, n))
+            err = rel_err(r["final"], jx_final if jx_final is not None
+                          else jaxvs_final(dtype, n)[None])
+            ise_j = jaxvs_ise(dtype, n)
+            err_ise = float(np.max(np.abs(r["metrics"]["ise"] - ise_j)) / abs(ise_j))
+            ok = bool(err <= tol and err_ise <= tol and np.all(r["metrics"]["status"] == 0))
+            jrate = {k: b * jx[k][2] / jbest[k] for k in jx}
+            j1 = jrate.get("1 device")
+            jb = max(jrate.values()) if jrate else None
+            for th in threads:
+                rate = b * n / best[th]
+                rec = dict(dtype=dtype, batch=b, n_steps=n, threads=th, run_s=best[th],
+                           run_steps_per_s=rate, max_rel_err_vs_jaxvs=err,
+                           ise_rel_err_vs_jaxvs=err_ise, tol=tol, agree=ok,
+                           jaxvs_same_time_run_steps_per_s=jrate,
+                           jaxvs_1dev_over_c=(j1 / rate) if j1 else None,
+                           jaxvs_best_over_c=(jb / rate) if jb else None)
+                out.append(rec)
+                rows.append([dtype, b, n, th, f"{rate:.3e}", g(err, 2), g(err_ise, 2), ok,
+                             g(rec["jaxvs_1dev_over_c"]) if j1 else "-",
+                             g(rec["jaxvs_best_over_c"]) if jb else "-"])
+            print(f"  ... C {dtype} batch {b}: " + ", ".join(
+                f"{th} thread(s) {b * n / best[th]:.3e}" for th in threads) + " run-steps/s",
+                flush=True)
+    table(f"{title}: reference_c.c, gcc {lib.compile_s:.2g} s (both dtypes); ratios from "
+          "jaxvs runs timed alternately with it",
+          ["dtype", "batch", "steps", "threads", "run-steps/s", "err vs jaxvs", "ISE err",
+           "agree", "jaxvs 1-dev / C", "jaxvs best / C"], rows)
+    return dict(skipped=None, compile_s=lib.compile_s, flags=list(lib.flags), tile=rc.TILE,
+                rows=out)
 
 
 def scipy_baseline(quick, fwd):
@@ -536,6 +620,7 @@ def main():
     res["correctness"] = check_correctness(args.quick)
     res["forward"] = forward_throughput(args.quick, reps, args.max_batch, host)
     res["numpy"] = numpy_baseline(args.quick, reps, res["forward"])
+    res["c_reference"] = c_reference(args.quick, reps)
     res["scipy"] = scipy_baseline(args.quick, res["forward"])
     res["gradient"] = gradient_cost(args.quick, reps)
     res["scaling"] = scaling(args.quick, reps)
@@ -545,6 +630,7 @@ def main():
         all(v["agree"] for v in res["correctness"].values())
         and all(r["batch_agrees_with_single_run"] for r in res["forward"])
         and all(r["agree"] for r in res["numpy"]) and all(r["agree"] for r in res["scipy"])
+        and all(r["agree"] for r in res["c_reference"]["rows"])
         and res["gradient"]["gradients_agree"]
         and all(r["finite"] for r in res["realistic"]["gradient"])
         and all(r["finite"] for r in res["three_link"]))
