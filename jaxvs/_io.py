@@ -66,7 +66,7 @@ def _jsonable(obj):
 # current directory of a project, a home folder) is refused, so that results never mix with
 # other files. A folder that holds the lock file was an output folder before.
 LOCK_NAME = ".jaxvs-lock"
-OUTPUT_SUFFIXES = (".json", ".csv", ".npz", ".png")
+OUTPUT_SUFFIXES = (".json", ".csv", ".npz", ".png", ".nc")
 OUTPUT_FOLDERS = ("chunks",)
 
 
