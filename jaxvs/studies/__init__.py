@@ -4,9 +4,11 @@
 (:func:`run_study`; bitwise independent of chunk size and device count, docs/bad_inputs.md);
 ``monte_carlo``: :class:`MonteCarlo`, :func:`monte_carlo` and the default uncertainty model;
 ``grid``: :class:`GainGrid`, :func:`gain_grid`; ``failures``: the step check and the failure
-classes; ``reports``: headline figures, tables and the files of a study; ``camera``: the
-camera-timing study; ``compare``: the controller comparison. Gain names and ranges are
-:mod:`jaxvs.studies.axes`, batch helpers :mod:`jaxvs.sim.batch`.
+classes; ``reports``: headline figures, tables and the files of a study; ``labelled``: a
+study's runs as a labelled ``xarray.Dataset`` and its ``results.nc`` (the optional xarray
+extra, imported only when used); ``camera``: the camera-timing study; ``compare``: the
+controller comparison. Gain names and ranges are :mod:`jaxvs.studies.axes`, batch helpers
+:mod:`jaxvs.sim.batch`.
 """
 
 from ..sim.batch import concat as concat_batches

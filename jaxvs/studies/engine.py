@@ -116,6 +116,16 @@ class StudyResult:
     chunks_run: int = 0
     set_aside: list = dataclasses.field(default_factory=list)
 
+    def to_xarray(self, study=None, failures=None):
+        """The runs as an ``xarray.Dataset`` laid out by the study (a Monte Carlo: dimension
+        ``run``, the sampled values as coordinates; a grid: one dimension per axis, and
+        ``sample``); ``study`` (the study returned with this result) draws the sampled values
+        again, ``failures`` (:func:`~jaxvs.studies.check_failures`) adds the failure
+        classes. Needs the ``xarray`` extra: :func:`jaxvs.studies.labelled.to_xarray`."""
+        from .labelled import to_xarray
+
+        return to_xarray(self, study, failures)
+
 
 # --- processes -------------------------------------------------------------------------------
 
