@@ -11,7 +11,9 @@ plant.m[2] for the mass of link 3, plant.m for every link, K[2], Gamma[8]); RANG
 jaxvs.studies.failures). Writes into --out: summary.json (best point under the stated
 criterion, headline figures and failure classes; host/device facts and timings under
 "run_info"), points.csv (every grid point with its metrics and failure-class counts),
-runs.csv (every run, with its failure class), gain_grid_heatmap.png
+runs.csv (every run, with its failure class), results.nc (the runs as a labelled xarray
+dataset, one dimension per axis, netCDF: written when xarray is installed, pip install -e
+'.[xarray]'), gain_grid_heatmap.png
 (2-D product grids) or gain_grid_lines.png (1-D grids, --mode one_at_a_time),
 study_config.json and chunks/ (resume data).
 

@@ -7,7 +7,8 @@ re-runs the failed runs at dt/F and classes every failure (controller_divergence
 step_limited, started_in_zone, unreachable, not_checked; jaxvs.studies.failures), and writes
 into --out: summary.json (headline figures, failure classes; host/device facts and timings
 under "run_info"), runs.csv (every run: sampled values, metrics, failure reason, start
-clearance and failure class), percentiles.csv,
+clearance and failure class), percentiles.csv, results.nc (the runs as a labelled
+xarray dataset, netCDF: written when xarray is installed, pip install -e '.[xarray]'),
 trajectories.npz (decimated trajectories of the nominal, the worst and --traj-runs runs),
 monte_carlo_ecdf.png, monte_carlo_hist.png, monte_carlo_worst.png, study_config.json and
 chunks/ (resume data).

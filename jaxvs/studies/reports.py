@@ -301,6 +301,17 @@ def study_info(result, *, command, t0, **timings):
     return info
 
 
+def _labelled(out, result, study, failures, lines) -> list:
+    """``out/results.nc`` (:func:`jaxvs.studies.labelled.write_results`): ``["results.nc"]``,
+    or ``[]`` and a line in ``lines`` when xarray is not installed."""
+    from .labelled import write_results
+
+    name, note = write_results(out, result, study, failures)
+    if note:
+        lines.append(note)
+    return [name] if name else []
+
+
 def write_monte_carlo(out, mc, result, failures, *, zone_margin=ZONE_MARGIN, worst=(),
                       traj_runs=(), nominal, trajs=None, plots=True, info=None,
                       model_text="") -> list:
@@ -309,7 +320,9 @@ def write_monte_carlo(out, mc, result, failures, *, zone_margin=ZONE_MARGIN, wor
     worst runs; ``info`` as ``run_info``), ``runs.csv`` (every run: the sampled values,
     metrics, failure reason, start clearance and class), ``percentiles.csv``,
     ``trajectories.npz`` (the nominal, the ``worst`` and ``traj_runs`` runs: ``trajs`` holds
-    ``sorted(set(worst) | set(traj_runs))``) and, with ``plots``, ``monte_carlo_ecdf.png``,
+    ``sorted(set(worst) | set(traj_runs))``), ``results.nc`` when xarray is installed (the
+    labelled runs, :func:`jaxvs.studies.labelled.to_xarray`; else a line says so) and, with
+    ``plots``, ``monte_carlo_ecdf.png``,
     ``monte_carlo_hist.png`` and ``monte_carlo_worst.png``. ``mc``, ``result``,
     ``failures``: the :class:`~jaxvs.studies.MonteCarlo`, its
     :class:`~jaxvs.studies.StudyResult` and :class:`~jaxvs.studies.Failures`; ``nominal``,
@@ -335,6 +348,7 @@ def write_monte_carlo(out, mc, result, failures, *, zone_margin=ZONE_MARGIN, wor
     write_text(out / "runs.csv", table_csv(table))
     write_text(out / "percentiles.csv", table_csv(percentiles_table(summary)))
     files = ["summary.json", "runs.csv", "percentiles.csv", "study_config.json"]
+    files += _labelled(out, result, mc, failures, lines)
     if trajs is not None:
         write_npz(out / "trajectories.npz", runs=np.asarray(replayed),
                   **{f"nominal_{k}": getattr(nominal, k)[0] for k in TRAJECTORY_FIELDS},
@@ -398,7 +412,9 @@ def write_gain_grid(out, grid, result, failures, *, metric="ise", zone_margin=ZO
     ``summary.json`` (the best point under the stated criterion, headline figures, failure
     classes, the step check ``check`` of :func:`~jaxvs.studies.check_grid`; ``info`` as
     ``run_info``), ``points.csv`` (``table``, :func:`grid_table`), ``runs.csv`` (every run
-    with its point, sample, axis values and failure class) and, with ``plots``,
+    with its point, sample, axis values and failure class), ``results.nc`` when xarray is
+    installed (the labelled runs, :func:`jaxvs.studies.labelled.to_xarray`: one dimension per
+    axis of a product grid; else a line says so) and, with ``plots``,
     ``gain_grid_heatmap.png`` and ``gain_grid_heatmap_max_err.png`` (2-D product grids) or
     ``gain_grid_lines.png``. ``best``: :func:`best_point` of ``table`` by ``metric``.
     Returns the lines to print."""
@@ -433,6 +449,7 @@ def write_gain_grid(out, grid, result, failures, *, metric="ise", zone_margin=ZO
             savefig(study_plots.grid_lines(table, names), out / "gain_grid_lines.png", dpi=110)
             files.append("gain_grid_lines.png")
     lines = []
+    files += _labelled(out, result, grid, failures, lines)
     if check is not None:
         if check["diverged_points"]:
             ok = check["diverged_points_ok_at_fine_step"]
