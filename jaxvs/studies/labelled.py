@@ -59,19 +59,23 @@ EXTRA = "pip install -e '.[xarray]'"  # the optional extra of pyproject.toml
 RESULTS_NC = "results.nc"
 ENGINE = "scipy"  # netCDF 3 in pure Python (SciPy)
 
-# long_name, units of every metric (jaxvs.Metrics) and of the failure check's values.
+# long_name (short: plot labels), units and description of every metric (jaxvs.Metrics) and
+# of the failure check's values.
 VARIABLE_ATTRS = {
-    "ise": ("integrated squared image error, integral of |e|^2 dt", "px^2 s"),
-    "effort": ("control effort, integral of |tau|^2 dt", "N^2 m^2 s"),
-    "zone_penalty": ("zone penalty, integral of max(0, r - |d|)^2 dt", "m^2 s"),
-    "max_err": ("max image error |e| after the transient (NaN: the run ended before it)", "px"),
-    "min_clearance": ("min obstacle clearance |d|", "m"),
-    "max_tau": ("max joint torque |tau_i|", "N m"),
-    "param_error": ("final parameter error |theta_hat - theta| / |theta|", "1"),
-    "t_fail": ("time of failure (inf: the run did not fail)", "s"),
-    "obstacle_r": ("obstacle zone radius r", "m"),
-    "start_clearance": ("clearance of the start from the obstacle's r-zone", "m"),
-    "reach_margin": ("reach margin of a failed run (NaN: the run did not fail)", "m"),
+    "ise": ("ISE", "px^2 s", "integrated squared image error, integral of |e|^2 dt"),
+    "effort": ("effort", "N^2 m^2 s", "control effort, integral of |tau|^2 dt"),
+    "zone_penalty": ("zone penalty", "m^2 s", "integral of max(0, r - |d|)^2 dt"),
+    "max_err": ("max error", "px", "max image error |e| over t >= transient (NaN: the run "
+                "ended before the transient)"),
+    "min_clearance": ("min clearance", "m", "min obstacle clearance |d|"),
+    "max_tau": ("max torque", "N m", "max joint torque |tau_i|"),
+    "param_error": ("parameter error", "1", "final |theta_hat - theta| / |theta|"),
+    "t_fail": ("failure time", "s", "time of failure (inf: the run did not fail)"),
+    "obstacle_r": ("zone radius", "m", "the obstacle's zone radius r"),
+    "start_clearance": ("start clearance", "m", "distance of the start end effector from "
+                        "the obstacle surface (below r: it started in the zone)"),
+    "reach_margin": ("reach margin", "m", "arm reach minus the farthest point of the path "
+                     "moved out of the zone, of a failed run (NaN: the run did not fail)"),
 }
 
 
@@ -97,7 +101,7 @@ def _attrs(name):
     spec = VARIABLE_ATTRS.get(name)
     if spec is None:
         return {}
-    return {"long_name": spec[0], "units": spec[1]}
+    return {"long_name": spec[0], "units": spec[1], "description": spec[2]}
 
 
 def _status_attrs():
