@@ -14,9 +14,11 @@ obstacle centre at ``a' = a + (r - a) k / (k + K_k)`` (``k`` the force stiffness
 mean of the impedance stiffness diagonal): ``K_k (a' - a) = k (r - a')``. A negative margin
 means the task asks the end effector to leave the workspace.
 
-A wall (``obstacle.kind = "wall"``, docs/model.md §5) has the signed distance
-``n_hat . (p - center)`` and moves the point along ``n_hat``; a line path (``path.kind =
-"line"``, §4) is sampled like the circle, over the same phase span.
+The obstacle's kind gives the distance and the equilibrium (its ``distance_np`` and
+``equilibrium_np``): a wall (:class:`~jaxvs.Wall`, docs/model.md §5) has the signed distance
+``n_hat . (p - center)`` and moves the point along ``n_hat``; the path's kind gives the points
+(its ``position_np``): a line path (:class:`~jaxvs.LinePath`, §4) is sampled like the circle,
+over the same phase span.
 
 A planar n-link arm (:class:`~jaxvs.PlanarArm`, docs/model.md §14) has the tip
 ``p(q) = sum_i l_i [sin phi_i, -cos phi_i]`` and the reach ``l1 + ... + ln``.
@@ -24,6 +26,7 @@ A planar n-link arm (:class:`~jaxvs.PlanarArm`, docs/model.md §14) has the tip
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 
 from .arm import PlanarArm
@@ -55,10 +58,7 @@ def _unit(v):
 def start_clearance(sc):
     """``|p(q0) - obstacle.center| - obstacle.radius`` (m), shape of the run axes; for a wall
     the signed distance ``n_hat . (p(q0) - obstacle.center)``."""
-    p = end_effector(sc.plant, sc.q0)
-    if sc.obstacle.kind == "wall":
-        return np.sum(_unit(sc.obstacle.normal) * (p - _f64(sc.obstacle.center)), -1)
-    return (np.linalg.norm(p - _f64(sc.obstacle.center), axis=-1) - _f64(sc.obstacle.radius))
+    return sc.obstacle.distance_np(end_effector(sc.plant, sc.q0))
 
 
 def started_in_zone(sc):
@@ -80,32 +80,17 @@ def reach_margin(sc, block=4096):
 
 
 def _reach_margin(sc, pick):
-    c = pick(sc.path.center)
-    radius, omega, phase = pick(sc.path.radius), pick(sc.path.omega), pick(sc.path.phase)
-    o, rho = pick(sc.obstacle.center), pick(sc.obstacle.radius)
-    r, k = pick(sc.obstacle.r), pick(sc.obstacle.stiffness)
+    path, obstacle = (jax.tree_util.tree_map(pick, k) for k in (sc.path, sc.obstacle))
+    omega = np.asarray(path.omega)
     kk = pick(sc.gains.Kk).mean(-1)
+    # the angles omega t + phase traversed (at most one full turn): the path at omega = 1 and
+    # t = the angle swept
     span = np.sign(omega) * np.minimum(np.abs(omega) * sc.duration, 2 * np.pi)
-    ang = phase[:, None] + span[:, None] * np.linspace(0.0, 1.0, PATH_SAMPLES)[None]
-    if sc.path.kind == "line":
-        u = _unit(pick(sc.path.direction))
-        s = c[:, None, :] + (radius[:, None] * np.sin(ang))[..., None] * u[:, None, :]
-    else:
-        s = c[:, None, :] + radius[:, None, None] * np.stack([np.cos(ang), np.sin(ang)], -1)
-    wall = sc.obstacle.kind == "wall"
-    if sc.force_mode != "off" and wall:
-        n = _unit(pick(sc.obstacle.normal))[:, None, :]
-        a = np.sum(n * (s - o[:, None, :]), -1)
-        eq = a + (r[:, None] - a) * (k / (k + kk))[:, None]
-        moved = np.where(a < r[:, None], eq, a) if sc.force_mode == "refractory" else eq
-        s = s + (moved - a)[..., None] * n
-    elif sc.force_mode != "off":
-        d = s - o[:, None, :]
-        dn = np.maximum(np.linalg.norm(d, axis=-1), 1e-12)
-        a = dn - rho[:, None]
-        eq = a + (r[:, None] - a) * (k / (k + kk))[:, None]
-        moved = np.where(a < r[:, None], eq, a) if sc.force_mode == "refractory" else eq
-        s = o[:, None, :] + ((rho[:, None] + moved) / dn)[..., None] * d
+    t = span[None] * np.linspace(0.0, 1.0, PATH_SAMPLES)[:, None]        # (k, runs)
+    path = path.replace(omega=np.ones_like(omega))
+    s = np.swapaxes(path.position_np(t), 0, 1)                          # (runs, k, 2)
+    if sc.force_mode != "off":
+        s = obstacle.equilibrium_np(s, sc.force_mode, kk)
     if isinstance(sc.plant, PlanarArm):
         reach = pick(sc.plant.l).sum(-1)
     else:
