@@ -104,7 +104,7 @@ def test_the_realistic_hardware_on_any_task_and_the_update_form():
         scenario_to_dict(jaxvs.realistic_scenario(**kw))
     got = presets.hardware_scenario(jaxvs.wall_scenario, frame_buffer=9, **kw)
     wall = jaxvs.wall_scenario(**kw)
-    assert got.obstacle.kind == "wall" and got.frame_buffer == 9 and got.hardware
+    assert type(got.obstacle).KIND == "wall" and got.frame_buffer == 9 and got.hardware
     np.testing.assert_array_equal(got.q0, wall.q0)
     np.testing.assert_array_equal(got.plant.friction_viscous,
                                   jaxvs.realistic_scenario().plant.friction_viscous)

@@ -52,23 +52,24 @@ def test_the_arms_leaves_are_axes_by_name_and_entry():
     sc = three_link()
     assert parse_axis_name("plant.m[2]", sc) == ("plant.m", 2)
     assert axis_targets("plant.m", sc) == [("plant.m", 0), ("plant.m", 1), ("plant.m", 2)]
-    assert axis_targets("K", sc) == [("gains.K", j) for j in range(3)]
-    assert axis_targets("Gamma[8]", sc) == [("gains.Gamma", 8)]
+    assert axis_targets("K", sc) == [("controller.K", j) for j in range(3)]
+    assert axis_targets("Gamma[8]", sc) == [("controller.Gamma", 8)]
     assert axis_targets("q0[2]", sc) == [("q0", 2)]
     assert axis_targets("plant.gravity", sc) == [("plant.gravity", None)]
-    assert studies.parse_gain_name("K[2]", sc) == ("K", 2)
+    assert studies.parse_gain_name("K[2]", sc) == ("controller.K", 2)
     # the paper's names and sizes without a scenario, or with the paper's
     assert axis_targets("K") == axis_targets("K", jaxvs.paper_scenario()) == [
-        ("gains.K", 0), ("gains.K", 1)]
+        ("controller.K", 0), ("controller.K", 1)]
     assert get_value(sc, "plant.m[2]") == 2.5 and get_value(sc, "gains.K[1]") == 100.0
-    out = set_value(sc, "gains.Gamma[8]", 2.0).gains.Gamma
-    assert out[8, 8] == 2.0 and np.count_nonzero(out - sc.gains.Gamma) == 1
+    out = set_value(sc, "gains.Gamma[8]", 2.0).controller.Gamma
+    assert out[8, 8] == 2.0 and np.count_nonzero(out - sc.controller.Gamma) == 1
 
 
 @pytest.mark.parametrize("name, base, message", [
     ("plant.m[3]", "arm", r"index 3 out of range for plant\.m \(size 3: indices 0 to 2\)"),
-    ("K[3]", "arm", r"index 3 out of range for gains\.K \(size 3: indices 0 to 2\)"),
-    ("Gamma[9]", "arm", r"index 9 out of range for gains\.Gamma \(size 9: indices 0 to 8\)"),
+    ("K[3]", "arm", r"index 3 out of range for controller\.K \(size 3: indices 0 to 2\)"),
+    ("Gamma[9]", "arm", r"index 9 out of range for controller\.Gamma \(size 9: indices 0 to "
+                        r"8\)"),
     ("plant.gravity[0]", "arm", r"plant\.gravity is a scalar and takes no index"),
     ("plant.m1", "arm", r"unknown field name 'plant\.m1'.*plant\.m1 is a field of the paper's "
                         r"2-link Plant: this scenario's plant is a 3-link PlanarArm"),
@@ -91,10 +92,10 @@ def test_set_axis_sets_one_entry_of_the_arm_and_nothing_else():
                                                 [23.9, 6.0, 4.0]])
     assert changed(out, sc) == ["plant.m"]
     out = set_axis(batch, "K", [50.0, 60.0, 70.0])
-    np.testing.assert_array_equal(out.gains.K[1], 60.0 * np.eye(3))
+    np.testing.assert_array_equal(out.controller.K[1], 60.0 * np.eye(3))
     out = set_axis(batch, "Gamma[4]", [1.0, 2.0, 3.0])
-    assert changed(out, sc) == ["gains.Gamma"]
-    np.testing.assert_array_equal(out.gains.Gamma[:, 4, 4], [1.0, 2.0, 3.0])
+    assert changed(out, sc) == ["controller.Gamma"]
+    np.testing.assert_array_equal(out.controller.Gamma[:, 4, 4], [1.0, 2.0, 3.0])
 
 
 def test_uncertainty_models_take_the_arms_fields_and_entries():
@@ -149,7 +150,7 @@ def test_the_default_models_of_the_arm_are_the_papers_in_its_fields():
     theta = np.asarray(jaxvs.theta_from_plant(sc.plant), np.float64)
     np.testing.assert_allclose(d.dists["theta_hat0"].low, 0.6 * theta, rtol=1e-15)
     b = d.sample(sc, 0, np.arange(16))
-    assert b.q0.shape == (16, 3) and b.theta_hat0.shape == (16, 9)
+    assert b.q0.shape == (16, 3) and b.controller.theta_hat0.shape == (16, 9)
     assert np.all(start_clearance(b) >= float(sc.obstacle.r) + 0.005)
     assert studies.default_model(base=jaxvs.paper_scenario()).describe() == paper.describe()
     assert studies.default_model_text(sc) == studies.default_model_text(arm=True)
@@ -178,9 +179,9 @@ def test_the_tuners_parametrisation_takes_the_arms_sizes():
     assert pz.sizes == (("Lambda", 2), ("K", 3), ("Gamma", 9), ("b0", 1))
     assert {k: v.shape for k, v in pz.init.items()} == {"Lambda": (2,), "K": (3,),
                                                         "Gamma": (9,), "b0": (1,)}
-    g = pz.apply(pz.init, sc.gains)
+    g = pz.apply(pz.init, sc)
     for k in ("Lambda", "K", "Gamma", "b0"):
-        np.testing.assert_allclose(np.asarray(getattr(g, k)), getattr(sc.gains, k), rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(get_value(g, k)), get_value(sc, k), rtol=1e-6)
     shared = tuning.parametrize("K", sc, shared=True)
     assert shared.values(shared.init)["K"].shape == (3,)
     assert pz != tuning.parametrize("Lambda,K,Gamma,b0")  # the paper's sizes: another program
@@ -239,10 +240,10 @@ def test_monte_carlo_and_grid_on_plant_m2_equal_single_runs():
     grid, gres = studies.gain_grid(sc, {"plant.m[2]": [2.0, 3.0], "K[2]": [50.0, 100.0]},
                                    chunk=4, progress=False)
     gbatch = grid.build(np.arange(4))
-    assert changed(gbatch, sc) == ["gains.K", "plant.m"]
+    assert changed(gbatch, sc) == ["controller.K", "plant.m"]
     np.testing.assert_array_equal(gbatch.plant.m[:, 2], [2.0, 2.0, 3.0, 3.0])
-    np.testing.assert_array_equal(gbatch.gains.K[:, 2, 2], [50.0, 100.0, 50.0, 100.0])
-    np.testing.assert_array_equal(gbatch.gains.K[:, :2, :2], np.broadcast_to(
+    np.testing.assert_array_equal(gbatch.controller.K[:, 2, 2], [50.0, 100.0, 50.0, 100.0])
+    np.testing.assert_array_equal(gbatch.controller.K[:, :2, :2], np.broadcast_to(
         100.0 * np.eye(2), (4, 2, 2)))
     for b, r in ((batch, res), (gbatch, gres)):
         for i in range(4):
@@ -269,8 +270,9 @@ def test_tuning_the_arms_gains_lowers_the_objective():
     assert h["loss"][2] < h["loss"][1] < h["loss"][0]
     assert len(res.gains["K"]) == 3 and len(res.gains["Gamma"]) == 9
     assert res.gains["Gamma"][2] == pytest.approx(0.9, rel=1e-6)
-    g = res.tuned_gains(sc.gains)
-    assert np.asarray(g.K).shape == (3, 3) and np.asarray(g.Gamma).shape == (9, 9)
+    g = res.tuned_gains(sc)
+    assert np.asarray(g["K"]).shape == (3, 3) and np.asarray(g["Gamma"]).shape == (9, 9)
+    assert res.tuned_gains()["K"] == pytest.approx(g["K"])  # the tuned run's own base
 
 
 @pytest.mark.slow

@@ -311,7 +311,7 @@ def test_presets_build_the_paper_and_the_realistic_loop_under_an_update_form():
                                                   r"control_period=0.001 s"):
         study.preset("realistic", dt=4e-4)
     wall, _, text = study.preset("realistic", task=jaxvs.wall_scenario, duration=0.3)
-    assert wall.obstacle.kind == "wall" and wall.hardware and "wall_scenario" in text
+    assert type(wall.obstacle).KIND == "wall" and wall.hardware and "wall_scenario" in text
 
 
 @pytest.mark.slow

@@ -16,7 +16,6 @@ import sys
 import textwrap
 from pathlib import Path
 
-import jax
 import numpy as np
 import pytest
 
@@ -79,7 +78,8 @@ def test_keyed_sampling_independent_of_batch():
     only = UncertaintyModel({"plant.m1": Uniform(20)}).sample(sc, 7, np.arange(12))
     np.testing.assert_array_equal(only.plant.m1, whole.plant.m1)
     # Unsampled leaves are the base values.
-    np.testing.assert_array_equal(whole.gains.K, np.broadcast_to(sc.gains.K, (12, 2, 2)))
+    np.testing.assert_array_equal(whole.controller.K,
+                                  np.broadcast_to(sc.controller.K, (12, 2, 2)))
 
 
 def test_chunk_size_does_not_change_results(full):
@@ -512,7 +512,7 @@ def test_worst_runs_rule():
 def test_bad_input_raises_before_compiling():
     traces = rollout.TRACE_COUNT[0]
     sc = base()
-    with pytest.raises(studies.StudyError, match="unknown gain name 'Kp'"):
+    with pytest.raises(studies.StudyError, match="unknown field name 'Kp'"):
         studies.gain_grid(sc, {"Kp": [1.0]})
     with pytest.raises(studies.StudyError, match="index 2 out of range"):
         studies.gain_grid(sc, {"Kk[2]": [1.0]})
@@ -585,15 +585,21 @@ def test_model_and_study_inputs_name_what_is_wrong():
 
 
 def test_gain_addressing():
-    g = jaxvs.Gains()
-    batched = jax.tree_util.tree_map(lambda a: np.broadcast_to(a, (2, *np.shape(a))), g)
+    batched = studies.constant_build(jaxvs.paper_scenario())(np.arange(2))
     out = studies.set_gain(batched, "K[1]", [7.0, 8.0])
-    np.testing.assert_array_equal(out.K[:, 1, 1], [7.0, 8.0])
-    np.testing.assert_array_equal(out.K[:, 0, 0], [100.0, 100.0])
+    np.testing.assert_array_equal(out.controller.K[:, 1, 1], [7.0, 8.0])
+    np.testing.assert_array_equal(out.controller.K[:, 0, 0], [100.0, 100.0])
     out = studies.set_gain(batched, "Gamma", [2.0, 3.0])
-    np.testing.assert_array_equal(out.Gamma[1], 3.0 * np.eye(7))
+    np.testing.assert_array_equal(out.controller.Gamma[1], 3.0 * np.eye(7))
     out = studies.set_gain(batched, "Kk", [5.0, 6.0])
-    np.testing.assert_array_equal(out.Kk, [[5.0, 5.0], [6.0, 6.0]])
+    np.testing.assert_array_equal(out.gains.Kk, [[5.0, 5.0], [6.0, 6.0]])
+    # the old and the dotted names of a gain address the same leaf
+    for name in ("gains.K[1]", "controller.K[1]"):
+        np.testing.assert_array_equal(
+            studies.set_gain(batched, name, [7.0, 8.0]).controller.K,
+            studies.set_gain(batched, "K[1]", [7.0, 8.0]).controller.K)
+    with pytest.raises(studies.StudyError, match="'sensor.latency' is not a gain"):
+        studies.set_gain(batched, "sensor.latency", [0.0, 0.0])
     pts = studies.grid_points({"Lambda": [1.0, 2.0], "b1": [3.0, 4.0, 5.0]})
     assert len(pts["Lambda"]) == 6 and list(pts["b1"][:3]) == [3.0, 4.0, 5.0]
     one = studies.grid_points({"Lambda": [1.0, 2.0], "b1": [3.0]}, mode="one_at_a_time")
@@ -680,7 +686,8 @@ def test_runs_started_in_the_zone_are_classed_apart():
     With Lambda = 100 over 50 ms (as above) every run fails at dt; the ones that started in
     the zone are started_in_zone whatever the step check says, the others step_limited or
     controller_divergence as their re-run at dt / 4 says."""
-    base = jaxvs.paper_scenario(duration=0.05, gains=jaxvs.Gains(Lambda=100.0 * np.eye(2)))
+    base = jaxvs.paper_scenario(duration=0.05,
+                                controller=jaxvs.AdaptiveLaw(Lambda=100.0 * np.eye(2)))
     model = UncertaintyModel({"q0": Normal(np.radians(3.0))})
     mc, res = studies.monte_carlo(base, model, 8, seed=2, chunk=4, progress=False)
     f = studies.check_failures(mc, res, factor=4, chunk=4)

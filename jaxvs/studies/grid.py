@@ -1,6 +1,7 @@
 """Grids over gains and other scenario fields: a product (or one-at-a-time sweep, or a list
-of points) of values of gains (``K``, ``Lambda[1]``, ``b0``, ...) and of any other array leaf
-of the scenario (``sensor.frame_rate``, ``sensor.latency``, ``actuator.tau_max[0]``, ...),
+of points) of values of gains (``K``, ``Lambda[1]``, ``b0``, a user law's ``controller.Kd``,
+``controller.Kp[0]``, ...) and of any other array leaf of the scenario
+(``sensor.frame_rate``, ``sensor.latency``, ``actuator.tau_max[0]``, ...),
 each point run on the nominal scenario or on the same Monte Carlo sample (common random
 numbers). The axes are array leaves, so every point of a grid runs in the one compiled
 program of the base scenario's static fields."""
@@ -14,7 +15,7 @@ import numpy as np
 
 from ..sim.batch import broadcast, take
 from ..errors import ScenarioError, StudyError
-from .axes import axis_targets, set_axis
+from .axes import axis_targets, set_axis, split_entry
 from ..sim.scenario import Scenario, scenario_to_dict, validate
 from .uncertainty import UncertaintyModel
 from .engine import StudyResult, check_chunk, constant_build, run_study
@@ -113,8 +114,8 @@ class GainGrid:
             for name in self.axes:
                 hit = [t for t in axis_targets(name, self.base) if t in sampled]
                 if hit:
-                    key = sampled[hit[0]]
-                    field = hit[0][0] + ("" if key == hit[0][0] else f"[{hit[0][1]}]")
+                    whole = split_entry(sampled[hit[0]])[1] is None
+                    field = hit[0][0] + ("" if whole else f"[{hit[0][1]}]")
                     raise StudyError(f"grid axis {name!r} sets {field}, which the uncertainty "
                                      f"model samples: drop one of them")
         validate(self.base)
@@ -198,7 +199,8 @@ def gain_grid(base: Scenario, axes: dict, *, mode="product", model=None, mc_runs
 
     Args:
       base: the nominal scenario (unbatched); fields not on an axis keep its values.
-      axes: ``{name: values}``: gains (``"K"``, ``"Lambda[1]"``, ``"b0"``) or dotted scenario
+      axes: ``{name: values}``: gains (``"K"``, ``"Lambda[1]"``, ``"b0"``, the law's own
+        ``"controller.Kd"``) or dotted scenario
         fields (``"sensor.frame_rate"``, ``"sensor.latency"``, ``"actuator.tau_max[0]"``;
         on a planar arm ``"plant.m[2]"``, ``"K[2]"``), with the fields and sizes of ``base``;
         see :func:`jaxvs.studies.axes.parse_axis_name`.

@@ -140,7 +140,8 @@ def default_model(spread: float = 1.0, start_margin: float = START_MARGIN,
     uncertainty, docs/model.md §7); initial joints normal, 3 deg, conditioned on the start: a run
     whose end effector would start closer than r + 5 mm to the obstacle surface draws its
     joints again (keyed by run and attempt), so no run starts inside the r-zone (the nominal
-    start lies r + 9.8 mm away); object path centre normal 1 cm, radius ±10 %, speed ±20 %;
+    start lies r + 9.8 mm away); object path centre normal 1 cm, radius ±10 % (a line path's
+    amplitude), speed ±20 %;
     obstacle centre normal 1 cm; true camera depth ±10 % and scale log-normal 5 % (the
     controller keeps the nominal camera: calibration error).
 
@@ -157,18 +158,26 @@ def default_model(spread: float = 1.0, start_margin: float = START_MARGIN,
     s = float(spread)
     theta = np.asarray(theta_from_plant(Plant()), np.float64)
     d = {f"plant.{k}": Uniform(20 * s) for k in PAPER_PLANT_FIELDS}
-    d.update(_common_dists(s, theta))
+    d.update(_common_dists(s, theta, base))
     return UncertaintyModel(d, start_margin=start_margin)
 
 
-def _common_dists(s, theta):
+def path_size_field(base=None) -> str:
+    """The dotted field of the path's size the default models sample: ``"path.radius"`` of
+    a :class:`~jaxvs.CirclePath` (the paper's), ``"path.amplitude"`` of a
+    :class:`~jaxvs.LinePath` (a wall scenario's stroke)."""
+    path = Scenario().path if base is None else base.path
+    return "path.radius" if hasattr(path, "radius") else "path.amplitude"
+
+
+def _common_dists(s, theta, base=None):
     """Everything of the default model but the plant's link parameters."""
     return {
         "plant.payload": Uniform(low=0.0, high=1.0 * s),
         "theta_hat0": Uniform(low=(1 - 0.4 * s) * theta, high=(1 + 0.4 * s) * theta),
         "q0": Normal(np.radians(3.0) * s),
         "path.center": Normal(0.01 * s),
-        "path.radius": Uniform(10 * s),
+        path_size_field(base): Uniform(10 * s),
         "path.omega": Uniform(20 * s),
         "obstacle.center": Normal(0.01 * s),
         "camera.depth": Uniform(10 * s),
@@ -190,7 +199,7 @@ def arm_default_model(base, spread: float = 1.0,
     s = float(spread)
     theta = np.asarray(theta_from_plant(base.plant), np.float64)
     d = {k: Uniform(20 * s) for k in plant_fields(base)}
-    d.update(_common_dists(s, theta))
+    d.update(_common_dists(s, theta, base))
     return UncertaintyModel(d, start_margin=start_margin)
 
 

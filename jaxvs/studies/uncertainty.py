@@ -82,9 +82,12 @@ from ..sim.batch import broadcast, validate_batch  # noqa: F401 (validate_batch 
 from ..errors import UncertaintyError
 from ..sim.scenario import Scenario, _field_values
 from ..model.arm import PlanarArm
+from ..model.impedance import Wall
+from ..model.target import LinePath
 from ..model.workspace import start_clearance
-from .axes import (MATRIX_FIELDS, get_field, get_value, plant_hint,  # noqa: F401 (re-exported)
-                   scenario_shapes, set_field, set_value, split_entry)
+from ..sim import fields
+from .axes import (get_field, get_value, plant_hint,  # noqa: F401 (re-exported)
+                   scenario_shapes, set_field, set_value)
 
 # The documented quantities; any other array leaf of Scenario may be sampled as well.
 COMMON_FIELDS = ("plant.m1", "plant.m2", "plant.lc1", "plant.lc2", "plant.I1", "plant.I2",
@@ -208,9 +211,19 @@ def field_names(sc: Scenario):
     return [name for name, _ in _field_values(sc)]
 
 
-# Field names a model may sample: those of the paper's scenario and of a planar arm's.
+# Field names a model may sample: those of the paper's scenario, of a planar arm's and of the
+# shipped path and obstacle kinds (a line path, a wall), and any leaf of a control law
+# (controller.*: checked against the base's law, check_shapes).
 KNOWN_FIELDS = frozenset(field_names(Scenario())) | frozenset(
-    field_names(Scenario(plant=PlanarArm())))
+    field_names(Scenario(plant=PlanarArm(), path=LinePath(), obstacle=Wall())))
+
+
+def _split(name):
+    """``(canonical field, entry)`` of a model's name (:func:`jaxvs.sim.fields.split`)."""
+    try:
+        return fields.split(name)
+    except ValueError as exc:
+        raise UncertaintyError(f"the uncertainty model's {exc}") from None
 
 
 def _seed_key(key):
@@ -244,24 +257,32 @@ class UncertaintyModel:
             raise UncertaintyError(f"dists must be a mapping {{dotted field name: "
                                    f"distribution}}, e.g. {{'plant.m1': Uniform(20)}}, got "
                                    f"{type(self.dists).__name__} {self.dists!r:.80}")
-        fields = {}
+        seen = {}  # canonical field -> [(name, entry)]
         for name, d in self.dists.items():
             if not isinstance(name, str):
                 raise UncertaintyError(f"the uncertainty model's field names must be dotted "
                                        f"names (str) such as 'plant.m1', got {name!r}")
-            field, entry = split_entry(name)
-            if field not in KNOWN_FIELDS:
+            field, entry = _split(name)
+            if field not in KNOWN_FIELDS and not field.startswith(fields.LAW):
                 raise UncertaintyError(
                     f"unknown scenario field {name!r} in the uncertainty model; valid names "
                     f"include {', '.join(COMMON_FIELDS)} (any array leaf of Scenario); on a "
                     f"planar arm (jaxvs.PlanarArm) {', '.join(ARM_FIELDS)}, and one entry of a "
-                    f"vector field as e.g. 'plant.m[2]'")
-            fields.setdefault(field, []).append(name)
-            if len(fields[field]) > 1 and any(k == field for k in fields[field]):
-                raise UncertaintyError(
-                    f"the uncertainty model samples {field} and its entry "
-                    f"{[k for k in fields[field] if k != field][0]!r}: give the whole field "
-                    f"or its entries")
+                    f"vector field as e.g. 'plant.m[2]'; a leaf of the control law as "
+                    f"'controller.NAME' (e.g. 'controller.K[1]')")
+            same = seen.setdefault(field, [])
+            for other, e in same:
+                if e == entry:
+                    what = field if entry is None else f"{field}[{entry}]"
+                    raise UncertaintyError(f"the uncertainty model samples {what} twice: "
+                                           f"{other!r} and {name!r}")
+                if e is None or entry is None:
+                    whole, part = (name, other) if entry is None else (other, name)
+                    also = "" if whole == field else f" (both {field})"
+                    raise UncertaintyError(
+                        f"the uncertainty model samples {whole} and its entry {part!r}{also}:"
+                        f" give the whole field or its entries")
+            same.append((name, entry))
             if not isinstance(d, DISTRIBUTIONS):
                 raise UncertaintyError(f"{name}: expected one of Uniform, Normal, LogNormal, "
                                        f"Fixed, got {d!r}")
@@ -288,7 +309,7 @@ class UncertaintyModel:
     def shape(self, name, base=None):
         """The one-run shape of what ``name`` samples in the scenario ``base`` (``()`` for an
         entry ``"plant.m[2]"``); without ``base`` the paper's table, for its fields only."""
-        field, entry = split_entry(name)
+        field, entry = _split(name)
         if entry is not None:
             return ()
         shapes = scenario_shapes(base)
@@ -321,13 +342,9 @@ class UncertaintyModel:
         shapes = scenario_shapes(base)
         out = {}
         for name in self.dists:
-            field, entry = split_entry(name)
-            if entry is not None:
-                out[(field, entry)] = name
-                continue
-            shape = shapes.get(field, ())
-            out.update({(field, j): name for j in range(shape[0])} if shape
-                       else {(field, None): name})
+            field, entry = _split(name)
+            addr = fields.Address(name, field, entry, tuple(shapes.get(field, ())))
+            out.update({t: name for t in addr.targets()})
         return out
 
     def from_unit(self, base: Scenario, u, key=None) -> Scenario:
@@ -385,28 +402,22 @@ class UncertaintyModel:
         kind: ``"plant.m1"`` on a planar arm, ``"plant.m"`` on the paper's plant), indexes a
         scalar or a field out of range (``"plant.m[3]"`` on three links), or if a
         distribution's parameters do not broadcast to the shape of what it samples."""
-        from .axes import _axis_size
-
         shapes = scenario_shapes(base)
         for name in self.dists:
-            field, entry = split_entry(name)
+            field, _ = _split(name)
             if field not in shapes:
+                law = (f"; the control law {fields.law_name(base)} has no leaf "
+                       f"{field[len(fields.LAW):]} (its leaves: "
+                       f"{', '.join(fields.law_leaves(base)) or 'none'})"
+                       if field.startswith(fields.LAW) else "")
                 raise UncertaintyError(
                     f"{name}: not a field of this scenario (the uncertainty model samples "
-                    f"{name!r})" + (plant_hint(field, base) or
+                    f"{name!r})" + (law or plant_hint(field, base) or
                                     "; a pattern's fields need a scenario with a pattern"))
-            if entry is None:
-                continue
-            if len(shapes[field]) > 1 and field not in MATRIX_FIELDS:
-                raise UncertaintyError(f"{name}: {field} has shape {shapes[field]}; an index "
-                                       f"addresses an entry of a vector or the diagonal of a "
-                                       f"matrix gain")
-            size = _axis_size(field, shapes)
-            if size == 0:
-                raise UncertaintyError(f"{name}: {field} is a scalar and takes no index")
-            if entry >= size:
-                raise UncertaintyError(f"{name}: index {entry} out of range for {field} (size "
-                                       f"{size}: indices 0 to {size - 1})")
+            try:
+                fields.resolve(name, base, error=UncertaintyError)
+            except UncertaintyError as exc:
+                raise UncertaintyError(f"{name}: {exc}") from None
         for name, d in self.dists.items():
             shape = np.shape(get_value(base, name))
             for f in dataclasses.fields(d):
