@@ -50,8 +50,9 @@ def build_parser():
                         "~5.4 s)")
     cli.plant_options(p, batch=8, heldout=32)
     p.add_argument("--tune", default="Lambda,K,Kk",
-                   help="comma-separated gains to tune (Lambda, K, Gamma, L, Mm, Bb, Kk) "
-                        "(default: %(default)s)")
+                   help="comma-separated gains to tune (Lambda, K, Gamma, L, Mm, Bb, Kk, b0, "
+                        "b1, or a leaf of the control law by its dotted name, e.g. "
+                        "controller.K) (default: %(default)s)")
     p.add_argument("--shared", action="store_true",
                    help="one scalar per gain instead of one per diagonal entry")
     p.add_argument("--transform", default="log", choices=tuning.TRANSFORMS,
@@ -121,7 +122,7 @@ def main(argv=None):
         eval_s = time.perf_counter() - t_eval
         print("\n".join(report.heldout_lines(heldout, seed=args.heldout_seed, n=args.heldout,
                                              horizon=args.horizon)))
-        gains = {k: pz.apply(p, base.gains) for k, p in candidates.items()}
+        gains = {k: pz.gain_set(p, base) for k, p in candidates.items()}
         runs, nominal = report.nominal_runs(base, gains, duration=args.plot_duration,
                                             save_every=max(1, int(round(0.01 / base.dt))))
         info = cli.run_info(argv, eval_s=eval_s, total_s=time.perf_counter() - t_start)

@@ -62,7 +62,9 @@ def build_parser():
                    help="gradient steps per stage (default: %(default)s)")
     cli.plant_options(p, batch=4, heldout=16)
     p.add_argument("--tune", default="b0,b1,Lambda,K,Mm,Bb,Kk",
-                   help="gains to tune (default: %(default)s)")
+                   help="gains to tune (Lambda, K, Gamma, L, Mm, Bb, Kk, b0, b1, or a leaf of "
+                        "the control law by its dotted name, e.g. controller.K) (default: "
+                        "%(default)s)")
     cli.optimizer_options(p, "log-gain units")
     cli.objective_options(p, remat="ticks")
     p.add_argument("--tune-control-updates", type=cli.names(FORMS), default=None,

@@ -37,8 +37,11 @@ def test_filter_scalars_are_tunable_with_stable_bounds():
     v = pz.values(p)
     np.testing.assert_allclose(v["b0"], [2500.0], rtol=1e-12)
     np.testing.assert_allclose(v["b1"], [100.0], rtol=1e-12)
-    g = pz.apply(p, sc.gains)
+    g = pz.apply(p, sc).gains
     assert np.shape(g.b0) == () and float(g.b1) == pytest.approx(100.0, rel=1e-12)
+    alone = pz.apply(p, sc.gains)  # the filters' gains alone, as before
+    assert np.shape(alone.b0) == () and float(alone.b0) == float(g.b0)
+    np.testing.assert_array_equal(alone.Kk, g.Kk)
     np.testing.assert_allclose(pz.gains_dict(pz.init)["b0"], [4e4], rtol=1e-12)
     # Any parameter maps inside the bounds, and the bounds keep the RK4 filter stable.
     huge = {k: u + 50.0 for k, u in pz.init.items()}

@@ -5,6 +5,7 @@ words, the step-check record, the loss history's rows and the gains as JSON."""
 import math
 
 import numpy as np
+import pytest
 
 import jaxvs
 from jaxvs.studies import reports
@@ -42,8 +43,16 @@ def test_the_loss_history_and_the_gains_as_json():
     h = {"loss": [1.5, 1.25], "n_masked": [0, 1], "grad_norm": [0.5, 0.25], "lr": [0.1, 0.05]}
     assert report.history_rows(h) == ["0,1.5,0,0.5,0.1", "1,1.25,1,0.25,0.05"]
     assert report.history_rows(h, lead="2,6,")[1] == "2,6,1,1.25,1,0.25,0.05"
-    g = report.gains_json(jaxvs.Gains())
-    assert set(g) == set(jaxvs.Gains().__dataclass_fields__)
+    sc = jaxvs.paper_scenario()
+    g = report.gains_json(sc)  # the paper's gains by their short names, as tuned_gains.json
+    assert list(g) == ["Lambda", "K", "Gamma", "L", "Mm", "Bb", "Kk", "b0", "b1"]
     assert g["K"] == (100.0 * np.eye(2)).tolist() and g["b0"] == 4e4
-    assert report.diagonals(jaxvs.Gains(), ["K", "b1"]) == {"K": [100.0, 100.0], "b1": 400.0}
+    assert report.diagonals(sc, ["K", "b1"]) == {"K": [100.0, 100.0], "b1": 400.0}
+    # a gain set keyed by dotted names is written under the names the tuner was given
+    pz = jaxvs.tuning.parametrize("controller.K,b0", sc)
+    named = report.gains_json(pz.gain_set(pz.init, sc), pz.names)
+    assert list(named) == ["Lambda", "controller.K", "Gamma", "L", "Mm", "Bb", "Kk", "b0", "b1"]
+    assert report.diagonals(pz.gain_set(pz.init, sc), ["controller.K", "b0"]) == {
+        "controller.K": pytest.approx([100.0, 100.0]), "b0": pytest.approx(4e4)}
+    assert report.gains_json(jaxvs.Gains())["Kk"] == [30.0, 30.0]  # the filters' gains
     assert report.na(float("nan"), "8.3f") == "     n/a" and report.na(1.5, "5.1f") == "  1.5"

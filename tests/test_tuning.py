@@ -202,11 +202,17 @@ def test_tuning_inputs_name_what_is_wrong_and_accept_numpy_scalars():
                                               r"batch\) or a non-empty sequence of Scenarios, "
                                               rf".*, got {re.escape(got)}$"):
             tune(bad, "Lambda", iters=1, progress=False)
-    with pytest.raises(TuningError, match=r"^evaluate: invalid gains: gains\.K must be positive "
-                                          r"definite .*got min eigenvalue -1$"):
-        evaluate(jaxvs.Gains(K=-np.eye(2)), sc, OBJ)
-    with pytest.raises(TuningError, match=r"^evaluate: invalid gains: gains\.K must be finite"):
-        evaluate(jaxvs.Gains(K=np.full((2, 2), np.nan)), sc, OBJ)
+    for name in ("K", "gains.K", "controller.K"):  # a gain set {name: value}, any of its names
+        with pytest.raises(TuningError, match=r"^evaluate: invalid gains: controller\.K must be "
+                                              r"positive definite .*got min eigenvalue -1$"):
+            evaluate({name: -np.eye(2)}, sc, OBJ)
+    with pytest.raises(TuningError, match=r"^evaluate: invalid gains: controller\.K must be "
+                                          r"finite"):
+        evaluate({"K": np.full((2, 2), np.nan)}, sc, OBJ)
+    with pytest.raises(TuningError, match=r"^evaluate: invalid gains: gains\.b0 must be > 0"):
+        evaluate(jaxvs.Gains(b0=-1.0), sc, OBJ)  # a Gains: the filters' gain set
+    with pytest.raises(TuningError, match=r"^evaluate: invalid gains: unknown field name 'Kp'"):
+        evaluate({"Kp": 1.0}, sc, OBJ)
     Objective(w_ise=np.float32(1e-3), horizon=np.float64(0.6), checkpoint_every=np.int64(100),
               save_every=np.int32(0), noise_seed=np.int64(3),
               extra=((np.float32(1.0), len),)).check()

@@ -13,7 +13,7 @@ import numpy as np
 from .._checks import is_finite_number, is_integer
 from ..sim.batch import batch_size, take
 from ..errors import TuningError
-from ..studies.axes import set_diagonal
+from ..sim import fields
 from ..studies.engine import run_study
 from .objective import Objective, batch_loss, is_groups, tuning_batch
 from .parametrization import GainParametrization
@@ -108,10 +108,9 @@ def grid_search(parametrization: GainParametrization, scenarios,
     def build(indices):  # run r = point p on batch run j
         p, j = np.divmod(np.asarray(indices, np.int64), n)
         sc = take(batch, j)
-        gains = sc.gains
         for name, v in values.items():
-            gains = set_diagonal(gains, name, v[p])
-        return sc.replace(gains=gains, sensor=sc.sensor.replace(
+            sc = fields.set_diagonal(sc, name, v[p])
+        return sc.replace(sensor=sc.sensor.replace(
             pixel_noise=np.zeros_like(sc.sensor.pixel_noise)))
 
     t0 = time.perf_counter()

@@ -25,7 +25,8 @@ robust tuning) with ``V`` the runs that neither diverged nor gave a non-finite `
 the gradient is exactly that of the batch without the masked runs. (A diverged run stops
 accumulating its metrics, so its raw ``J_i`` would look *good*: it must not be averaged in.)
 Masking uses the double-``where`` trick: a forward pre-pass finds ``V``; in the differentiated
-pass a masked run is fed its own (stop-gradient) scenario gains instead of the tuned ones, and
+pass a masked run is fed its own (stop-gradient) values of the tuned leaves instead of the
+tuned ones, and
 its value is replaced by 0 afterwards, so neither a NaN value nor a NaN cotangent/tangent
 reaches the parameters (``jnp.where``'s derivative is a select, which drops the other branch
 exactly). The pre-pass costs one extra forward simulation of the batch per gradient.
@@ -61,13 +62,16 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from ..sim.batch import batch_scenarios, batch_size, broadcast
+from typing import Mapping
+
+from ..sim.batch import batch_scenarios, batch_size
 from .._checks import is_finite_number, is_integer
 from ..model.controller import Gains
-from ..errors import ScenarioError, TuningError
+from ..errors import ScenarioError, StudyError, TuningError
 from .._speed.fusion import compiler_options
 from ..sim.rollout import simulate
 from ..sim.scenario import validate
+from ..studies.axes import with_gains
 from .parametrization import GainParametrization
 
 MODES = ("reverse", "forward", "auto")
@@ -216,11 +220,10 @@ def _run_losses(parametrization: GainParametrization, objective: Objective, para
     given, masked runs use their own stop-gradient scenario gains (first ``where``)."""
 
     def one(sc, ok, key):
-        tuned = parametrization.apply(params, sc.gains)
+        tuned = parametrization.apply(params, sc)
         if ok is not None:
-            tuned = jax.tree_util.tree_map(
-                lambda a, b: jnp.where(ok, a, jax.lax.stop_gradient(b)), tuned, sc.gains)
-        r = simulate(sc.replace(gains=tuned), save_every=objective.save_every,
+            tuned = parametrization.masked(tuned, sc, ok)
+        r = simulate(tuned, save_every=objective.save_every,
                      checkpoint_every=objective.checkpoint_every, key=key)
         return objective.run_loss(r), r.metrics
 
@@ -346,29 +349,36 @@ def evaluate(gains_or_params, scenarios, objective: Objective | None = None,
              parametrization: GainParametrization | None = None, *, pmap=None):
     """Forward evaluation of the batch objective for given gains.
 
-    ``gains_or_params``: unconstrained parameters of ``parametrization``, or a
-    :class:`~jaxvs.Gains` applied to every run. Returns a dict with ``objective``
-    (J_batch), ``n_diverged``, the mean weighted ``terms`` over valid runs and the mean raw
-    metrics over valid runs. ``scenarios`` as for :class:`BatchObjective`, groups included
-    (then ``objective`` is the mean of the groups' and ``groups`` lists each group's).
-    ``pmap``: deprecated name of ``parametrization``.
+    ``gains_or_params``: with ``parametrization``, its unconstrained parameters
+    (``{name: u}``, as :func:`~jaxvs.tuning.tune` holds them); without, a gain set
+    ``{name: value}`` put into every run (:func:`jaxvs.studies.axes.with_gains`: names as
+    for a grid axis, ``"K"``, ``"b0"``, ``"controller.Kd"``; each value the leaf's whole value
+    or its diagonal; e.g. :meth:`~jaxvs.tuning.TuneResult.tuned_gains`), checked (invalid
+    gains are refused). A :class:`~jaxvs.Gains` is the gain set of the filters' gains.
+    Returns a dict with ``objective`` (J_batch), ``n_diverged``, the mean weighted ``terms``
+    over valid runs and the mean raw metrics over valid runs. ``scenarios`` as for
+    :class:`BatchObjective`, groups included (then ``objective`` is the mean of the groups'
+    and ``groups`` lists each group's). ``pmap``: deprecated name of ``parametrization``.
     """
     parametrization = _renamed(parametrization, pmap, "evaluate")
     objective = (objective or Objective()).check()
     groups = [_check_noise(objective, b) for b in tuning_groups(scenarios, objective.horizon)]
-    if isinstance(gains_or_params, Gains):
-        groups = [b.replace(gains=broadcast(gains_or_params, batch_size(b))) for b in groups]
+    if parametrization is None:
+        gains = gains_or_params
+        if isinstance(gains, Gains):
+            gains = {f"gains.{k}": v for k, v in dataclasses.asdict(gains).items()}
+        if not isinstance(gains, Mapping):
+            raise TuningError(f"evaluate: give a gain set {{name: value}}, or parameters with "
+                              f"their parametrization, got {type(gains).__name__}")
         try:  # invalid gains are refused, not reported as diverged runs
+            groups = [with_gains(b, gains, None) for b in groups]
             for b in groups:
                 validate(b)
-        except ScenarioError as exc:
+        except (ScenarioError, StudyError) as exc:
             raise TuningError(f"evaluate: invalid gains: {exc}") from exc
         parametrization = GainParametrization((), {})
         params = {}
     else:
-        if parametrization is None:
-            raise TuningError("evaluate: a parametrization is needed when parameters are "
-                              "given")
         params = gains_or_params
     out = [_value_jit(parametrization, objective, params, b) for b in groups]
     val = out[0][0] if len(out) == 1 else sum(v for v, _ in out) / len(out)

@@ -1,15 +1,24 @@
 """What the tuner varies: the tuned gains, each kept positive (and inside optional bounds) by
 a smooth map from an unconstrained parameter.
 
-Tunable gains (:data:`TUNABLE`, read off :data:`jaxvs.studies.axes.GAIN_SHAPES`): the diagonals of
-the matrices ``Lambda``, ``K`` (2), ``Gamma``, ``L`` (7), the impedance diagonals ``Mm``,
-``Bb``, ``Kk`` (2) and the velocity-filter scalars ``b0``, ``b1`` (size 1); off-diagonal
-entries stay as in the scenario. The sizes are those of the scenario the parametrisation is
-built from (:func:`parametrize`; :attr:`GainParametrization.sizes`): on a planar n-link arm
+Tunable gains (:func:`tunable_gains`, :func:`jaxvs.sim.fields.tunable`): every leaf of the
+scenario's control law (``controller.*``) or of the filters' gains (``gains.*``) that is a
+scalar, a vector or a square matrix, by its dotted name (a user law's ``controller.Kd``) or
+its short name (:data:`TUNABLE`, the paper's: ``Lambda``, ``K`` (2), ``Gamma``, ``L`` (7) on
+their diagonals, eq. 15 and 18; the impedance diagonals ``Mm``, ``Bb``, ``Kk`` (2), eq. 10;
+the velocity-filter scalars ``b0``, ``b1`` (size 1), eq. 13). A matrix is tuned on its
+diagonal (off-diagonal entries stay as in the scenario), a vector entry by entry, a scalar
+as one value. The sizes are those of the scenario the parametrisation is built from
+(:func:`parametrize`; :attr:`GainParametrization.sizes`): on a planar n-link arm
 (docs/model.md §14) ``K`` has n diagonal entries and ``Gamma``, ``L`` 3n (3 and 9 for the
-three-link preset); :data:`TUNABLE` holds the paper's. Each is switched on by naming it,
-kept positive by a ``log`` (default) or ``softplus`` map with optional positive bounds, and
-may be ``shared`` (one scalar for the whole diagonal). See :class:`GainSpec`.
+three-link preset). Each is switched on by naming it, kept positive by a ``log`` (default)
+or ``softplus`` map with optional positive bounds, and may be ``shared`` (one scalar for the
+whole diagonal). See :class:`GainSpec`.
+
+A gain set (:meth:`GainParametrization.gain_set`, :func:`recorded_gains`) is a mapping
+``{dotted name: value}`` of whole leaves (one run's shapes); it is what
+:func:`~jaxvs.tuning.evaluate` takes besides parameters, and what the JSON files hold under
+the names the user gave (:func:`display`).
 
 The velocity filter ``z'' = b0 (s - z) - b1 z'`` must stay inside the fixed-step
 integrator's stability region (docs/model.md §8.3). Built from a scenario with the RK4
@@ -32,14 +41,19 @@ from .._checks import is_finite_number
 from ..sim.batch import take
 from ..model.controller import Gains
 from ..errors import TuningError
-from ..studies.axes import DIAGONAL_GAINS, GAIN_SHAPES, MATRIX_GAINS, diagonal, diagonal_size
+from ..sim import fields
 from ..sim.scenario import Scenario
 
-# name -> (kind, size): "matrix" gains are tuned on their diagonal, "vector" gains entirely,
-# "scalar" gains (the velocity filter's b0, b1) as one value (size 1).
-TUNABLE = {name: ("matrix" if name in MATRIX_GAINS else
-                  "vector" if name in DIAGONAL_GAINS else "scalar", max(diagonal_size(name), 1))
-           for name in GAIN_SHAPES}
+
+def _kind(addr) -> str:
+    return "matrix" if addr.diagonal else ("vector" if addr.shape else "scalar")
+
+
+# name -> (kind, size) of the paper's gains by their short names: "matrix" gains are tuned on
+# their diagonal, "vector" gains entirely, "scalar" gains (the velocity filter's b0, b1) as
+# one value (size 1).
+TUNABLE = {g: (_kind(a), max(a.size, 1)) for g in fields.GAIN_NAMES
+           for a in [fields.tunable(None)[fields.canonical(g)]]}
 TRANSFORMS = ("log", "softplus")
 # The radius of the largest half-disc {|z| <= R, Re z <= 0} inside the classical RK4
 # stability region |1 + z + z²/2 + z³/6 + z⁴/24| <= 1 (2.6156, reached at arg z = 0.68 pi;
@@ -65,7 +79,8 @@ def filter_bounds(step: float, integrator: str = "rk4"):
 class GainSpec:
     """How one gain is tuned.
 
-    ``name``: one of :data:`TUNABLE`. ``transform``: ``"log"`` (value = exp(u); natural for
+    ``name``: a tunable gain (:func:`tunable_gains`: a short name of :data:`TUNABLE` or a
+    leaf's dotted name, ``"controller.Kd"``). ``transform``: ``"log"`` (value = exp(u); natural for
     gains spanning decades) or ``"softplus"`` (value = softplus(u)). ``lower``/``upper``:
     optional positive bounds in the gain's units (``lower < upper``); the map then squeezes
     ``u`` smoothly into them (slope 1 away from a one-sided bound, or at the centre of a
@@ -79,10 +94,10 @@ class GainSpec:
     upper: float | None = None
     shared: bool = False
 
-    def check(self):
-        if self.name not in TUNABLE:
-            raise TuningError(f"unknown gain name {self.name!r}; tunable gains are "
-                              f"{', '.join(TUNABLE)}")
+    def check(self, base=None):
+        """``self``, checked (the name against the scenario ``base``, the paper's without);
+        raises :class:`TuningError`."""
+        gain_address(self.name, base)
         if self.transform not in TRANSFORMS:
             raise TuningError(f"{self.name}.transform must be one of {TRANSFORMS}, "
                               f"got {self.transform!r}")
@@ -153,13 +168,67 @@ def _unsquash(w, a, b):
     return m + s * np.log(p / (1.0 - p))
 
 
+def tunable_gains(base=None) -> dict:
+    """``{dotted name: Address}`` of the gains of the scenario ``base`` (the paper's without)
+    the tuner may vary (:func:`jaxvs.sim.fields.tunable`)."""
+    return fields.tunable(base)
+
+
+def gain_address(name, base=None) -> fields.Address:
+    """The :class:`~jaxvs.sim.fields.Address` of the tunable gain ``name`` in ``base`` (the
+    paper's without); a name ``base`` does not have (or with an index, or a leaf that is not
+    a scalar, a vector or a square matrix) is a :class:`TuningError` listing the tunable
+    names."""
+    table = tunable_gains(base)
+    try:
+        field, entry = fields.split(name)
+    except ValueError:
+        field, entry = None, None
+    if field in table and entry is None:
+        return table[field]
+    whole = " (a gain is tuned whole: a matrix on its diagonal)" if entry is not None else ""
+    raise TuningError(f"unknown gain name {name!r}{whole}; tunable gains are "
+                      f"{_tunable_text(base)}")
+
+
+def _tunable_text(base):
+    """``"Lambda, K, ..., b1, or a leaf of the control law AdaptiveLaw by its dotted name
+    (controller.Lambda, ...)"``: the tunable names of ``base``."""
+    table = tunable_gains(base)
+    short = [g for g in fields.GAIN_NAMES if fields.canonical(g) in table]
+    law = [k for k in table if k.startswith(fields.LAW)]
+    return (f"{', '.join(short)}, or a leaf of the control law {fields.law_name(base)} by its "
+            f"dotted name ({', '.join(law) or 'none'})")
+
+
+def recorded_gains(sc, names=()) -> dict:
+    """The gain set ``{dotted name: value (float64 NumPy, one run's shape)}`` of the scenario
+    ``sc`` (unbatched) that a tuning run records: every gain with a short name that ``sc``
+    has (the paper's ``Lambda, K, Gamma, L, Mm, Bb, Kk, b0, b1``; a user law without ``K``:
+    the filters') and the leaves ``names``."""
+    table = fields.shapes(sc)
+    keys = [fields.canonical(g) for g in fields.GAIN_NAMES if fields.canonical(g) in table]
+    keys += [k for k in map(fields.canonical, names) if k not in keys]
+    return {k: np.asarray(fields.get(sc, k), np.float64) for k in keys}
+
+
+def display(gain_set: Mapping, names=()) -> dict:
+    """``gain_set`` keyed by the names the user gave: ``names`` (the tuned gains' names as
+    given, ``"controller.Kd"``, ``"K"``) for their leaves, the short name (``"b0"``) or the
+    dotted name for the others."""
+    given = {fields.canonical(k): k for k in names}
+    return {given.get(fields.canonical(k), fields.short_name(fields.canonical(k))): v
+            for k, v in gain_set.items()}
+
+
 @dataclasses.dataclass(frozen=True)
 class GainParametrization:
     """Maps unconstrained parameters ``{name: u (k,)}`` (``k`` = 1 if shared, else the
-    diagonal size) to :class:`~jaxvs.Gains` and back. ``init`` holds the parameters of the
-    starting gains (those of the scenario(s) the parametrisation was built from); ``sizes``
-    ``((name, diagonal size), ...)`` the tuned gains' sizes in that scenario (a three-link
-    arm's ``K`` has 3; empty: the paper's, :data:`TUNABLE`)."""
+    diagonal size; ``name`` as given: ``"K"``, ``"controller.Kd"``) to a scenario's gains and
+    back. ``init`` holds the parameters of the starting gains (those of the scenario(s) the
+    parametrisation was built from); ``sizes`` ``((name, diagonal size), ...)`` the tuned
+    gains' sizes in that scenario (a three-link arm's ``K`` has 3; empty: the paper's,
+    :data:`TUNABLE`)."""
 
     specs: tuple
     init: dict = dataclasses.field(compare=False)  # hash/eq by specs: a static jit argument
@@ -167,11 +236,22 @@ class GainParametrization:
 
     def size_of(self, name) -> int:
         """Diagonal entries of the tuned gain ``name`` (1 for ``b0``, ``b1``)."""
-        return dict(self.sizes).get(name, TUNABLE[name][1])
+        sizes = dict(self.sizes)
+        if name in sizes:
+            return sizes[name]
+        if name in TUNABLE:
+            return TUNABLE[name][1]
+        raise TuningError(f"{name!r} is not a gain of this parametrisation ({self.names})")
 
     @property
     def names(self):
+        """The tuned gains' names as given."""
         return tuple(s.name for s in self.specs)
+
+    @property
+    def fields(self):
+        """The tuned gains' dotted names (:func:`jaxvs.sim.fields.canonical`)."""
+        return tuple(fields.canonical(s.name) for s in self.specs)
 
     @property
     def size(self):
@@ -186,93 +266,116 @@ class GainParametrization:
             out[s.name] = jnp.broadcast_to(v, (self.size_of(s.name),))
         return out
 
-    def apply(self, params, gains: Gains) -> Gains:
-        """``gains`` (unbatched) with the tuned diagonals replaced; other entries kept."""
-        changes = {}
+    def apply(self, params, sc):
+        """The scenario ``sc`` (one run, unbatched: inside ``vmap``) with the tuned
+        diagonals replaced, other entries kept (a matrix gain off its diagonal, every other
+        leaf). ``sc`` may also be a :class:`~jaxvs.Gains` when only the filters' gains are
+        tuned."""
         for name, v in self.values(params).items():
-            g = jnp.asarray(getattr(gains, name))
+            g = jnp.asarray(fields.get_value(sc, name))
             v = v.astype(g.dtype)
-            kind = TUNABLE[name][0]
-            if kind == "matrix":
+            if g.ndim == 2:  # a matrix gain: its diagonal
                 g = g - jnp.diag(jnp.diag(g)) + jnp.diag(v)
-            elif kind == "scalar":
+            elif g.ndim == 0:
                 g = v[0]
             else:
                 g = v
-            changes[name] = g
-        return gains.replace(**changes)
+            sc = fields.set_value(sc, name, g)
+        return sc
+
+    def masked(self, tuned, sc, ok):
+        """``tuned`` (:meth:`apply` of ``sc``) where ``ok``, else ``sc``'s own values of the
+        tuned leaves with their gradient stopped (the masking of
+        :mod:`jaxvs.tuning.objective`)."""
+        for name in self.names:
+            new = jnp.where(ok, fields.get_value(tuned, name),
+                            jax.lax.stop_gradient(fields.get_value(sc, name)))
+            tuned = fields.set_value(tuned, name, new)
+        return tuned
+
+    def gain_set(self, params, base) -> dict:
+        """The gain set ``{dotted name: value}`` (float64 NumPy) of the scenario ``base``
+        (unbatched) with the tuned diagonals of ``params`` (:func:`recorded_gains`: the
+        gains with a short name and the tuned leaves)."""
+        return recorded_gains(self.apply(params, base), self.names)
 
     def params_from_values(self, values: Mapping[str, object], dtype=np.float64):
-        """Unconstrained parameters for ``{name: value (scalar or (n,))}`` (NumPy)."""
+        """Unconstrained parameters for ``{name: value (scalar or (n,))}`` (NumPy; a name
+        as given or its dotted name)."""
         out = {}
         for s in self.specs:
-            v = np.asarray(values[s.name], np.float64)
+            key = s.name if s.name in values else fields.canonical(s.name)
+            v = np.asarray(values[key], np.float64)
             v = v.reshape(-1)[:1] if s.shared else np.broadcast_to(v, (self.size_of(s.name),))
             out[s.name] = jnp.asarray(s.inverse(v), dtype)
         return out
 
     def gains_dict(self, params):
-        """JSON-able ``{name: [diagonal values]}`` of ``params``."""
+        """JSON-able ``{name: [diagonal values]}`` of ``params`` (names as given)."""
         return {k: np.asarray(v, np.float64).tolist() for k, v in self.values(params).items()}
 
 
-def parametrize(tune, base: Gains | Scenario | None = None, *, transform: str = "log",
+def parametrize(tune, base: Scenario | Gains | None = None, *, transform: str = "log",
                 bounds: Mapping[str, tuple] | None = None, shared: bool = False,
                 dtype=np.float32) -> GainParametrization:
     """Build the parametrisation of the gains to tune.
 
-    ``tune``: ``"Lambda,K"``, ``"b0,b1,Lambda,K,Mm,Bb,Kk"``, a sequence of names and/or
-    :class:`GainSpec`, or a mapping ``{name: GainSpec kwargs}``. ``base``: the starting gains
-    (a :class:`~jaxvs.Gains`, or a scenario, possibly batched, whose first run's gains are
-    used; default the paper's); the tuned diagonals have its sizes (``K`` 3 entries on a
-    three-link arm, docs/model.md §14). ``transform``, ``bounds`` (``{name: (lower, upper)}``,
-    either may be None) and ``shared`` apply to the names given as strings. ``b0``/``b1``
-    given as strings get :func:`filter_bounds` on each side their ``bounds`` leave open,
-    for the scenario's step
-    (``max(dt, control_period)``, the paper's 1 ms for a :class:`~jaxvs.Gains` base) when
-    the filters are integrated by RK4 (the integrator; with a digital controller its update
-    form, docs/model.md §11: none for ``"euler"``). Raises :class:`TuningError` naming the
-    field.
+    ``tune``: ``"Lambda,K"``, ``"b0,b1,Lambda,K,Mm,Bb,Kk"``, ``"controller.Kd,controller.Kp"``
+    (a law's own leaves), a sequence of names and/or :class:`GainSpec`, or a mapping ``{name:
+    GainSpec kwargs}``. ``base``: the starting gains, a scenario (possibly batched: its first
+    run), default the paper's (a :class:`~jaxvs.Gains`: the paper's scenario with those
+    filters' gains); the names are those it has (:func:`tunable_gains`; a name it lacks is
+    refused, listing its law's tunable leaves) and the tuned diagonals have its sizes (``K`` 3
+    entries on a three-link arm, docs/model.md §14). ``transform``, ``bounds`` (``{name:
+    (lower, upper)}``, either may be None) and ``shared`` apply to the names given as strings.
+    ``b0``/``b1`` given as strings get :func:`filter_bounds` on each side their ``bounds``
+    leave open, for the scenario's step (``max(dt, control_period)``) when the filters are
+    integrated by RK4 (the integrator; with a digital controller its update form,
+    docs/model.md §11: none for ``"euler"``). Raises :class:`TuningError` naming the field.
     """
     if isinstance(tune, str):
         tune = [t.strip() for t in tune.split(",") if t.strip()]
     if isinstance(tune, Mapping):
         tune = [GainSpec(name=k, **dict(v or {})) for k, v in tune.items()]
-    bounds = dict(bounds or {})
-    step, integrator = 1e-3, "rk4"
-    if isinstance(base, Scenario):  # the filters' step and method (docs/model.md §8.3, §11)
-        step, integrator = max(base.dt, base.control_period), base.integrator
-        if base.control_period and base.control_update == "euler":
-            integrator = "euler"
-    stable = filter_bounds(step, integrator)
+    if base is None:
+        base = Scenario()
+    elif isinstance(base, Gains):
+        base = Scenario(gains=base)
+    elif not isinstance(base, Scenario):
+        raise TuningError(f"base must be a jaxvs.Scenario (the starting gains), got "
+                          f"{type(base).__name__}")
+    if fields.batch_ndim(base):  # batched scenario: start from the first run's gains
+        base = take(base, 0)
+    bounds = {fields.canonical(k): (k, v) for k, v in dict(bounds or {}).items()}
+    # the filters' step and method (docs/model.md §8.3, §11)
+    step, integrator = max(base.dt, base.control_period), base.integrator
+    if base.control_period and base.control_update == "euler":
+        integrator = "euler"
+    stable = {fields.canonical(k): v for k, v in filter_bounds(step, integrator).items()}
     specs = []
     for t in tune:
         if isinstance(t, GainSpec):
             spec = t
         elif isinstance(t, str):
-            lo, hi = bounds.pop(t, (None, None))
-            dlo, dhi = stable.get(t, (None, None))  # a side left open keeps the stable bound
+            key = fields.canonical(t)
+            lo, hi = bounds.pop(key, (None, (None, None)))[1]
+            dlo, dhi = stable.get(key, (None, None))  # a side left open keeps the stable bound
             lo, hi = (dlo if lo is None else lo), (dhi if hi is None else hi)
             spec = GainSpec(t, transform=transform, lower=lo, upper=hi, shared=shared)
         else:
             raise TuningError(f"tune entries must be gain names or GainSpec, got {t!r}")
-        specs.append(spec.check())
+        specs.append(spec.check(base))
     if not specs:
-        raise TuningError(f"tune must name at least one gain of {', '.join(TUNABLE)}")
+        raise TuningError(f"tune must name at least one gain of {_tunable_text(base)}")
     names = [s.name for s in specs]
-    if len(set(names)) != len(names):
+    if len({fields.canonical(k) for k in names}) != len(names):
         raise TuningError(f"tune names a gain twice: {names}")
     if bounds:
-        raise TuningError(f"bounds given for gains that are not tuned: {sorted(bounds)}")
-    if base is None:
-        base = Gains()
-    elif isinstance(base, Scenario):
-        base = base.gains
-        if np.ndim(base.Mm) == 2:  # batched scenario: start from the first run's gains
-            base = take(base, 0)
+        raise TuningError(f"bounds given for gains that are not tuned: "
+                          f"{sorted(k for k, _ in bounds.values())}")
     init, sizes = {}, []
     for s in specs:
-        d = np.atleast_1d(diagonal(base, s.name))
+        d = np.atleast_1d(fields.diagonal(base, s.name))
         sizes.append((s.name, int(d.size)))
         if s.shared:
             if not np.allclose(d, d[0], rtol=1e-12, atol=0):

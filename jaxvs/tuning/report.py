@@ -4,30 +4,58 @@ before and after.
 
 The objective is :mod:`jaxvs.tuning.objective`'s (weighted ISE of the image error of
 eq. (11), effort of the torque of eq. (15), r-zone penalty of eq. (1); docs/model.md §8), the
-gains docs/model.md §4–§7's (:data:`jaxvs.studies.axes.GAIN_SHAPES`).
+gains docs/model.md §4–§7's and a law's own leaves, as gain sets ``{dotted name: value}``
+(:mod:`jaxvs.tuning.parametrization`) written under the names the user gave.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
+from typing import Mapping
 
 import numpy as np
 
-from ..studies.axes import GAIN_SHAPES, diagonal
+from ..model.controller import Gains
+from ..sim import fields
+from .parametrization import display, recorded_gains
 
 HISTORY_FIELDS = "loss,n_masked,grad_norm,lr"
 
 
-def gains_json(gains) -> dict:
-    """``{gain: value as nested lists}`` for every gain of :data:`GAIN_SHAPES` (the form
-    ``--gains`` files of ``sweeps/camera_study.py`` read)."""
-    return {k: np.asarray(getattr(gains, k), np.float64).tolist() for k in GAIN_SHAPES}
+def _gain_set(gains):
+    """A gain set from a gain set, a scenario (its recorded gains) or a
+    :class:`~jaxvs.Gains` (the filters' gains)."""
+    if isinstance(gains, Mapping):
+        return dict(gains)
+    if isinstance(gains, Gains):
+        return {f"gains.{k}": v for k, v in dataclasses.asdict(gains).items()}
+    return recorded_gains(gains)
+
+
+def gains_json(gains, names=()) -> dict:
+    """``{gain: value as nested lists}`` of a gain set (or of a scenario's recorded gains,
+    :func:`~jaxvs.tuning.parametrization.recorded_gains`), keyed by the names given
+    (``names``: the tuned gains' names as given; the others by their short name, ``"K"``,
+    ``"b0"``, or dotted name): the form ``--gains`` files of ``sweeps/camera_study.py`` read
+    (:func:`jaxvs.studies.axes.with_gains`)."""
+    return {k: np.asarray(v, np.float64).tolist()
+            for k, v in display(_gain_set(gains), names).items()}
 
 
 def diagonals(gains, names) -> dict:
-    """``{name: diagonal (list) or value}`` of the named gains."""
-    return {k: np.asarray(diagonal(gains, k)).tolist() for k in names}
+    """``{name: diagonal (list) or value}`` of the named gains of a gain set or a scenario
+    (names as given, e.g. ``"K"``, ``"controller.Kd"``)."""
+    if not isinstance(gains, Mapping) and not isinstance(gains, Gains):
+        return {k: np.asarray(fields.diagonal(gains, k)).tolist() for k in names}
+    gains = _gain_set(gains)
+    out = {}
+    for k in names:
+        v = np.asarray(gains[fields.canonical(k)], np.float64)
+        out[k] = (np.diagonal(v) if fields.is_diagonal(fields.canonical(k), v.shape)
+                  else v).tolist()
+    return out
 
 
 def history_rows(history, lead="") -> list:
@@ -65,12 +93,13 @@ def number(x):
 
 def nominal_runs(base, gains: dict, *, duration, save_every):
     """``{name: Rollout}``: ``base`` over ``duration`` s with each gain set of ``gains``
-    (``{name: Gains}``), trajectories every ``save_every`` steps (:func:`jaxvs.simulate`), and
-    their metrics ``{name: {metric: float, "status": int}}``."""
+    (``{name: gain set}``), trajectories every ``save_every`` steps (:func:`jaxvs.simulate`),
+    and their metrics ``{name: {metric: float, "status": int}}``."""
     from ..sim import rollout
+    from ..studies.axes import with_gains
 
     nominal = base.replace(duration=float(duration))
-    runs = {k: rollout.simulate(nominal.replace(gains=g), save_every=save_every)
+    runs = {k: rollout.simulate(with_gains(nominal, g), save_every=save_every)
             for k, g in gains.items()}
     metrics = {k: {f: float(getattr(r.metrics, f)) for f in rollout.METRIC_NAMES
                    if f not in ("status", "t_fail")} | {"status": int(r.metrics.status)}
@@ -103,7 +132,8 @@ def write_tune_gains(out, *, config, objective, parametrization, result, grid, h
     the grid baseline, the gains, the nominal runs; ``info`` as ``run_info``). ``result``:
     the :class:`~jaxvs.tuning.TuneResult`; ``grid``: :func:`~jaxvs.tuning.grid_search`'s
     result or ``None``; ``heldout``, ``training``: :func:`~jaxvs.tuning.evaluate` results
-    ``{"paper", "tuned"[, "grid_best"]}``; ``gains``: the same keys' :class:`~jaxvs.Gains`;
+    ``{"paper", "tuned"[, "grid_best"]}``; ``gains``: the same keys' gain sets
+    (:meth:`~jaxvs.tuning.GainParametrization.gain_set`);
     ``runs``, ``nominal_metrics``: :func:`nominal_runs`'s. Returns the lines to print."""
     from .._io import savefig, write_json, write_text
     from ..plots import tuning as tuning_plots
@@ -117,10 +147,11 @@ def write_tune_gains(out, *, config, objective, parametrization, result, grid, h
         savefig(tuning_plots.loss_figure(h, grid), folder / "tuning_loss.png", dpi=120)
         savefig(tuning_plots.before_after_figure({labels[k]: r for k, r in runs.items()}),
                 folder / "tuning_before_after.png", dpi=120)
-    tuned_json = {"tuned": gains_json(gains["tuned"]), "paper": gains_json(gains["paper"]),
+    tuned_json = {"tuned": gains_json(gains["tuned"], pz.names),
+                  "paper": gains_json(gains["paper"], pz.names),
                   "tuned_diagonals": result.gains}
     if grid is not None:
-        tuned_json["grid_best"] = gains_json(gains["grid_best"])
+        tuned_json["grid_best"] = gains_json(gains["grid_best"], pz.names)
     write_json(out / "tuned_gains.json", tuned_json)
     summary = {
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in config.items()},

@@ -30,6 +30,9 @@ import time
 
 import numpy as np
 
+from ..studies.axes import with_gains
+from .parametrization import recorded_gains
+
 if typing.TYPE_CHECKING:
     from ..sim.scenario import Scenario
     from .parametrization import GainParametrization
@@ -86,7 +89,8 @@ def tune_staged(train, parametrization, objectives, *, iters=40, lr=0.1, schedul
 
 
 def evaluate_sets(nominal, held, sets, *, save_every=10, noise_seed=None):
-    """Rollouts of each gain set of ``sets`` (``{name: Gains}``) on the nominal scenario
+    """Rollouts of each gain set of ``sets`` (``{name: gain set}``, :func:`with_gains`) on
+    the nominal scenario
     (run 0) and the held-out plants ``held`` (runs 1..n), the same plants and noise keyed by
     the run from ``noise_seed`` (:func:`jaxvs.studies.simulate_runs`); trajectories every
     ``save_every`` ticks. Returns ``{name: Rollout}`` (NumPy, a leading run axis n + 1)."""
@@ -97,7 +101,7 @@ def evaluate_sets(nominal, held, sets, *, save_every=10, noise_seed=None):
     n = int(np.shape(plants.q0)[0])
     out = {}
     for name, g in sets.items():
-        batch = plants.replace(gains=broadcast(g, n))
+        batch = with_gains(plants, g)
         out[name] = simulate_runs(lambda idx, b=batch: take(b, np.asarray(idx)), np.arange(n),
                                   save_every=save_every, noise_seed=noise_seed)
     return out
@@ -142,8 +146,9 @@ def diagnose(base, paper, tuned, noise_seed, slow=(2500.0, 100.0)):
     """Nominal runs of ``base`` (the realistic preset, under its update form) with the
     paper's gains and one hardware effect off at a time (:data:`DIAGNOSES`: a frame every
     tick, latency 0, no noise or quantisation, no torque limits, no friction, the velocity
-    filter slowed to ``slow`` = (b0, b1)), and the two gain sets ``paper``/``tuned`` with
-    their filters swapped; one batch, one compiled program, every variant on the same noise
+    filter slowed to ``slow`` = (b0, b1)), and the two gain sets ``paper``/``tuned``
+    (``{dotted name: value}``, :func:`with_gains`) with their filters swapped; one batch,
+    one compiled program, every variant on the same noise
     key (run index 0: only the switch differs). Returns ``(rows, timings)``."""
     from ..sim.batch import stack
     from ..sim.status import describe_status
@@ -151,7 +156,8 @@ def diagnose(base, paper, tuned, noise_seed, slow=(2500.0, 100.0)):
 
     s, a, pl = base.sensor, base.actuator, base.plant
     inf2 = np.array([np.inf, np.inf])
-    ref = base.replace(gains=paper)
+    ref = with_gains(base, paper)
+    b0, b1 = "gains.b0", "gains.b1"
     variants = [
         ref,
         ref.replace(sensor=s.replace(frame_rate=1000.0)),
@@ -160,9 +166,9 @@ def diagnose(base, paper, tuned, noise_seed, slow=(2500.0, 100.0)):
         ref.replace(actuator=a.replace(tau_max=inf2)),
         ref.replace(plant=pl.replace(friction_viscous=np.zeros(2),
                                      friction_coulomb=np.zeros(2))),
-        ref.replace(gains=paper.replace(b0=np.float64(slow[0]), b1=np.float64(slow[1]))),
-        ref.replace(gains=paper.replace(b0=tuned.b0, b1=tuned.b1)),
-        ref.replace(gains=tuned.replace(b0=paper.b0, b1=paper.b1)),
+        with_gains(ref, {b0: np.float64(slow[0]), b1: np.float64(slow[1])}),
+        with_gains(ref, {b0: tuned[b0], b1: tuned[b1]}),
+        with_gains(base, {**tuned, b0: paper[b0], b1: paper[b1]}),
     ]
     need = int(np.ceil(float(s.latency) * 1000.0 - 1e-9)) + 1  # frames in flight at 1 kHz
     batch = stack([v.replace(frame_buffer=max(base.frame_buffer, need)) for v in variants])
@@ -214,10 +220,11 @@ def diagnosis_lines(rows, *, title) -> list:
 
 
 def _gain_sets(paper, tuned, slow):
-    """``{"paper", "tuned"[, "paper_slow_filter"]}`` (NumPy float64 gains)."""
+    """``{"paper", "tuned"[, "paper_slow_filter"]}`` (gain sets, NumPy float64)."""
     sets = {"paper": paper, "tuned": tuned}
     if slow is not None:  # what slowing the filter alone does
-        sets["paper_slow_filter"] = paper.replace(b0=np.float64(slow[0]), b1=np.float64(slow[1]))
+        sets["paper_slow_filter"] = {**paper, "gains.b0": np.float64(slow[0]),
+                                     "gains.b1": np.float64(slow[1])}
     return sets
 
 
@@ -289,8 +296,6 @@ class RealisticTuning:
     def tune(self, **kw):
         """:func:`tune_staged` on the training plants under the base's form (and, with
         ``tune_forms``, over those forms at once); ``kw``: its options."""
-        import jax
-
         t0 = time.perf_counter()
         self.result, self.stages, self.rows = tune_staged(self.train, self.parametrization,
                                                           self.objectives, **kw)
@@ -298,10 +303,9 @@ class RealisticTuning:
             self.joint_result, self.joint_stages, self.joint_rows = tune_staged(
                 self.joint, self.parametrization, self.objectives, **kw)
         self.timings["tune_s"] = time.perf_counter() - t0
-        pz, gains = self.parametrization, self.base.gains
-        self.paper = jax.tree_util.tree_map(np.asarray, gains)
-        as64 = lambda p: jax.tree_util.tree_map(  # noqa: E731
-            lambda a: np.asarray(a, np.float64), pz.apply(p, gains))
+        pz = self.parametrization
+        self.paper = recorded_gains(self.base, pz.names)
+        as64 = lambda p: pz.gain_set(p, self.base)  # noqa: E731
         self.tuned = as64(self.result.params)
         self.sets = _gain_sets(self.paper, self.tuned, self.slow_filter)
         if self.joint_result is not None:
@@ -355,7 +359,8 @@ class RealisticTuning:
         if self.joint_result is not None:
             write_text(out / "loss_history_all_forms.csv",
                        "\n".join([head, *self.joint_rows]) + "\n")
-            write_json(out / "tuned_gains_all_forms.json", gains_json(self.sets["tuned_all_forms"]))
+            write_json(out / "tuned_gains_all_forms.json",
+                       gains_json(self.sets["tuned_all_forms"], self.parametrization.names))
             files += ["loss_history_all_forms.csv", "tuned_gains_all_forms.json"]
         table = self.tables[self.form]
         slow = self.slow_filter
@@ -372,7 +377,7 @@ class RealisticTuning:
                 out / "tune_realistic_before_after.png", dpi=120)
         savefig(tuning_plots.stages_loss_figure(self.stages), out / "tune_realistic_loss.png",
                 dpi=120)
-        write_json(out / "tuned_gains.json", gains_json(self.tuned))
+        write_json(out / "tuned_gains.json", gains_json(self.tuned, self.parametrization.names))
         pz, obj = self.parametrization, self.objectives[-1]
         summary = {
             "study": "tune_realistic",

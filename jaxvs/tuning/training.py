@@ -12,11 +12,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._checks import is_finite_number, is_integer
-from ..model.controller import Gains
 from ..errors import TuningError
 from ..sim.scenario import Scenario
 from .objective import MODES, BatchObjective, Objective, _renamed
-from .parametrization import GainParametrization, parametrize
+from ..sim.batch import take
+from .parametrization import GainParametrization, display, parametrize
 
 
 @dataclasses.dataclass(frozen=True)
@@ -25,7 +25,7 @@ class TuneResult:
     objective); ``gains``: their diagonal values ``{name: [...]}``; ``history``: per iteration
     ``loss``, ``n_masked``, ``grad_norm``, ``lr``; ``n_simulations``: closed-loop runs
     differentiated (``iters × batch``); timings in seconds (``compile_s`` includes the first
-    step)."""
+    step); ``base``: the first run tuned (unbatched), the default of :meth:`tuned_gains`."""
 
     params: dict
     gains: dict
@@ -37,11 +37,23 @@ class TuneResult:
     compile_s: float
     run_s: float
     mode: str = "reverse"
+    base: Scenario | None = None
 
-    def tuned_gains(self, gains: Gains | None = None) -> Gains:
-        """``gains`` (default the paper's :class:`~jaxvs.Gains`) with the tuned diagonals."""
-        return jax.tree_util.tree_map(np.asarray, self.parametrization.apply(
-            self.params, Gains() if gains is None else gains))
+    def tuned_gains(self, base: Scenario | None = None) -> dict:
+        """The tuned gain set ``{name: value}`` (float64 NumPy, whole leaves) of ``base``
+        (default the first run tuned, :attr:`base`; the paper's scenario without one) with
+        the tuned diagonals: the gains with a short name and the tuned leaves, keyed by the
+        names given (:func:`~jaxvs.tuning.parametrization.display`), as
+        :func:`~jaxvs.tuning.evaluate` and ``tuned_gains.json`` take them."""
+        base = self.base if base is None else base
+        base = Scenario() if base is None else base
+        pz = self.parametrization
+        return display(pz.gain_set(self.params, base), pz.names)
+
+    def tuned_scenario(self, base: Scenario | None = None) -> Scenario:
+        """``base`` (default :attr:`base`) with the tuned diagonals."""
+        base = self.base if base is None else base
+        return self.parametrization.apply(self.params, Scenario() if base is None else base)
 
 
 def _tree_norm(tree):
@@ -103,7 +115,8 @@ def tune(scenarios, tune_spec="Lambda,K", objective: Objective | None = None, *,
         once; the objective is the mean of the groups' batch objectives,
         :class:`~jaxvs.tuning.BatchObjective`); tuning starts from their (first run's)
         gains.
-      tune_spec: the gains to tune, e.g. ``"Lambda,K"`` (see :func:`parametrize`).
+      tune_spec: the gains to tune, e.g. ``"Lambda,K"``, or a law's own leaves
+        ``"controller.Kd,controller.Kp"`` (see :func:`parametrize`).
       objective: weights, horizon and checkpointing (default :class:`Objective`).
       iters: number of gradient steps.
       lr: peak learning rate of the default optimizer (log-gain units).
@@ -142,8 +155,8 @@ def tune(scenarios, tune_spec="Lambda,K", objective: Objective | None = None, *,
         raise TuningError(f"scenarios must be a Scenario (one run or a batch) or a non-empty "
                           f"sequence of Scenarios, e.g. plant_batch(paper_scenario(), 0, 8), "
                           f"got {type(scenarios).__name__} {scenarios!r:.80}")
+    first = scenarios if isinstance(scenarios, Scenario) else scenarios[0]
     if parametrization is None:
-        first = scenarios if isinstance(scenarios, Scenario) else scenarios[0]
         dtype = np.float64 if first.dtype == "float64" else np.float32
         parametrization = parametrize(tune_spec, first, transform=transform, bounds=bounds,
                                       shared=shared, dtype=dtype)
@@ -187,4 +200,5 @@ def tune(scenarios, tune_spec="Lambda,K", objective: Objective | None = None, *,
     return TuneResult(params=best[1], gains=parametrization.gains_dict(best[1]),
                       parametrization=parametrization, final_params=params, history=hist,
                       n_simulations=iters * fobj.n, best_iter=best[2], compile_s=compile_s,
-                      run_s=run_s, mode=fobj.mode)
+                      run_s=run_s, mode=fobj.mode,
+                      base=take(first, 0) if np.ndim(first.q0) == 2 else first)
