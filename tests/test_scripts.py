@@ -125,8 +125,12 @@ CASES = [
      "go into a folder of their own: give a new or empty folder"),
     # gain grid
     ("grid unknown gain", "gain_grid", GG + ["--axis", "Kp=1,2"],
-     "gain_grid.py: error: argument --axis: unknown gain name 'Kp'; valid: Lambda, K, Gamma, "
-     "L, Mm, Bb, Kk, b0, b1 (matrices/vectors also as e.g. 'K[0]', 'Kk[1]')"),
+     "gain_grid.py: error: argument --axis: unknown field name 'Kp': give a gain (Lambda, "
+     "K, Gamma, L, Mm, Bb, Kk, b0, b1; matrices and vectors also as e.g. 'K[0]', "
+     "'Kk[1]'), a leaf of the control law AdaptiveLaw (controller.Lambda, controller.K, "
+     "controller.Gamma, controller.L, controller.theta_hat0) or another array leaf of the "
+     "scenario by its dotted name (e.g. 'sensor.frame_rate', 'sensor.latency', "
+     "'actuator.tau_max[0]', 'plant.m1')"),
     ("grid axis twice", "gain_grid", GG + ["--axis", "K=1,2", "--axis", "K=3"],
      "gain_grid.py: error: argument --axis: axis K given twice"),
     ("grid axes set one entry", "gain_grid", GG + ["--axis", "K=1", "--axis", "K[0]=2"],
@@ -138,8 +142,8 @@ CASES = [
     ("grid non-finite value", "gain_grid", GG + ["--axis", "K=nan"],
      "gain_grid.py: error: argument --axis: grid axis 'K' has non-finite values: [nan]"),
     ("grid invalid point", "gain_grid", GG + ["--axis", "K=0,100"],
-     "error: --axis: grid point 0 {'K': 0.0}: gains.K must be positive "
-     "definite (eigenvalues of its symmetric part > 0), got min eigenvalue 0"),
+     "error: --axis: grid point 0 {'K': 0.0}: controller.K must be positive definite "
+     "(eigenvalues of its symmetric part > 0), got min eigenvalue 0"),
     ("grid unknown metric", "gain_grid", GG + ["--metric", "foo"],
      "gain_grid.py: error: argument --metric: invalid choice: 'foo' (choose from 'ise', "
      "'max_err', 'min_clearance', 'max_tau', 'param_error', 'effort', 'zone_penalty')"),
@@ -154,24 +158,30 @@ CASES = [
      "gain_grid.py: error: argument --zone-margin: must be a finite number, got 'nan'"),
     ("grid arm index out of range", "gain_grid",
      GG + ["--scenario", "three_link", "--axis", "K[3]=1,2"],
-     "error: --axis: index 3 out of range for K (size 3: indices 0 to 2) in 'K[3]'"),
+     "error: --axis: index 3 out of range for controller.K (size 3: indices 0 to 2) in "
+     "'K[3]'"),
     ("grid arm paper field", "gain_grid",
      GG + ["--scenario", "three_link", "--axis", "plant.m1=20,25"],
-     "error: --axis: unknown field name 'plant.m1': give a gain (Lambda, K, Gamma, L, Mm, Bb, "
-     "Kk, b0, b1, matrices and vectors also as e.g. 'K[0]', 'Kk[1]') or an array leaf of the "
-     "scenario by its dotted name (e.g. 'sensor.frame_rate', 'sensor.latency', "
-     "'actuator.tau_max[0]', 'plant.m[2]'); plant.m1 is a field of the paper's 2-link Plant: "
-     "this scenario's plant is a 3-link PlanarArm, whose fields are plant.l, plant.m, "
-     "plant.lc, plant.I, plant.gravity, plant.payload, plant.payload_step, plant.payload_time, "
-     "plant.friction_viscous, plant.friction_coulomb (plant.l, plant.m, plant.lc, plant.I and "
-     "the friction have 3 entries: e.g. 'plant.m[2]' for link 3, 'plant.m' for every link)"),
+     "error: --axis: unknown field name 'plant.m1': give a gain (Lambda, K, Gamma, L, Mm, "
+     "Bb, Kk, b0, b1; matrices and vectors also as e.g. 'K[0]', 'Kk[1]'), a leaf of the "
+     "control law AdaptiveLaw (controller.Lambda, controller.K, controller.Gamma, "
+     "controller.L, controller.theta_hat0) or another array leaf of the scenario by its "
+     "dotted name (e.g. 'sensor.frame_rate', 'sensor.latency', 'actuator.tau_max[0]', "
+     "'plant.m[2]'); plant.m1 is a field of the paper's 2-link Plant: this scenario's "
+     "plant is a 3-link PlanarArm, whose fields are plant.l, plant.m, plant.lc, plant.I, "
+     "plant.gravity, plant.payload, plant.payload_step, plant.payload_time, "
+     "plant.friction_viscous, plant.friction_coulomb (plant.l, plant.m, plant.lc, plant.I "
+     "and the friction have 3 entries: e.g. 'plant.m[2]' for link 3, 'plant.m' for every "
+     "link)"),
     ("grid paper arm field", "gain_grid", GG + ["--axis", "plant.m[2]=1,2"],
      "gain_grid.py: error: argument --axis: unknown field name 'plant.m[2]': give a gain "
-     "(Lambda, K, Gamma, L, Mm, Bb, Kk, b0, b1, matrices and vectors also as e.g. 'K[0]', "
-     "'Kk[1]') or an array leaf of the scenario by its dotted name (e.g. 'sensor.frame_rate', "
-     "'sensor.latency', 'actuator.tau_max[0]', 'plant.m1'); plant.m is a field of a planar "
-     "n-link arm (jaxvs.PlanarArm, docs/model.md §14): this scenario's plant is the paper's "
-     "Plant, whose fields are plant.m1, plant.m2, plant.lc1, plant.lc2, plant.I1, plant.I2, "
+     "(Lambda, K, Gamma, L, Mm, Bb, Kk, b0, b1; matrices and vectors also as e.g. 'K[0]', "
+     "'Kk[1]'), a leaf of the control law AdaptiveLaw (controller.Lambda, controller.K, "
+     "controller.Gamma, controller.L, controller.theta_hat0) or another array leaf of the "
+     "scenario by its dotted name (e.g. 'sensor.frame_rate', 'sensor.latency', "
+     "'actuator.tau_max[0]', 'plant.m1'); plant.m is a field of a planar n-link arm "
+     "(jaxvs.PlanarArm, docs/model.md §14): this scenario's plant is the paper's Plant, "
+     "whose fields are plant.m1, plant.m2, plant.lc1, plant.lc2, plant.I1, plant.I2, "
      "plant.l1, plant.l2, plant.gravity, plant.payload, plant.payload_step, "
      "plant.payload_time, plant.friction_viscous, plant.friction_coulomb"),
     ("grid arm axis sampled", "gain_grid",
@@ -184,13 +194,17 @@ CASES = [
      "error: --out RO: the folder is not writable (Permission denied)"),
     # gain tuning
     ("tune unknown gain", "tune_gains", TG + ["--tune", "Kp"],
-     "error: --tune 'Kp': unknown gain name 'Kp'; tunable gains are Lambda, K, Gamma, L, Mm, "
-     "Bb, Kk, b0, b1"),
+     "error: --tune 'Kp': unknown gain name 'Kp'; tunable gains are Lambda, K, Gamma, L, "
+     "Mm, Bb, Kk, b0, b1, or a leaf of the control law AdaptiveLaw by its dotted name "
+     "(controller.Lambda, controller.K, controller.Gamma, controller.L, "
+     "controller.theta_hat0)"),
     ("tune gain twice", "tune_gains", TG + ["--tune", "Lambda,Lambda"],
      "error: --tune 'Lambda,Lambda': tune names a gain twice: ['Lambda', 'Lambda']"),
     ("tune nothing", "tune_gains", TG + ["--tune", ""],
-     "error: --tune '': tune must name at least one gain of Lambda, K, Gamma, L, Mm, Bb, Kk, "
-     "b0, b1"),
+     "error: --tune '': tune must name at least one gain of Lambda, K, Gamma, L, Mm, Bb, "
+     "Kk, b0, b1, or a leaf of the control law AdaptiveLaw by its dotted name "
+     "(controller.Lambda, controller.K, controller.Gamma, controller.L, "
+     "controller.theta_hat0)"),
     ("tune spread 120", "tune_gains", TG + ["--spread", "120"],
      "tune_gains.py: error: argument --spread: must be a number <= 99, got '120'"),
     ("tune spread -5", "tune_gains", TG + ["--spread", "-5"],
@@ -315,8 +329,10 @@ CASES = [
      "error: --horizons 1.0005: duration must be a whole number of steps (>= 1) of dt=0.001, "
      "got duration=1.0005"),
     ("tune_realistic unknown gain", "tune_realistic", TG + ["--tune", "Kp"],
-     "error: --tune 'Kp': unknown gain name 'Kp'; tunable gains are Lambda, K, Gamma, L, Mm, "
-     "Bb, Kk, b0, b1"),
+     "error: --tune 'Kp': unknown gain name 'Kp'; tunable gains are Lambda, K, Gamma, L, "
+     "Mm, Bb, Kk, b0, b1, or a leaf of the control law AdaptiveLaw by its dotted name "
+     "(controller.Lambda, controller.K, controller.Gamma, controller.L, "
+     "controller.theta_hat0)"),
     ("tune_realistic out is a file", "tune_realistic", ["--out", "FILE"],
      "error: --out FILE: exists and is not a folder"),
     ("tune_realistic out read-only", "tune_realistic", ["--out", "RO"],

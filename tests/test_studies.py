@@ -584,6 +584,60 @@ def test_model_and_study_inputs_name_what_is_wrong():
     assert rollout.TRACE_COUNT[0] == traces
 
 
+def test_names_are_parsed_in_one_place_and_refused_naming_the_field():
+    """Axes, uncertainty models, the tuner and gain sets read names through jaxvs.sim.fields:
+    a malformed name, the same leaf under two of its names, a 2-D leaf that is not a matrix
+    gain as an axis, a gain set of the wrong shape, an entry of a tuned gain, a field that is
+    not a gain; nothing compiles."""
+    from jaxvs import tuning
+    from jaxvs.studies.axes import with_gains
+
+    traces = rollout.TRACE_COUNT[0]
+    sc = base()
+    malformed = (r"malformed field name 'K\[': a dotted name with an optional entry, e.g. "
+                 r"'plant\.m1', 'q0\[1\]', 'controller\.K\[0\]'$")
+    with pytest.raises(studies.StudyError, match="^" + malformed):
+        studies.gain_grid(sc, {"K[": [1.0]})
+    with pytest.raises(UncertaintyError, match="^uncertainty model: " + malformed):
+        UncertaintyModel({"K[": Uniform(1)})
+    for names, what in ((("theta_hat0", "controller.theta_hat0"), r"controller\.theta_hat0"),
+                        (("K[0]", "gains.K[0]"), r"controller\.K\[0\]")):
+        with pytest.raises(UncertaintyError, match=rf"^the uncertainty model samples {what} "
+                                                   rf"twice: '{re.escape(names[0])}' and "
+                                                   rf"'{re.escape(names[1])}'$"):
+            UncertaintyModel({k: Uniform(1) for k in names})
+    with pytest.raises(UncertaintyError, match=r"^the uncertainty model samples K and its entry "
+                                               r"'controller\.K\[1\]' \(both controller\.K\)"):
+        UncertaintyModel({"K": Uniform(1), "controller.K[1]": Uniform(1)})
+    three = jaxvs.three_link_scenario()
+    with pytest.raises(studies.StudyError, match=r"^pattern\.offsets has shape \(2, 2\): only "
+                                                 r"scalars, vectors and square matrices of the "
+                                                 r"control law can be grid axes$"):
+        studies.gain_grid(three, {"pattern.offsets": [0.01]})
+    with pytest.raises(studies.StudyError, match=r"^gains: K has shape \(3,\); give \(2, 2\) or "
+                                                 r"its diagonal \(2,\)$"):
+        with_gains(sc, {"K": [1.0, 2.0, 3.0]})
+    with pytest.raises(studies.StudyError, match=r"^gains: b0 has shape \(2,\); give a number$"):
+        with_gains(sc, {"b0": [1.0, 2.0]})
+    with pytest.raises(tuning.TuningError, match=r"^unknown gain name 'K\[0\]' \(a gain is tuned "
+                                                 r"whole: a matrix on its diagonal\); tunable "
+                                                 r"gains are Lambda, K, "):
+        tuning.parametrize("K[0]", sc)
+    with pytest.raises(studies.StudyError, match=r"^'sensor\.latency' is not a gain \(a leaf of "
+                                                 r"the control law, controller\.\*, or of the "
+                                                 r"filters, gains\.\*\)$"):
+        studies.parse_gain_name("sensor.latency")
+    # a gain set: short, old and dotted names, a whole value, a diagonal or one number
+    got = with_gains(sc, {"K": [1.0, 2.0], "gains.Lambda": 3.0 * np.eye(2), "controller.L": 1e-3,
+                          "Kk[1]": 40.0, "b0": 3e4})
+    np.testing.assert_array_equal(got.controller.K, np.diag([1.0, 2.0]))
+    np.testing.assert_array_equal(got.controller.Lambda, 3.0 * np.eye(2))
+    np.testing.assert_array_equal(got.controller.L, 1e-3 * np.eye(7))
+    np.testing.assert_array_equal(got.gains.Kk, [30.0, 40.0])
+    assert float(got.gains.b0) == 3e4
+    assert rollout.TRACE_COUNT[0] == traces
+
+
 def test_gain_addressing():
     batched = studies.constant_build(jaxvs.paper_scenario())(np.arange(2))
     out = studies.set_gain(batched, "K[1]", [7.0, 8.0])

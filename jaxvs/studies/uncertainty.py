@@ -223,7 +223,7 @@ def _split(name):
     try:
         return fields.split(name)
     except ValueError as exc:
-        raise UncertaintyError(f"the uncertainty model's {exc}") from None
+        raise UncertaintyError(f"uncertainty model: {exc}") from None
 
 
 def _seed_key(key):
