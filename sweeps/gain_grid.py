@@ -3,7 +3,8 @@
 Monte Carlo sample at every point.
 
 Axes are NAME=RANGE: NAME one of Lambda, K, Gamma, L (value times identity, or one diagonal
-entry as K[0]), Mm, Bb, Kk (both entries, or Kk[1]), b0, b1, or a dotted field of the
+entry as K[0]), Mm, Bb, Kk (both entries, or Kk[1]), b0, b1, a leaf of the control law by its
+dotted name (controller.K, controller.Lambda[1]), or a dotted field of the
 scenario (sensor.latency, actuator.tau_max[0]; on a planar arm, --scenario three_link,
 plant.m[2] for the mass of link 3, plant.m for every link, K[2], Gamma[8]); RANGE a:b:n
 (linspace), log:a:b:n (logspace) or v1,v2,... Failed runs are re-run at dt/F and classed

@@ -56,3 +56,32 @@ def test_the_loss_history_and_the_gains_as_json():
         "controller.K": pytest.approx([100.0, 100.0]), "b0": pytest.approx(4e4)}
     assert report.gains_json(jaxvs.Gains())["Kk"] == [30.0, 30.0]  # the filters' gains
     assert report.na(float("nan"), "8.3f") == "     n/a" and report.na(1.5, "5.1f") == "  1.5"
+
+
+def test_a_tuned_gains_file_is_read_back_under_any_of_its_names(tmp_path):
+    """tuned_gains.json ({"tuned": {name: value}}, short and dotted names as the tuner was
+    given them) sets the same leaves when read back (the --gains files of camera_study.py);
+    a name the scenario lacks is refused naming the file."""
+    import json
+
+    from jaxvs.studies.axes import read_gains
+
+    sc = jaxvs.paper_scenario()
+    pz = jaxvs.tuning.parametrize("controller.K,b0", sc)
+    p = pz.params_from_values({"controller.K": [80.0, 120.0], "b0": 3e4})
+    gains = report.gains_json(pz.gain_set(p, sc), pz.names)
+    path = tmp_path / "tuned_gains.json"
+    path.write_text(json.dumps({"tuned": gains, "paper": report.gains_json(sc)}))
+    got = read_gains(path, sc)
+    np.testing.assert_allclose(got.controller.K, np.diag([80.0, 120.0]), rtol=1e-6)
+    assert float(got.gains.b0) == pytest.approx(3e4, rel=1e-6)
+    np.testing.assert_array_equal(got.controller.Gamma, sc.controller.Gamma)
+    path.write_text(json.dumps({"gains.K": [50.0, 60.0], "Kk[0]": 10.0}))  # diagonal, entry
+    got = read_gains(path, sc)
+    np.testing.assert_array_equal(got.controller.K, np.diag([50.0, 60.0]))
+    np.testing.assert_array_equal(got.gains.Kk, [10.0, 30.0])
+    path.write_text(json.dumps({"controller.Kd": [1.0, 2.0]}))
+    with pytest.raises(jaxvs.StudyError, match=r"^--gains .*tuned_gains\.json: unknown field "
+                                               r"name 'controller\.Kd': the control law "
+                                               r"AdaptiveLaw has no leaf Kd"):
+        read_gains(path, sc)

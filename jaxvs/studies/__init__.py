@@ -7,8 +7,9 @@
 classes; ``reports``: headline figures, tables and the files of a study; ``labelled``: a
 study's runs as a labelled ``xarray.Dataset`` and its ``results.nc`` (the optional xarray
 extra, imported only when used); ``camera``: the camera-timing study; ``compare``: the
-controller comparison. Gain names and ranges are :mod:`jaxvs.studies.axes`, batch helpers
-:mod:`jaxvs.sim.batch`.
+controller comparison. Axes, gain sets and ranges are :mod:`jaxvs.studies.axes` (names
+parsed by :mod:`jaxvs.sim.fields`: the gains' short names, ``controller.*`` leaves of any law,
+every other leaf by its dotted name), batch helpers :mod:`jaxvs.sim.batch`.
 """
 
 from ..sim.batch import concat as concat_batches

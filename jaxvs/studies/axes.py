@@ -178,6 +178,25 @@ def with_gains(tree, gains: Mapping, what="gains"):
     return tree
 
 
+def read_gains(path, base, what="--gains"):
+    """``base`` (a scenario) with the gain set of the JSON file ``path``: ``{name: value or
+    diagonal}``, or ``{"tuned": {...}}`` as the tuners' ``tuned_gains.json``; names as
+    :func:`with_gains` (``"K"``, ``"b0"``, ``"gains.K"``, ``"controller.Kd"``). Raises
+    :class:`StudyError` naming ``what``, the file and the problem."""
+    import json
+    from pathlib import Path
+
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise StudyError(f"{what}: cannot read {path}: {exc}") from exc
+    if isinstance(data, dict) and isinstance(data.get("tuned"), dict):
+        data = data["tuned"]
+    if not isinstance(data, dict) or not data:
+        raise StudyError(f"{what}: {path} must hold a JSON object {{gain: value}}")
+    return with_gains(base, data, f"{what} {path}")
+
+
 def parse_range(text: str):
     """Values from ``"a:b:n"`` (linspace), ``"log:a:b:n"`` (logspace, a, b > 0) or
     ``"v1,v2,…"``; raises :class:`StudyError` on an empty or malformed range."""

@@ -17,16 +17,25 @@ scenario (except the absolute forms ``Uniform(low=, high=)``, ``Normal(std, mean
 ``theta_hat0`` (7,)) get independent draws per component; parameters broadcast to the field
 shape.
 
+Names are read by :mod:`jaxvs.sim.fields`: a dotted name, its older names and the gains'
+short names alike (``theta_hat0``, ``gains.K`` and ``K`` are the paper's law's
+``controller.theta_hat0``, ``controller.K``); the control law's leaves under ``controller.``,
+a user law's own gains too (``"controller.Kd": Uniform(10)``). A model is built before it
+meets its base, so a ``controller.*`` name is checked against the base's law then
+(:meth:`UncertaintyModel.check_shapes`). A run's draws are keyed by the name as given
+(below), so ``"theta_hat0"`` keeps the draws it had.
+
 The shapes are those of the base scenario (:func:`jaxvs.sim.scenario.field_shapes`), so the
 same model form serves the paper's :class:`~jaxvs.Plant` and a planar n-link arm
 (:class:`~jaxvs.PlanarArm`, docs/model.md §14), whose plant fields are ``plant.l``,
 ``plant.m``, ``plant.lc``, ``plant.I`` (n,) and whose ``q0`` (n,), ``theta_hat0`` (3n,),
-``gains.K`` (n, n) follow n. A name may address one entry of a vector field, ``"plant.m[2]"``
-(the mass of link 3 alone: a scalar distribution; the other entries keep the base's values),
-or one diagonal entry of a matrix gain, ``"gains.K[1]"``; ``"plant.m"`` samples every entry,
-independently. A field and one of its entries, a field the base's plant does not have
-(``"plant.m1"`` on an arm) or an index out of range is refused, naming the field and its
-valid range (:meth:`UncertaintyModel.check_shapes`, before anything is sampled).
+``controller.K`` (n, n) follow n. A name may address one entry of a vector field,
+``"plant.m[2]"`` (the mass of link 3 alone: a scalar distribution; the other entries keep the
+base's values), or one diagonal entry of a matrix gain (a square leaf of the law),
+``"K[1]"``; ``"plant.m"`` samples every entry, independently. A field and one of its entries,
+one leaf under two of its names, a field the base does not have (``"plant.m1"`` on an arm,
+``"controller.Kd"`` on the paper's law) or an index out of range is refused, naming the field
+and its valid range (:meth:`UncertaintyModel.check_shapes`, before anything is sampled).
 
 ``camera.*`` is the *true* camera; the controller's ``camera_model`` stays nominal, so
 sampling it is a calibration error (docs/model.md §3). Sampling ``plant.*`` changes the true plant
@@ -330,7 +339,7 @@ class UncertaintyModel:
         return out
 
     def dimension_labels(self, base=None):
-        """Names of the dimensions: ``"plant.m1"``, ``"q0[0]"``, ``"gains.K[0,1]"``; on a
+        """Names of the dimensions: ``"plant.m1"``, ``"q0[0]"``, ``"K[0,1]"``; on a
         planar arm ``"plant.m[2]"`` (the field's entry, or the entry sampled alone)."""
         return [name + (f"[{','.join(map(str, ix))}]" if ix else "")
                 for name, ix in self.dimensions(base)]
