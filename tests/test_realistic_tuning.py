@@ -106,7 +106,8 @@ def test_tune_realistic_main_writes_its_outputs(tmp_path):
     st = s["stages"][0]
     assert st["final"]["b0"] != st["start"]["b0"] and st["final"]["b1"] != st["start"]["b1"]
     tuned = json.loads((out / "tuned_gains.json").read_text())
-    assert set(tuned) == set(jaxvs.Gains().__dataclass_fields__)
+    # every gain by its short name, as before the law's gains moved to Scenario.controller
+    assert list(tuned) == ["Lambda", "K", "Gamma", "L", "Mm", "Bb", "Kk", "b0", "b1"]
     assert s["tuned_scalars"] == 12
 
 
