@@ -247,7 +247,8 @@ def unknown(name, field, sc=None) -> str:
     if field.startswith(LAW):
         return (f"unknown field name {name!r}: the control law {law} has no leaf "
                 f"{field[len(LAW):]} (its leaves: {own})")
-    hint = f" (the law's leaf is 'controller.{name}')" if f"{LAW}{name}" in table else ""
+    hint = (f" (the law's leaf is 'controller.{field}')"
+            if "." not in field and f"{LAW}{field}" in table else "")
     gains = ", ".join(g for g in GAIN_NAMES if ALIASES[g] in table)
     example = ("'plant.m[2]'" if sc is not None and "plant.m" in table else "'plant.m1'")
     return (f"unknown field name {name!r}{hint}: give a gain ({gains}; matrices and vectors "

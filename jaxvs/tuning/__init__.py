@@ -1,6 +1,7 @@
 """Gradient-based tuning of the controller gains through the whole closed loop.
 
-``parametrization``: which gains are tuned and how they stay positive (:func:`parametrize`,
+``parametrization``: which gains are tuned (:func:`tunable_gains`: the law's and the filters'
+leaves, by short or dotted name) and how they stay positive (:func:`parametrize`,
 :class:`GainSpec`); ``objective``: the masked batch objective and its gradient
 (:class:`Objective`, :class:`BatchObjective`, :func:`evaluate`); ``training``: the optax loop
 (:func:`tune`, :func:`make_optimizer`); ``baseline``: the grid-search baseline run as a study
@@ -25,6 +26,7 @@ from .parametrization import TUNABLE as TUNABLE
 from .parametrization import GainParametrization as GainParametrization
 from .parametrization import GainSpec as GainSpec
 from .parametrization import parametrize as parametrize
+from .parametrization import tunable_gains as tunable_gains
 from .training import TuneResult as TuneResult
 from .training import make_optimizer as make_optimizer
 from .training import tune as tune
@@ -32,4 +34,4 @@ from .training import tune as tune
 __all__ = ["AUTO_FORWARD_MAX", "MODES", "TRANSFORMS", "TUNABLE", "BatchObjective",
            "GainParametrization", "GainSpec", "Objective", "TuneResult", "TuningError",
            "batch_scenarios", "evaluate", "grid_counts", "grid_search", "make_optimizer",
-           "parametrize", "plant_batch", "tune", "tuning_batch"]
+           "parametrize", "plant_batch", "tunable_gains", "tune", "tuning_batch"]
