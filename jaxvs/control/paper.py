@@ -40,6 +40,19 @@ class AdaptiveState:
 
     theta_hat: Array
 
+    def stacked(self) -> "AdaptiveState":
+        """The vector view: ``theta_hat`` one array ``(..., p)`` (the loop holds it as a
+        p-tuple of components; :meth:`jaxvs.State.stacked`)."""
+        th = self.theta_hat
+        if isinstance(th, tuple):
+            th = jnp.stack(jnp.broadcast_arrays(*th), -1)
+        return AdaptiveState(th)
+
+    def unstacked(self) -> "AdaptiveState":
+        """The component view (inverse of :meth:`stacked`; :meth:`jaxvs.State.unstacked`)."""
+        th = self.theta_hat
+        return AdaptiveState(th if isinstance(th, tuple) else pairs(th))
+
 
 @pytree_dataclass
 class AdaptiveLaw(Controller):
@@ -111,14 +124,10 @@ class AdaptiveLaw(Controller):
         return AdaptiveState(tuple(a - b for a, b in zip(drive.theta_hat, leak)))
 
     def state_view(self, state):
-        th = state.theta_hat
-        if isinstance(th, tuple):
-            th = jnp.stack(jnp.broadcast_arrays(*th), -1)
-        return AdaptiveState(th)
+        return state.stacked()
 
     def state_terms(self, state):
-        th = state.theta_hat
-        return AdaptiveState(th if isinstance(th, tuple) else pairs(th))
+        return state.unstacked()
 
     def estimate_terms(self, state):
         return self.state_view(state).theta_hat
