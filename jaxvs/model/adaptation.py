@@ -68,7 +68,8 @@ def arm_leakage_terms(L, theta_hat):
 
 def adaptation_rate(gains, plant, q, dq, dqr, ddqr, theta_hat):
     """``theta^' = Gamma Y(q, q', qr'', qr')^T (qr' - q') - L theta^`` (eq. 18), ``(..., 7)``,
-    with ``q, q', qr', qr''`` ``(..., 2)`` and ``theta^`` ``(..., 7)``."""
+    with ``q, q', qr', qr''`` ``(..., 2)`` and ``theta^`` ``(..., 7)``; ``gains`` the law
+    holding ``Gamma`` and ``L`` (:class:`jaxvs.AdaptiveLaw`, e.g. ``Scenario.controller``)."""
     p = lambda v: (v[..., 0], v[..., 1])  # noqa: E731
     tr = trig(q[..., 0], q[..., 1])
     (dq1, dq2), (a1, a2), (b1, b2) = p(dq), p(ddqr), p(dqr)

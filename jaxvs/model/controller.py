@@ -178,12 +178,14 @@ def _stack(*parts):
     return jnp.stack(jnp.broadcast_arrays(*parts), -1)
 
 
-def reference_rates(gains: Gains, plant, camera, q, dq, xi, xi_o, dxi_o, ddxi_o, v_hat,
+def reference_rates(gains, plant, camera, q, dq, xi, xi_o, dxi_o, ddxi_o, v_hat,
                     dv_hat, xi_d=(0.0, 0.0)):
     """``(qr', qr'')`` (rad/s, rad/s²; each ``(..., 2)``) of eq. (14)–(17) for the measured
     image ``xi`` (px), the impedance output ``xi_o`` and its rates (px, px/s, px/s²), and the
     estimated object velocity ``v_hat`` and acceleration ``dv_hat`` (m/s, m/s²); ``camera``
-    is the controller's camera model."""
+    is the controller's camera model. ``gains`` is the law holding ``Lambda`` (the paper's
+    :class:`jaxvs.AdaptiveLaw` or :class:`jaxvs.IBVS`, e.g. ``Scenario.controller``; the
+    filters' :class:`Gains` do not hold it)."""
     xi_d = jnp.asarray(xi_d)
     e = xi_d + jnp.asarray(xi_o) - jnp.asarray(xi)
     dqr, ddqr, _ = reference_terms(components(jnp.asarray(gains.Lambda), 2), camera.kc,
@@ -193,17 +195,19 @@ def reference_rates(gains: Gains, plant, camera, q, dq, xi, xi_o, dxi_o, ddxi_o,
     return _stack(*dqr), _stack(*ddqr)
 
 
-def torque(gains: Gains, plant, q, dq, dqr, ddqr, theta_hat):
+def torque(gains, plant, q, dq, dqr, ddqr, theta_hat):
     """Joint torque ``K (qr' - q') + Y(q, q', qr'', qr') theta^`` (eq. 15), ``(..., 2)`` N m;
-    ``theta_hat`` (..., 7); only the known ``l1`` and gravity of ``plant`` are used."""
+    ``theta_hat`` (..., 7); only the known ``l1`` and gravity of ``plant`` are used. ``gains``
+    is the law holding ``K`` (:class:`jaxvs.AdaptiveLaw`)."""
     th = tuple(theta_hat[..., i] for i in range(7))
     tau, _, _ = torque_terms(components(jnp.asarray(gains.K), 2), plant.l1, plant.gravity,
                              trig(q[..., 0], q[..., 1]), _pair(dq), _pair(dqr), _pair(ddqr), th)
     return _stack(*tau)
 
 
-def ibvs_torque(gains: Gains, plant, q, dq, dqr, theta_hat):
-    """IBVS torque ``K (qr' - q') + g(q; theta^)`` (docs/model.md §12), ``(..., 2)`` N m."""
+def ibvs_torque(gains, plant, q, dq, dqr, theta_hat):
+    """IBVS torque ``K (qr' - q') + g(q; theta^)`` (docs/model.md §12), ``(..., 2)`` N m;
+    ``gains`` the law holding ``K`` (:class:`jaxvs.IBVS`)."""
     th = tuple(theta_hat[..., i] for i in range(7))
     tau, _ = ibvs_torque_terms(components(jnp.asarray(gains.K), 2), plant.l1, plant.gravity,
                                trig(q[..., 0], q[..., 1]), _pair(dq), _pair(dqr), th)
