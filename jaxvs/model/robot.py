@@ -11,7 +11,8 @@ Two objects per arm kind:
   dynamics as linear functions of a parameter vector (Property 3.2), so the same object
   evaluates the true plant (with ``theta``) and a controller's model (with ``theta^``):
   :class:`jaxvs.model.two_link.TwoLinkModel` (the paper's closed forms) and
-  :class:`jaxvs.model.planar_model.PlanarModel` (the general planar arm). The closed loop calls its methods and never asks which kind it holds.
+  :class:`jaxvs.model.planar_model.PlanarModel` (the general planar arm). The closed loop
+  calls its methods and never asks which kind it holds.
 
 The model's methods work in the loop's component form (a vector is a tuple of scalar arrays,
 a matrix a nested tuple ``A[row][col]``, ``tr`` the arm's trigonometry from :meth:`trig`);
