@@ -99,14 +99,16 @@ def test_vmapped_batch_equals_single_runs():
     m1 = np.array([20.0, 23.9, 30.0])
     k = np.stack([s * np.eye(2) for s in (60.0, 100.0, 150.0)])
     q0 = np.radians([[30.0, 45.0], [25.0, 50.0], [35.0, 40.0]])
-    batch = base.replace(plant=base.plant.replace(m1=m1), gains=base.gains.replace(K=k), q0=q0)
+    batch = base.replace(plant=base.plant.replace(m1=m1), controller=base.controller.replace(K=k),
+                         q0=q0)
     axes = jax.tree_util.tree_map(lambda _: None, base).replace(
         plant=jax.tree_util.tree_map(lambda _: None, base.plant).replace(m1=0),
-        gains=jax.tree_util.tree_map(lambda _: None, base.gains).replace(K=0), q0=0)
+        controller=jax.tree_util.tree_map(lambda _: None, base.controller).replace(K=0), q0=0)
     out = jax.vmap(lambda s: jaxvs.simulate(s, save_every=50), in_axes=(axes,))(batch)
     for i in range(3):
         one = jaxvs.simulate(base.replace(plant=base.plant.replace(m1=m1[i]),
-                                          gains=base.gains.replace(K=k[i]), q0=q0[i]),
+                                          controller=base.controller.replace(K=k[i]),
+                                          q0=q0[i]),
                              save_every=50)
         for a, b in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(out)):
             np.testing.assert_allclose(np.asarray(b)[i], a, rtol=1e-10, atol=1e-10)
@@ -116,8 +118,9 @@ def test_new_array_values_do_not_recompile():
     sc = jaxvs.paper_scenario(duration=0.1)
     jaxvs.simulate(sc, save_every=0)
     before = rollout.TRACE_COUNT[0]
-    sc2 = sc.replace(plant=sc.plant.replace(m1=30.0), gains=sc.gains.replace(K=80 * np.eye(2)),
-                     theta_hat0=np.asarray(sc.theta_hat0) * 1.1)
+    sc2 = sc.replace(plant=sc.plant.replace(m1=30.0),
+                     controller=sc.controller.replace(
+                         K=80 * np.eye(2), theta_hat0=np.asarray(sc.controller.theta_hat0) * 1.1))
     r = jaxvs.simulate(sc2, save_every=0)
     jax.block_until_ready(r)
     assert rollout.TRACE_COUNT[0] == before
@@ -127,7 +130,7 @@ def test_checkpointing_changes_neither_values_nor_gradients():
     sc = jaxvs.paper_scenario(dtype="float64", duration=0.25)
 
     def loss(kdiag, ck):
-        s = sc.replace(gains=sc.gains.replace(K=jnp.diag(kdiag)))
+        s = sc.replace(controller=sc.controller.replace(K=jnp.diag(kdiag)))
         return jaxvs.simulate(s, save_every=0, checkpoint_every=ck).metrics.ise
 
     k = jnp.array([100.0, 100.0])
@@ -152,7 +155,7 @@ def test_a_failed_run_leaves_the_reverse_gradient_of_a_batch_finite(control_peri
     sc = sc.replace(max_joint_speed=1e300)
 
     def ise(logk, dq):
-        s = sc.replace(gains=sc.gains.replace(K=jnp.diag(jnp.exp(logk))), dq0=dq)
+        s = sc.replace(controller=sc.controller.replace(K=jnp.diag(jnp.exp(logk))), dq0=dq)
         m = jaxvs.simulate(s, save_every=0, checkpoint_every=checkpoint_every).metrics
         return m.ise, m.status
 
@@ -174,7 +177,7 @@ def test_diverging_run_is_flagged_and_frozen():
     is flagged with its reason and time, its state stays finite, later samples are NaN, and
     in a batch it does not disturb the other run."""
     sc = _short()
-    bad = sc.replace(gains=sc.gains.replace(Gamma=1e4 * np.eye(7)))
+    bad = sc.replace(controller=sc.controller.replace(Gamma=1e4 * np.eye(7)))
     r = jaxvs.simulate(bad, save_every=10)
     assert int(r.metrics.status) & rollout.OVERSPEED
     assert bool(r.metrics.diverged)
@@ -182,11 +185,11 @@ def test_diverging_run_is_flagged_and_frozen():
     assert 0 <= float(r.metrics.t_fail) < 0.1
     assert np.all(np.isfinite(np.asarray(r.final.flat())))
     assert np.isnan(np.asarray(r.q)[-1]).all()
-    gam = np.stack([np.asarray(sc.gains.Gamma), 1e4 * np.eye(7)])
+    gam = np.stack([np.asarray(sc.controller.Gamma), 1e4 * np.eye(7)])
     axes = jax.tree_util.tree_map(lambda _: None, sc).replace(
-        gains=jax.tree_util.tree_map(lambda _: None, sc.gains).replace(Gamma=0))
+        controller=jax.tree_util.tree_map(lambda _: None, sc.controller).replace(Gamma=0))
     both = jax.vmap(lambda s: jaxvs.simulate(s, save_every=0).metrics, in_axes=(axes,))(
-        sc.replace(gains=sc.gains.replace(Gamma=gam)))
+        sc.replace(controller=sc.controller.replace(Gamma=gam)))
     good = jaxvs.simulate(sc, save_every=0).metrics
     np.testing.assert_array_equal(np.asarray(both.status), [0, int(r.metrics.status)])
     np.testing.assert_allclose(np.asarray(both.ise)[0], good.ise, rtol=1e-10)

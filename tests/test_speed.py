@@ -158,7 +158,7 @@ def test_tiles_gradients(batch):
 
     def obj(logk):
         one = lambda p: jaxvs.simulate(sc.replace(  # noqa: E731
-            gains=sc.gains.replace(K=jnp.diag(jnp.exp(logk))),
+            controller=sc.controller.replace(K=jnp.diag(jnp.exp(logk))),
             plant=sc.plant.replace(payload=p)), save_every=0,
             checkpoint_every=25, tile=8).metrics.ise
         return jnp.mean(jax.vmap(one)(pay))
