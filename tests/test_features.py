@@ -10,8 +10,9 @@ from jaxvs.sim import closed_loop
 
 def _state(sc):
     rng = np.random.default_rng(11)
+    theta_hat = jaxvs.AdaptiveState(theta_hat=np.asarray(sc.controller.theta_hat0))
     return closed_loop.State(q=np.radians([31.0, 46.0]), dq=rng.normal(0, 0.3, 2),
-                             theta_hat=np.asarray(sc.theta_hat0), z=np.array([0.61, -0.43]),
+                             controller=theta_hat, z=np.array([0.61, -0.43]),
                              dz=np.array([0.1, -0.05]), xi_o=np.array([1.5, -2.0]),
                              dxi_o=np.array([4.0, 2.0])).unstacked()
 

@@ -122,7 +122,7 @@ def test_rounding_passes_the_gradient_straight_through():
     # runs themselves differ (up to 0.5 px per frame), so do their gradients: 8 % observed.
     def ise(k, q):
         s = jaxvs.realistic_scenario(dtype="float64", duration=0.1)
-        s = s.replace(gains=s.gains.replace(K=jnp.diag(k)), sensor=s.sensor.replace(
+        s = s.replace(controller=s.controller.replace(K=jnp.diag(k)), sensor=s.sensor.replace(
             quantize=q, pixel_noise=0.0))
         return jaxvs.simulate(s, save_every=0).metrics.ise
     k = jnp.array([100.0, 100.0])
@@ -143,7 +143,8 @@ def test_friction_and_payload_step_act_on_the_true_plant_only():
     real = _sc(hardware=True, plant=plant)
     rng = np.random.default_rng(4)
     q, dq = np.radians([32.0, 47.0]), rng.normal(0, 0.4, 2)
-    x = closed_loop.State(q=q, dq=dq, theta_hat=np.asarray(ideal.theta_hat0),
+    x = closed_loop.State(q=q, dq=dq,
+                          controller=jaxvs.AdaptiveState(np.asarray(ideal.controller.theta_hat0)),
                           z=np.array([0.6, -0.4]), dz=np.array([0.1, 0.05]),
                           xi_o=np.zeros(2), dxi_o=np.zeros(2)).unstacked()
     for t in (0.5, 1.5):
@@ -158,4 +159,4 @@ def test_friction_and_payload_step_act_on_the_true_plant_only():
         want = dynamics.forward_dynamics(true, q, dq, tau - tf)
         np.testing.assert_allclose(np.stack(dxr.dq), want, rtol=1e-12)
     # The controller's prior stays the scenario's (not the plant's).
-    np.testing.assert_array_equal(real.theta_hat0, ideal.theta_hat0)
+    np.testing.assert_array_equal(real.controller.theta_hat0, ideal.controller.theta_hat0)

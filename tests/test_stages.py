@@ -29,12 +29,12 @@ def test_reference_rates_against_the_matrix_form(state):
     """qr' = J^-1 (xi_o' - J_o v + Lambda e) and qr'' = J^-1 (xi_o'' - J_o' v - J_o v' +
     Lambda e'^ - J' qr') with J, J_o, J', J_o' from jaxvs.model.camera and a dense solve (eq.
     14-17)."""
-    pl, cam, g, s = jaxvs.Plant(), jaxvs.Camera(), jaxvs.Gains(), state
+    pl, cam, s = jaxvs.Plant(), jaxvs.Camera(), state
     lam = np.array([[15.0, 2.0], [1.0, 12.0]])
-    g = g.replace(Lambda=lam)
+    law = jaxvs.AdaptiveLaw(Lambda=lam)
     xi = camera.project(pl, cam, s["q"], s["s_o"])
     e = s["xi_o"] - xi
-    dqr, ddqr = controller.reference_rates(g, pl, cam, s["q"], s["dq"], xi, s["xi_o"],
+    dqr, ddqr = controller.reference_rates(law, pl, cam, s["q"], s["dq"], xi, s["xi_o"],
                                            s["dxi_o"], s["ddxi_o"], s["v"], s["dv"])
     J = camera.image_jacobian(pl, cam, s["q"], s["s_o"])
     Jo = camera.object_jacobian(cam, s["q"])
@@ -52,9 +52,9 @@ def test_torque_against_the_regressor(state):
     """tau = K (qr' - q') + Y(q, q', qr'', qr') theta^ (eq. 15) with the dense regressor."""
     pl, s = jaxvs.Plant(), state
     K = np.array([[100.0, 5.0], [3.0, 80.0]])
-    g = jaxvs.Gains(K=K)
+    law = jaxvs.AdaptiveLaw(K=K)
     dqr, ddqr = np.array([0.3, -0.2]), np.array([1.5, 0.7])
-    tau = controller.torque(g, pl, s["q"], s["dq"], dqr, ddqr, s["theta_hat"])
+    tau = controller.torque(law, pl, s["q"], s["dq"], dqr, ddqr, s["theta_hat"])
     Y = dynamics.regressor(pl, s["q"], s["dq"], ddqr, dqr)
     np.testing.assert_allclose(tau, K @ (dqr - s["dq"]) + Y @ s["theta_hat"], rtol=RTOL)
 
@@ -64,11 +64,11 @@ def test_adaptation_against_the_dense_law(state):
     pl, s = jaxvs.Plant(), state
     rng = np.random.default_rng(3)
     A = rng.normal(size=(7, 7))
-    g = jaxvs.Gains(Gamma=A @ A.T + np.eye(7), L=0.01 * (A.T @ A))
+    law = jaxvs.AdaptiveLaw(Gamma=A @ A.T + np.eye(7), L=0.01 * (A.T @ A))
     dqr, ddqr = np.array([0.3, -0.2]), np.array([1.5, 0.7])
-    rate = adaptation.adaptation_rate(g, pl, s["q"], s["dq"], dqr, ddqr, s["theta_hat"])
+    rate = adaptation.adaptation_rate(law, pl, s["q"], s["dq"], dqr, ddqr, s["theta_hat"])
     Y = np.asarray(dynamics.regressor(pl, s["q"], s["dq"], ddqr, dqr))
-    want = g.Gamma @ Y.T @ (dqr - s["dq"]) - g.L @ s["theta_hat"]
+    want = law.Gamma @ Y.T @ (dqr - s["dq"]) - law.L @ s["theta_hat"]
     np.testing.assert_allclose(rate, want, rtol=RTOL, atol=RTOL * np.abs(want).max())
 
 
@@ -107,12 +107,14 @@ def test_rhs_is_the_public_stages_chained(state):
     sc = jaxvs.paper_scenario(dtype="float64", camera_model=jaxvs.Camera(depth=0.52))
     s = state
     params = closed_loop.derive(sc)
-    x = closed_loop.State(q=s["q"], dq=s["dq"], theta_hat=s["theta_hat"],
+    law = sc.controller
+    x = closed_loop.State(q=s["q"], dq=s["dq"],
+                          controller=jaxvs.AdaptiveState(theta_hat=s["theta_hat"]),
                           z=np.array([0.6, -0.4]), dz=s["v"], xi_o=s["xi_o"],
-                          dxi_o=s["dxi_o"]).unstacked()
+                          dxi_o=s["dxi_o"]).unstacked(law)
     t = 0.8
     dx, out = closed_loop.rhs(params, x, t)
-    dx = dx.stacked()
+    dx = dx.stacked(law)
     pl, cam, cam_hat, g = sc.plant, sc.camera, sc.camera_model, sc.gains
     s_o = target.position(sc.path, t)
     xi = camera.project(pl, cam, s["q"], s_o)
@@ -124,11 +126,11 @@ def test_rhs_is_the_public_stages_chained(state):
     F_img = camera.object_jacobian(cam_hat, s["q"]) @ F
     ddxo = impedance.impedance_accel(g.Mm, g.Bb, g.Kk, F_img, s["xi_o"], s["dxi_o"])
     np.testing.assert_allclose(dx.dxi_o, ddxo, rtol=RTOL, atol=1e-9)
-    dqr, ddqr = controller.reference_rates(g, pl, cam_hat, s["q"], s["dq"], xi, s["xi_o"],
+    dqr, ddqr = controller.reference_rates(law, pl, cam_hat, s["q"], s["dq"], xi, s["xi_o"],
                                            s["dxi_o"], ddxo, s["v"], ddz)
-    tau = controller.torque(g, pl, s["q"], s["dq"], dqr, ddqr, s["theta_hat"])
+    tau = controller.torque(law, pl, s["q"], s["dq"], dqr, ddqr, s["theta_hat"])
     np.testing.assert_allclose(out.tau, tau, rtol=RTOL)
-    dth = adaptation.adaptation_rate(g, pl, s["q"], s["dq"], dqr, ddqr, s["theta_hat"])
+    dth = adaptation.adaptation_rate(law, pl, s["q"], s["dq"], dqr, ddqr, s["theta_hat"])
     np.testing.assert_allclose(dx.theta_hat, dth, rtol=RTOL, atol=1e-12)
     np.testing.assert_allclose(dx.dq, dynamics.forward_dynamics(pl, s["q"], s["dq"], tau),
                                rtol=RTOL)
