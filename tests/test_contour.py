@@ -1,6 +1,7 @@
 """Contour tracking with the attractive force (docs/model.md §5, jaxvs.contour_scenario)."""
 
 import numpy as np
+import pytest
 
 import jaxvs
 
@@ -23,7 +24,7 @@ def test_attractive_force_holds_the_end_effector_near_the_contour():
                                atol=1e-12)
 
 
-# --- a straight wall (Obstacle.kind = "wall") and an object moving along it -------------------
+# --- a straight wall (jaxvs.Wall) and an object moving along it (jaxvs.LinePath) -------------
 
 def test_wall_distance_and_direction_against_hand_computation():
     """Wall through c = (0.2, -0.5) with the (non-unit) normal (3, 4): n_hat = (0.6, 0.8).
@@ -36,7 +37,7 @@ def test_wall_distance_and_direction_against_hand_computation():
     from jaxvs.sim.closed_loop import derive, sense_obstacle
     from jaxvs.model.kinematics import trig
 
-    wall = jaxvs.Obstacle(kind="wall", center=np.array([0.2, -0.5]), normal=np.array([3.0, 4.0]))
+    wall = jaxvs.Wall(center=np.array([0.2, -0.5]), normal=np.array([3.0, 4.0]))
     p = np.array([[0.5, -0.3], [0.1, -0.7]])
     dist, d_hat = impedance.obstacle_distance(wall, p)
     np.testing.assert_allclose(dist, [0.34, -0.22], rtol=1e-12)
@@ -73,7 +74,7 @@ def test_line_path_position_vmap_and_grad():
     np.testing.assert_allclose(target.position(path, t),
                                [0.5, -0.45 + 0.2 * np.sin(1.05 * t + 0.3)], rtol=1e-12)
     amps = np.array([0.1, 0.2, 0.3])
-    many = jax.vmap(lambda a: target.position(path.replace(radius=a), t))(amps)
+    many = jax.vmap(lambda a: target.position(path.replace(amplitude=a), t))(amps)
     np.testing.assert_allclose(many[:, 1], -0.45 + amps * np.sin(1.05 * t + 0.3), rtol=1e-12)
     dt_ = jax.grad(lambda s: target.position(path, s)[1])(t)
     np.testing.assert_allclose(dt_, 0.2 * 1.05 * np.cos(1.05 * t + 0.3), rtol=1e-12)
@@ -91,7 +92,8 @@ def test_attractive_force_holds_the_end_effector_near_the_wall():
     sc = jaxvs.wall_scenario(dtype="float64", duration=8.0)
     p0 = jaxvs.model.camera.end_effector(sc.plant, sc.q0)
     np.testing.assert_allclose(p0, [0.5, -0.43], atol=1e-12)  # on the contour, r from the wall
-    assert sc.obstacle.kind == "wall" and sc.path.kind == "line"
+    assert isinstance(sc.obstacle, jaxvs.Wall) and isinstance(sc.path, jaxvs.LinePath)
+    assert sc.obstacle.KIND == "wall" and sc.path.KIND == "line"
     assert sc.force_mode == "attractive"
     expected = 0.08 + 0.02 * 300.0 / 330.0
     for mode, want, tol in (("attractive", expected, 2e-4), ("off", 0.08, 1.5e-3)):
@@ -106,19 +108,20 @@ def test_attractive_force_holds_the_end_effector_near_the_wall():
         assert tg[:, 0].min() < 0.31 and tg[:, 0].max() > 0.69  # the whole stroke, 0.3-0.7 m
 
 
-def test_default_shapes_do_not_enter_the_program():
-    """A circle's obstacle.normal and a circle path's path.direction are not read: set to
-    NaN, the default scenario's run is bitwise the same (a read would propagate the NaN),
-    while a wall's normal does change its run."""
-    import jax
-
+def test_each_kind_holds_only_its_own_leaves():
+    """A circle obstacle has no normal and a circle path no direction (each kind is its own
+    class, so no unused leaf enters the program; a line path has no radius, a wall none
+    either), while a wall's normal does change its run."""
     sc = jaxvs.paper_scenario(duration=0.05)
-    odd = sc.replace(obstacle=sc.obstacle.replace(normal=np.full(2, np.nan)),
-                     path=sc.path.replace(direction=np.full(2, np.nan)))
-    run = lambda s: jax.tree_util.tree_leaves(jaxvs.simulate(s, save_every=5))  # noqa: E731
-    for a, b in zip(run(sc), run(odd)):
-        np.testing.assert_array_equal(a, b)
+    names = set(jaxvs.sim.fields.shapes(sc))
+    assert {"obstacle.center", "obstacle.radius", "path.center", "path.radius"} <= names
+    assert not names & {"obstacle.normal", "path.direction", "obstacle.kind", "path.kind"}
+    for obj, field in ((sc.obstacle, "normal"), (sc.path, "direction"),
+                       (jaxvs.Wall(), "radius"), (jaxvs.LinePath(), "radius")):
+        with pytest.raises(TypeError, match=field):
+            obj.replace(**{field: np.zeros(2)})
     wall = jaxvs.wall_scenario(duration=0.05)
+    assert "obstacle.normal" in jaxvs.sim.fields.shapes(wall)
     tilted = wall.replace(obstacle=wall.obstacle.replace(normal=np.array([0.1, 1.0])))
     assert not np.array_equal(jaxvs.simulate(wall, save_every=0).final.flat(),
                               jaxvs.simulate(tilted, save_every=0).final.flat())

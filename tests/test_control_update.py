@@ -24,17 +24,17 @@ def _controller_derivative(sc, q, dq, xi, s_meas, f_img):
     functions: ``D(c) -> (dc, tau, u)`` for ``c = (z, dz, xi_o, dxi_o, theta_hat)`` at the
     tick's held joints ``q, dq``, frame image ``xi``, reconstruction ``s_meas`` and ``F_img``;
     ``u = Gamma Y^T nu'`` is the adaptation input."""
-    g, pl, cm = sc.gains, sc.plant, sc.camera_model
+    g, law, pl, cm = sc.gains, sc.controller, sc.plant, sc.camera_model
 
     def D(c):
         z, dz, xo, dxo, th = c
         ddz = g.b0 * (s_meas - z) - g.b1 * dz                                    # eq. (13)
         ddxo = (-f_img - g.Bb * dxo - g.Kk * xo) / g.Mm                          # eq. (10)
-        dqr, ddqr = controller.reference_rates(g, pl, cm, q, dq, xi, xo, dxo, ddxo, dz, ddz)
-        tau = controller.torque(g, pl, q, dq, dqr, ddqr, th)                     # eq. (15)
-        dth = adaptation.adaptation_rate(g, pl, q, dq, dqr, ddqr, th)            # eq. (18)
+        dqr, ddqr = controller.reference_rates(law, pl, cm, q, dq, xi, xo, dxo, ddxo, dz, ddz)
+        tau = controller.torque(law, pl, q, dq, dqr, ddqr, th)                   # eq. (15)
+        dth = adaptation.adaptation_rate(law, pl, q, dq, dqr, ddqr, th)          # eq. (18)
         Y = dynamics.regressor(pl, q, dq, ddqr, dqr)
-        u = jnp.asarray(g.Gamma) @ (Y.T @ (dqr - dq))
+        u = jnp.asarray(law.Gamma) @ (Y.T @ (dqr - dq))
         return (dz, ddz, dxo, ddxo, dth), tau, u
 
     return D
@@ -51,7 +51,8 @@ def _by_hand(sc, form):
     f = impedance.fictitious_force(sc.obstacle, sc.force_mode, p)
     f_img = camera.object_jacobian(sc.camera_model, q) @ f           # F_img = J_o F
     D = _controller_derivative(sc, q, dq, xi, s_meas, f_img)
-    c0 = (s_meas, jnp.zeros(2), jnp.zeros(2), jnp.zeros(2), jnp.asarray(sc.theta_hat0))
+    c0 = (s_meas, jnp.zeros(2), jnp.zeros(2), jnp.zeros(2),
+          jnp.asarray(sc.controller.theta_hat0))
     h = sc.control_period
     add = lambda c, k, a: tuple(x + a * y for x, y in zip(c, k))  # noqa: E731
     k1, tau, u = D(c0)
@@ -63,7 +64,7 @@ def _by_hand(sc, form):
                 z, dz, xo, dxo, th = c
                 ddz = sc.gains.b0 * (s_meas - z) - sc.gains.b1 * dz
                 ddxo = (-f_img - sc.gains.Bb * dxo - sc.gains.Kk * xo) / sc.gains.Mm
-                return (dz, ddz, dxo, ddxo, u - jnp.asarray(sc.gains.L) @ th), None, None
+                return (dz, ddz, dxo, ddxo, u - jnp.asarray(sc.controller.L) @ th), None, None
             k1 = D(c0)[0]
         k2 = D(add(c0, k1, h / 2))[0]
         k3 = D(add(c0, k2, h / 2))[0]
@@ -126,10 +127,15 @@ def test_each_form_converges_to_the_continuous_loop_at_first_order(form):
 
 
 def test_control_update_is_validated_with_its_values_named():
-    with pytest.raises(jaxvs.ScenarioError, match=r"control_update is static: one of \('rk4', "
+    """An unknown string is refused when the scenario is built (strings become
+    jaxvs.ControlUpdate kinds there); a value that is no string at validation."""
+    with pytest.raises(jaxvs.ScenarioError, match=r"control_update must be one of \('rk4', "
                                                   r"'rk4_held', 'euler'\)"):
         jaxvs.validate(jaxvs.paper_scenario(control_period=1e-3).replace(
             control_update="heun"))
+    with pytest.raises(jaxvs.ScenarioError, match=r"control_update is static: one of \('rk4', "
+                                                  r"'rk4_held', 'euler'\)"):
+        jaxvs.validate(jaxvs.paper_scenario(control_period=1e-3).replace(control_update=1))
 
 
 def test_euler_form_checks_the_filter_poles_in_eulers_region():

@@ -18,45 +18,50 @@ WALL = jaxvs.wall_scenario()
 CASES = [
     (SC.replace(plant=SC.plant.replace(m1=-1.0)), r"plant\.m1 must be > 0"),
     (SC.replace(plant=SC.plant.replace(I2=0.0)), r"plant\.I2 must be > 0"),
-    (SC.replace(gains=SC.gains.replace(K=np.diag([100.0, -5.0]))),
-     r"gains\.K must be positive definite"),
-    (SC.replace(gains=SC.gains.replace(Lambda=np.zeros((2, 2)))),
-     r"gains\.Lambda must be positive definite"),
-    (SC.replace(gains=SC.gains.replace(Gamma=-np.eye(7))), r"gains\.Gamma must be positive"),
+    (SC.replace(controller=SC.controller.replace(K=np.diag([100.0, -5.0]))),
+     r"controller\.K must be positive definite"),
+    (SC.replace(controller=SC.controller.replace(Lambda=np.zeros((2, 2)))),
+     r"controller\.Lambda must be positive definite"),
+    (SC.replace(controller=SC.controller.replace(Gamma=-np.eye(7))),
+     r"controller\.Gamma must be positive"),
     (SC.replace(gains=SC.gains.replace(Kk=np.array([30.0, 0.0]))), r"gains\.Kk must be > 0"),
     (SC.replace(camera=SC.camera.replace(depth=0.0)), r"camera\.depth must be > 0"),
     (SC.replace(camera_model=SC.camera_model.replace(focal=-0.008)),
      r"camera_model\.focal must be > 0"),
-    (SC.replace(q0=np.array([0.5, 0.0]), path=SC.path.replace(radius=0.0),
-                theta_hat0=SC.theta_hat0),
+    (SC.replace(q0=np.array([0.5, 0.0]), path=SC.path.replace(radius=0.0)),
      None),  # filled below: object centred under the camera at q2 = 0
     (SC.replace(dt=0.02, duration=20.0), r"dt=0\.02 s is too large for the filter poles"),
     (SC.replace(gains=SC.gains.replace(b0=1e7, b1=6400.0)),
      r"too large for the filter poles of gains\.b0/gains\.b1"),
-    (SC.replace(theta_hat0=np.ones(6)), r"theta_hat0 must have shape \(7,\)"),
-    (SC.replace(gains=SC.gains.replace(Gamma=np.eye(6))), r"gains\.Gamma must have shape \(7, 7\)"),
+    (SC.replace(controller=SC.controller.replace(theta_hat0=np.ones(6))),
+     r"controller\.theta_hat0 must have shape \(7,\)"),
+    (SC.replace(controller=SC.controller.replace(Gamma=np.eye(6))),
+     r"controller\.Gamma must have shape \(7, 7\)"),
     (SC.replace(q0=np.array([np.nan, 0.3])), r"q0 must be finite"),
     (SC.replace(duration=1.0005), r"duration must be a whole number of steps"),
     (SC.replace(dt=-1e-3), r"dt must be a positive finite number"),
-    (SC.replace(force_mode="repulsive"), r"force_mode must be one of"),
+    (SC.replace(force_mode=3), r"force_mode must be one of"),  # a string: when built, below
     (SC.replace(dtype="float16"), r"dtype must be one of"),
     (SC.replace(sensor=SC.sensor.replace(pixel_noise=-1.0)), r"sensor\.pixel_noise must be >= 0"),
+    # the kinds are objects: a string (an old kind name) is no obstacle, path or arm
+    (SC.replace(obstacle="wall"),
+     r"obstacle must be an obstacle: jaxvs\.Obstacle\(\.\.\.\) \(a circle\) or "
+     r"jaxvs\.Wall\(\.\.\.\), got str 'wall'"),
+    (SC.replace(path="spiral"),
+     r"path must be a path: jaxvs\.CirclePath\(\.\.\.\) or jaxvs\.LinePath\(\.\.\.\), "
+     r"got str 'spiral'"),
+    (SC.replace(plant="three_link"), r"plant must be an arm: jaxvs\.Plant\(\)"),
     # a straight wall and a line path (docs/model.md §4-§5)
-    (SC.replace(obstacle=SC.obstacle.replace(kind="square")),
-     r"obstacle\.kind is static: one of \('circle', 'wall'\), got 'square'"),
-    (SC.replace(path=SC.path.replace(kind="spiral")),
-     r"path\.kind is static: one of \('circle', 'line'\), got 'spiral'"),
     (WALL.replace(obstacle=WALL.obstacle.replace(normal=np.zeros(2))),
-     r"obstacle\.normal \(the wall's normal.*\) must be a non-zero vector, \|obstacle\.normal\| "
+     r"obstacle\.normal \(a direction.*\) must be a non-zero vector, \|obstacle\.normal\| "
      r">= 1e-06"),
     (WALL.replace(obstacle=WALL.obstacle.replace(normal=np.array([np.inf, 1.0]))),
      r"obstacle\.normal must be finite"),
     (WALL.replace(obstacle=WALL.obstacle.replace(normal=np.ones(3))),
      r"obstacle\.normal must have shape \(2,\)"),
-    (WALL.replace(obstacle=WALL.obstacle.replace(radius=0.05)),
-     r"obstacle\.radius must be 0 for a wall"),
     (WALL.replace(path=WALL.path.replace(direction=np.array([0.0, 1e-9]))),
-     r"path\.direction \(the line path's direction.*\) must be a non-zero vector"),
+     r"path\.direction \(a direction.*\) must be a non-zero vector"),
+    (WALL.replace(path=WALL.path.replace(amplitude=-0.1)), r"path\.amplitude must be >= 0"),
     (WALL.replace(path=WALL.path.replace(direction=np.array([np.nan, 1.0]))),
      r"path\.direction must be finite"),
 ]
@@ -80,6 +85,36 @@ def test_invalid_scenario_is_refused_before_compiling(scenario, pattern):
     with pytest.raises(ScenarioError, match=pattern):
         jaxvs.validate(scenario)
     assert rollout.TRACE_COUNT[0] == before
+
+
+@pytest.mark.parametrize("field,value,pattern", [
+    ("force_mode", "repulsive", r"^force_mode must be one of \('refractory', 'attractive', "
+                                r"'off'\) \(a jaxvs\.ForceMode\), got 'repulsive'$"),
+    ("integrator", "heun", r"^integrator must be one of \('rk4', 'euler'\) \(a "
+                           r"jaxvs\.Integrator\), got 'heun'$"),
+])
+def test_an_unknown_option_string_is_refused_when_the_scenario_is_built(field, value, pattern):
+    """The static options are kinds (str-enums): their strings are turned into kinds when the
+    scenario is built, so an unknown string is refused there, before anything compiles."""
+    before = rollout.TRACE_COUNT[0]
+    for build in (lambda: SC.replace(**{field: value}), lambda: jaxvs.Scenario(**{field: value}),
+                  lambda: jaxvs.paper_scenario(**{field: value})):
+        with pytest.raises(ScenarioError, match=pattern):
+            build()
+    assert rollout.TRACE_COUNT[0] == before
+
+
+def test_a_kind_has_only_its_own_fields():
+    """The kinds are classes: a wall has no radius (the old check "obstacle.radius must be 0
+    for a wall"), and no path or obstacle takes a ``kind`` (the class is the kind)."""
+    with pytest.raises(TypeError, match="radius"):
+        WALL.obstacle.replace(radius=0.05)
+    with pytest.raises(TypeError, match="radius"):
+        jaxvs.Wall(radius=0.05)
+    with pytest.raises(TypeError, match="kind"):
+        jaxvs.Obstacle(kind="wall", normal=np.array([0.0, 1.0]))
+    with pytest.raises(TypeError, match="kind"):
+        jaxvs.CirclePath(kind="line", radius=0.2)
 
 
 def test_paper_scenario_validates_its_changes():
@@ -129,7 +164,7 @@ def test_noise_without_key_is_refused():
 
 @pytest.mark.parametrize("change", [
     lambda s: s.replace(plant=s.plant.replace(m1=-1.0)),
-    lambda s: s.replace(gains=s.gains.replace(K=np.diag([100.0, -5.0]))),
+    lambda s: s.replace(controller=s.controller.replace(K=np.diag([100.0, -5.0]))),
     lambda s: s.replace(gains=s.gains.replace(b0=1e7, b1=6400.0)),
     lambda s: s.replace(sensor=s.sensor.replace(pixel_noise=0.5)),     # noise but no key
     lambda s: s.replace(q0=np.array([np.nan, 0.3])),
@@ -149,17 +184,18 @@ def test_invalid_values_under_vmap_give_a_status_code(change):
     np.testing.assert_allclose(m.ise[0], good.ise, rtol=1e-6)
 
 
-def test_wall_fields_under_vmap_and_unused_fields():
-    """Under vmap a zero wall normal gives Status.INVALID_INPUT; a circle does not read
-    obstacle.normal (nor a circle path path.direction), so their values are not checked."""
+def test_wall_fields_under_vmap():
+    """Under vmap a zero wall normal, or a zero direction of the line path, gives
+    Status.INVALID_INPUT to its run only. (A circle has no normal and a circle path no
+    direction: tests/test_contour.py.)"""
     sc = WALL.replace(duration=0.05)
-    bad = sc.replace(obstacle=sc.obstacle.replace(normal=np.zeros(2)))
-    both = jax.tree_util.tree_map(lambda a, b: np.stack([np.asarray(a, np.float64),
-                                                         np.asarray(b, np.float64)]), sc, bad)
-    m = jax.vmap(lambda s: jaxvs.simulate(s, save_every=0).metrics)(both)
-    assert int(m.status[0]) == 0 and int(m.status[1]) == int(jaxvs.Status.INVALID_INPUT)
-    jaxvs.validate(SC.replace(obstacle=SC.obstacle.replace(normal=np.array([np.nan, 0.0])),
-                              path=SC.path.replace(direction=np.zeros(2))))
+    bad_normal = sc.replace(obstacle=sc.obstacle.replace(normal=np.zeros(2)))
+    bad_direction = sc.replace(path=sc.path.replace(direction=np.zeros(2)))
+    runs = jax.tree_util.tree_map(lambda *a: np.stack([np.asarray(x, np.float64) for x in a]),
+                                  sc, bad_normal, bad_direction)
+    m = jax.vmap(lambda s: jaxvs.simulate(s, save_every=0).metrics)(runs)
+    bad = int(jaxvs.Status.INVALID_INPUT)
+    assert [int(s) for s in m.status] == [0, bad, bad]
 
 
 def test_a_scenario_closed_over_by_a_jit_is_checked_and_runs():
