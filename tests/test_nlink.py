@@ -39,7 +39,8 @@ def three_link(**changes):
 
 def _no_adaptation(sc):
     z = lambda a: np.zeros_like(np.asarray(a, np.float64))  # noqa: E731
-    return sc.replace(gains=sc.gains.replace(Gamma=z(sc.gains.Gamma), L=z(sc.gains.L)))
+    law = sc.controller
+    return sc.replace(controller=law.replace(Gamma=z(law.Gamma), L=z(law.L)))
 
 
 def as_general_arm(sc):
@@ -47,9 +48,11 @@ def as_general_arm(sc):
     arm.arm_from_plant, theta_hat0 by arm.theta_from_paper (the same H, C, g), Gamma = L = 0
     (6 × 6: the two parametrisations' adaptation laws differ, their fixed models do not)."""
     sc = _no_adaptation(sc)
+    law = sc.controller
     return sc.replace(plant=arm.arm_from_plant(sc.plant),
-                      theta_hat0=np.asarray(arm.theta_from_paper(sc.theta_hat0)),
-                      gains=sc.gains.replace(Gamma=np.zeros((6, 6)), L=np.zeros((6, 6))))
+                      controller=law.replace(
+                          theta_hat0=np.asarray(arm.theta_from_paper(law.theta_hat0)),
+                          Gamma=np.zeros((6, 6)), L=np.zeros((6, 6))))
 
 
 TWO_LINK_CASES = {
@@ -90,7 +93,8 @@ def test_two_link_arm_is_the_paper_arm(case):
         np.testing.assert_allclose(float(getattr(rb.metrics, m)), float(getattr(ra.metrics, m)),
                                    rtol=SAME_LOOP)
     # the fixed estimates are the same model: theta_hat stays theta_hat0 in both
-    np.testing.assert_array_equal(np.asarray(rb.final.theta_hat), np.asarray(b.theta_hat0))
+    np.testing.assert_array_equal(np.asarray(rb.final.theta_hat),
+                                  np.asarray(b.controller.theta_hat0))
 
 
 def test_hcg_for_either_plant_kind():
@@ -178,8 +182,8 @@ def test_three_link_preset_values():
     np.testing.assert_allclose(sc.pattern.xi_d, kc * np.array([[c, -s], [-c, s]]) * 0.05,
                                rtol=1e-12)
     theta = np.asarray(arm.theta_from_arm(sc.plant))
-    np.testing.assert_allclose(sc.theta_hat0, 0.6 * theta, rtol=1e-15)
-    assert np.shape(sc.gains.Gamma) == (9, 9) and np.shape(sc.gains.K) == (3, 3)
+    np.testing.assert_allclose(sc.controller.theta_hat0, 0.6 * theta, rtol=1e-15)
+    assert np.shape(sc.controller.Gamma) == (9, 9) and np.shape(sc.controller.K) == (3, 3)
     det = float(jaxvs.sim.validation.start_det_rel(sc))
     np.testing.assert_allclose(det, abs(np.sin(sc.q0[1])), rtol=1e-6)
 
@@ -208,22 +212,38 @@ def test_three_link_preset_runs_20s_and_its_error_settles():
 
 def test_ibvs_on_three_links():
     """IBVS (docs/model.md §12) with the arm's gravity model: tau = K (qr' - q') + g(q;
-    theta^(0)), where g(q; theta^) = Y(q, 0, 0, 0) theta^ (Property 3.2, arm.regressor);
-    the run goes 3 s without failure, theta^ stays theta^(0)."""
+    theta^(0)), where g(q; theta^) = Y(q, 0, 0, 0) theta^ (Property 3.2, arm.regressor) and
+    qr' the array form of eq. (14)-(16) (jaxvs.reference_rates on the law's Observation, not
+    the scalar-form stages the loop runs); the run goes 3 s without failure, IBVS has no
+    state and its estimate stays theta^(0)."""
+    from jaxvs.control import observe
+    from jaxvs.model.features import project_points, reconstruct_mean
+
     sc = baselines.ibvs(three_link(duration=3.0))
     P = closed_loop.derive(sc)
     x = closed_loop.initial_state(P, sc)
+    assert x.controller == ()
     x = x.replace(dq=(0.1, -0.2, 0.3))
     _, out = closed_loop.rhs(P, x, 0.0)
-    dqr, _, _ = theory.reference_at(P, x, 0.0)
+    am, t = P.arm, 0.0
+    tr = am.trig(x.q)
+    p = am.tip(tr)
+    xis = project_points(P.kc, tr, p, closed_loop.object_position(P, t), P.points, am.project)
+    s_meas = reconstruct_mean(P.kc_hat, tr, p, xis, P.points, am.reconstruct)
+    _, f_img = closed_loop.sense_obstacle(P, tr, p)
+    ddz, ddxo = closed_loop.filter_accels(P, x, s_meas, f_img)
+    obs = observe(closed_loop.reading(P, t, x.q, x.dq, tr, xis, x, ddxo, ddz, f_img))
+    dqr, _ = jaxvs.reference_rates(obs, sc.controller.Lambda)
     q = np.asarray(sc.q0)
     g = np.asarray(arm.regressor(sc.plant, q, np.zeros(3), np.zeros(3), np.zeros(3))) @ np.asarray(
-        sc.theta_hat0)
-    want = np.asarray(sc.gains.K) @ (np.array(dqr) - np.array(x.dq)) + g
+        sc.controller.theta_hat0)
+    want = np.asarray(sc.controller.K) @ (np.array(dqr) - np.array(x.dq)) + g
     np.testing.assert_allclose(np.array(out.tau), want, rtol=1e-12, atol=1e-10)
-    r = jaxvs.simulate(sc, save_every=0)
+    r = jaxvs.simulate(sc, save_every=500)
     assert int(r.metrics.status) == 0
-    np.testing.assert_array_equal(np.asarray(r.final.theta_hat), np.asarray(sc.theta_hat0))
+    assert r.final.controller == () and r.theta_hat.shape == (7, 9)
+    np.testing.assert_array_equal(np.asarray(r.theta_hat),
+                                  np.broadcast_to(sc.controller.theta_hat0, (7, 9)))
 
 
 def test_three_link_digital_loop_with_hardware():
@@ -277,8 +297,8 @@ def _four_links():
     a = arm.planar_arm(l=[0.3, 0.3, 0.2, 0.2], m=[5.0, 4.0, 3.0, 2.0],
                        lc=[0.1, 0.1, 0.1, 0.1], I=[0.1, 0.1, 0.1, 0.1])
     return jaxvs.Scenario(plant=a, q0=np.full(4, 0.5), dq0=np.zeros(4),
-                          theta_hat0=np.ones(12), gains=jaxvs.Gains(
-                              K=100 * np.eye(4), Gamma=np.eye(12), L=np.eye(12)))
+                          controller=jaxvs.AdaptiveLaw(K=100 * np.eye(4), Gamma=np.eye(12),
+                                                       L=np.eye(12), theta_hat0=np.ones(12)))
 
 
 SC3 = jaxvs.three_link_scenario()
@@ -291,12 +311,14 @@ REFUSALS = [
      r"pattern: a three-link arm needs m >= 2 feature points.*got m = 1"),
     (SC3.replace(pattern=features.centred_pattern(SC3, [[0.03, 0.0], [0.03, 0.0]])),
      r"pattern\.offsets must not all coincide"),
-    (SC3.replace(gains=SC3.gains.replace(K=100 * np.eye(2))),
-     r"gains\.K must have shape \(3, 3\).*n = 3 links"),
-    (SC3.replace(gains=SC3.gains.replace(Gamma=np.eye(7))),
-     r"gains\.Gamma must have shape \(9, 9\).*3n = 9 parameters"),
-    (SC3.replace(gains=SC3.gains.replace(L=np.eye(6))), r"gains\.L must have shape \(9, 9\)"),
-    (SC3.replace(theta_hat0=np.ones(7)), r"theta_hat0 must have shape \(9,\)"),
+    (SC3.replace(controller=SC3.controller.replace(K=100 * np.eye(2))),
+     r"controller\.K must have shape \(3, 3\).*n = 3 links"),
+    (SC3.replace(controller=SC3.controller.replace(Gamma=np.eye(7))),
+     r"controller\.Gamma must have shape \(9, 9\).*3n = 9 parameters"),
+    (SC3.replace(controller=SC3.controller.replace(L=np.eye(6))),
+     r"controller\.L must have shape \(9, 9\)"),
+    (SC3.replace(controller=SC3.controller.replace(theta_hat0=np.ones(7))),
+     r"controller\.theta_hat0 must have shape \(9,\)"),
     (SC3.replace(q0=np.array([0.8, 0.9])), r"q0 must have shape \(3,\)"),
     (SC3.replace(dq0=np.zeros(2)), r"dq0 must have shape \(3,\)"),
     (SC3.replace(actuator=jaxvs.Actuator(tau_max=np.array([100.0, 50.0]))),
@@ -336,11 +358,11 @@ def test_invalid_values_under_vmap_give_a_status_code():
 # --- batches, gradients, shapes ---------------------------------------------------------------
 
 def test_vmap_of_three_link_runs_equals_single_runs():
-    """jit(vmap) over plant.m[2] and gains.K[1, 1] equals the single runs (BATCH_RTOL)."""
+    """jit(vmap) over plant.m[2] and controller.K[1, 1] equals the single runs (BATCH_RTOL)."""
     sc = three_link(duration=0.3)
     ms, ks = [2.5, 3.0, 2.0], [100.0, 80.0, 120.0]
     runs = [sc.replace(plant=sc.plant.replace(m=np.array([23.9, 6.0, mi])),
-                       gains=sc.gains.replace(K=np.diag([100.0, ki, 100.0])))
+                       controller=sc.controller.replace(K=np.diag([100.0, ki, 100.0])))
             for mi, ki in zip(ms, ks)]
     batch = jax.tree_util.tree_map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *runs)
     out = jax.jit(jax.vmap(lambda s: jaxvs.simulate(s, save_every=0)))(batch)
@@ -358,7 +380,7 @@ def test_gradient_through_a_three_link_run_matches_a_central_difference():
     sc = three_link(duration=0.2)
 
     def ise(x):
-        s = sc.replace(gains=sc.gains.replace(K=jnp.diag(jnp.exp(x[:3]))),
+        s = sc.replace(controller=sc.controller.replace(K=jnp.diag(jnp.exp(x[:3]))),
                        plant=sc.plant.replace(m=jnp.concatenate([jnp.asarray(sc.plant.m[:2]),
                                                                  x[3:]])))
         return jaxvs.simulate(s, save_every=0).metrics.ise
@@ -383,13 +405,13 @@ def test_field_shapes_address_every_leaf_of_the_arm():
     shapes = field_shapes(sc)
     for name, v in jaxvs.sim.scenario._field_values(sc):
         assert shapes[name] == np.shape(v), name
-    assert shapes["plant.m"] == (3,) and shapes["gains.K"] == (3, 3)
-    assert shapes["gains.Gamma"] == (9, 9) and shapes["pattern.offsets"] == (2, 2)
+    assert shapes["plant.m"] == (3,) and shapes["controller.K"] == (3, 3)
+    assert shapes["controller.Gamma"] == (9, 9) and shapes["pattern.offsets"] == (2, 2)
     assert "plant.m1" not in shapes and shapes["plant.gravity"] == ()
     paper = jaxvs.paper_scenario()
     assert field_shapes(paper) == jaxvs.sim.scenario.FIELD_SHAPES
     d = scenario_to_dict(sc)
-    assert d["plant.m"] == [23.9, 6.0, 2.5] and len(d["gains.Gamma"]) == 9
+    assert d["plant.m"] == [23.9, 6.0, 2.5] and len(d["controller.Gamma"]) == 9
 
 
 # --- Section 5 --------------------------------------------------------------------------------
@@ -421,8 +443,9 @@ def test_identity_eq21_along_a_three_link_run(three_link_analysis):
     for i in (0, 250, 500):
         x = jax.tree_util.tree_map(lambda v: v[i], r.states()).unstacked()
         dqr, ddqr, _ = theory.reference_at(P, x, r.t[i])
-        tau, _, _ = jaxvs.controller.arm_torque_terms(P.K, P.l, P.gravity, arm.arm_trig(x.q),
-                                                      x.dq, dqr, ddqr, x.theta_hat)
+        tau, _, _ = jaxvs.controller.arm_torque_terms(P.law.K, P.arm.l, P.arm.g,
+                                                      arm.arm_trig(x.q), x.dq, dqr, ddqr,
+                                                      x.theta_hat)
         np.testing.assert_allclose(np.array(tau), np.array(closed_loop.rhs(P, x, r.t[i])[1].tau),
                                    rtol=1e-12, atol=1e-10)
 
