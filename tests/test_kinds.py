@@ -337,3 +337,18 @@ def test_records_name_the_kinds():
     d = jaxvs.sim.scenario.scenario_to_dict(jaxvs.baselines.ibvs(jaxvs.paper_scenario()))
     assert d["path.kind"] == "circle" and d["obstacle.kind"] == "circle"
     assert d["controller.kind"] == "jaxvs.control.ibvs.IBVS"
+
+
+def test_start_det_rel_is_the_loops_measure_at_the_start():
+    """The start check's Jacobian measure uses the pattern's points on the paper's arm too:
+    validation.start_det_rel equals the det_rel the loop records at the initial state (rhs,
+    the pattern's least-squares law), not the single point's measure."""
+    from jaxvs.sim.validation import start_det_rel
+
+    sc = jaxvs.pattern_scenario(dtype="float64")
+    P = closed_loop.derive(sc)
+    _, out = closed_loop.rhs(P, closed_loop.initial_state(P, sc), 0.0)
+    got = float(start_det_rel(sc))
+    np.testing.assert_allclose(got, float(out.det_rel), rtol=1e-12)
+    one = float(start_det_rel(sc.replace(pattern=None)))
+    assert abs(got - one) > 1e-3 * abs(one), (got, one)
