@@ -12,6 +12,7 @@ import pytest
 import jaxvs
 from jaxvs._speed import fastmath, fusion as _fusion
 from jaxvs.sim import closed_loop, digital, rollout
+from jaxvs.model import planar_model, two_link
 from jaxvs.model.features import square_pattern
 
 
@@ -110,8 +111,9 @@ def batch():
 def _no_fusion_points():
     """Every fusion point of the loop replaced by the identity while inside (test
     instrumentation: the modules' names patched, the caches of the jitted functions that
-    trace them cleared on entry and exit)."""
-    mods = (closed_loop, digital, rollout)
+    trace them cleared on entry and exit). The arm models' law stages (reference rates,
+    torque) hold fusion points too."""
+    mods = (closed_loop, digital, rollout, two_link, planar_model)
     saved = [(m, n, getattr(m, n)) for m in mods for n in ("materialize", "materialize_step")
              if hasattr(m, n)]
     traced = (rollout._simulate, rollout._rhs_stage, digital._controller_rhs, digital._held_rhs,
