@@ -76,10 +76,10 @@ class Rollout:
     after a failure are NaN. ``q``, ``dq`` (rad, rad/s; n joints), ``theta_hat`` the law's
     parameter estimate (:meth:`jaxvs.Controller.estimate`: 7 entries, 3n for a planar arm,
     docs/model.md §14; none, shape ``(T, 0)``, for a law without one), ``controller`` the law's
-    own state (its pytree with a leading time axis), ``xi`` image (px; the mean over a pattern's points),
-    ``xi_err`` image error ``xi_r - xi`` (px; the RMS pair over a pattern's points),
-    ``xi_o`` impedance output (px), ``ee`` end effector and ``target`` object positions (m),
-    ``tau`` (N m, n joints), ``clearance`` ``|d|`` (m),
+    own state (its pytree with a leading time axis), ``xi`` image (px; the mean over a
+    pattern's points), ``xi_err`` image error ``xi_r - xi`` (px; the RMS pair over a
+    pattern's points), ``xi_o`` impedance output (px), ``ee`` end effector and ``target``
+    object positions (m), ``tau`` (N m, n joints), ``clearance`` ``|d|`` (m),
     ``z``, ``dz`` velocity-filter state (m, m/s) and ``dxi_o`` (px/s), so that the whole
     state is saved (:meth:`states`); ``final``: the last :class:`~jaxvs.State` (vector
     view)."""
@@ -155,12 +155,12 @@ def simulate(scenario: Scenario, *, save_every: int = 1, key=None, checkpoint_ev
     if not is_integer(checkpoint_every) or checkpoint_every < 0:
         raise ScenarioError(f"checkpoint_every must be an integer >= 0, got "
                             f"{checkpoint_every!r}")
+    if tile is not None and (not is_integer(tile) or tile < 1):
+        raise ScenarioError(f"tile must be an integer >= 1 (runs per tile), got {tile!r}")
+    validate_static(scenario)  # (first: the default tile reads the arm)
     if tile is None:
         tile = TILE if scenario.plant.n_params == 7 else ARM_TILE
-    if not is_integer(tile) or tile < 1:
-        raise ScenarioError(f"tile must be an integer >= 1 (runs per tile), got {tile!r}")
     save_every, checkpoint_every, tile = int(save_every), int(checkpoint_every), int(tile)
-    validate_static(scenario)
     check_simulate_args(scenario, save_every, key)
     if is_concrete(scenario):
         check_unbatched(scenario)
