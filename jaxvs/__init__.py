@@ -48,15 +48,14 @@ from .errors import TheoryError as TheoryError
 from .errors import TuningError as TuningError
 from .errors import UncertaintyError as UncertaintyError
 from .model import adaptation as adaptation
-from .model import arm as arm
 from .model import baselines as baselines
 from .model import camera as camera
 from .model import controller as controller
 from .model import dynamics as dynamics
 from .model import impedance as impedance
 from .model.actuator import Actuator as Actuator
-from .model.arm import PlanarArm as PlanarArm
-from .model.arm import planar_arm as planar_arm
+from .model.planar.params import PlanarArm as PlanarArm
+from .model.planar.params import planar_arm as planar_arm
 from .model.camera import Camera as Camera
 from .model.controller import Gains as Gains
 from .model.dynamics import Plant as Plant

@@ -76,7 +76,7 @@ def check_paper_arm(sc, what):
     ``what`` (e.g. the realistic hardware, docs/model.md §11) is defined for the paper's
     two-joint arm only."""
     import jaxvs
-    from .model.arm import arm_n
+    from .model.planar.params import arm_n
     from .sim.scenario import is_arm
 
     if is_arm(sc.plant):

@@ -56,14 +56,14 @@ The quantities are those of the noise-free loop; runs with image noise are refus
 
 **A planar n-link arm** (docs/model.md §13–§14; ``Scenario.plant`` a
 :class:`~jaxvs.PlanarArm`, n = 2 or 3, with or without a pattern of feature points): the same
-quantities with the arm's ``H``, ``C`` and ``Y`` (:mod:`jaxvs.model.arm`) and its law
+quantities with the arm's ``H``, ``C`` and ``Y`` (:mod:`jaxvs.model.planar`) and its law
 (:func:`jaxvs.model.features.arm_reference_terms`). ``eps_paper`` is ``H J^+ (Lambda J_o (v_o -
 v_o^))_j`` (``J^+ = J^-1`` for one point on two links, ``(J^T J)^-1 J^T`` otherwise) and
 ``eps_rotation`` the effect of the estimated image velocity on ``J'``; both are ``jax.jvp``s
 of the law's ``qr'`` (in the errors ``e_j``, along ``J_o (v_o - v_o^)``, and in the images
 ``xi_j``, along ``-J_o (v_o - v_o^)``), so that with an exact camera ``eps = eps_paper +
 eps_rotation`` to rounding, as for the paper's arm. ``beta_1 = ½ sup_q sigma_max(H)`` and
-``lam_H = inf_q lambda_min(H)`` come from :func:`jaxvs.model.arm.inertia_extremes` (a grid over
+``lam_H = inf_q lambda_min(H)`` come from :func:`jaxvs.analysis.inertia.extremes` (a grid over
 the relative angles refined by a pattern search; H does not depend on ``q1``). The image-error
 bound of Proposition 5.1 (c) (``e_bound``) needs ``J`` invertible (``nu^ = J nu'``): with more
 image errors than joints (a pattern, or three links) only the projection ``J J^+ nu^`` is
@@ -79,7 +79,8 @@ import numpy as np
 from jax import lax
 
 from .._pytree import pytree_dataclass
-from ..model import arm
+from ..model import planar as arm
+from .inertia import inertia_extremes as _arm_inertia_extremes
 from ..model.camera import image_jacobian_terms, project_terms, reconstruct_terms, rotate_t
 from ..model.features import arm_reference_terms, project_points, reconstruct_mean
 from ..sim.closed_loop import State, derive, filter_accels, object_position, rhs, sense_obstacle
@@ -203,7 +204,7 @@ def constants(scenario: Scenario) -> Constants:
     sK, sGL, sGi = sv(K), sv(Ginv @ L), sv(Ginv)
     th = derive(sc).theta
     if is_arm(sc.plant):  # docs/model.md §14: grid plus pattern search over q2 ... qn
-        ext = arm.inertia_extremes(jnp.stack(th), jnp.asarray(sc.plant.l))
+        ext = _arm_inertia_extremes(jnp.stack(th), jnp.asarray(sc.plant.l))
         hmax, hmin = ext.lam_max, ext.lam_min
     else:
         hmax, hmin = inertia_extremes(th, sc.plant.l1)

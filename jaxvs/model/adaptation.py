@@ -8,7 +8,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from .._pytree import components
-from . import arm
+from .planar.dynamics import regressor_transpose_apply as planar_transpose_apply
 from .dynamics import regressor_terms, regressor_transpose_apply
 from .kinematics import trig
 
@@ -48,17 +48,17 @@ def matrix_apply(A, x):
 
 def arm_adaptation_terms(Gamma, L, rows, nu, theta_hat):
     """Eq. (18) on a planar arm (docs/model.md §14): ``theta^'`` (3n components) from the
-    regressor ``rows`` of :func:`jaxvs.model.arm.regressor_terms`, the n-tuple ``nu'`` and
-    the 3n components of ``theta^``; ``Gamma``, ``L`` arrays (..., 3n, 3n)
+    regressor ``rows`` of :func:`jaxvs.model.planar.dynamics.regressor_terms`, the n-tuple
+    ``nu'`` and the 3n components of ``theta^``; ``Gamma``, ``L`` arrays (..., 3n, 3n)
     (:func:`matrix_apply`)."""
-    u = matrix_apply(Gamma, arm.regressor_transpose_apply(rows, nu))
+    u = matrix_apply(Gamma, planar_transpose_apply(rows, nu))
     return [a - b for a, b in zip(u, matrix_apply(L, theta_hat))]
 
 
 def arm_adaptation_input_terms(Gamma, rows, nu):
     """``Gamma Y^T nu'`` (3n components) on a planar arm (what a digital controller may hold
     over a tick, docs/model.md §11); ``Gamma`` an array (..., 3n, 3n)."""
-    return list(matrix_apply(Gamma, arm.regressor_transpose_apply(rows, nu)))
+    return list(matrix_apply(Gamma, planar_transpose_apply(rows, nu)))
 
 
 def arm_leakage_terms(L, theta_hat):

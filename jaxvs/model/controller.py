@@ -21,7 +21,7 @@ from jax.typing import ArrayLike
 import jax.numpy as jnp
 
 from .._pytree import array_field, components, pytree_dataclass
-from . import arm
+from .planar import dynamics as planar_dynamics
 from .camera import image_jacobian_rate_terms, image_jacobian_terms, rotate_t
 from .dynamics import gravity_terms, inverse2, regressor_apply, regressor_terms
 from .kinematics import Trig, trig
@@ -151,20 +151,21 @@ def matvec(A, x):
 def arm_torque_terms(K, l, gravity, tr, dq, dqr, ddqr, theta_hat):
     """Eq. (15) on a planar arm, ``tau = K nu' + Y(q, q', qr'', qr') theta^`` (n-tuple, N m):
     ``K`` nested n×n tuple, ``l`` n-tuple (m), ``tr`` the
-    :class:`~jaxvs.model.arm.ArmTrig` of ``q``, ``dq``, ``dqr``, ``ddqr`` n-tuples,
+    :class:`~jaxvs.model.planar.kinematics.ArmTrig` of ``q``, ``dq``, ``dqr``, ``ddqr`` n-tuples,
     ``theta_hat`` 3n components. Returns ``(tau, nu', rows)`` with the regressor rows of
-    :func:`jaxvs.model.arm.regressor_terms` for the adaptation law."""
+    :func:`jaxvs.model.planar.dynamics.regressor_terms` for the adaptation law."""
     nu = tuple(a - b for a, b in zip(dqr, dq))                      # nu' (eq. 16)
-    rows = arm.regressor_terms(l, gravity, tr, dq, ddqr, dqr)
-    y = arm.regressor_apply(rows, theta_hat)
+    rows = planar_dynamics.regressor_terms(l, gravity, tr, dq, ddqr, dqr)
+    y = planar_dynamics.regressor_apply(rows, theta_hat)
     return tuple(a + b for a, b in zip(matvec(K, nu), y)), nu, rows
 
 
 def arm_ibvs_torque_terms(K, l, gravity, tr, dq, dqr, theta_hat):
     """IBVS on a planar arm (docs/model.md §12): ``tau = K (qr' - q') + g(q; theta^)`` with
-    the arm's gravity model (:func:`jaxvs.model.arm.gravity_terms`). Returns ``(tau, nu)``."""
+    the arm's gravity model (:func:`jaxvs.model.planar.dynamics.gravity_terms`). Returns
+    ``(tau, nu)``."""
     nu = tuple(a - b for a, b in zip(dqr, dq))
-    g = arm.gravity_terms(theta_hat, l, gravity, tr)
+    g = planar_dynamics.gravity_terms(theta_hat, l, gravity, tr)
     return tuple(a + b for a, b in zip(matvec(K, nu), g)), nu
 
 

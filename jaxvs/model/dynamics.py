@@ -18,6 +18,7 @@ import jax.numpy as jnp
 from .._pytree import array_field, pytree_dataclass
 from .kinematics import trig
 from .robot import Arm
+from .robot import hcg as hcg  # noqa: F401 (H, C, g of any arm, public here)
 
 
 @pytree_dataclass
@@ -117,14 +118,12 @@ def friction(plant: Plant, dq):
     return jnp.stack(jnp.broadcast_arrays(*f), -1)
 
 
-def theta_from_plant(plant: Plant):
-    """The paper's parameter vector (Sec. 6), shape ``(..., 7)``; for a
-    :class:`jaxvs.model.arm.PlanarArm` its ``(..., 3n)`` vector (docs/model.md §14,
-    :func:`jaxvs.model.arm.theta_from_arm`)."""
-    if not isinstance(plant, Plant):
-        from .arm import theta_from_arm  # lazy: jaxvs.model.arm imports this module
-        return theta_from_arm(plant)
-    return jnp.stack(jnp.broadcast_arrays(*theta_components(plant)), axis=-1)
+def theta_from_plant(plant):
+    """The true parameter vector ``theta`` of an arm (:meth:`jaxvs.model.robot.Arm.theta`):
+    the paper's 7 (Sec. 6), shape ``(..., 7)``, for a :class:`Plant`; the ``(..., 3n)`` vector
+    of a :class:`jaxvs.PlanarArm` (docs/model.md §14,
+    :func:`jaxvs.model.planar.params.theta_from_arm`)."""
+    return plant.theta()
 
 
 # --- scalar-form terms (shared by the public matrices and the closed loop) ------------------
@@ -251,15 +250,6 @@ def forward_dynamics(plant: Plant, q, dq, tau):
     ddq = forward_dynamics_terms(th, plant.l1, plant.gravity, trig(q[..., 0], q[..., 1]),
                                  (dq[..., 0], dq[..., 1]), (tau[..., 0], tau[..., 1]))
     return jnp.stack(jnp.broadcast_arrays(*ddq), -1)
-
-
-def hcg(plant, q, dq):
-    """``(H, C, g)`` at ``(q, q')`` for either plant kind: a :class:`Plant` (the closed forms
-    above, n = 2) or a :class:`jaxvs.model.arm.PlanarArm` (docs/model.md §14); shapes
-    ``(..., n, n)``, ``(..., n, n)``, ``(..., n)`` (kg m², kg m²/s, N m). ``C`` is in
-    Christoffel form. This is :func:`jaxvs.model.arm.hcg`."""
-    from .arm import hcg as _hcg  # lazy: jaxvs.model.arm imports this module
-    return _hcg(plant, q, dq)
 
 
 __all__ = ["Plant", "theta_components", "theta_from_plant", "effective_link2", "inertia",

@@ -25,7 +25,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._pytree import pytree_dataclass, static_field
-from . import arm
+from .planar import camera as planar_camera
+from .planar.dynamics import solve_spd_terms
+from .planar.kinematics import camera_angle_terms, cumulative
 from .camera import image_jacobian_terms, project_terms, reconstruct_terms, rotate, rotate_t
 from .controller import matvec2
 from .dynamics import inverse2
@@ -70,7 +72,7 @@ def centred_pattern(scenario, offsets) -> Pattern:
 
 def project_points(kc, tr, p, s_o, offsets, project=project_terms):
     """Images of every point, a tuple of ``m`` pairs (px); ``project`` is the plant kind's
-    projection (:func:`jaxvs.model.arm.project_terms` for a planar arm's ``ArmTrig``)."""
+    projection (:func:`jaxvs.model.planar.camera.project_terms` for a planar arm's ``ArmTrig``)."""
     return tuple(project(kc, tr, p, (s_o[0] + d[0], s_o[1] + d[1])) for d in offsets)
 
 
@@ -148,14 +150,14 @@ def arm_reference_terms(Lambda, kc, l, tr, dq, xis, e, dxo, ddxo, v, dv):
     the camera on link n.
 
     ``Lambda`` nested 2×2 tuple (1/s), acting on each point's error; ``kc`` the controller's
-    camera gain (px/m); ``l`` n-tuple (m); ``tr`` the :class:`~jaxvs.model.arm.ArmTrig` of
-    ``q``; ``dq`` n-tuple (rad/s); ``xis``, ``e`` tuples of ``m`` pairs, the measured images
-    and the errors ``e_j = xi_d,j + xi_o - xi_j`` (px); ``dxo``, ``ddxo`` the impedance
-    filter's rates (px/s, px/s²), ``v``, ``dv`` the estimated object velocity and
-    acceleration (m/s, m/s²), pairs.
+    camera gain (px/m); ``l`` n-tuple (m); ``tr`` the
+    :class:`~jaxvs.model.planar.kinematics.ArmTrig` of ``q``; ``dq`` n-tuple (rad/s); ``xis``,
+    ``e`` tuples of ``m`` pairs, the measured images and the errors ``e_j = xi_d,j + xi_o -
+    xi_j`` (px); ``dxo``, ``ddxo`` the impedance filter's rates (px/s, px/s²), ``v``, ``dv``
+    the estimated object velocity and acceleration (m/s, m/s²), pairs.
 
     With ``J_j`` point ``j``'s rows of the stacked ``J`` (2m × n,
-    :func:`~jaxvs.model.arm.image_jacobian_terms` at ``xi_j``), ``a_j = xi_o' - J_o v^ +
+    :func:`~jaxvs.model.planar.camera.image_jacobian_terms` at ``xi_j``), ``a_j = xi_o' - J_o v^ +
     Lambda e_j`` and its rate along ``(q', v^, dv^/dt, xi_o'')`` with ``xi_j'`` estimated as
     ``J_j q' + J_o v^`` (eq. 7),
     ``a_j' = xi_o'' - J_o' v^ - J_o dv^/dt + Lambda e'^_j``, ``e'^_j = xi_o' - J_j q' - J_o v^``:
@@ -164,18 +166,18 @@ def arm_reference_terms(Lambda, kc, l, tr, dq, xis, e, dxo, ddxo, v, dv):
       (eq. 16–17), ``det = det J``;
     - otherwise the least-squares law ``J^T J qr' = J^T a`` and its exact time derivative,
       ``J^T J qr'' = J'^T (a - J qr') + J^T (a' - J' qr')`` (the same ``J^T J``, solved by
-      :func:`~jaxvs.model.arm.solve_spd_terms`), ``det = det(J^T J)``.
+      :func:`~jaxvs.model.planar.dynamics.solve_spd_terms`), ``det = det(J^T J)``.
 
     Both equal the ``jax.jvp`` of ``qr'`` along those rates (``tests/test_nlink.py``).
     """
     n, m = len(l), len(xis)
-    c, s = arm.camera_angle_terms(tr)
+    c, s = camera_angle_terms(tr)
     jov = rotate_t(c, s, kc * v[0], kc * v[1])            # J_o v^
     jodv = rotate_t(c, s, kc * dv[0], kc * dv[1])         # J_o dv^/dt
-    dphi = arm.cumulative(dq)[-1]                         # phi' = q1' + ... + qn'
+    dphi = cumulative(dq)[-1]                         # phi' = q1' + ... + qn'
     Js, dJs, a, ad = [], [], [], []
     for xi, ej in zip(xis, e):
-        J = arm.image_jacobian_terms(kc, l, tr, xi)
+        J = planar_camera.image_jacobian_terms(kc, l, tr, xi)
         dxi = (_dot(J[0], dq) + jov[0], _dot(J[1], dq) + jov[1])    # xi_j'^ = J_j q' + J_o v^
         le = matvec2(Lambda, ej[0], ej[1])
         lde = matvec2(Lambda, dxo[0] - dxi[0], dxo[1] - dxi[1])      # Lambda e'^_j
@@ -184,7 +186,7 @@ def arm_reference_terms(Lambda, kc, l, tr, dq, xis, e, dxo, ddxo, v, dv):
         ad.append((ddxo[0] - dphi * jov[1] - jodv[0] + lde[0],
                    ddxo[1] + dphi * jov[0] - jodv[1] + lde[1]))
         Js.append(J)
-        dJs.append(arm.image_jacobian_rate_terms(kc, l, tr, dq, dxi))
+        dJs.append(planar_camera.image_jacobian_rate_terms(kc, l, tr, dq, dxi))
     if 2 * m == n:                                        # the square law (eq. 16-17)
         (j11, j12), (j21, j22) = Js[0]
         i11, i12, i21, i22, det = inverse2(j11, j12, j21, j22)
@@ -198,7 +200,7 @@ def arm_reference_terms(Lambda, kc, l, tr, dq, xis, e, dxo, ddxo, v, dv):
         for k in range(i + 1):
             A[i][k] = A[k][i] = _sum(_dot(col(J, i), col(J, k)) for J in Js)   # J^T J
     b = tuple(_sum(_dot(col(J, i), aj) for J, aj in zip(Js, a)) for i in range(n))  # J^T a
-    dqr = arm.solve_spd_terms(A, b)
+    dqr = solve_spd_terms(A, b)
     b2 = []
     for i in range(n):
         terms = []
@@ -207,7 +209,7 @@ def arm_reference_terms(Lambda, kc, l, tr, dq, xis, e, dxo, ddxo, v, dv):
             g = (adj[0] - _dot(dJ[0], dqr), adj[1] - _dot(dJ[1], dqr))   # a_j' - J_j' qr'
             terms.append(_dot(col(dJ, i), res) + _dot(col(J, i), g))
         b2.append(_sum(terms))
-    return dqr, arm.solve_spd_terms(A, tuple(b2)), _sym_det(A)
+    return dqr, solve_spd_terms(A, tuple(b2)), _sym_det(A)
 
 
 def _sum(xs):

@@ -11,7 +11,8 @@ Two objects per arm kind:
   dynamics as linear functions of a parameter vector (Property 3.2), so the same object
   evaluates the true plant (with ``theta``) and a controller's model (with ``theta^``):
   :class:`jaxvs.model.two_link.TwoLinkModel` (the paper's closed forms) and
-  :class:`jaxvs.model.planar_model.PlanarModel` (the general planar arm). The closed loop calls its methods and never asks which kind it holds.
+  :class:`jaxvs.model.planar.model.PlanarModel` (the general planar arm). The closed loop
+  calls its methods and never asks which kind it holds.
 
 The model's methods work in the loop's component form (a vector is a tuple of scalar arrays,
 a matrix a nested tuple ``A[row][col]``, ``tr`` the arm's trigonometry from :meth:`trig`);
@@ -21,6 +22,8 @@ the ``*_array`` helpers and :class:`jaxvs.Observation`'s methods give the same i
 from __future__ import annotations
 
 import jax.numpy as jnp
+
+from .._pytree import pairs
 
 
 class Arm:
@@ -163,3 +166,22 @@ def dense(rows, like):
     """A nested tuple with ``None`` structural zeros made dense (zeros like ``like``)."""
     zero = jnp.zeros_like(like)
     return tuple(tuple(zero if y is None else y for y in r) for r in rows)
+
+
+def _vec(parts):
+    return jnp.stack(jnp.broadcast_arrays(*parts), -1)
+
+
+def hcg(arm: Arm, q, dq):
+    """``(H, C, g)`` of the arm ``arm`` (any :class:`Arm`: the paper's closed forms for a
+    :class:`jaxvs.Plant`, docs/model.md §2; §14's for a :class:`jaxvs.PlanarArm`) at the true
+    parameters and ``(q, q')`` (..., n) each: shapes ``(..., n, n)``, ``(..., n, n)``,
+    ``(..., n)`` (kg m², kg m²/s, N m); ``C`` in Christoffel form. From the arm's
+    :class:`ArmModel` (:meth:`ArmModel.inertia`, :meth:`ArmModel.coriolis`,
+    :meth:`ArmModel.gravity`)."""
+    model, th = arm.model(), arm.theta_terms()
+    q, dq = jnp.asarray(q), jnp.asarray(dq)
+    tr = model.trig(pairs(q))
+    mat = lambda rows: jnp.stack([_vec(r) for r in rows], -2)  # noqa: E731
+    return (mat(model.inertia(th, tr)), mat(model.coriolis(th, tr, pairs(dq))),
+            _vec(model.gravity(th, tr)))

@@ -29,7 +29,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from .arm import PlanarArm
+from .planar.params import PlanarArm
 from .kinematics import end_effector_terms, trig
 
 PATH_SAMPLES = 721  # points on the traversed arc (at most one full circle: 0.5 degree apart)

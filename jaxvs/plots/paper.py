@@ -40,7 +40,7 @@ def joint_positions(plant, q):
     """The base, the joints and the tip, ``(n + 1, 2)`` m, of the arm ``plant`` (the paper's
     :class:`~jaxvs.Plant` or a :class:`~jaxvs.PlanarArm`) at the joint angles ``q`` (n,) rad
     (docs/model.md §1: ``q1`` from the downward vertical, absolute angles the running sums)."""
-    from ..model.arm import PlanarArm
+    from ..model.planar.params import PlanarArm
 
     if isinstance(plant, PlanarArm):
         lengths = np.asarray(plant.l, np.float64)
@@ -173,7 +173,7 @@ def plot_path(rollout, scenario, ax=None, *, links=None):
     the start, at the closest approach to the obstacle and at the end (:func:`draw_arm`)."""
     from matplotlib.patches import Circle
 
-    from ..model.arm import PlanarArm
+    from ..model.planar.params import PlanarArm
 
     ax = ax or new_axes(FIGSIZE["path"])
     ee, tg = np.asarray(rollout.ee, np.float64), np.asarray(rollout.target, np.float64)

@@ -263,7 +263,7 @@ def plant_hint(field, sc) -> str:
     for any other name."""
     if not field or not field.startswith("plant."):
         return ""
-    from ..model.arm import PlanarArm
+    from ..model.planar.params import PlanarArm
     from ..model.dynamics import Plant
 
     mine = type(Plant() if sc is None else sc.plant)

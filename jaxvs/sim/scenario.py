@@ -22,7 +22,7 @@ from .._pytree import array_field, pytree_dataclass, static_field
 from ..control.interface import Controller
 from ..control.paper import AdaptiveLaw
 from ..model.actuator import Actuator
-from ..model.arm import PlanarArm, theta_from_arm
+from ..model.planar.params import PlanarArm, theta_from_arm
 from ..model.camera import Camera
 from ..model.controller import Gains
 from ..model.dynamics import Plant

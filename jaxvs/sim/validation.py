@@ -22,7 +22,7 @@ from ..model.target import Path
 from . import fields as _fields
 from .digital import CONTROL_UPDATES, ControlUpdate
 from .integrators import INTEGRATORS, Integrator
-from ..model.arm import arm_n, validate_arm
+from ..model.planar.params import arm_n, validate_arm
 from .scenario import (DTYPES, FIELD_DEFAULTS, FIELD_SHAPES, JOINT_FIELDS, Scenario,  # noqa: F401
                        _field_values, field_shapes, is_arm)
 

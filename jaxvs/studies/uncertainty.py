@@ -90,8 +90,8 @@ from .._io import _jsonable
 from ..sim.batch import broadcast, validate_batch  # noqa: F401 (validate_batch re-exported)
 from ..errors import UncertaintyError
 from ..sim.scenario import Scenario, _field_values
-from ..model.arm import PlanarArm
 from ..model.impedance import Wall
+from ..model.planar.params import PlanarArm
 from ..model.target import LinePath
 from ..model.workspace import start_clearance
 from ..sim import fields

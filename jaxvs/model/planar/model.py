@@ -1,5 +1,6 @@
 """The planar n-link arm's model in the loop's component form (docs/model.md §14): the
-functions of :mod:`jaxvs.model.arm` behind the :class:`~jaxvs.model.robot.ArmModel`
+stages of :mod:`~jaxvs.model.planar.kinematics`, :mod:`~jaxvs.model.planar.dynamics` and
+:mod:`~jaxvs.model.planar.camera` behind the :class:`~jaxvs.model.robot.ArmModel`
 interface."""
 
 from __future__ import annotations
@@ -7,13 +8,17 @@ from jax import Array
 
 import jax.numpy as jnp
 
-from .._pytree import components, pytree_dataclass
-from .._speed import materialize
-from . import arm as _arm
-from .adaptation import arm_adaptation_input_terms, arm_adaptation_terms, arm_leakage_terms
-from .controller import arm_ibvs_torque_terms, arm_torque_terms
-from .features import arm_reference_terms
-from .robot import ArmModel, dense
+from ..._pytree import components, pytree_dataclass
+from ..._speed import materialize
+from ..adaptation import arm_adaptation_input_terms, arm_adaptation_terms, arm_leakage_terms
+from ..controller import arm_ibvs_torque_terms, arm_torque_terms
+from ..features import _sym_det, arm_reference_terms
+from ..robot import ArmModel, dense
+from .camera import (image_jacobian_rate_terms, image_jacobian_terms, project_terms,
+                     reconstruct_terms)
+from .dynamics import (coriolis_terms, forward_dynamics_terms, friction_terms, gravity_terms,
+                       inertia_terms, regressor_terms)
+from .kinematics import arm_trig, camera_angle_terms, end_effector_terms
 
 
 @pytree_dataclass
@@ -31,36 +36,35 @@ class PlanarModel(ArmModel):
         return len(self.l)
 
     def trig(self, q):
-        return _arm.arm_trig(q)
+        return arm_trig(q)
 
     def tip(self, tr):
-        return _arm.end_effector_terms(self.l, tr)
+        return end_effector_terms(self.l, tr)
 
     def camera_angle(self, tr):
-        return _arm.camera_angle_terms(tr)
+        return camera_angle_terms(tr)
 
     def project(self, kc, tr, p, s):
-        return _arm.project_terms(kc, tr, p, s)
+        return project_terms(kc, tr, p, s)
 
     def reconstruct(self, kc, tr, p, xi):
-        return _arm.reconstruct_terms(kc, tr, p, xi)
+        return reconstruct_terms(kc, tr, p, xi)
 
     def image_jacobian(self, kc, tr, xi):
-        return _arm.image_jacobian_terms(kc, self.l, tr, xi)
+        return image_jacobian_terms(kc, self.l, tr, xi)
 
     def image_jacobian_rate(self, kc, tr, dq, dxi):
-        return _arm.image_jacobian_rate_terms(kc, self.l, tr, dq, dxi)
+        return image_jacobian_rate_terms(kc, self.l, tr, dq, dxi)
 
     def det_relative(self, det, kc):
         return det / self.det_scale
 
     def friction(self, Fv, Fc, dq):
-        return _arm.friction_terms(Fv, Fc, dq)
+        return friction_terms(Fv, Fc, dq)
 
     def jacobian_det(self, kc, tr, xis):
         """``det J`` (square: one point on two links) or ``sqrt(det J^T J)`` at the images
         ``xis`` (a tuple of pairs), as :meth:`reference` returns it."""
-        from .features import _sym_det
         Js = [self.image_jacobian(kc, tr, xi) for xi in xis]
         n = len(self.l)
         if 2 * len(Js) == n:
@@ -71,19 +75,19 @@ class PlanarModel(ArmModel):
         return jnp.sqrt(jnp.abs(_sym_det(A)))
 
     def forward_dynamics(self, th, tr, dq, tau):
-        return _arm.forward_dynamics_terms(th, self.l, self.g, tr, dq, tau)
+        return forward_dynamics_terms(th, self.l, self.g, tr, dq, tau)
 
     def gravity(self, th, tr):
-        return _arm.gravity_terms(th, self.l, self.g, tr)
+        return gravity_terms(th, self.l, self.g, tr)
 
     def inertia(self, th, tr):
-        return _arm.inertia_terms(th, self.l, tr)
+        return inertia_terms(th, self.l, tr)
 
     def coriolis(self, th, tr, dq):
-        return _arm.coriolis_terms(th, self.l, tr, dq)
+        return coriolis_terms(th, self.l, tr, dq)
 
     def regressor(self, tr, dq, qa, qb):
-        rows = _arm.regressor_terms(self.l, self.g, tr, dq, qa, qb)
+        rows = regressor_terms(self.l, self.g, tr, dq, qa, qb)
         return dense(rows, dq[0])
 
     def reference(self, Lambda, kc, tr, q, dq, xi, e, dxo, ddxo, v, dv, pattern: bool):
