@@ -18,9 +18,9 @@ import pytest
 
 from jaxvs import Camera, Plant, ScenarioError
 
-from jaxvs.analysis import theory
-
-from jaxvs.model import arm, camera, dynamics
+from jaxvs.analysis import inertia
+from jaxvs.model import camera, dynamics
+from jaxvs.model import planar as arm
 from jaxvs.sim.integrators import rk4
 
 RTOL = 1e-12
@@ -330,14 +330,14 @@ def test_image_jacobian_two_links_equals_the_paper_camera():
 # --- Section 5 constants -------------------------------------------------------------------------
 
 def test_inertia_extremes_two_links_equal_the_closed_form():
-    """For n = 2 the extremes lie at q2 = 0, pi (jaxvs.analysis.theory.inertia_extremes)."""
+    """For n = 2 the extremes lie at q2 = 0, pi (jaxvs.analysis.inertia.two_link_extremes)."""
     p = random_plant(np.random.default_rng(11))
     a = arm.arm_from_plant(p)
-    ex = arm.inertia_extremes(arm.theta_from_arm(a), a.l)
-    hmax, hmin = theory.inertia_extremes(tuple(dynamics.theta_from_plant(p)), p.l1)
+    ex = inertia.inertia_extremes(arm.theta_from_arm(a), a.l)
+    hmax, hmin = inertia.two_link_extremes(tuple(dynamics.theta_from_plant(p)), p.l1)
     close(ex.lam_max, hmax)
     close(ex.lam_min, hmin)
-    close(arm.sup_inertia_eig(a), hmax)
+    close(inertia.sup_inertia_eig(a), hmax)
 
 
 @pytest.mark.parametrize("n", [3, 4])
@@ -347,13 +347,13 @@ def test_inertia_extremes_bound_every_sample_and_are_attained(n):
     lambda_min; a coarse grid without the extreme's pose on it refines to the same values."""
     rng = np.random.default_rng(70 + n)
     a = random_arm(rng, n)
-    ex = arm.inertia_extremes(arm.theta_from_arm(a), a.l)
+    ex = inertia.inertia_extremes(arm.theta_from_arm(a), a.l)
     qs = rng.uniform(-np.pi, np.pi, (3000, n))
     ev = np.linalg.eigvalsh(np.asarray(arm.inertia(a, qs)))
     lmax, lmin = float(ex.lam_max), float(ex.lam_min)
     assert lmax >= ev[:, -1].max() * (1 - RTOL) and lmin <= ev[:, 0].min() * (1 + RTOL)
     # An odd coarse grid (0 is not on it): the local refinement finds the same extremes.
-    odd = arm.inertia_extremes(arm.theta_from_arm(a), a.l, points=7)
+    odd = inertia.inertia_extremes(arm.theta_from_arm(a), a.l, points=7)
     close(odd.lam_max, lmax)
     close(odd.lam_min, lmin)
     for lam, qx, i in ((lmax, ex.q_max, -1), (lmin, ex.q_min, 0), (lmax, odd.q_max, -1)):
@@ -379,7 +379,7 @@ def test_jit_and_vmap_equal_single_evaluations():
         H, C, g = arm.hcg(a, q, dq)
         return (H, C, g, arm.regressor(a, q, dq, qa, qb), arm.forward_dynamics(a, q, dq, qa),
                 arm.image_jacobian(a, cam, q, so), arm.theta_from_arm(a),
-                arm.sup_inertia_eig(a, points=12, rounds=8))
+                inertia.sup_inertia_eig(a, points=12, rounds=8))
 
     out = jax.jit(jax.vmap(everything))(batch, q, dq, qa, qb, so)
     lead = jax.jit(everything)(batch, q, dq, qa, qb, so)  # leading batch axes, no vmap

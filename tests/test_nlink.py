@@ -23,7 +23,9 @@ import pytest
 import jaxvs
 from jaxvs import ScenarioError
 from jaxvs.analysis import theory
-from jaxvs.model import arm, baselines, features
+from jaxvs.analysis import inertia
+from jaxvs.model import baselines, features
+from jaxvs.model import planar as arm
 from jaxvs.sim import closed_loop, rollout
 from jaxvs.sim.scenario import field_shapes, scenario_to_dict
 
@@ -428,7 +430,7 @@ def test_identity_eq21_along_a_three_link_run(three_link_analysis):
 
 
 def test_section5_constants_of_the_three_link_arm(three_link_analysis):
-    """beta_1 = ½ sup_q sigma_max(H) (arm.inertia_extremes) bounds ½ lambda_max(H) at 2000
+    """beta_1 = ½ sup_q sigma_max(H) (inertia.inertia_extremes) bounds ½ lambda_max(H) at 2000
     random poses and is attained within 1e-9 at its q_max; lam_H likewise from below; the
     gain constants as eq. (26)-(29) with K = 100 I, Gamma = 0.9 I, L = 0.00025 I."""
     sc, _, a = three_link_analysis
@@ -438,7 +440,7 @@ def test_section5_constants_of_the_three_link_arm(three_link_analysis):
     ev = np.linalg.eigvalsh(np.asarray(arm.inertia(sc.plant, q)))
     assert ev[:, -1].max() <= 2 * float(c.beta_1) * (1 + 1e-12)
     assert ev[:, 0].min() >= float(c.lam_H) * (1 - 1e-12)
-    ext = arm.inertia_extremes(arm.theta_from_arm(sc.plant), sc.plant.l)
+    ext = inertia.inertia_extremes(arm.theta_from_arm(sc.plant), sc.plant.l)
     H = np.asarray(arm.inertia(sc.plant, np.asarray(ext.q_max)))
     np.testing.assert_allclose(np.linalg.eigvalsh(H)[-1], 2 * float(c.beta_1), rtol=1e-9)
     np.testing.assert_allclose(float(c.mu_K), 100.0)
