@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 import jaxvs
-from jaxvs.analysis import theory
+from jaxvs.analysis import inertia, theory
+from jaxvs.model import baselines
 from jaxvs.studies.uncertainty import UncertaintyModel, Uniform
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -57,11 +58,10 @@ def test_identity_eq21_exact(runs):
     P = jaxvs.sim.closed_loop.derive(sc)
     for i in (0, 1234, 3000):
         xv = jax.tree_util.tree_map(lambda a: a[i], r.states())
-        x = xv.unstacked()
+        x = xv.unstacked(P.law)
         dqr, ddqr, _ = theory.reference_at(P, x, r.t[i])
-        tau, _, _ = jaxvs.model.controller.torque_terms(P.K, P.l1, P.gravity,
-                                                  jaxvs.model.kinematics.trig(*x.q), x.dq, dqr,
-                                                  ddqr, x.theta_hat)
+        tau, _, _ = P.arm.adaptive_torque(P.law.K, P.arm.trig(x.q), x.dq, dqr, ddqr,
+                                          x.controller.theta_hat)
         tau_rhs = jaxvs.sim.closed_loop.rhs(P, x, r.t[i])[1].tau
         np.testing.assert_allclose(np.array(tau), np.array(tau_rhs), rtol=1e-12, atol=1e-10)
 
@@ -114,7 +114,7 @@ def test_the_error_on_the_nominal_plant_rises_from_lambda_15_to_30():
     sc = jaxvs.paper_scenario(dtype="float64", duration=20.0)
     e = {}
     for lam in (15.0, 30.0):
-        s = sc.replace(gains=sc.gains.replace(Lambda=lam * np.eye(2)))
+        s = sc.replace(controller=sc.controller.replace(Lambda=lam * np.eye(2)))
         e[lam] = float(theory.analyze(jaxvs.simulate(s, save_every=10), s).summary.e_late)
     np.testing.assert_allclose([e[15.0], e[30.0]], [2.270, 2.373], atol=5e-3)
     readme = (ROOT / "docs" / "guides" / "theory.md").read_text()
@@ -148,15 +148,16 @@ def test_eps_against_finite_difference(runs):
 
 
 def _diag_scenario():
-    g = jaxvs.Gains(K=np.diag([50.0, 80.0]), Lambda=np.diag([10.0, 20.0]),
-                    Gamma=np.diag([0.5, 1.0, 2.0, 1.0, 1.0, 4.0, 1.0]),
-                    L=np.diag([1e-3, 2e-3, 2e-3, 1e-3, 4e-3, 4e-3, 1e-3]))
-    return jaxvs.paper_scenario(gains=g, dtype="float64")
+    law = jaxvs.AdaptiveLaw(K=np.diag([50.0, 80.0]), Lambda=np.diag([10.0, 20.0]),
+                            Gamma=np.diag([0.5, 1.0, 2.0, 1.0, 1.0, 4.0, 1.0]),
+                            L=np.diag([1e-3, 2e-3, 2e-3, 1e-3, 4e-3, 4e-3, 1e-3]))
+    return jaxvs.paper_scenario(controller=law, dtype="float64")
 
 
 def test_constants_diagonal_gains():
     """Hand-computed eq. (26)–(29) constants for diagonal gains, and beta_1 against a fine grid
-    over q2 (the closed form puts the sup at q2 = 0 or pi)."""
+    over q2 and the closed form (the sup at q2 = 0 or pi, which the arm-generic search finds
+    to rounding)."""
     sc = _diag_scenario()
     c = theory.constants(sc)
     gl = np.array([2e-3, 2e-3, 1e-3, 1e-3, 4e-3, 1e-3, 1e-3])  # diag(Gamma^-1 L)
@@ -172,6 +173,9 @@ def test_constants_diagonal_gains():
     ev = np.linalg.eigvalsh(np.asarray(H))
     assert float(c.beta_1) == pytest.approx(0.5 * ev[:, 1].max(), rel=1e-12)
     assert float(c.lam_H) == pytest.approx(ev[:, 0].min(), rel=1e-12)
+    hmax, hmin = inertia.two_link_extremes(sc.plant.theta_terms(), sc.plant.l1)
+    assert float(c.beta_1) == pytest.approx(0.5 * float(hmax), rel=1e-14)
+    assert float(c.lam_H) == pytest.approx(float(hmin), rel=1e-14)
     # Hand values for the nominal plant: H(q2 = 0) = [[3.075, 0.499], [0.499, 0.289]].
     h11 = 0.19792 + 1.27 + 0.45 ** 2 * 4.44 + 2 * 0.45 * 0.4662 + 0.04895 + 0.24
     h12, h22 = 0.04895 + 0.24 + 0.45 * 0.4662, 0.04895 + 0.24
@@ -236,7 +240,7 @@ def test_envelope_known_answer_and_violation():
     np.testing.assert_allclose(np.asarray(br.envelope)[i:], want, rtol=1e-12)
     # no sigma-modification: outside the argument
     c0 = theory.constants(_diag_scenario().replace(
-        gains=_diag_scenario().gains.replace(L=np.zeros((7, 7)))))
+        controller=_diag_scenario().controller.replace(L=np.zeros((7, 7)))))
     b0 = theory.envelope(t, jnp.full(101, V0), eps_sq, c0)
     assert not bool(b0.bounded) and np.isinf(float(b0.ultimate))
     assert np.all(np.isinf(np.asarray(b0.envelope)))
@@ -244,22 +248,29 @@ def test_envelope_known_answer_and_violation():
 
 def test_refused_scenarios(runs):
     sc, r, _ = runs[1e-3]
-    with pytest.raises(theory.TheoryError, match="adaptive"):
-        theory.trace(r, sc.replace(controller="ibvs"))
+    law = sc.controller
+    with pytest.raises(theory.TheoryError, match="controller must be a jaxvs.AdaptiveLaw.*IBVS"):
+        theory.trace(r, baselines.ibvs(sc))
+
+    class Composite(jaxvs.AdaptiveLaw):  # a subclass may change the law: refused too
+        pass
+
+    with pytest.raises(theory.TheoryError, match="controller .*got controller Composite"):
+        theory.trace(r, sc.replace(controller=Composite()))
     for G in (np.zeros((7, 7)), np.diag([1.0] * 6 + [-1.0])):
-        with pytest.raises(theory.TheoryError, match="positive definite"):
-            theory.trace(r, sc.replace(gains=sc.gains.replace(Gamma=G)))
+        with pytest.raises(theory.TheoryError, match="controller.Gamma must be positive definite"):
+            theory.trace(r, sc.replace(controller=law.replace(Gamma=G)))
     A = np.eye(7)
     A[0, 1] = 0.1
-    with pytest.raises(theory.TheoryError, match="symmetric"):
-        theory.analyze(r, sc.replace(gains=sc.gains.replace(Gamma=A)))
+    with pytest.raises(theory.TheoryError, match="controller.Gamma must be symmetric"):
+        theory.analyze(r, sc.replace(controller=law.replace(Gamma=A)))
     with pytest.raises(theory.TheoryError, match="pixel_noise"):
         theory.analyze_batch(r, sc.replace(sensor=jaxvs.Sensor(pixel_noise=0.5)))
     with pytest.raises(theory.TheoryError, match="save_every"):
         theory.trace(r.replace(t=r.t[:0]), sc)
     assert issubclass(theory.TheoryError, jaxvs.JaxvsError)
     # Under tracing the values cannot raise: an invalid Gamma gives NaN.
-    c = jax.jit(theory.constants)(sc.replace(gains=sc.gains.replace(Gamma=np.zeros((7, 7)))))
+    c = jax.jit(theory.constants)(sc.replace(controller=law.replace(Gamma=np.zeros((7, 7)))))
     assert not bool(c.ok) and np.isnan(float(c.mu))
 
 
@@ -291,3 +302,25 @@ def test_vmap_equals_one_at_a_time(runs):
             np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-10 * scale, err_msg=str(path))
     assert np.all(np.asarray(ab.summary.frac_violated) == 0)
     assert np.ptp(np.asarray(ab.constants.beta_1)) > 0   # the plants differ
+
+
+@pytest.mark.slow
+def test_the_paper_arm_with_a_pattern():
+    """The checks run on the arm's model, so the paper's arm with four feature points and the
+    least-squares law (docs/model.md §10) is covered as the planar arms are: eq. (21) and
+    eq. (24) hold to rounding along 0.5 s (tolerances as for one point), eps = eps_paper +
+    eps_rotation (both jvps of the law), and with 8 image errors for 2 joints there is no
+    image-error bound (Prop. 5.1 (c) needs J square)."""
+    from jaxvs.presets import pattern_scenario
+
+    sc = pattern_scenario(dtype="float64", duration=0.5)
+    a = theory.analyze(jaxvs.simulate(sc, save_every=5), sc)
+    tr = a.trace
+    assert np.all(np.asarray(tr.valid)) and tr.H.shape[-2:] == (2, 2)
+    scale = max(_max_norm(tr.KC_nu, slice(None)), _max_norm(tr.Y_theta, slice(None)))
+    assert _max_norm(tr.residual, slice(None)) < 1e-11 * scale
+    dV, dV24 = np.asarray(tr.dV), np.asarray(tr.dV_eq24)
+    assert np.abs(dV - dV24).max() < 1e-11 * np.abs(dV).max()
+    gap = np.asarray(tr.eps - tr.eps_paper - tr.eps_rotation)
+    assert np.abs(gap).max() < 1e-10 * np.abs(np.asarray(tr.eps)).max()
+    assert np.isnan(float(a.summary.e_bound)) and float(a.summary.frac_violated) == 0.0

@@ -55,8 +55,8 @@ def test_sweep_points_and_their_gains():
     plants = studies.plant_model().sample(jaxvs.paper_scenario(duration=5.0, dtype="float64"),
                                           0, np.arange(3))
     b = ts.with_gains(plants, {"K": 50.0, "Lambda": 7.5, "w": 100.0})
-    np.testing.assert_array_equal(b.gains.K, [50.0 * np.eye(2)] * 3)
-    np.testing.assert_array_equal(b.gains.Lambda, [7.5 * np.eye(2)] * 3)
+    np.testing.assert_array_equal(b.controller.K, [50.0 * np.eye(2)] * 3)
+    np.testing.assert_array_equal(b.controller.Lambda, [7.5 * np.eye(2)] * 3)
     np.testing.assert_array_equal(b.gains.b0, [1e4] * 3)
     np.testing.assert_array_equal(b.gains.b1, [200.0] * 3)
     np.testing.assert_array_equal(b.plant.m1, plants.plant.m1)

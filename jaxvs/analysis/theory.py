@@ -28,8 +28,11 @@ trajectory instead, where it measures integration and differencing error.
 
 Constants (eq. 26–30, as docs/model.md §13 writes them): ``mu_K = sigma_min(K)``, ``mu =
 sigma_min(Gamma^-1 L)``, ``gamma_L = sigma_max(Gamma^-1 L)``, ``beta_1 = ½ sup_q
-sigma_max(H)`` (closed form: ``lambda_max`` is convex in ``H`` and ``H`` is affine in
-``cos q2``, so the sup is at ``q2 = 0`` or ``pi``), ``beta_2 = ½ sigma_max(Gamma^-1)``,
+sigma_max(H)`` and ``lam_H = inf_q lambda_min(H)`` (:func:`jaxvs.analysis.inertia.extremes`:
+a grid over the relative angles refined by a pattern search; for the paper's arm ``H`` is
+affine in ``cos q2``, so the extremes lie at ``q2 = 0`` or ``pi``, grid points, and the
+search equals the closed form :func:`jaxvs.analysis.inertia.two_link_extremes` to rounding),
+``beta_2 = ½ sigma_max(Gamma^-1)``,
 ``alpha_1 = mu_K - 1/(2 eta²)``, ``alpha_2 = mu - gamma_L/(2 delta²)``, ``gamma =
 min(alpha_1/beta_1, alpha_2/beta_2)``, ``rho(t) = gamma_L delta²/2 |theta|² + eta²/2
 sup_{s<=t} |eps(s)|²``; envelope ``V(0) e^{-gamma t} + rho(t)/gamma (1 - e^{-gamma t})``
@@ -48,26 +51,27 @@ the fact is legitimate).
 
 Everything is a pure JAX function of one run's :class:`~jaxvs.Rollout` and
 :class:`~jaxvs.Scenario`; ``jax.vmap`` both for a batch (:func:`analyze_batch` does, after
-checking the concrete scenarios). Only the adaptive controller with a symmetric positive
-definite ``Gamma`` is covered (:class:`TheoryError` otherwise); under tracing an invalid
-``Gamma`` gives NaN. A singular ``L`` (``mu = 0``, e.g. ``L = 0``) is outside the argument:
-the bound is then reported as absent (``bounded = False``, envelope and bound ``+inf``).
-The quantities are those of the noise-free loop; runs with image noise are refused.
+checking the concrete scenarios). Only the paper's law (``Scenario.controller`` a
+:class:`jaxvs.AdaptiveLaw`, not a subclass, whose methods may change the law) with a
+symmetric positive definite ``Gamma`` is covered (:class:`TheoryError` otherwise); under
+tracing an invalid ``Gamma`` gives NaN. A singular ``L`` (``mu = 0``, e.g. ``L = 0``) is
+outside the argument: the bound is then reported as absent (``bounded = False``, envelope and
+bound ``+inf``). The quantities are those of the noise-free loop; runs with image noise are
+refused.
 
-**A planar n-link arm** (docs/model.md §13–§14; ``Scenario.plant`` a
-:class:`~jaxvs.PlanarArm`, n = 2 or 3, with or without a pattern of feature points): the same
-quantities with the arm's ``H``, ``C`` and ``Y`` (:mod:`jaxvs.model.planar`) and its law
-(:func:`jaxvs.model.features.arm_reference_terms`). ``eps_paper`` is ``H J^+ (Lambda J_o (v_o -
-v_o^))_j`` (``J^+ = J^-1`` for one point on two links, ``(J^T J)^-1 J^T`` otherwise) and
-``eps_rotation`` the effect of the estimated image velocity on ``J'``; both are ``jax.jvp``s
-of the law's ``qr'`` (in the errors ``e_j``, along ``J_o (v_o - v_o^)``, and in the images
-``xi_j``, along ``-J_o (v_o - v_o^)``), so that with an exact camera ``eps = eps_paper +
-eps_rotation`` to rounding, as for the paper's arm. ``beta_1 = ½ sup_q sigma_max(H)`` and
-``lam_H = inf_q lambda_min(H)`` come from :func:`jaxvs.analysis.inertia.extremes` (a grid over
-the relative angles refined by a pattern search; H does not depend on ``q1``). The image-error
-bound of Proposition 5.1 (c) (``e_bound``) needs ``J`` invertible (``nu^ = J nu'``): with more
-image errors than joints (a pattern, or three links) only the projection ``J J^+ nu^`` is
-bounded by ``nu'``, and ``e_bound`` is NaN.
+**Any arm** (docs/model.md §13–§14): every quantity comes from the arm's model
+(:class:`~jaxvs.model.robot.ArmModel`, ``Scenario.plant.model()``: the paper's closed forms or
+a :class:`~jaxvs.PlanarArm` of n = 2 or 3 links), with or without a pattern of feature points
+(the least-squares law of docs/model.md §10): its ``H``, ``C``, ``Y`` and the law's reference
+rates (:meth:`~jaxvs.model.robot.ArmModel.reference`). ``eps_paper`` is ``H J^+ (Lambda J_o
+(v_o - v_o^))_j`` (``J^+ = J^-1`` for one point on two links, ``(J^T J)^-1 J^T`` otherwise)
+and ``eps_rotation`` the effect of the estimated image velocity on ``J'``; both are
+``jax.jvp``s of the law's ``qr'`` (in the errors ``e_j``, along ``J_o (v_o - v_o^)``, and in
+the images ``xi_j``, along ``-J_o (v_o - v_o^)``), so that with an exact camera ``eps =
+eps_paper + eps_rotation`` to rounding (for one point on the paper's arm these are the closed
+forms above). The image-error bound of Proposition 5.1 (c) (``e_bound``) needs ``J``
+invertible (``nu^ = J nu'``): with more image errors than joints (a pattern, or three links)
+only the projection ``J J^+ nu^`` is bounded by ``nu'``, and ``e_bound`` is NaN.
 """
 
 from __future__ import annotations
@@ -79,17 +83,14 @@ import numpy as np
 from jax import lax
 
 from .._pytree import pytree_dataclass
-from ..model import planar as arm
-from .inertia import inertia_extremes as _arm_inertia_extremes
-from ..model.camera import image_jacobian_terms, project_terms, reconstruct_terms, rotate_t
-from ..model.features import arm_reference_terms, project_points, reconstruct_mean
-from ..sim.closed_loop import State, derive, filter_accels, object_position, rhs, sense_obstacle
-from ..model.controller import reference_terms
-from ..model.dynamics import coriolis_h, inertia_terms, inverse2, regressor_apply, regressor_terms
+from ..control.paper import AdaptiveLaw
 from ..errors import TheoryError
-from ..model.kinematics import end_effector_terms, trig
-from ..sim.scenario import Scenario, is_arm
+from ..model.camera import rotate_t
+from ..model.features import project_points, reconstruct_mean
+from ..sim.closed_loop import State, derive, filter_accels, object_position, rhs, sense_obstacle
+from ..sim.scenario import Scenario
 from ..sim.validation import _definite, is_concrete, validate_static
+from .inertia import extremes
 
 
 
@@ -97,45 +98,40 @@ from ..sim.validation import _definite, is_concrete, validate_static
 # --- checks -----------------------------------------------------------------------------------
 
 def check_scenario(scenario: Scenario) -> Scenario:
-    """Raise :class:`TheoryError` unless ``scenario`` is covered by Section 5: the adaptive
-    controller (static, always checked), and, for concrete values (leaves may carry batch
-    axes), ``Gamma`` symmetric positive definite and no image noise. Returns ``scenario``."""
+    """Raise :class:`TheoryError` unless ``scenario`` is covered by Section 5: the paper's
+    law (``controller`` a :class:`jaxvs.AdaptiveLaw`) in the continuous, ideal loop (static,
+    always checked), and, for concrete values (leaves may carry batch axes), ``Gamma``
+    symmetric positive definite and no image noise. Returns ``scenario``."""
     validate_static(scenario)
-    if scenario.controller != "adaptive":
-        raise TheoryError(f"the Section 5 checks cover the adaptive controller only, got "
-                          f"controller={scenario.controller!r}")
+    law = scenario.controller
+    if type(law) is not AdaptiveLaw:
+        raise TheoryError(f"the Section 5 checks cover the paper's adaptive law: controller "
+                          f"must be a jaxvs.AdaptiveLaw (eq. 15, 18), got controller "
+                          f"{type(law).__name__}")
     if scenario.control_period or scenario.hardware:
         raise TheoryError("the Section 5 checks cover the continuous, ideal loop "
                           "(control_period=0, hardware=False)")
-    if scenario.pattern is not None and not is_arm(scenario.plant):
-        raise TheoryError("the Section 5 checks cover the paper's continuous, ideal, "
-                          "single-point loop (control_period=0, hardware=False, pattern=None)")
     if not is_concrete(scenario):
         return scenario
-    G = np.asarray(scenario.gains.Gamma, np.float64)
-    p = _n_params(scenario)
+    G = np.asarray(law.Gamma, np.float64)
+    p = scenario.plant.n_params
     if G.shape[-2:] != (p, p):
-        raise TheoryError(f"gains.Gamma must have shape ({p}, {p}), got {G.shape}")
+        raise TheoryError(f"controller.Gamma must have shape ({p}, {p}), got {G.shape}")
     if not np.all(np.isfinite(G)):
-        raise TheoryError("gains.Gamma must be finite")
+        raise TheoryError("controller.Gamma must be finite")
     asym = np.abs(G - np.swapaxes(G, -1, -2)).max()
     if asym > 1e-12 * max(np.abs(G).max(), 1e-300):
-        raise TheoryError(f"gains.Gamma must be symmetric for V (eq. 22), got an asymmetry of "
-                          f"{asym:g}")
+        raise TheoryError(f"controller.Gamma must be symmetric for V (eq. 22), got an "
+                          f"asymmetry of {asym:g}")
     ev = np.linalg.eigvalsh(G).min()
     if not ev > 0:
-        raise TheoryError(f"gains.Gamma must be positive definite (V holds Gamma^-1, eq. 22), "
-                          f"got min eigenvalue {ev:g}; Gamma = 0 (no adaptation) is outside "
-                          f"Section 5")
+        raise TheoryError(f"controller.Gamma must be positive definite (V holds Gamma^-1, "
+                          f"eq. 22), got min eigenvalue {ev:g}; Gamma = 0 (no adaptation) is "
+                          f"outside Section 5")
     if np.any(np.asarray(scenario.sensor.pixel_noise, np.float64) > 0):
         raise TheoryError("sensor.pixel_noise must be 0: the saved states do not carry the "
                           "image noise, and Section 5 is the noise-free loop")
     return scenario
-
-
-def _n_params(sc):
-    """Number of parameters: 7 for the paper's arm, 3n for a planar arm."""
-    return 3 * arm.arm_n(sc.plant) if is_arm(sc.plant) else 7
 
 
 def _gamma_ok(Gamma):
@@ -179,39 +175,22 @@ class Constants:
     ok: Array
 
 
-def inertia_extremes(theta, l1):
-    """``(sup_q lambda_max(H), inf_q lambda_min(H))`` of the 2 × 2 inertia (kg m²) for the
-    parameter vector ``theta`` (7 components) and ``l1``. ``H`` depends on ``q`` only
-    through ``cos q2`` and is affine in it; ``lambda_max`` is convex and ``lambda_min``
-    concave in a symmetric matrix, so both extremes lie at ``cos q2 = ±1``."""
-    lmax, lmin = [], []
-    for c in (1.0, -1.0):
-        h11, h12, h22 = inertia_terms(theta, l1, c)
-        m, r = 0.5 * (h11 + h22), jnp.sqrt(0.25 * (h11 - h22) ** 2 + h12 ** 2)
-        lmax.append(m + r)
-        lmin.append(m - r)
-    return jnp.maximum(*lmax), jnp.minimum(*lmin)
-
-
 def constants(scenario: Scenario) -> Constants:
     """:class:`Constants` of one (unbatched or vmapped) scenario, in its dtype."""
     sc = _cast(scenario)
-    g = sc.gains
-    K, Lam, G, L = (jnp.asarray(a) for a in (g.K, g.Lambda, g.Gamma, g.L))
+    law = sc.controller
+    K, Lam, G, L = (jnp.asarray(a) for a in (law.K, law.Lambda, law.Gamma, law.L))
     ok = _gamma_ok(G)
     Ginv = jnp.linalg.inv(jnp.where(ok, G, jnp.eye(G.shape[-1], dtype=G.dtype)))
     sv = lambda A: jnp.linalg.svd(A, compute_uv=False)  # noqa: E731 (descending)
     sK, sGL, sGi = sv(K), sv(Ginv @ L), sv(Ginv)
     th = derive(sc).theta
-    if is_arm(sc.plant):  # docs/model.md §14: grid plus pattern search over q2 ... qn
-        ext = _arm_inertia_extremes(jnp.stack(th), jnp.asarray(sc.plant.l))
-        hmax, hmin = ext.lam_max, ext.lam_min
-    else:
-        hmax, hmin = inertia_extremes(th, sc.plant.l1)
+    ext = extremes(sc.plant.model(), jnp.stack(th))  # H's extremes over q (docstring)
     nan = jnp.asarray(jnp.nan, G.dtype)
     m = lambda v: jnp.where(ok, v, nan)  # noqa: E731
-    return Constants(mu_K=sK[-1], mu=m(sGL[-1]), gamma_L=m(sGL[0]), beta_1=0.5 * hmax,
-                     beta_2=m(0.5 * sGi[0]), theta_sq=sum(a * a for a in th), lam_H=hmin,
+    return Constants(mu_K=sK[-1], mu=m(sGL[-1]), gamma_L=m(sGL[0]), beta_1=0.5 * ext.lam_max,
+                     beta_2=m(0.5 * sGi[0]), theta_sq=sum(a * a for a in th),
+                     lam_H=ext.lam_min,
                      lam_Lambda=jnp.linalg.eigvalsh(0.5 * (Lam + Lam.T))[0], ok=ok)
 
 
@@ -353,44 +332,45 @@ class Trace:
     valid: Array
 
 
-def reference_at(P, x: State, t):
-    """The controller's ``(qr', qr'', xi)`` (pairs) at the state ``x`` (component view) and
-    time ``t``: the stages of :func:`jaxvs.sim.closed_loop.rhs` up to the control law, noise-free
-    (the same functions, without the fusion boundaries). For a planar arm the images ``xi``
-    are a tuple of the pattern's points (one point without a pattern)."""
-    if P.n_links:
-        tr, xis, e, ddxo, ddz = _arm_law_inputs(P, x, t)
-        dqr, ddqr, _ = arm_reference_terms(P.Lambda, P.kc_hat, P.l, tr, x.dq, xis, e, x.dxi_o,
-                                           ddxo, x.dz, ddz)
-        return dqr, ddqr, xis
-    tr = trig(*x.q)
-    p = end_effector_terms(P.l1, P.l2, tr)
-    xi = project_terms(P.kc, tr, p, object_position(P, t))
-    _, f_img = sense_obstacle(P, tr, p)
-    ddz, ddxo = filter_accels(P, x, reconstruct_terms(P.kc_hat, tr, p, xi), f_img)
-    e = tuple(P.xi_d[i] + x.xi_o[i] - xi[i] for i in range(2))
-    dqr, ddqr, _ = reference_terms(P.Lambda, P.kc_hat, P.l1, P.l2, tr, x.dq, xi, e, x.dxi_o,
-                                   ddxo, x.dz, ddz)
-    return dqr, ddqr, xi
-
-
-def _arm_law_inputs(P, x: State, t):
-    """The planar arm's law inputs at ``(x, t)``, noise-free: ``(tr, xis, e, xi_o'', z'')``
-    with the images ``xis`` and errors ``e`` of every point (one point without a pattern)."""
-    tr = arm.arm_trig(x.q)
-    p = arm.end_effector_terms(P.l, tr)
+def law_inputs(P, x: State, t):
+    """What the law reads at the state ``x`` (component view) and time ``t``, noise-free (the
+    stages of :func:`jaxvs.sim.closed_loop.rhs` up to the law, without the fusion points):
+    ``(tr, xi, e, xi_o'', z'')`` with the true image ``xi`` and the error ``e`` as the arm's
+    :meth:`~jaxvs.model.robot.ArmModel.reference` takes them (pairs; tuples of the pattern's
+    pairs with a pattern)."""
+    arm = P.arm
+    tr = arm.trig(x.q)
+    p = arm.tip(tr)
     s_o = object_position(P, t)
     _, f_img = sense_obstacle(P, tr, p)
     if P.n_points:
-        xis = project_points(P.kc, tr, p, s_o, P.points, arm.project_terms)
-        s_meas = reconstruct_mean(P.kc_hat, tr, p, xis, P.points, arm.reconstruct_terms)
-        ds = P.points_xi_d
+        xis = project_points(P.kc, tr, p, s_o, P.points, arm.project)
+        s_meas = reconstruct_mean(P.kc_hat, tr, p, xis, P.points, arm.reconstruct)
+        e = tuple((d[0] + x.xi_o[0] - xj[0], d[1] + x.xi_o[1] - xj[1])
+                  for d, xj in zip(P.points_xi_d, xis))
+        xi = xis
     else:
-        xi = arm.project_terms(P.kc, tr, p, s_o)
-        xis, s_meas, ds = (xi,), arm.reconstruct_terms(P.kc_hat, tr, p, xi), (P.xi_d,)
-    e = tuple((d[0] + x.xi_o[0] - xj[0], d[1] + x.xi_o[1] - xj[1]) for d, xj in zip(ds, xis))
+        xi = arm.project(P.kc, tr, p, s_o)
+        s_meas = arm.reconstruct(P.kc_hat, tr, p, xi)
+        e = tuple(P.xi_d[i] + x.xi_o[i] - xi[i] for i in range(2))
     ddz, ddxo = filter_accels(P, x, s_meas, f_img)
-    return tr, xis, e, ddxo, ddz
+    return tr, xi, e, ddxo, ddz
+
+
+def _reference(P, x: State, tr, xi, e, ddxo, ddz):
+    """The law's ``(qr', qr'', det)`` (eq. 14–17; §10 with a pattern) at these inputs."""
+    return P.arm.reference(P.law.Lambda, P.kc_hat, tr, x.q, x.dq, xi, e, x.dxi_o, ddxo, x.dz,
+                           ddz, P.n_points > 0)
+
+
+def reference_at(P, x: State, t):
+    """The controller's ``(qr', qr'', xi)`` at the state ``x`` (component view) and time
+    ``t``: :func:`law_inputs` and the arm's reference rates, noise-free (the same functions
+    as :func:`jaxvs.sim.closed_loop.rhs`). ``xi`` is the image the law reads: a pair, or a
+    tuple of the pattern's pairs."""
+    tr, xi, e, ddxo, ddz = law_inputs(P, x, t)
+    dqr, ddqr, _ = _reference(P, x, tr, xi, e, ddxo, ddz)
+    return dqr, ddqr, xi
 
 
 def _mv(A, v):
@@ -398,13 +378,15 @@ def _mv(A, v):
 
 
 def _mat(rows):
-    return jnp.stack([jnp.stack(r) for r in rows])
+    return jnp.stack([jnp.stack(jnp.broadcast_arrays(*r), -1) for r in rows], -2)
 
 
-def _point_arm(P, mats, xv: State, t):
-    """:func:`_point` for a planar arm (module docstring)."""
+def _point(P, mats, xv: State, t):
+    """All Section 5 quantities at one saved state ``xv`` (vector view, unbatched), on the
+    arm's model ``P.arm`` (module docstring)."""
     K, Lam, Ginv, GinvL = mats
-    x = xv.unstacked()
+    arm = P.arm
+    x = xv.unstacked(P.law)
     dx, out = rhs(P, x, t)
     one = jnp.ones_like(t)
 
@@ -412,108 +394,47 @@ def _point_arm(P, mats, xv: State, t):
         return jnp.stack(reference_at(P, x, t)[0])
 
     dqr, D = jax.jvp(qr1, (x, t), (dx, one))
-    tr, xis, e, ddxo, ddz = _arm_law_inputs(P, x, t)
-    _, ddqr, _ = arm_reference_terms(P.Lambda, P.kc_hat, P.l, tr, x.dq, xis, e, x.dxi_o, ddxo,
-                                     x.dz, ddz)
-    ddqr = jnp.stack(ddqr)
-    dq, th_hat = xv.dq, xv.theta_hat
+    tr, xi, e, ddxo, ddz = law_inputs(P, x, t)
+    ddqr = jnp.stack(_reference(P, x, tr, xi, e, ddxo, ddz)[1])
+    dq, th_hat = xv.dq, xv.controller.theta_hat
     ddq = jnp.stack(dx.dq)
     theta = jnp.stack(P.theta)
     tt = theta - th_hat
-    H = _mat(arm.inertia_terms(P.theta, P.l, tr))
-    C = _mat(arm.coriolis_terms(P.theta, P.l, tr, x.dq))
-    rows = arm.regressor_terms(P.l, P.gravity, tr, x.dq, tuple(ddqr), tuple(dqr))
-    Ytt = jnp.stack(arm.regressor_apply(rows, tuple(tt)))
+    H = _mat(arm.inertia(P.theta, tr))
+    C = _mat(arm.coriolis(P.theta, tr, x.dq))
+    Y = _mat(arm.regressor(tr, x.dq, tuple(ddqr), tuple(dqr)))
+    Ytt = Y @ tt
     nu = dqr - dq
     dnu = D - ddq
     eps = _mv(H, ddqr - D)
     KC_nu = _mv(K + C, nu)
     residual = _mv(H, dnu) + KC_nu - Ytt + eps
 
-    # The paper's eps and the rotation term, as jvps of the law's qr' (module docstring).
+    # The paper's eps and the rotation term it drops, as jvps of the law's qr' (module
+    # docstring): in the errors along w = J_o (v_o - v_o^), in the images along -w.
     v_o = jnp.stack(jax.jvp(lambda s: object_position(P, s), (t,), (one,))[1])
     eps_o = v_o - xv.dz
-    c, s = arm.camera_angle_terms(tr)
-    w = rotate_t(c, s, P.kc_hat * eps_o[0], P.kc_hat * eps_o[1])    # J_o (v_o - v_o^)
+    c, s = arm.camera_angle(tr)
+    w = rotate_t(c, s, P.kc_hat * eps_o[0], P.kc_hat * eps_o[1])
+    xis, es = (xi, e) if P.n_points else ((xi,), (e,))
 
-    def law(xis_, e_):
-        return jnp.stack(arm_reference_terms(P.Lambda, P.kc_hat, P.l, tr, x.dq, xis_, e_,
-                                             x.dxi_o, ddxo, x.dz, ddz)[0])
+    def law(xis_, es_):
+        xi_, e_ = (xis_, es_) if P.n_points else (xis_[0], es_[0])
+        return jnp.stack(_reference(P, x, tr, xi_, e_, ddxo, ddz)[0])
 
     zero = tuple((jnp.zeros_like(w[0]), jnp.zeros_like(w[1])) for _ in xis)
     along = tuple((w[0], w[1]) for _ in xis)
     against = tuple((-w[0], -w[1]) for _ in xis)
-    eps_paper = _mv(H, jax.jvp(law, (xis, e), (zero, along))[1])
-    eps_rot = _mv(H, jax.jvp(law, (xis, e), (against, zero))[1])
-    J = jnp.concatenate([_mat(arm.image_jacobian_terms(P.kc_hat, P.l, tr, xi)) for xi in xis])
+    eps_paper = _mv(H, jax.jvp(law, (xis, es), (zero, along))[1])
+    eps_rot = _mv(H, jax.jvp(law, (xis, es), (against, zero))[1])
+    J = jnp.concatenate([_mat(arm.image_jacobian(P.kc_hat, tr, xj)) for xj in xis])
     sigma_J = jnp.sqrt(jnp.maximum(jnp.linalg.eigvalsh(J.T @ J)[-1], 0.0))
 
     def lyap(x, t):
         n = jnp.stack(reference_at(P, x, t)[0]) - jnp.stack(x.dq)
-        Hx = _mat(arm.inertia_terms(P.theta, P.l, arm.arm_trig(x.q)))
-        dth = theta - jnp.stack(x.theta_hat)
+        Hx = _mat(arm.inertia(P.theta, arm.trig(x.q)))
+        dth = theta - jnp.stack(x.controller.theta_hat)
         return 0.5 * n @ (Hx @ n), 0.5 * dth @ (Ginv @ dth)
-
-    (V_nu, V_th), (dVn, dVt) = jax.jvp(lyap, (x, t), (dx, one))
-    dV_eq24 = -nu @ (K @ nu) - tt @ (GinvL @ tt) - nu @ eps + tt @ (GinvL @ theta)
-    return dict(V=V_nu + V_th, V_nu=V_nu, V_theta=V_th, nu=nu, dqr=dqr, ddqr=ddqr,
-                ddqr_true=D, ddq=ddq, H=H, KC_nu=KC_nu, Y_theta=Ytt, eps=eps,
-                eps_paper=eps_paper, eps_rotation=eps_rot, eps_o=eps_o, residual=residual,
-                dV=dVn + dVt, dV_eq24=dV_eq24, e=jnp.stack(out.e), sigma_J=sigma_J)
-
-
-def _point(P, mats, xv: State, t):
-    """All Section 5 quantities at one saved state ``xv`` (vector view, unbatched)."""
-    K, Lam, Ginv, GinvL = mats
-    x = xv.unstacked()
-    dx, out = rhs(P, x, t)
-    one = jnp.ones_like(t)
-
-    def qr1(x, t):
-        return jnp.stack(reference_at(P, x, t)[0])
-
-    dqr, D = jax.jvp(qr1, (x, t), (dx, one))
-    _, ddqr, xi = reference_at(P, x, t)
-    ddqr = jnp.stack(ddqr)
-    q, dq, th_hat = xv.q, xv.dq, xv.theta_hat
-    ddq = jnp.stack(dx.dq)
-    theta = jnp.stack(P.theta)
-    tt = theta - th_hat
-    tr = trig(q[0], q[1])
-    h11, h12, h22 = inertia_terms(P.theta, P.l1, tr.c2)
-    H = jnp.stack([jnp.stack([h11, h12]), jnp.stack([h12, h22])])
-    h = coriolis_h(P.theta, P.l1, tr.s2)
-    C = jnp.stack([jnp.stack([-h * dq[1], -h * (dq[0] + dq[1])]),
-                   jnp.stack([h * dq[0], jnp.zeros_like(h)])])
-    rows = regressor_terms(P.l1, P.gravity, tr.s1, tr.c2, tr.s2, tr.s12, dq[0], dq[1],
-                           ddqr[0], ddqr[1], dqr[0], dqr[1])
-    Ytt = jnp.stack(regressor_apply(*rows, [tt[i] for i in range(7)]))
-    nu = dqr - dq
-    dnu = D - ddq
-    eps = _mv(H, ddqr - D)
-    KC_nu = _mv(K + C, nu)
-    residual = _mv(H, dnu) + KC_nu - Ytt + eps
-
-    # The paper's eps and the rotation term it drops (controller's J, J_o; true v_o).
-    v_o = jnp.stack(jax.jvp(lambda s: object_position(P, s), (t,), (one,))[1])
-    eps_o = v_o - xv.dz
-    j11, j12, j21, j22 = image_jacobian_terms(P.kc_hat, P.l1, P.l2, tr.c2, tr.s2, *xi)
-    i11, i12, i21, i22, _ = inverse2(j11, j12, j21, j22)
-    Jinv = jnp.stack([jnp.stack([i11, i12]), jnp.stack([i21, i22])])
-    w = jnp.stack(rotate_t(tr.c12, tr.s12, P.kc_hat * eps_o[0], P.kc_hat * eps_o[1]))
-    eps_paper = _mv(H, _mv(Jinv, _mv(Lam, w)))
-    eps_rot = _mv(H, _mv(Jinv, (dqr[0] + dqr[1]) * jnp.stack([w[1], -w[0]])))
-    fro2 = j11 ** 2 + j12 ** 2 + j21 ** 2 + j22 ** 2
-    det = j11 * j22 - j12 * j21
-    sigma_J = jnp.sqrt(0.5 * (fro2 + jnp.sqrt(jnp.maximum(fro2 ** 2 - 4.0 * det ** 2, 0.0))))
-
-    def lyap(x, t):
-        n = jnp.stack(reference_at(P, x, t)[0]) - jnp.stack(x.dq)
-        tq = jnp.stack(x.q)
-        a11, a12, a22 = inertia_terms(P.theta, P.l1, jnp.cos(tq[1]))
-        dth = theta - jnp.stack(x.theta_hat)
-        vn = 0.5 * (a11 * n[0] ** 2 + 2.0 * a12 * n[0] * n[1] + a22 * n[1] ** 2)
-        return vn, 0.5 * dth @ (Ginv @ dth)
 
     (V_nu, V_th), (dVn, dVt) = jax.jvp(lyap, (x, t), (dx, one))
     dV_eq24 = -nu @ (K @ nu) - tt @ (GinvL @ tt) - nu @ eps + tt @ (GinvL @ theta)
@@ -539,16 +460,16 @@ def _check(rollout, scenario):
 def _trace(rollout, scenario: Scenario) -> Trace:
     sc = _cast(scenario)
     P = derive(sc)
-    g = sc.gains
-    ok = _gamma_ok(g.Gamma)
-    G = jnp.where(ok, jnp.asarray(g.Gamma), jnp.eye(_n_params(sc), dtype=jnp.dtype(sc.dtype)))
+    law = sc.controller
+    ok = _gamma_ok(law.Gamma)
+    G = jnp.where(ok, jnp.asarray(law.Gamma), jnp.eye(sc.plant.n_params,
+                                                       dtype=jnp.dtype(sc.dtype)))
     Ginv = jnp.where(ok, jnp.linalg.inv(G), jnp.nan)
-    mats = (jnp.asarray(g.K), jnp.asarray(g.Lambda), Ginv, Ginv @ jnp.asarray(g.L))
+    mats = (jnp.asarray(law.K), jnp.asarray(law.Lambda), Ginv, Ginv @ jnp.asarray(law.L))
     dtype = jnp.dtype(sc.dtype)
     xs = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), rollout.states())
     t = jnp.asarray(rollout.t, dtype)
-    point = _point_arm if P.n_links else _point
-    d = jax.vmap(lambda xv, ti: point(P, mats, xv, ti))(xs, t)
+    d = jax.vmap(lambda xv, ti: _point(P, mats, xv, ti))(xs, t)
     valid = jnp.isfinite(t)
     for v in d.values():
         valid = valid & jnp.all(jnp.isfinite(v.reshape(v.shape[0], -1)), -1)
@@ -707,11 +628,9 @@ def _analyze(rollout, scenario, late_start, t_restart, rtol) -> Analysis:
 
 
 def _overdetermined(sc):
-    """More image errors than joints: a planar arm with a pattern, or of three links."""
-    if not is_arm(sc.plant):
-        return False
+    """More image errors than joints (a pattern, or three links): ``J`` is not square."""
     m = 1 if sc.pattern is None else sc.pattern.m
-    return 2 * m != arm.arm_n(sc.plant)
+    return 2 * m != sc.plant.n
 
 
 _analyze_jit = jax.jit(_analyze)

@@ -158,14 +158,16 @@ def sweep_points():
 
 
 def with_gains(batch, g):
-    """The plant batch with the gains of sweep point ``g`` (every run): ``K = k I``,
-    ``Lambda = l I``, ``b0 = w²``, ``b1 = 2 w``."""
+    """The plant batch with the gains of sweep point ``g`` (every run): the law's ``K = k I``
+    and ``Lambda = l I`` (``controller.K``, ``controller.Lambda``), the velocity filter's
+    ``b0 = w²``, ``b1 = 2 w``."""
     n = np.shape(batch.q0)[0]
     full = lambda a: np.broadcast_to(np.asarray(a, np.float64), (n, *np.shape(a))).copy()  # noqa
     w = g["w"]
-    gains = batch.gains.replace(K=full(g["K"] * np.eye(2)), Lambda=full(g["Lambda"] * np.eye(2)),
-                                b0=full(w * w), b1=full(2.0 * w))
-    return batch.replace(gains=gains)
+    law = batch.controller.replace(K=full(g["K"] * np.eye(2)),
+                                   Lambda=full(g["Lambda"] * np.eye(2)))
+    gains = batch.gains.replace(b0=full(w * w), b1=full(2.0 * w))
+    return batch.replace(controller=law, gains=gains)
 
 
 @dataclasses.dataclass
