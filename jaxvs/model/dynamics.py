@@ -17,7 +17,7 @@ import jax.numpy as jnp
 
 from .._pytree import array_field, pytree_dataclass
 from .kinematics import trig
-from .robot import Arm
+from .robot import Arm, stack
 from .robot import hcg as hcg  # noqa: F401 (H, C, g of any arm, public here)
 
 
@@ -78,6 +78,10 @@ class Plant(Arm):
         gravity)."""
         from .two_link import TwoLinkModel  # lazy: it imports this module
         return TwoLinkModel(l1=self.l1, l2=self.l2, g=self.gravity)
+
+    def link_lengths(self):
+        """``(l1, l2)`` stacked, ``(..., 2)`` m."""
+        return stack((self.l1, self.l2))
 
 
 def effective_link2(plant: Plant):

@@ -46,6 +46,15 @@ class ForceMode(str, enum.Enum):
             mag = jnp.where(dist < r, mag, 0.0)
         return mag * ux, mag * uy
 
+    def equilibrium_np(self, shape: "Shape", s, kk):
+        """Host-side: the points ``s`` (runs, k, 2) moved to the impedance filter's static
+        equilibrium under this mode's force from the obstacle ``shape``
+        (:meth:`Shape.equilibrium_np`; ``kk`` the mean impedance stiffness per run); ``OFF``
+        leaves them where they are."""
+        if self is ForceMode.OFF:
+            return s
+        return shape.equilibrium_np(s, self, kk)
+
 
 FORCE_MODES = tuple(m.value for m in ForceMode)
 

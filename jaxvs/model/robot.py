@@ -21,7 +21,9 @@ the ``*_array`` helpers and :class:`jaxvs.Observation`'s methods give the same i
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .._pytree import pairs
 
@@ -49,6 +51,11 @@ class Arm:
 
     def model(self) -> "ArmModel":
         """The arm's :class:`ArmModel` (loop form): known kinematics, dynamics in ``theta``."""
+        raise NotImplementedError
+
+    def link_lengths(self):
+        """The link lengths ``(..., n)`` (m), base to tip (NumPy float64 for NumPy leaves):
+        what host-side geometry (reach, drawn links) needs."""
         raise NotImplementedError
 
     def theta(self):
@@ -170,6 +177,14 @@ def dense(rows, like):
 
 def _vec(parts):
     return jnp.stack(jnp.broadcast_arrays(*parts), -1)
+
+
+def stack(parts):
+    """The components ``parts`` stacked on a new trailing axis: a JAX array if any is one,
+    NumPy float64 otherwise (the form of a kind's host-side values)."""
+    if any(isinstance(p, jax.Array) for p in parts):
+        return _vec(parts)
+    return np.stack(np.broadcast_arrays(*(np.asarray(p, dtype=np.float64) for p in parts)), -1)
 
 
 def hcg(arm: Arm, q, dq):

@@ -1,27 +1,23 @@
 """Where a run's task lies in the arm's workspace (NumPy, batched scenarios or single ones).
 
-:func:`start_clearance` is the obstacle distance ``|d|`` of eq. (1) at ``t = 0``, from the
-forward kinematics ``p(q0) = (l1 sin q1 + l2 sin(q1+q2), -l1 cos q1 - l2 cos(q1+q2))``
-(docs/model.md §1)
-of the true plant: a run starts inside the r-zone when it is below ``obstacle.r``.
+:func:`start_clearance` is the obstacle distance ``|d|`` of eq. (1) at ``t = 0``
+(:meth:`~jaxvs.model.impedance.Shape.distance_np`: signed for a wall, docs/model.md §5), from
+the forward kinematics ``p(q) = sum_i l_i [sin phi_i, -cos phi_i]`` (docs/model.md §1, §14;
+``phi_i = q1 + ... + q_i``; for the paper's arm ``(l1 sin q1 + l2 sin(q1+q2), -l1 cos q1 -
+l2 cos(q1+q2))``) of the true plant: a run starts inside the r-zone when it is below
+``obstacle.r``.
 
-:func:`reach_margin` is how far inside the arm's reach ``l1 + l2`` the end effector must stay
-to do the task: the object path over the run's duration, with every point moved to the static
-equilibrium of the impedance filter (eq. 10–11) under the fictitious force of eq. (1). With
-the object at distance ``a`` from the obstacle surface (``a < r`` for the refractory force,
-any ``a`` for the attractive one), the filter holds the end effector on the same ray from the
-obstacle centre at ``a' = a + (r - a) k / (k + K_k)`` (``k`` the force stiffness, ``K_k`` the
-mean of the impedance stiffness diagonal): ``K_k (a' - a) = k (r - a')``. A negative margin
-means the task asks the end effector to leave the workspace.
-
-The obstacle's kind gives the distance and the equilibrium (its ``distance_np`` and
-``equilibrium_np``): a wall (:class:`~jaxvs.Wall`, docs/model.md §5) has the signed distance
-``n_hat . (p - center)`` and moves the point along ``n_hat``; the path's kind gives the points
-(its ``position_np``): a line path (:class:`~jaxvs.LinePath`, §4) is sampled like the circle,
-over the same phase span.
-
-A planar n-link arm (:class:`~jaxvs.PlanarArm`, docs/model.md §14) has the tip
-``p(q) = sum_i l_i [sin phi_i, -cos phi_i]`` and the reach ``l1 + ... + ln``.
+:func:`reach_margin` is how far inside the arm's reach ``l1 + ... + ln`` the end effector must
+stay to do the task: the object path over the run's duration (the phase span it traverses, at
+most one full turn; :meth:`~jaxvs.model.target.Path.position_np`), with every point moved to
+the static equilibrium of the impedance filter (eq. 10–11) under the fictitious force of
+eq. (1) (:meth:`~jaxvs.model.impedance.ForceMode.equilibrium_np`, the obstacle's
+``equilibrium_np``). With the object at distance ``a`` from the obstacle surface (``a < r``
+for the refractory force, any ``a`` for the attractive one), the filter holds the end effector
+on the same ray from a circle's centre (along the normal of a wall) at ``a' = a + (r - a) k /
+(k + K_k)`` (``k`` the force stiffness, ``K_k`` the mean of the impedance stiffness
+diagonal): ``K_k (a' - a) = k (r - a')``. A negative margin means the task asks the end
+effector to leave the workspace.
 """
 
 from __future__ import annotations
@@ -29,8 +25,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from .planar.params import PlanarArm
-from .kinematics import end_effector_terms, trig
+from .impedance import ForceMode
 
 PATH_SAMPLES = 721  # points on the traversed arc (at most one full circle: 0.5 degree apart)
 
@@ -40,24 +35,16 @@ def _f64(x):
 
 
 def end_effector(plant, q):
-    """``p(q)`` (..., 2) in m, float64 NumPy (:func:`jaxvs.model.kinematics.end_effector_terms`;
-    for a planar arm ``sum_i l_i [sin phi_i, -cos phi_i]``)."""
-    q = _f64(q)
-    if isinstance(plant, PlanarArm):
-        phi, l = np.cumsum(q, -1), _f64(plant.l)
-        return np.stack([np.sum(l * np.sin(phi), -1), -np.sum(l * np.cos(phi), -1)], -1)
-    tr = trig(q[..., 0], q[..., 1], np)
-    return np.stack(end_effector_terms(_f64(plant.l1), _f64(plant.l2), tr), -1)
-
-
-def _unit(v):
-    v = _f64(v)
-    return v / np.hypot(v[..., :1], v[..., 1:])
+    """``p(q)`` (..., 2) in m, float64 NumPy, of any arm (its
+    :meth:`~jaxvs.model.robot.Arm.link_lengths`): ``sum_i l_i [sin phi_i, -cos phi_i]``."""
+    phi, l = np.cumsum(_f64(q), -1), _f64(plant.link_lengths())
+    return np.stack([np.sum(l * np.sin(phi), -1), -np.sum(l * np.cos(phi), -1)], -1)
 
 
 def start_clearance(sc):
-    """``|p(q0) - obstacle.center| - obstacle.radius`` (m), shape of the run axes; for a wall
-    the signed distance ``n_hat . (p(q0) - obstacle.center)``."""
+    """The obstacle distance ``|d|`` (m) of ``p(q0)``, shape of the run axes
+    (:meth:`~jaxvs.model.impedance.Shape.distance_np`: ``|p - center| - radius`` for a
+    circle, the signed distance ``n_hat . (p - center)`` for a wall)."""
     return sc.obstacle.distance_np(end_effector(sc.plant, sc.q0))
 
 
@@ -67,8 +54,8 @@ def started_in_zone(sc):
 
 
 def reach_margin(sc, block=4096):
-    """``l1 + l2 - max_t |p_eq(t)|`` (m) per run (see the module docstring); ``block`` runs
-    are evaluated at a time to bound memory."""
+    """``l1 + ... + ln - max_t |p_eq(t)|`` (m) per run (see the module docstring); ``block``
+    runs are evaluated at a time to bound memory."""
     batched = np.ndim(sc.q0) == 2
     n = np.shape(sc.q0)[0] if batched else 1
     out = np.empty(n)
@@ -89,10 +76,6 @@ def _reach_margin(sc, pick):
     t = span[None] * np.linspace(0.0, 1.0, PATH_SAMPLES)[:, None]        # (k, runs)
     path = path.replace(omega=np.ones_like(omega))
     s = np.swapaxes(path.position_np(t), 0, 1)                          # (runs, k, 2)
-    if sc.force_mode != "off":
-        s = obstacle.equilibrium_np(s, sc.force_mode, kk)
-    if isinstance(sc.plant, PlanarArm):
-        reach = pick(sc.plant.l).sum(-1)
-    else:
-        reach = pick(sc.plant.l1) + pick(sc.plant.l2)
+    s = ForceMode(sc.force_mode).equilibrium_np(obstacle, s, kk)
+    reach = pick(sc.plant.link_lengths()).sum(-1)
     return reach - np.linalg.norm(s, axis=-1).max(-1)

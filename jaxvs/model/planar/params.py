@@ -80,6 +80,10 @@ class PlanarArm(Arm):
         from .model import PlanarModel  # lazy: the model's stages import this module
         return PlanarModel(l=_parts(jnp.asarray(self.l)), g=self.gravity)
 
+    def link_lengths(self):
+        """``l`` (..., n) m (NumPy float64 for NumPy leaves)."""
+        return _stack(_parts(self.l))
+
     def check(self, field: str = "plant") -> "PlanarArm":
         """:func:`validate_arm` (the link arrays' common length n >= 2 and their values)."""
         return validate_arm(self, field)
