@@ -88,8 +88,7 @@ from .sim.status import describe_status as describe_status
 __version__ = "0.1.0"
 
 _LAZY_MODULES = {"analysis": "analysis", "cli": "cli", "plots": "plots", "studies": "studies",
-                 "study_plots": "plots.studies", "theory": "analysis.theory",
-                 "tuning": "tuning"}
+                 "theory": "analysis.theory", "tuning": "tuning"}
 _LAZY_NAMES = {
     "Fixed": "studies.uncertainty",
     "LogNormal": "studies.uncertainty",

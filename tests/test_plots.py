@@ -14,9 +14,10 @@ from jaxvs.sim.closed_loop import State
 N = 41  # samples at 0, 0.05, ..., 2 s
 
 
-def fake_rollout(n_finite, *, t_fail=None, max_tau=250.0, runs=None):
+def fake_rollout(n_finite, *, t_fail=None, max_tau=250.0, runs=None, estimate=True):
     """A Rollout with NumPy leaves: smooth data for the first ``n_finite`` samples, NaN after
-    (as :func:`jaxvs.simulate` leaves a run that failed). ``runs``: a leading run axis."""
+    (as :func:`jaxvs.simulate` leaves a run that failed). ``runs``: a leading run axis;
+    ``estimate=False``: a law without a parameter estimate (no state, theta_hat (T, 0))."""
     t = np.linspace(0.0, 2.0, N)
     alive = np.arange(N) < n_finite
 
@@ -26,16 +27,19 @@ def fake_rollout(n_finite, *, t_fail=None, max_tau=250.0, runs=None):
         return a
 
     s, c = np.sin(t), np.cos(t)
+    theta_hat = (col(*[(1 + 0.1 * k) * (1 + 0.05 * s) for k in range(7)]) if estimate
+                 else np.zeros((N, 0)))
     fields = dict(
         t=t, q=col(0.5 + 0.1 * s, 0.8 + 0.1 * c), dq=col(0.1 * c, -0.1 * s),
-        theta_hat=col(*[(1 + 0.1 * k) * (1 + 0.05 * s) for k in range(7)]),
+        theta_hat=theta_hat, controller=jaxvs.AdaptiveState(theta_hat) if estimate else (),
         xi=col(100 * c, 50 * s), xi_err=col(-100 * np.exp(-t) * c, 30 * np.exp(-t) * s),
         xi_o=col(0 * t, 0 * t), ee=col(0.6 + 0.2 * c, -0.45 + 0.2 * s),
         target=col(0.6 + 0.2 * c, -0.45 + 0.2 * s), tau=col(100 * c, 20 * s),
         clearance=col(0.1 + 0.05 * c)[:, 0], z=col(0.6 + 0.2 * c, -0.45 + 0.2 * s),
         dz=col(-0.2 * s, 0.2 * c), dxi_o=col(0 * t, 0 * t))
-    final = State(q=np.zeros(2), dq=np.zeros(2), theta_hat=np.ones(7), z=np.zeros(2),
-                  dz=np.zeros(2), xi_o=np.zeros(2), dxi_o=np.zeros(2))
+    final = State(q=np.zeros(2), dq=np.zeros(2),
+                  controller=jaxvs.AdaptiveState(np.ones(7)) if estimate else (),
+                  z=np.zeros(2), dz=np.zeros(2), xi_o=np.zeros(2), dxi_o=np.zeros(2))
     metrics = jaxvs.Metrics(ise=1.0, effort=1.0, zone_penalty=0.0, max_err=1.0,
                             min_clearance=0.05, max_tau=max_tau, param_error=0.2,
                             status=0 if t_fail is None else 2,
@@ -63,6 +67,13 @@ def test_run_figures_with_nan_tails(tmp_path, n_finite, t_fail):
     assert any("diverged" in s for s in labels) == (t_fail is not None)
 
 
+def test_run_figures_of_a_law_without_an_estimate(tmp_path):
+    """A law with no parameter estimate (Rollout.theta_hat of shape (T, 0)) gets the path,
+    image-error and torque figures, no parameter figures."""
+    paths = plots.paper_figures(fake_rollout(N, estimate=False), jaxvs.Scenario(), tmp_path)
+    assert [p.name for p in paths] == ["fig2_path.png", "fig3_image_error.png", "torques.png"]
+
+
 def test_path_figure_shows_object_obstacle_and_start():
     ax = plots.plot_path(fake_rollout(N), jaxvs.Scenario())
     handles, labels = ax.get_legend_handles_labels()
@@ -76,8 +87,8 @@ def test_path_figure_shows_object_obstacle_and_start():
 
 
 def test_path_figure_draws_a_wall_as_a_line():
-    """A wall (obstacle.kind = "wall") is a straight line along the wall direction, with its
-    r-zone strip; the object path and the start are in the legend too."""
+    """A wall (a jaxvs.Wall) is a straight line along the wall direction, with its r-zone
+    strip; the object path and the start are in the legend too."""
     sc = jaxvs.wall_scenario()
     ro = fake_rollout(N)
     ax = plots.plot_path(ro, sc)
@@ -108,7 +119,9 @@ def test_study_figures_with_diverged_runs():
     nominal, worst = fake_rollout(N, runs=1), fake_rollout(5, t_fail=0.22, runs=2)
     study_plots.worst_runs_figure(nominal, worst, ["a", "b"], obstacle=(np.array([0.67, -0.6]),
                                                                        0.1))
-    assert study_plots.worst_runs is study_plots.worst_runs_figure
+    # the old alias of worst_runs_figure (it clashed with jaxvs.studies.worst_runs) is gone,
+    # as is jaxvs.study_plots (jaxvs.plots.studies)
+    assert not hasattr(study_plots, "worst_runs") and not hasattr(jaxvs, "study_plots")
     metrics = {"status": np.array([0, 2, 0, 0]), "obstacle_r": np.full(4, 0.1),
                **{k: np.array([1.0, np.nan, np.inf, 2.0]) for k in study_plots.ECDF_METRICS}}
     nominal_m = {k: np.nan for k in study_plots.ECDF_METRICS}  # a diverged nominal run

@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from .._io import savefig
-from ..model.dynamics import theta_from_plant
+from ..model.dynamics import Plant
+from ..model.impedance import Obstacle, Wall
 from . import figure
 
 THETA_LABELS = (r"$m_1 l_{c1}^2$", r"$m_1 l_{c1}$", r"$m_2 l_{c2}^2$", r"$m_2 l_{c2}$", r"$m_2$",
@@ -37,15 +38,11 @@ def theta_labels(size: int):
 
 
 def joint_positions(plant, q):
-    """The base, the joints and the tip, ``(n + 1, 2)`` m, of the arm ``plant`` (the paper's
-    :class:`~jaxvs.Plant` or a :class:`~jaxvs.PlanarArm`) at the joint angles ``q`` (n,) rad
-    (docs/model.md §1: ``q1`` from the downward vertical, absolute angles the running sums)."""
-    from ..model.planar.params import PlanarArm
-
-    if isinstance(plant, PlanarArm):
-        lengths = np.asarray(plant.l, np.float64)
-    else:
-        lengths = np.array([float(plant.l1), float(plant.l2)])
+    """The base, the joints and the tip, ``(n + 1, 2)`` m, of the arm ``plant`` (any
+    :class:`~jaxvs.model.robot.Arm`: its :meth:`~jaxvs.model.robot.Arm.link_lengths`) at the
+    joint angles ``q`` (n,) rad (docs/model.md §1: ``q1`` from the downward vertical,
+    absolute angles the running sums)."""
+    lengths = np.asarray(plant.link_lengths(), np.float64)
     phi = np.cumsum(np.asarray(q, np.float64))
     steps = lengths[:, None] * np.stack([np.sin(phi), -np.cos(phi)], -1)
     return np.concatenate([np.zeros((1, 2)), np.cumsum(steps, 0)])
@@ -111,8 +108,8 @@ def _mark_failure(ax, rollout):
 
 
 def _draw_wall(ax, obstacle, points):
-    """The wall (``obstacle.kind == "wall"``) as a line and its r-zone as a strip, over the
-    stretch of the wall that the finite ``points`` (n, 2) project onto, plus 10 cm each side."""
+    """A :class:`~jaxvs.Wall` as a line and its r-zone as a strip, over the stretch of the
+    wall that the finite ``points`` (n, 2) project onto, plus 10 cm each side."""
     from matplotlib.patches import Polygon
 
     c = np.asarray(obstacle.center, np.float64)
@@ -165,16 +162,30 @@ def _arm_poses(rollout):
     return out
 
 
-def plot_path(rollout, scenario, ax=None, *, links=None):
-    """Fig. 2: end-effector and object paths in the work plane, the obstacle (a circle, or a
-    wall drawn as a line), its r-zone and the start point. The object path is drawn dashed on
-    top of the end-effector line so that it stays visible where the two coincide. ``links``
-    (default: on a planar n-link arm only, docs/model.md §14): also draw the arm's links at
-    the start, at the closest approach to the obstacle and at the end (:func:`draw_arm`)."""
+def _draw_circle(ax, obstacle, points):
+    """A circular :class:`~jaxvs.Obstacle` (a dot when its radius is 0) and its r-zone."""
     from matplotlib.patches import Circle
 
-    from ..model.planar.params import PlanarArm
+    c = np.asarray(obstacle.center, np.float64)
+    rho, r = float(obstacle.radius), float(obstacle.r)
+    ax.add_patch(Circle(c, rho + r, color="C3", alpha=0.12, zorder=1,
+                        label=f"r-zone (r = {r:g} m)"))
+    ax.add_patch(Circle(c, max(rho, 0.004), color="C3", zorder=1,
+                        label="obstacle" + (f" (radius {rho:g} m)" if rho > 0 else " (a point)")))
 
+
+# How each obstacle kind is drawn (an obstacle of another class is left out of the figure).
+OBSTACLE_DRAWINGS = {Obstacle: _draw_circle, Wall: _draw_wall}
+
+
+def plot_path(rollout, scenario, ax=None, *, links=None):
+    """Fig. 2: end-effector and object paths in the work plane, the obstacle
+    (:data:`OBSTACLE_DRAWINGS`: a circle, or a wall drawn as a line), its r-zone and the start
+    point. The object path is drawn dashed on top of the end-effector line so that it stays
+    visible where the two coincide. ``links`` (default: on any arm but the paper's
+    :class:`~jaxvs.Plant`, whose figure is the paper's; docs/model.md §14): also draw the
+    arm's links at the start, at the closest approach to the obstacle and at the end
+    (:func:`draw_arm`)."""
     ax = ax or new_axes(FIGSIZE["path"])
     ee, tg = np.asarray(rollout.ee, np.float64), np.asarray(rollout.target, np.float64)
     ax.plot(ee[:, 0], ee[:, 1], color="C0", lw=2.2, alpha=0.55, label="end effector", zorder=2)
@@ -189,19 +200,12 @@ def plot_path(rollout, scenario, ax=None, *, links=None):
         if _t_fail(rollout) is not None and i1 > i0:
             ax.plot(ee[i1, 0], ee[i1, 1], "X", color="C3", mec="k", ms=7, zorder=4,
                     label="last sample before divergence")
-    wall = getattr(scenario.obstacle, "kind", "circle") == "wall"
-    if wall:
-        _draw_wall(ax, scenario.obstacle, np.concatenate([ee, tg]))
-    else:
-        c = np.asarray(scenario.obstacle.center, np.float64)
-        rho, r = float(scenario.obstacle.radius), float(scenario.obstacle.r)
-        ax.add_patch(Circle(c, rho + r, color="C3", alpha=0.12, zorder=1,
-                            label=f"r-zone (r = {r:g} m)"))
-        ax.add_patch(Circle(c, max(rho, 0.004), color="C3", zorder=1,
-                            label="obstacle" + (f" (radius {rho:g} m)" if rho > 0
-                                                else " (a point)")))
+    draw = OBSTACLE_DRAWINGS.get(type(scenario.obstacle))
+    if draw is not None:
+        draw(ax, scenario.obstacle, np.concatenate([ee, tg]))
+    wall = draw is _draw_wall  # a long straight line: keep the plot from flattening
     if links is None:
-        links = isinstance(scenario.plant, PlanarArm)
+        links = not isinstance(scenario.plant, Plant)
     if links:
         for k, (i, label) in enumerate(_arm_poses(rollout)):
             draw_arm(ax, scenario.plant, np.asarray(rollout.q)[i], label=label,
@@ -258,10 +262,11 @@ def plot_image_error(rollout, ax=None, *, transient=2.0):
 
 
 def plot_parameters(rollout, scenario, indices, ax=None):
-    """Fig. 4–5: parameter estimates against time, true values dashed."""
+    """Fig. 4–5: the law's parameter estimates (``rollout.theta_hat``) against time, the true
+    values (``scenario.plant.theta()``) dashed."""
     ax = ax or new_axes(FIGSIZE["time"])
     t, th = np.asarray(rollout.t), np.asarray(rollout.theta_hat)
-    true = np.asarray(theta_from_plant(scenario.plant))
+    true = np.asarray(scenario.plant.theta(), np.float64)
     labels = theta_labels(th.shape[-1])
     for k, i in enumerate(indices):
         _series(ax, t, th[:, i], color=f"C{k}", label=labels[i])
@@ -304,7 +309,8 @@ def plot_torques(rollout, ax=None):
 def paper_figures(rollout, scenario, out_dir) -> list[Path]:
     """Write Fig. 2–5 and the torques as PNG files into ``out_dir``; returns their paths.
     On a planar n-link arm (docs/model.md §14) Fig. 2 draws the links (:func:`plot_path`),
-    Fig. 4 holds the parameters of links 1 to n - 1 and Fig. 5 those of link n."""
+    Fig. 4 holds the parameters of links 1 to n - 1 and Fig. 5 those of link n. A law
+    without a parameter estimate (``rollout.theta_hat`` of shape (T, 0)) has no Fig. 4–5."""
     out_dir = Path(out_dir)
     transient = float(np.asarray(getattr(scenario, "transient", 2.0)))
     p = int(np.shape(rollout.theta_hat)[-1])
@@ -317,6 +323,8 @@ def paper_figures(rollout, scenario, out_dir) -> list[Path]:
         "fig5_parameters.png": lambda ax: plot_parameters(rollout, scenario, second, ax),
         "torques.png": lambda ax: plot_torques(rollout, ax),
     }
+    if p == 0:
+        del figs["fig4_parameters.png"], figs["fig5_parameters.png"]
     paths = []
     for name, draw in figs.items():
         ax = new_axes(FIGSIZE["path"] if name.startswith("fig2") else FIGSIZE["time"])

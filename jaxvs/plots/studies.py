@@ -119,8 +119,6 @@ def worst_runs_figure(nominal, worst, labels, obstacle=None):
     return fig
 
 
-worst_runs = worst_runs_figure  # old name, kept for now (it clashes with studies.worst_runs)
-
 
 def grid_heatmap(table, x, y, value="mean_ise", *, best=None, log=True):
     """Heatmap of ``table[value]`` over a 2-D product grid with axes ``x`` and ``y`` (column
