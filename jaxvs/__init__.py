@@ -33,6 +33,7 @@ from . import sim as sim
 from ._pytree import array_field as array_field
 from ._pytree import static_field as static_field
 from ._speed import compiler_options as compiler_options
+from ._version import __version__ as __version__
 from .control import AdaptiveLaw as AdaptiveLaw
 from .control import AdaptiveState as AdaptiveState
 from .control import Controller as Controller
@@ -85,7 +86,6 @@ from .sim.scenario import wall_scenario as wall_scenario
 from .sim.status import Status as Status
 from .sim.status import describe_status as describe_status
 
-__version__ = "0.1.0"
 
 _LAZY_MODULES = {"analysis": "analysis", "cli": "cli", "plots": "plots", "studies": "studies",
                  "theory": "analysis.theory", "tuning": "tuning"}

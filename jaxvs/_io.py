@@ -309,7 +309,7 @@ def run_info():
     import matplotlib
     import optax
 
-    from . import __version__
+    from ._version import __version__
 
     return {
         "jaxvs": __version__, "jax": jax.__version__, "jaxlib": _version("jaxlib"),

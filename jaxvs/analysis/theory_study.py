@@ -224,7 +224,7 @@ class TheorySweep:
 
     def summary(self, report=None) -> dict:
         """``summary.json``'s content (without ``run_info``)."""
-        from .. import __version__
+        from .._version import __version__
         from ..sim.scenario import scenario_to_dict
         from . import theory
 
