@@ -428,11 +428,11 @@ def gradient_cost(quick, reps):
     w = jnp.array([1e-4, 1e-3, 1e3], jnp.float32)  # w_e (1/px² s), w_u, w_z (1/m² s)
 
     def objective(log_gains, checkpoint_every):
-        gains = sc0.gains.replace(Lambda=jnp.diag(jnp.exp(log_gains[:2])),
-                                  K=jnp.diag(jnp.exp(log_gains[2:])))
+        law = sc0.controller.replace(Lambda=jnp.diag(jnp.exp(log_gains[:2])),
+                                     K=jnp.diag(jnp.exp(log_gains[2:])))
 
         def one(pl):
-            s = sc0.replace(gains=gains, plant=sc0.plant.replace(payload=pl))
+            s = sc0.replace(controller=law, plant=sc0.plant.replace(payload=pl))
             m = jaxvs.simulate(s, save_every=0, checkpoint_every=checkpoint_every).metrics
             return w[0] * m.ise + w[1] * m.effort + w[2] * m.zone_penalty
 
@@ -526,7 +526,7 @@ def realistic_rows(quick, reps, host_devices):
     gk = keys[:gb]
 
     def ise(logk):
-        s = sg.replace(gains=sg.gains.replace(K=jnp.diag(jnp.exp(logk))))
+        s = sg.replace(controller=sg.controller.replace(K=jnp.diag(jnp.exp(logk))))
         return jnp.mean(jax.vmap(lambda k: jaxvs.simulate(s, save_every=0, key=k).metrics.ise)(
             gk))
 

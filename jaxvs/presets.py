@@ -10,7 +10,11 @@ Also: a task of the continuous loop on the realistic preset's hardware
 
 from __future__ import annotations
 
+from .errors import ScenarioError
+from .model.features import square_pattern
+from .sim import scenario as _scenario
 from .sim.digital import CONTROL_UPDATES  # noqa: F401 (re-exported: the update forms)
+from .sim.scenario import paper_scenario, realistic_scenario, validate
 
 # --scenario NAME -> the jaxvs function that builds it (keyword arguments replace fields).
 SCENARIOS = {
@@ -21,6 +25,8 @@ SCENARIOS = {
     "pattern": "pattern_scenario",      # §10: four feature points, least-squares law
     "three_link": "three_link_scenario",  # §14: a planar three-link arm, two feature points
 }
+
+PRESETS_HERE = ("pattern_scenario",)  # built in this module (the others: jaxvs.sim.scenario)
 
 # The presets whose plant is a planar n-link arm (docs/model.md §14): their joint-sized leaves
 # (q0, K, Gamma, L, theta_hat0, the plant's link arrays) follow n, so names and sizes are
@@ -33,19 +39,17 @@ def pattern_scenario(**changes):
     """The paper scenario observing four feature points in a 4 cm square around the object
     (:func:`jaxvs.square_pattern`) with the least-squares law of docs/model.md §10; ``changes``
     replace fields of the paper scenario first (e.g. ``duration``, ``force_mode``). Validated."""
-    import jaxvs
-
-    sc = jaxvs.paper_scenario(**changes)
-    return jaxvs.validate(sc.replace(pattern=jaxvs.square_pattern(sc)))
+    sc = paper_scenario(**changes)
+    return validate(sc.replace(pattern=square_pattern(sc)))
 
 
 def preset(name: str):
-    """The function of :mod:`jaxvs` that builds the preset ``name`` of :data:`SCENARIOS`."""
-    import jaxvs
-
+    """The function of :mod:`jaxvs` that builds the preset ``name`` of :data:`SCENARIOS`
+    (:mod:`jaxvs.sim.scenario`'s, or :func:`pattern_scenario` here)."""
     if name not in SCENARIOS:
-        raise jaxvs.ScenarioError(f"unknown scenario {name!r}; presets: {', '.join(SCENARIOS)}")
-    return getattr(jaxvs, SCENARIOS[name])
+        raise ScenarioError(f"unknown scenario {name!r}; presets: {', '.join(SCENARIOS)}")
+    fn = SCENARIOS[name]
+    return globals()[fn] if fn in PRESETS_HERE else getattr(_scenario, fn)
 
 
 def make_scenario(name: str, **changes):
@@ -61,30 +65,26 @@ def with_hardware(sc):
     ``with_hardware(paper_scenario(**kw))`` is ``realistic_scenario(**kw)``. Validated. A
     planar arm's scenario (docs/model.md §14) is refused (:class:`~jaxvs.ScenarioError`): the
     preset's torque limits and friction are the paper's two joints', with no n-link form."""
-    import jaxvs
-
     check_paper_arm(sc, "the realistic hardware")
-    r = jaxvs.realistic_scenario(duration=sc.duration, dt=sc.dt, dtype=sc.dtype)
-    return jaxvs.validate(sc.replace(
+    r = realistic_scenario(duration=sc.duration, dt=sc.dt, dtype=sc.dtype)
+    return validate(sc.replace(
         control_period=r.control_period, hardware=True, sensor=r.sensor, actuator=r.actuator,
         plant=sc.plant.replace(friction_viscous=r.plant.friction_viscous,
                                friction_coulomb=r.plant.friction_coulomb)))
 
 
 def check_paper_arm(sc, what):
-    """Raise :class:`~jaxvs.ScenarioError` when ``sc``'s plant is a planar n-link arm:
-    ``what`` (e.g. the realistic hardware, docs/model.md §11) is defined for the paper's
-    two-joint arm only."""
-    import jaxvs
-    from .model.planar.params import arm_n
-    from .sim.scenario import is_arm
-
-    if is_arm(sc.plant):
-        raise jaxvs.ScenarioError(
+    """Raise :class:`~jaxvs.ScenarioError` unless ``sc``'s plant is of the realistic preset's
+    kind, the paper's arm: ``what`` (e.g. the realistic hardware, docs/model.md §11: its
+    torque limits and friction) is defined for that arm only (not, e.g., for a planar n-link
+    arm, docs/model.md §14)."""
+    own = type(realistic_scenario().plant)
+    if type(sc.plant) is not own:
+        raise ScenarioError(
             f"{what} (docs/model.md §11: torque limits (250, 100) N m and joint friction of the "
             f"paper's two joints) is defined for the paper's arm only; this scenario's plant is "
-            f"a planar {arm_n(sc.plant)}-link arm (docs/model.md §14), which has no such "
-            f"preset: set its sensor, actuator and friction fields instead")
+            f"a planar {sc.plant.n}-link arm (docs/model.md §14), which has no such preset: set "
+            f"its sensor, actuator and friction fields instead")
     return sc
 
 
@@ -93,18 +93,16 @@ def control_update(sc, form, what="control_update", name=None):
     a :class:`~jaxvs.ScenarioError` naming ``what`` when ``form`` is not one of
     :data:`CONTROL_UPDATES` or ``sc`` has no digital controller (``control_period = 0``: the
     form would change nothing)."""
-    import jaxvs
-
     if form not in CONTROL_UPDATES:
-        raise jaxvs.ScenarioError(f"{what}: the update form must be one of "
-                                  f"{', '.join(CONTROL_UPDATES)}, got {form!r}")
+        raise ScenarioError(f"{what}: the update form must be one of "
+                            f"{', '.join(CONTROL_UPDATES)}, got {form!r}")
     if not sc.control_period:
         which = f"the {name} scenario" if name else "the scenario"
-        raise jaxvs.ScenarioError(
+        raise ScenarioError(
             f"{what}: {which} runs the continuous loop (control_period = 0), where the "
             f"update form of a digital controller's states changes nothing; give a scenario "
             f"with a digital controller (e.g. --scenario realistic, docs/model.md §11)")
-    return jaxvs.validate(sc.replace(control_update=form))
+    return validate(sc.replace(control_update=form))
 
 
 def hardware_scenario(task=None, **changes):
@@ -113,8 +111,6 @@ def hardware_scenario(task=None, **changes):
     (fields, also static ones such as ``control_period``) applied last:
     :func:`jaxvs.realistic_scenario` for the paper's task, :func:`with_hardware` otherwise.
     Validated."""
-    import jaxvs
-
-    if task is None or task is jaxvs.paper_scenario:
-        return jaxvs.realistic_scenario(**changes)
-    return jaxvs.validate(with_hardware(task(**changes)).replace(**changes))
+    if task is None or task is paper_scenario:
+        return realistic_scenario(**changes)
+    return validate(with_hardware(task(**changes)).replace(**changes))

@@ -19,9 +19,11 @@ Runs last 30 s by default (--duration): the object enters the obstacle's r-zone 
 5.1 rad of its circle, i.e. after 20 s at 0.25 rad/s, so shorter runs would leave the
 slowest speed without an obstacle pass.
 
-One study (jaxvs.studies.compare) per static structure, each resumable in its own
-subfolder of --out: ideal-adaptive-family (the four parameter presets in one compiled
-program), ideal-ibvs, realistic-adaptive-family, realistic-ibvs (and realistic-FORM-...).
+The five controllers are instances of the controller interface (jaxvs.Controller: the paper's
+jaxvs.AdaptiveLaw with three parameter presets, and jaxvs.IBVS). One study
+(jaxvs.studies.compare) per static structure of the laws, each resumable in its own subfolder
+of --out: ideal-adaptive-family (the four AdaptiveLaw instances in one compiled program),
+ideal-ibvs, realistic-adaptive-family, realistic-ibvs (and realistic-FORM-...).
 Failed runs are re-run at dt/F (--check-step, pixel noise keyed as in the study) and classed
 (jaxvs.studies.failures). With --distributed every process runs every study and step check;
 process 0 alone writes.
@@ -75,9 +77,10 @@ def build_parser():
     p.add_argument("--set", action="append", default=[], metavar="[SETTING:]FIELD=VALUE",
                    dest="overrides",
                    help="replace a field of the base scenario of both settings (or of SETTING "
-                        "only), e.g. realistic:sensor.latency=0, gains.K=200,0,0,200 or "
-                        "gains.L=diag:0.5 (one value, broadcast, or one per component; diag: "
-                        "sets a square matrix's diagonal); repeatable; to check an "
+                        "only), e.g. realistic:sensor.latency=0, controller.K=200,0,0,200 or "
+                        "controller.L=diag:0.5 (the paper's law's gains; also by their older "
+                        "names gains.K, gains.L) (one value, broadcast, or one per component; "
+                        "diag: sets a square matrix's diagonal); repeatable; to check an "
                         "explanation by switching its cause off")
     return p
 

@@ -19,8 +19,8 @@ def _base():
 
 
 def test_axis_names():
-    assert parse_axis_name("K") == ("gains.K", None)
-    assert parse_axis_name("Lambda[1]") == ("gains.Lambda", 1)
+    assert parse_axis_name("K") == ("controller.K", None)  # the law's gains (jaxvs.sim.fields)
+    assert parse_axis_name("Lambda[1]") == ("controller.Lambda", 1)
     assert parse_axis_name("b0") == ("gains.b0", None)
     assert parse_axis_name("sensor.frame_rate") == ("sensor.frame_rate", None)
     assert parse_axis_name("actuator.tau_max[0]") == ("actuator.tau_max", 0)
@@ -45,7 +45,7 @@ def test_grid_axes_on_sensor_fields_build_the_intended_scenarios():
     np.testing.assert_array_equal(b.sensor.frame_rate, [100.0, 100.0, 50.0, 50.0])
     np.testing.assert_array_equal(b.sensor.latency, [0.0, 0.02, 0.0, 0.02])
     np.testing.assert_array_equal(b.actuator.tau_max, [[200.0, 100.0]] * 4)
-    np.testing.assert_array_equal(b.gains.K, [80.0 * np.eye(2)] * 4)
+    np.testing.assert_array_equal(b.controller.K, [80.0 * np.eye(2)] * 4)
     # Fields not on an axis keep the base's values.
     np.testing.assert_array_equal(b.sensor.pixel_noise, [0.5] * 4)
     np.testing.assert_array_equal(b.plant.friction_viscous, [[0.5, 0.2]] * 4)
@@ -161,14 +161,24 @@ def test_camera_base_is_the_realistic_preset_and_takes_gains_from_a_file(tmp_pat
     assert ideal.control_period == 1e-3 and not ideal.hardware
     assert ideal.control_update == "euler" and float(ideal.sensor.pixel_noise) == 0.0
     wall = camera.base_scenario("realistic", task=jaxvs.wall_scenario, duration=0.2)
-    assert wall.obstacle.kind == "wall" and wall.hardware and wall.control_period == 1e-3
+    assert isinstance(wall.obstacle, jaxvs.Wall) and wall.hardware and wall.control_period == 1e-3
     f = tmp_path / "gains.json"
     f.write_text(json.dumps({"tuned": {"K": [50.0, 60.0], "b0": 2500.0}}))
-    g = camera.base_scenario("realistic", duration=0.2, gains_file=f).gains
-    np.testing.assert_array_equal(g.K, np.diag([50.0, 60.0]))
-    assert float(g.b0) == 2500.0 and float(g.b1) == float(jaxvs.Gains().b1)
+    sc = camera.base_scenario("realistic", duration=0.2, gains_file=f)
+    np.testing.assert_array_equal(sc.controller.K, np.diag([50.0, 60.0]))
+    assert float(sc.gains.b0) == 2500.0 and float(sc.gains.b1) == float(jaxvs.Gains().b1)
+    np.testing.assert_array_equal(sc.controller.Lambda, jaxvs.AdaptiveLaw().Lambda)
+    # dotted names and full matrices too (the law's leaves, jaxvs.sim.fields)
+    f.write_text(json.dumps({"controller.Lambda": [[10.0, 0.0], [0.0, 12.0]], "Kk": [20.0, 25.0]}))
+    sc = camera.base_scenario("realistic", duration=0.2, gains_file=f)
+    np.testing.assert_array_equal(sc.controller.Lambda, np.diag([10.0, 12.0]))
+    np.testing.assert_array_equal(sc.gains.Kk, [20.0, 25.0])
     f.write_text(json.dumps({"Kp": 1.0}))
     with pytest.raises(studies.StudyError, match="--gains: unknown gain 'Kp'"):
+        camera.base_scenario("realistic", duration=0.2, gains_file=f)
+    f.write_text(json.dumps({"K": [1.0, 2.0, 3.0]}))
+    with pytest.raises(studies.StudyError, match=r"--gains: K has shape \(3,\); give \(2, 2\) "
+                                                 r"or its diagonal"):
         camera.base_scenario("realistic", duration=0.2, gains_file=f)
 
 

@@ -79,10 +79,11 @@ def test_every_controller_speed_and_setting_gets_the_same_plants(tiny):
     c, _, _ = st.decode(np.arange(st.n_runs))
     theta = np.asarray(jaxvs.theta_from_plant(b.plant))
     kd = c == st.controllers.index("known_dynamics")
-    np.testing.assert_allclose(b.theta_hat0[kd], theta[kd], rtol=1e-6)
-    np.testing.assert_array_equal(b.theta_hat0[~kd], np.broadcast_to(st.base.theta_hat0,
-                                                                      b.theta_hat0[~kd].shape))
-    assert np.all(b.gains.Gamma[c == st.controllers.index("fixed_model")] == 0)
+    th0 = np.asarray(b.controller.theta_hat0)
+    np.testing.assert_allclose(th0[kd], theta[kd], rtol=1e-6)
+    np.testing.assert_array_equal(th0[~kd], np.broadcast_to(st.base.controller.theta_hat0,
+                                                            th0[~kd].shape))
+    assert np.all(np.asarray(b.controller.Gamma)[c == st.controllers.index("fixed_model")] == 0)
 
 
 @pytest.mark.slow
@@ -157,14 +158,38 @@ def test_out_must_be_a_folder(tmp_path, monkeypatch):
     assert run_script("compare_controllers", [*TINY, "--out", f]) == 2
 
 
+def test_the_five_controllers_are_instances_of_the_interface_grouped_by_structure():
+    """The comparison runs the shipped laws as jaxvs.Controller instances: the paper's law and
+    its three parameter presets are one family (AdaptiveLaw, one tree structure, one compiled
+    program, stacked leaf by leaf), IBVS another; a subset keeps the family names."""
+    sc = jaxvs.paper_scenario(duration=1.0)
+    assert compare.families(sc) == {"adaptive-family": ("adaptive", "known_dynamics",
+                                                        "fixed_model", "no_sigma_mod"),
+                                    "ibvs": ("ibvs",)}
+    assert compare.families(sc, ("ibvs", "fixed_model")) == {"adaptive-family": ("fixed_model",),
+                                                            "ibvs": ("ibvs",)}
+    plan = _plan(settings=("ideal",))
+    fam, ibvs = plan["ideal-adaptive-family"], plan["ideal-ibvs"]
+    law = fam.build(np.arange(fam.n_runs)).controller
+    assert type(law) is jaxvs.AdaptiveLaw and np.shape(law.K) == (fam.n_runs, 2, 2)
+    assert type(ibvs.build(np.arange(ibvs.n_runs)).controller) is jaxvs.IBVS
+    for name in compare.CONTROLLERS:
+        assert isinstance(compare.law_scenario(name, sc).controller, jaxvs.Controller)
+
+
 def test_overrides_and_the_update_forms_build_the_intended_studies():
     """--set parses into fields of the settings it names; --control-updates makes a setting
     per form of the realistic setting (realistic for rk4, realistic-FORM), each with its
     form and otherwise the same base, on the same plants."""
     o = compare.parse_override("realistic:sensor.latency=0")
     assert o[:2] == (("realistic",), "sensor.latency") and float(o[2]) == 0.0
-    o = compare.parse_override("gains.L=diag:0.5")
+    o = compare.parse_override("gains.L=diag:0.5")  # the older name of the law's gain
+    assert o[1] == "controller.L"
     np.testing.assert_array_equal(o[2], 0.5 * np.eye(7))
+    base, done = compare.base_scenario("ideal", [compare.parse_override("controller.K=diag:200")],
+                                       duration=1.0)
+    np.testing.assert_array_equal(base.controller.K, 200.0 * np.eye(2))
+    assert done == ("controller.K=diag:200",)
     assert compare.parse_speeds("2,0.5") == (0.5, 2.0)
     with pytest.raises(studies.StudyError, match="set by --control-updates"):
         compare.parse_override("control_update=euler")

@@ -85,7 +85,7 @@ def _paper(args) -> int:
 
     import numpy as np
 
-    from .. import __version__
+    from .._version import __version__
     from .._io import run_info, write_json, write_npz
     from ..plots.paper import paper_figures
     from .._speed import compiler_options
@@ -124,10 +124,14 @@ def _paper(args) -> int:
     clearance = metrics["min_clearance"]
     metrics["zone_intrusion"] = None if clearance is None else max(0.0, r - clearance)
 
+    # The law's final parameter estimate (None for a law without one).
+    estimate = sc.controller.estimate(ro.final.controller)
+    estimate = None if estimate is None else np.asarray(estimate, np.float64)
+
     # Data first: a plotting problem must not lose the results.
     write_npz(out / "trajectory.npz", **{k: getattr(ro, k) for k in TRAJECTORY_FIELDS})
     write_json(out / "metrics.json", {
-        "metrics": metrics, "theta_hat_final": np.asarray(ro.final.theta_hat).tolist(),
+        "metrics": metrics, "theta_hat_final": None if estimate is None else estimate.tolist(),
         "config": scenario_to_dict(sc), "save_every": args.save_every, "seed": None,
         "version": __version__,
         "run_info": {**run_info(), "compile_s": t1 - t0, "run_s": t2 - t1}})

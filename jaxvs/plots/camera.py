@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..studies.camera import sweeps_of
 from . import figure
 
 _NAN = float("nan")
@@ -24,6 +23,15 @@ def _log_if_positive(ax, *values):
     v = np.concatenate([np.ravel(a) for a in values])
     if np.any(np.isfinite(v) & (v > 0)):
         ax.set_yscale("log")
+
+
+def sweeps_of(rows, latency_rate):
+    """Row indices of the frame-rate sweep (latency 0, by frame rate) and of the latency
+    sweep (at ``latency_rate`` Hz, by latency)."""
+    fr = sorted((r["frame_rate_hz"], i) for i, r in enumerate(rows) if r["latency_ms"] == 0)
+    lat = sorted((r["latency_ms"], i) for i, r in enumerate(rows)
+                 if abs(r["frame_rate_hz"] - latency_rate) < 1e-9)
+    return [i for _, i in fr], [i for _, i in lat]
 
 
 def camera_figure(rows, latency_rate, title):

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import StudyError
+from ..sim import fields as _fields
 from .grid import GainGrid, grid_points
 
 AXES = ("sensor.frame_rate", "sensor.latency")
@@ -99,10 +100,10 @@ def frame_buffer(frame_rates, latencies, hardware="realistic"):
     (:func:`frames_in_flight` of ``frame_rates`` Hz, ``latencies`` s) and for the hardware's
     own camera timing (``realistic``: 50 Hz, 20 ms), which the base scenario is validated
     with before the points replace it."""
-    import jaxvs
+    from ..sim.scenario import paper_scenario, realistic_scenario
 
-    own = (jaxvs.realistic_scenario().sensor if hardware == "realistic"
-           else jaxvs.paper_scenario().sensor)
+    own = (realistic_scenario().sensor if hardware == "realistic"
+           else paper_scenario().sensor)
     return max(frames_in_flight(frame_rates, latencies),
                frames_in_flight(own.frame_rate, own.latency))
 
@@ -117,21 +118,21 @@ def base_scenario(hardware="realistic", *, task=None, control_period=1e-3, frame
     (``"ideal"``: only the camera timing changes); ``pixel_noise`` (px, None: the hardware's),
     ``gains_file`` (a JSON file of gains, :func:`load_gains`; None: the task's gains),
     ``control_update`` (None: ``"rk4"``). Validated."""
-    import jaxvs
     from ..presets import control_update as set_update, hardware_scenario
+    from ..sim.scenario import paper_scenario, validate
 
     if hardware not in HARDWARE:
         raise StudyError(f"hardware must be one of {HARDWARE}, got {hardware!r}")
-    task = task or jaxvs.paper_scenario
+    task = task or paper_scenario
     common = dict(changes, control_period=control_period, frame_buffer=frame_buffer)
     base = hardware_scenario(task, **common) if hardware == "realistic" else task(**common)
     if pixel_noise is not None:
         base = base.replace(sensor=base.sensor.replace(pixel_noise=float(pixel_noise)))
     if gains_file is not None:
-        base = base.replace(gains=load_gains(gains_file, base.gains))
+        base = load_gains(gains_file, base)
     if control_update is not None:
         base = set_update(base, control_update, "--control-updates")
-    return jaxvs.validate(base)
+    return validate(base)
 
 
 def sample_model(kind="plant", spread=1.0):
@@ -173,12 +174,26 @@ def run_camera_study(base, frame_rates, latencies, model, runs, *, seed=0, chunk
     return grid, res, nominal.metrics
 
 
-def load_gains(path, base_gains, what="--gains"):
-    """Gains from a JSON file ``{name: value or diagonal}`` (or ``{"tuned": {...}}``, as
-    ``tuned_gains.json`` of the tuners writes), the others those of ``base_gains``; a
-    :class:`~jaxvs.StudyError` names ``what`` and the problem."""
-    from .axes import GAIN_SHAPES, set_diagonal
+# The gains by their short names (the law's and the filters', jaxvs.sim.fields.ALIASES): what
+# a gains file and the study's summary name.
+GAIN_NAMES = ("Lambda", "K", "Gamma", "L", "Mm", "Bb", "Kk", "b0", "b1")
 
+
+def gain_values(sc) -> dict:
+    """``{short name: value}`` of the gains of :data:`GAIN_NAMES` that ``sc`` has (the law's
+    ``controller.*``, the filters' ``gains.*``), as lists."""
+    shapes = _fields.shapes(sc)
+    return {k: np.asarray(_fields.get(sc, k)).tolist() for k in GAIN_NAMES
+            if _fields.canonical(k) in shapes}
+
+
+def load_gains(path, base, what="--gains"):
+    """The scenario ``base`` with gains from a JSON file ``{name: value or diagonal}`` (or
+    ``{"tuned": {...}}``, as ``tuned_gains.json`` of the tuners writes): a name is a short
+    gain name (:data:`GAIN_NAMES`) or the dotted name of a leaf of the law or the filters
+    (``controller.K``, ``gains.b0``; :mod:`jaxvs.sim.fields`), a square matrix may be given
+    by its diagonal; the other leaves are ``base``'s. A :class:`~jaxvs.StudyError` names
+    ``what`` and the problem."""
     try:
         data = json.loads(Path(path).read_text())
     except (OSError, ValueError) as exc:
@@ -187,21 +202,23 @@ def load_gains(path, base_gains, what="--gains"):
         data = data["tuned"]
     if not isinstance(data, dict) or not data:
         raise StudyError(f"{what}: {path} must hold a JSON object {{gain: value}}")
-    g = base_gains
+    shapes = _fields.shapes(base)
+    sc = base
     for name, v in data.items():
-        if name not in GAIN_SHAPES:
+        field = _fields.canonical(name)
+        if field not in shapes or not field.startswith(("controller.", "gains.")):
             raise StudyError(f"{what}: unknown gain {name!r} in {path}; gains are "
-                             f"{', '.join(GAIN_SHAPES)}")
-        a = np.asarray(v, np.float64)
-        if a.shape == GAIN_SHAPES[name]:
-            g = g.replace(**{name: a})
+                             f"{', '.join(gain_values(base))} (or a dotted name of a leaf of "
+                             f"the law or the filters, e.g. controller.K)")
+        a, shape = np.asarray(v, np.float64), shapes[field]
+        if a.shape == shape:
+            sc = _fields.set_leaf(sc, field, a)
+        elif len(shape) == 2 and shape[0] == shape[1] and a.shape == shape[:1]:
+            sc = _fields.set_leaf(sc, field, np.diag(a))
         else:
-            try:
-                g = set_diagonal(g, name, a)
-            except ValueError:
-                raise StudyError(f"{what}: {name} has shape {a.shape}; give "
-                                 f"{GAIN_SHAPES[name]} or its diagonal") from None
-    return g
+            raise StudyError(f"{what}: {name} has shape {a.shape}; give {shape}"
+                             + (" or its diagonal" if len(shape) == 2 else ""))
+    return sc
 
 
 def _num(x):
@@ -270,15 +287,6 @@ def rows_csv(rows, lead=None) -> dict:
     return cols
 
 
-def sweeps_of(rows, latency_rate):
-    """Row indices of the frame-rate sweep (latency 0, by frame rate) and of the latency
-    sweep (at ``latency_rate`` Hz, by latency)."""
-    fr = sorted((r["frame_rate_hz"], i) for i, r in enumerate(rows) if r["latency_ms"] == 0)
-    lat = sorted((r["latency_ms"], i) for i, r in enumerate(rows)
-                 if abs(r["frame_rate_hz"] - latency_rate) < 1e-9)
-    return [i for _, i in fr], [i for _, i in lat]
-
-
 def write_summary(out, rows, *, base, result, failures, hardware, control_period,
                   frame_buffer, gains_file, model, spread, runs, seed, grid_kind, latency_rate,
                   frame_rates, latencies_ms, zone_margin, check_step, files,
@@ -295,8 +303,7 @@ def write_summary(out, rows, *, base, result, failures, hardware, control_period
         "control_period_s": control_period, "frame_buffer": frame_buffer,
         "control_update": base.control_update,
         "pixel_noise_px": float(base.sensor.pixel_noise),
-        "gains": {k: np.asarray(getattr(base.gains, k)).tolist()
-                  for k in ("Lambda", "K", "Mm", "Bb", "Kk", "b0", "b1")},
+        "gains": {k: v for k, v in gain_values(base).items() if k not in ("Gamma", "L")},
         "gains_file": None if gains_file is None else str(gains_file),
         "sample": {"model": model, "spread": spread, "description": model_text(model),
                    "runs_per_point": runs, "seed": seed, "common_random_numbers": True},

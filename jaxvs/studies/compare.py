@@ -3,9 +3,12 @@ against the controllers of docs/model.md §12 (:mod:`jaxvs.model.baselines`) at 
 speeds, in the paper's ideal loop and on realistic hardware (§11), over one Monte Carlo sample
 of plants (common random numbers).
 
-A :class:`Comparison` is one study: the controllers of one static structure (the four
-parameter presets of the adaptive law share one compiled program; IBVS is another) × speeds
-× plants in one setting. The realistic setting's digital controller may run under several
+The five controllers are instances of the controller interface (:class:`jaxvs.Controller`):
+``baselines.CONTROLLER_PRESETS[name](sc)`` replaces the scenario's law by one. A
+:class:`Comparison` is one study: the controllers of one static structure (a family,
+:func:`families`: laws of one class and tree structure, whose gains are array leaves, run in
+one compiled program: the four parameter presets of the paper's law; IBVS is another) ×
+speeds × plants in one setting. The realistic setting's digital controller may run under several
 update forms (``Scenario.control_update``, static, §11): each form is a setting of its own
 (``realistic`` for ``rk4``, ``realistic-FORM`` otherwise), on the same plants.
 
@@ -29,9 +32,6 @@ if typing.TYPE_CHECKING:
 from ..errors import StudyError
 
 CONTROLLERS = ("adaptive", "known_dynamics", "fixed_model", "no_sigma_mod", "ibvs")
-# The static structures: the four parameter presets share one compiled program.
-FAMILIES = {"adaptive-family": ("adaptive", "known_dynamics", "fixed_model", "no_sigma_mod"),
-            "ibvs": ("ibvs",)}
 SETTINGS = ("ideal", "realistic")
 DEFAULT_SPEEDS = (0.25, 0.5, 1.05, 2.0, 4.0)
 PLANT_FIELDS = ("plant.m1", "plant.m2", "plant.lc1", "plant.lc2", "plant.I1", "plant.I2",
@@ -80,14 +80,13 @@ class Comparison:
     def build(self, indices):
         import jax
 
-        from ..model import baselines
         from .monte_carlo import plant_model
 
         c, s, j = self.decode(indices)
         batch = plant_model().sample(self.base, jax.random.PRNGKey(self.seed), j)
         speeds = np.asarray(self.speeds, np.float64)[s]
         batch = batch.replace(path=batch.path.replace(omega=speeds))
-        variants = [baselines.CONTROLLER_PRESETS[name](batch) for name in self.controllers]
+        variants = [law_scenario(name, batch) for name in self.controllers]
         if len(variants) == 1:
             return variants[0]
         rows = np.arange(c.size)
@@ -105,6 +104,41 @@ class Comparison:
                 "seed": int(self.seed), "noise_seed": int(self.seed) + 1,
                 "plant_model": plant_model().describe(), "overrides": list(self.overrides),
                 "base": scenario_to_dict(self.base)}
+
+
+def law_scenario(name, sc):
+    """``sc`` with the controller ``name`` of :data:`CONTROLLERS`
+    (:data:`jaxvs.model.baselines.CONTROLLER_PRESETS`): its law an instance of the controller
+    interface."""
+    from ..control.interface import Controller
+    from ..model import baselines
+
+    out = baselines.CONTROLLER_PRESETS[name](sc)
+    if not isinstance(out.controller, Controller):  # a preset must give a law object
+        raise StudyError(f"controller preset {name!r} gave {type(out.controller).__name__}, "
+                         f"not a jaxvs.Controller")
+    return out
+
+
+def families(base, controllers=CONTROLLERS):
+    """``{family name: controllers}`` of the names ``controllers`` on the scenario ``base``:
+    the controllers whose laws (:func:`law_scenario`) have one class and tree structure (one
+    compiled program), in :data:`CONTROLLERS` order; a family of several is named after its
+    first member of :data:`CONTROLLERS` (``adaptive-family``: the paper's law and its three
+    parameter presets), a single controller by its name (``ibvs``)."""
+    import jax
+
+    groups = {}
+    for name in CONTROLLERS:
+        law = law_scenario(name, base).controller
+        groups.setdefault((type(law), jax.tree_util.tree_structure(law)), []).append(name)
+    out = {}
+    for members in groups.values():
+        family = members[0] if len(members) == 1 else f"{members[0]}-family"
+        chosen = tuple(c for c in members if c in controllers)
+        if chosen:
+            out[family] = chosen
+    return out
 
 
 # --- options ------------------------------------------------------------------------------
@@ -128,12 +162,18 @@ def parse_override(text):
     """``(settings it applies to, field, value, text)`` from ``[SETTING:]FIELD=VALUE``
     (``--set``): a dotted array field of the scenario (one value, broadcast, or one per
     component; ``diag:`` sets a square matrix's diagonal) or a static field of
-    :data:`STATIC_SETTABLE`. A :class:`~jaxvs.StudyError` names what is wrong."""
+    :data:`STATIC_SETTABLE`. A :class:`~jaxvs.StudyError` names what is wrong. A field's
+    older names are accepted
+    (:data:`jaxvs.sim.fields.ALIASES`: ``gains.K`` is ``controller.K``) and the canonical
+    name is returned."""
+    from ..sim.fields import canonical
     from ..sim.scenario import FIELD_SHAPES
 
     head, eq, value = text.partition("=")
     setting, colon, field = head.rpartition(":")
     field = field.strip()
+    if field in FIELD_SHAPES or canonical(field) in FIELD_SHAPES:
+        field = canonical(field)
     if not eq or not field:
         raise StudyError(f"--set takes [SETTING:]FIELD=VALUE, got {text!r}")
     if colon and setting not in SETTINGS:
@@ -170,7 +210,8 @@ def parse_override(text):
         v = np.diag(v) if diag else v.reshape(shape)
     else:
         raise StudyError(f"--set: unknown field {field!r}; a dotted array field of Scenario "
-                         f"(e.g. sensor.latency, gains.b0, actuator.tau_max) or one of "
+                         f"(e.g. sensor.latency, gains.b0, controller.K, actuator.tau_max) or "
+                         f"one of "
                          f"{', '.join(STATIC_SETTABLE)}")
     return (setting,) if colon else SETTINGS, field, v, text.strip()
 
@@ -188,21 +229,21 @@ def base_scenario(setting, overrides=(), *, task=None, control_update=None, **ch
     the ``overrides`` (:func:`parse_override`) that apply to it and the update form
     ``control_update`` (realistic only). Returns ``(scenario, texts of the overrides
     applied)``; validated."""
-    import jaxvs
     from ..presets import control_update as set_update, hardware_scenario
-    from .axes import set_field
+    from ..sim.fields import set_leaf
+    from ..sim.scenario import paper_scenario, validate
 
-    task = task or jaxvs.paper_scenario
+    task = task or paper_scenario
     sc = task(**changes) if setting == "ideal" else hardware_scenario(task, **changes)
     done = []
     for settings, field, value, text in overrides:
         if setting in settings:
             sc = (sc.replace(**{field: value}) if field in STATIC_SETTABLE
-                  else set_field(sc, field, value))
+                  else set_leaf(sc, field, value))
             done.append(text)
     if control_update is not None and setting != "ideal":
         sc = set_update(sc, control_update, "--control-updates")
-    jaxvs.validate(sc)
+    validate(sc)
     return sc, tuple(done)
 
 
@@ -217,12 +258,9 @@ def make_studies(*, settings, controllers, speeds, runs, seed, overrides=(),
                                        control_update=None if form == "rk4" else form,
                                        **changes)
             name = setting_name(setting, form)
-            for family, members in FAMILIES.items():
-                ctrls = tuple(c for c in members if c in controllers)
-                if ctrls:
-                    out.append((f"{name}-{family}",
-                                Comparison(base, ctrls, speeds, runs, seed, name, family,
-                                           done)))
+            for family, ctrls in families(base, controllers).items():
+                out.append((f"{name}-{family}",
+                            Comparison(base, ctrls, speeds, runs, seed, name, family, done)))
     return out
 
 
@@ -358,7 +396,7 @@ def write_comparison(out, plan, results, checks, *, controllers, speeds, setting
     ``plots``, ``compare_controllers.png`` (:func:`jaxvs.plots.compare.comparison_figure`).
     ``results``, ``checks``: ``{name: StudyResult}``, ``{name: Failures}`` of the ``plan``'s
     studies; ``settings``: the setting names in order. Returns the lines to print."""
-    from .. import __version__
+    from .._version import __version__
     from .._io import savefig, write_json, write_text
     from ..sim.rollout import METRIC_NAMES
     from ..sim.status import describe_status
