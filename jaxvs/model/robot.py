@@ -53,6 +53,12 @@ class Arm:
         """The arm's :class:`ArmModel` (loop form): known kinematics, dynamics in ``theta``."""
         raise NotImplementedError
 
+    def check(self, field: str = "plant") -> "Arm":
+        """Static checks of the arm's own fields beyond the shape and value tables (``SHAPES``,
+        ``RULES``), raising :class:`~jaxvs.errors.ScenarioError` that names ``field``;
+        returns the arm. Default: none."""
+        return self
+
     def link_lengths(self):
         """The link lengths ``(..., n)`` (m), base to tip (NumPy float64 for NumPy leaves):
         what host-side geometry (reach, drawn links) needs."""

@@ -23,6 +23,7 @@ from ..control.interface import Controller
 from ..control.paper import AdaptiveLaw
 from ..model.actuator import Actuator
 from ..model.planar.params import PlanarArm, theta_from_arm
+from ..model.planar.params import is_arm as is_arm  # noqa: F401 (kept for callers outside the loop)
 from ..model.camera import Camera
 from ..model.controller import Gains
 from ..model.dynamics import Plant
@@ -259,12 +260,6 @@ JOINT_FIELDS = {"q0": ("n",), "dq0": ("n",), "controller.theta_hat0": ("p",),
                 "controller.K": ("n", "n"), "controller.Gamma": ("p", "p"),
                 "controller.L": ("p", "p"), "actuator.tau_max": ("n",)}
 ARM_LINK_FIELDS = ("l", "m", "lc", "I", "friction_viscous", "friction_coulomb")  # (n,) each
-
-
-def is_arm(plant) -> bool:
-    """True for a :class:`~jaxvs.PlanarArm` (docs/model.md §14), False for the paper's
-    :class:`~jaxvs.Plant` (static: the plant kind is part of the program)."""
-    return isinstance(plant, PlanarArm)
 
 
 def field_shapes(sc: Scenario) -> dict:

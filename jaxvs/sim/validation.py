@@ -22,9 +22,8 @@ from ..model.target import Path
 from . import fields as _fields
 from .digital import CONTROL_UPDATES, ControlUpdate
 from .integrators import INTEGRATORS, Integrator
-from ..model.planar.params import arm_n, validate_arm
 from .scenario import (DTYPES, FIELD_DEFAULTS, FIELD_SHAPES, JOINT_FIELDS, Scenario,  # noqa: F401
-                       _field_values, field_shapes, is_arm)
+                       _field_values, field_shapes)
 
 # Effects of real hardware (docs/model.md §11), modelled only when Scenario.hardware is on.
 _HARDWARE = ("sensor.quantize", "sensor.image_size", "actuator.tau_max",
@@ -46,19 +45,18 @@ def _rules(sc):
 
 
 def _hardware_default(sc, name):
-    """The value a hardware leaf keeps in the ideal loop (:data:`FIELD_DEFAULTS`; for a
-    planar arm the same value at the arm's shape)."""
+    """The value a hardware leaf keeps in the ideal loop (:data:`FIELD_DEFAULTS`, the paper
+    scenario's; at the arm's shape when that differs, e.g. a three-link arm's)."""
     d = FIELD_DEFAULTS[name]
-    if not is_arm(sc.plant) or name not in JOINT_FIELDS and not name.startswith("plant."):
-        return d
-    return np.full(field_shapes(sc)[name], d.flat[0])
+    shape = field_shapes(sc)[name]
+    return d if d.shape == shape else np.full(shape, d.flat[0])
 
 
 def _check_arm(sc):
-    """Static checks of a planar arm's scenario (docs/model.md §14): n = 2 or 3, a pattern of
-    m >= 2 points for three links, and the joint-sized leaves shaped by n."""
-    validate_arm(sc.plant, "plant")
-    n = arm_n(sc.plant)
+    """Static checks of the arm (docs/model.md §14): its own (:meth:`Arm.check`: a planar
+    arm's link arrays), n = 2 or 3 joints, a pattern of m >= 2 points for three."""
+    sc.plant.check("plant")
+    n = sc.plant.n
     if n not in ARM_LINKS:
         raise ScenarioError(
             f"plant.l has n = {n} links: a planar arm of more than 3 links is redundant for a "
@@ -81,9 +79,9 @@ def _check_shapes(sc):
         want, got = shapes[name], np.shape(v)
         if len(got) < len(want) or got[len(got) - len(want):] != want:
             extra = ""
-            if is_arm(sc.plant) and (name in JOINT_FIELDS or name.startswith("plant.")):
-                n = arm_n(sc.plant)
-                extra = f" for a planar arm of n = {n} links (3n = {3 * n} parameters)"
+            note = getattr(type(sc.plant), "SHAPE_NOTE", None)  # the arm's words for its n
+            if note and (name in JOINT_FIELDS or name.startswith("plant.")):
+                extra = " for " + note.format(n=sc.plant.n, p=sc.plant.n_params)
             raise ScenarioError(f"{name} must have shape {want} (plus leading batch axes)"
                                 f"{extra}, got shape {got}")
 
@@ -165,8 +163,7 @@ def validate_static(sc: Scenario) -> Scenario:
         m = sc.pattern.m
         if isinstance(m, bool) or not isinstance(m, (int, np.integer)) or m < 1:
             raise ScenarioError(f"pattern.m is static: an integer >= 1 (points), got {m!r}")
-    if is_arm(sc.plant):
-        _check_arm(sc)
+    _check_arm(sc)
     _check_shapes(sc)
     fb = sc.frame_buffer
     if isinstance(fb, bool) or not isinstance(fb, (int, np.integer)) or fb < 1:
@@ -353,7 +350,7 @@ def validate(sc: Scenario) -> Scenario:
                 f"region (for real poles {what} < {2.785 if method == 'rk4' else 2.0} / "
                 f"|pole|)")
 
-    if is_arm(sc.plant) and arm_n(sc.plant) == 3:
+    if sc.plant.n > 2:  # J (2m x n) needs distinct points for full column rank
         spread = _pattern_spread(vals["pattern.offsets"], np)
         if np.any(spread <= 0):
             raise ScenarioError("pattern.offsets must not all coincide for a three-link arm: J "
@@ -471,7 +468,7 @@ def traced_validity(sc: Scenario):
     stable = _STABLE[_filter_method(sc)]
     for _, poles in _filter_poles(v, jnp):
         ok &= jnp.all(stable(_filter_step(sc)[0] * poles, jnp))
-    if is_arm(sc.plant) and arm_n(sc.plant) == 3:
+    if sc.plant.n > 2:
         ok &= jnp.all(_pattern_spread(v["pattern.offsets"], jnp) > 0)
     det = jax.lax.stop_gradient(start_det_rel(sc))
     ok &= jnp.abs(det) >= jnp.maximum(1e-3, v["min_det_rel"])

@@ -48,6 +48,8 @@ class PlanarArm(Arm):
 
     SHAPES = {k: ("n",) for k in ("l", "m", "lc", "I", "friction_viscous",
                                   "friction_coulomb")}
+    # how a shape error names the arm (jaxvs.sim.validation; n links, p = 3n parameters)
+    SHAPE_NOTE = "a planar arm of n = {n} links (3n = {p} parameters)"
     RULES = {**{k: "positive" for k in ("l", "m", "lc", "I")},
              **{k: "nonnegative" for k in ("gravity", "payload", "payload_step",
                                            "payload_time", "friction_viscous",
