@@ -75,11 +75,11 @@ class Rollout:
     ``t = 0, k dt, 2k dt, …`` (``k = save_every``; length 0 when ``save_every=0``); samples
     after a failure are NaN. ``q``, ``dq`` (rad, rad/s; n joints), ``theta_hat`` the law's
     parameter estimate (:meth:`jaxvs.Controller.estimate`: 7 entries, 3n for a planar arm,
-    docs/model.md §14; none, shape ``(T, 0)``, for a law without one), ``controller`` the law's
-    own state (its pytree with a leading time axis), ``xi`` image (px; the mean over a pattern's points),
-    ``xi_err`` image error ``xi_r - xi`` (px; the RMS pair over a pattern's points),
-    ``xi_o`` impedance output (px), ``ee`` end effector and ``target`` object positions (m),
-    ``tau`` (N m, n joints), ``clearance`` ``|d|`` (m),
+    docs/model.md §14; none, shape ``(T, 0)``, for a law without one), ``controller`` the
+    law's own state (its pytree with a leading time axis), ``xi`` image (px; the mean over a
+    pattern's points), ``xi_err`` image error ``xi_r - xi`` (px; the RMS pair over a
+    pattern's points), ``xi_o`` impedance output (px), ``ee`` end effector and ``target``
+    object positions (m), ``tau`` (N m, n joints), ``clearance`` ``|d|`` (m),
     ``z``, ``dz`` velocity-filter state (m, m/s) and ``dxi_o`` (px/s), so that the whole
     state is saved (:meth:`states`); ``final``: the last :class:`~jaxvs.State` (vector
     view)."""
