@@ -276,13 +276,14 @@ def parse(p: argparse.ArgumentParser, argv=None, checks=None):
     :func:`scenario`'s."""
     args = p.parse_args(argv)
     if hasattr(args, "dt") and hasattr(args, "duration"):
-        import jaxvs
-        from jaxvs.sim.validation import validate_static
+        from ..errors import ScenarioError
+        from ..sim.scenario import Scenario
+        from ..sim.validation import validate_static
 
         try:
-            validate_static(jaxvs.Scenario(duration=args.duration, dt=args.dt,
-                                           dtype=getattr(args, "dtype", "float32")))
-        except jaxvs.ScenarioError as exc:
+            validate_static(Scenario(duration=args.duration, dt=args.dt,
+                                     dtype=getattr(args, "dtype", "float32")))
+        except ScenarioError as exc:
             p.error(f"argument --duration/--dt: {exc}")
     problems = list(checks(args) if checks is not None else ())
     if not getattr(args, "distributed", False):
@@ -324,7 +325,7 @@ def start(args, *, x64=None) -> bool:
     import jax
 
     if getattr(args, "distributed", False):
-        from jaxvs.studies import init_distributed
+        from ..studies import init_distributed
 
         kw = {k: v for k, v in dict(coordinator_address=args.coordinator,
                                     num_processes=args.num_processes,
@@ -348,7 +349,7 @@ def _same_options(args):
     import numpy as np
     from jax.experimental import multihost_utils
 
-    from jaxvs.studies.watchdog import collective
+    from ..studies.watchdog import collective
 
     local = ("process_id", "host_devices", "no_progress")
     opts = {k: v for k, v in sorted(vars(args).items()) if k not in local}
@@ -362,7 +363,7 @@ def _same_options(args):
 def format_warnings(prefix=""):
     """Print a :class:`~jaxvs.errors.StudyWarning` (a chunk set aside, a stale lock taken
     over) as one line ``{prefix}warning: ...``; other warnings as Python prints them."""
-    from jaxvs.errors import StudyWarning
+    from ..errors import StudyWarning
 
     plain = getattr(warnings.formatwarning, "_jaxvs_plain", warnings.formatwarning)
 
@@ -383,14 +384,14 @@ def scenario(args, name=None, **changes):
     ``changes``; validated (after :func:`start`: validation uses JAX). A
     :class:`~jaxvs.ScenarioError` names the options: ``--duration/--dt: ...``, or
     ``--control-update X: ...`` for a preset without a digital controller."""
-    import jaxvs
+    from ..errors import ScenarioError
 
     name = name or getattr(args, "scenario", "paper")
     kw = {k: getattr(args, k) for k in ("duration", "dt", "dtype") if hasattr(args, k)}
     try:
         sc = make_scenario(name, **{**kw, **changes})
-    except jaxvs.ScenarioError as exc:
-        raise jaxvs.ScenarioError(f"--duration/--dt: {exc}") from exc
+    except ScenarioError as exc:
+        raise ScenarioError(f"--duration/--dt: {exc}") from exc
     update = getattr(args, "control_update", None)
     if update is not None:
         sc = control_update(sc, update, f"--control-update {update}", name)
@@ -413,8 +414,8 @@ def prepare_out(args, what="--out", *, own=True) -> Path:
     command's) is taken over with ``--resume`` or ``--overwrite`` and refused otherwise,
     saying so; a script without ``--resume`` takes it over with a warning. With ``own=False``
     (a folder of figures beside other files) the folder is only checked, not locked."""
-    from jaxvs._io import check_out_dir, claim_out_dir
-    from jaxvs.studies import on_main, watchdog
+    from .._io import check_out_dir, claim_out_dir
+    from ..studies import on_main, watchdog
 
     path = getattr(args, what.lstrip("-").replace("-", "_"))
     if not own:  # a folder of files beside others (tune_gains.py --docs): no lock
@@ -455,7 +456,7 @@ def errors(args):
 def named(what, fn, *args, **kwargs):
     """``fn(*args, **kwargs)``; a jaxvs input error it raises is raised again (same class)
     with its message prefixed by ``what:`` (the option that gave the value)."""
-    from jaxvs.errors import JaxvsError
+    from ..errors import JaxvsError
 
     try:
         return fn(*args, **kwargs)
@@ -466,7 +467,7 @@ def named(what, fn, *args, **kwargs):
 def run_info(argv=None, **extra) -> dict:
     """Host, device and package facts (:func:`jaxvs._io.run_info`), ``extra`` (timings, s)
     and the arguments (``argv``, else ``sys.argv[1:]``)."""
-    from jaxvs._io import run_info as facts
+    from .._io import run_info as facts
 
     return facts() | extra | {"argv": sys.argv[1:] if argv is None else list(argv)}
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..studies import zone_entered
+from .._zone import zone_entered
 from . import figure
 
 LABELS = {"ise": "ISE ∫|e|² dt (px² s)", "max_err": "max |e| after transient (px)",

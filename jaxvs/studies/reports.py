@@ -16,8 +16,7 @@ import warnings
 
 import numpy as np
 
-from .._checks import is_finite_number
-from ..errors import StudyError
+from .._zone import ZONE_MARGIN, check_zone_margin, zone_entered  # noqa: F401 (public here)
 from ..sim.rollout import METRIC_NAMES
 from ..sim.status import describe_status
 from .failures import FAILURE_CLASSES
@@ -25,22 +24,7 @@ from .failures import FAILURE_CLASSES
 # Metrics whose percentiles the report gives (status and t_fail are reported as failures).
 REPORT_METRICS = ("ise", "max_err", "min_clearance", "max_tau", "param_error", "effort",
                   "zone_penalty")
-ZONE_MARGIN = 0.01  # m: a run "entered the zone" when min_clearance < obstacle.r - margin
 PERCENTILES = (0, 1, 5, 25, 50, 75, 95, 99, 100)
-
-
-def check_zone_margin(margin):
-    """Raise :class:`StudyError` unless ``margin`` is a finite number >= 0 (m)."""
-    if not is_finite_number(margin) or margin < 0:
-        raise StudyError(f"zone margin must be a finite number >= 0 (m), got {margin!r}")
-    return float(margin)
-
-
-def zone_entered(metrics, margin=ZONE_MARGIN):
-    """Runs whose end effector went deeper than ``margin`` (m) into the obstacle's r-zone,
-    ``min_clearance < obstacle.r - margin`` (bool (n,); False where the clearance is NaN)."""
-    margin = check_zone_margin(margin)
-    return np.asarray(metrics["min_clearance"]) < np.asarray(metrics["obstacle_r"]) - margin
 
 
 def _stats(v, percentiles):
