@@ -179,33 +179,40 @@ def _stack(*parts):
     return jnp.stack(jnp.broadcast_arrays(*parts), -1)
 
 
-def reference_rates(gains: Gains, plant, camera, q, dq, xi, xi_o, dxi_o, ddxi_o, v_hat,
-                    dv_hat, xi_d=(0.0, 0.0)):
-    """``(qr', qr'')`` (rad/s, rad/s²; each ``(..., 2)``) of eq. (14)–(17) for the measured
-    image ``xi`` (px), the impedance output ``xi_o`` and its rates (px, px/s, px/s²), and the
-    estimated object velocity ``v_hat`` and acceleration ``dv_hat`` (m/s, m/s²); ``camera``
-    is the controller's camera model."""
+def reference_rates(law, plant, camera, q, dq, xi, xi_o, dxi_o, ddxi_o, v_hat, dv_hat,
+                    xi_d=(0.0, 0.0)):
+    """``(qr', qr'')`` (rad/s, rad/s²; each ``(..., 2)``) of eq. (14)–(17) on the paper's
+    two-link arm ``plant`` (its known ``l1``, ``l2``) for the gain ``law.Lambda`` (2, 2) 1/s
+    (``law``: the paper's :class:`jaxvs.AdaptiveLaw`, :class:`jaxvs.IBVS`, or anything with a
+    ``Lambda``), the measured image ``xi`` (px), the impedance output ``xi_o`` and its rates
+    (px, px/s, px/s²), and the estimated object velocity ``v_hat`` and acceleration
+    ``dv_hat`` (m/s, m/s²); ``camera`` is the controller's camera model. (A law of your own
+    reads the same rates from its observation: :func:`jaxvs.reference_rates`.)"""
     xi_d = jnp.asarray(xi_d)
     e = xi_d + jnp.asarray(xi_o) - jnp.asarray(xi)
-    dqr, ddqr, _ = reference_terms(components(jnp.asarray(gains.Lambda), 2), camera.kc,
+    dqr, ddqr, _ = reference_terms(components(jnp.asarray(law.Lambda), 2), camera.kc,
                                    plant.l1, plant.l2, trig(q[..., 0], q[..., 1]), _pair(dq),
                                    _pair(xi), _pair(e), _pair(dxi_o), _pair(ddxi_o),
                                    _pair(v_hat), _pair(dv_hat))
     return _stack(*dqr), _stack(*ddqr)
 
 
-def torque(gains: Gains, plant, q, dq, dqr, ddqr, theta_hat):
-    """Joint torque ``K (qr' - q') + Y(q, q', qr'', qr') theta^`` (eq. 15), ``(..., 2)`` N m;
-    ``theta_hat`` (..., 7); only the known ``l1`` and gravity of ``plant`` are used."""
+def torque(law, plant, q, dq, dqr, ddqr, theta_hat):
+    """Joint torque ``K (qr' - q') + Y(q, q', qr'', qr') theta^`` (eq. 15), ``(..., 2)`` N m,
+    of the paper's law with the gain ``law.K`` (2, 2) (``law``: a :class:`jaxvs.AdaptiveLaw`
+    or anything with a ``K``); ``theta_hat`` (..., 7); only the known ``l1`` and gravity of
+    the two-link ``plant`` are used."""
     th = tuple(theta_hat[..., i] for i in range(7))
-    tau, _, _ = torque_terms(components(jnp.asarray(gains.K), 2), plant.l1, plant.gravity,
+    tau, _, _ = torque_terms(components(jnp.asarray(law.K), 2), plant.l1, plant.gravity,
                              trig(q[..., 0], q[..., 1]), _pair(dq), _pair(dqr), _pair(ddqr), th)
     return _stack(*tau)
 
 
-def ibvs_torque(gains: Gains, plant, q, dq, dqr, theta_hat):
-    """IBVS torque ``K (qr' - q') + g(q; theta^)`` (docs/model.md §12), ``(..., 2)`` N m."""
+def ibvs_torque(law, plant, q, dq, dqr, theta_hat):
+    """IBVS torque ``K (qr' - q') + g(q; theta^)`` (docs/model.md §12), ``(..., 2)`` N m, with
+    the gain ``law.K`` (2, 2) (``law``: a :class:`jaxvs.IBVS` or anything with a ``K``) on the
+    paper's two-link ``plant``; ``theta_hat`` (..., 7)."""
     th = tuple(theta_hat[..., i] for i in range(7))
-    tau, _ = ibvs_torque_terms(components(jnp.asarray(gains.K), 2), plant.l1, plant.gravity,
+    tau, _ = ibvs_torque_terms(components(jnp.asarray(law.K), 2), plant.l1, plant.gravity,
                                trig(q[..., 0], q[..., 1]), _pair(dq), _pair(dqr), th)
     return _stack(*tau)
