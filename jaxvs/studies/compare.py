@@ -109,15 +109,11 @@ class Comparison:
 def law_scenario(name, sc):
     """``sc`` with the controller ``name`` of :data:`CONTROLLERS`
     (:data:`jaxvs.model.baselines.CONTROLLER_PRESETS`): its law an instance of the controller
-    interface."""
-    from ..control.interface import Controller
+    interface (validated with the batch: ``Scenario.controller`` must be a
+    :class:`jaxvs.Controller`)."""
     from ..model import baselines
 
-    out = baselines.CONTROLLER_PRESETS[name](sc)
-    if not isinstance(out.controller, Controller):  # a preset must give a law object
-        raise StudyError(f"controller preset {name!r} gave {type(out.controller).__name__}, "
-                         f"not a jaxvs.Controller")
-    return out
+    return baselines.CONTROLLER_PRESETS[name](sc)
 
 
 def families(base, controllers=CONTROLLERS):
