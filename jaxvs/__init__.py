@@ -6,9 +6,10 @@ vmap-able over any array leaf of a :class:`Scenario`, and differentiable.
 
 The package, by concept (docs/model.md gives the equations):
 
-- :mod:`jaxvs.model`: one module per stage of the loop: the arm (``dynamics``, ``arm``,
-  ``kinematics``), ``camera``, the object's ``target`` path, the velocity ``filters``,
-  ``impedance`` (obstacle, fictitious force, impedance filter), ``controller``,
+- :mod:`jaxvs.model`: one module per stage of the loop: the arm (``robot``, the interface;
+  ``dynamics``, ``kinematics``, ``two_link``, the paper's; ``planar``, the n-link arm),
+  ``camera``, the object's ``target`` path, the velocity ``filters``, ``impedance``
+  (obstacle, fictitious force, impedance filter), ``controller``,
   ``adaptation``, ``features``, ``sensor``, ``actuator`` and the compared ``baselines``;
 - :mod:`jaxvs.sim`: the ``scenario`` and its ``validation``, the ``closed_loop`` right-hand
   side, the ``digital`` controller, the ``integrators``, the ``rollout`` and its ``status``

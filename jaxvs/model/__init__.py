@@ -5,7 +5,9 @@ module             concept                                                      
 =================  ==============================================================  ========
 ``kinematics``     forward kinematics of the paper's 2-link arm                    §1
 ``dynamics``       the paper's 2-link arm: ``Plant``, H, C, g, the regressor Y     §2
-``arm``            the general planar n-link arm: ``PlanarArm``                    §14
+``robot``          the arm interface (``Arm``, ``ArmModel``), ``hcg``              §1–§3
+``two_link``       the paper's arm's model (closed forms) behind the interface     §1–§3
+``planar``         the general planar n-link arm, by stage: ``PlanarArm``          §14
 ``camera``         camera in hand: projection, image Jacobians                     §3
 ``target``         the object's path                                               §4
 ``filters``        the object-velocity filter                                      §4
