@@ -89,7 +89,7 @@ from .sim.status import describe_status as describe_status
 
 
 _LAZY_MODULES = {"analysis": "analysis", "cli": "cli", "plots": "plots", "studies": "studies",
-                 "theory": "analysis.theory", "tuning": "tuning"}
+                 "tuning": "tuning"}
 _LAZY_NAMES = {
     "Fixed": "studies.uncertainty",
     "LogNormal": "studies.uncertainty",

@@ -175,3 +175,20 @@ def test_no_switch_on_a_kind_in_the_model_and_the_loop(package):
            for m in MODULES if m == package or m.startswith(package + ".")
            for line, text in kind_switches(m)]
     assert not bad, "\n".join(bad)
+
+
+def test_the_old_names_of_the_last_reorganisation_are_gone():
+    """jaxvs.arm (now jaxvs.model.planar), jaxvs.model.arm, jaxvs.study_plots (jaxvs.plots.studies),
+    jaxvs.theory (jaxvs.analysis.theory) and plots.studies.worst_runs (worst_runs_figure; it
+    clashed with jaxvs.studies.worst_runs) are deleted, not kept beside the new ones."""
+    import importlib
+
+    import jaxvs
+    from jaxvs.plots import studies as study_plots
+
+    for name in ("arm", "study_plots", "theory"):
+        assert not hasattr(jaxvs, name), name
+    with pytest.raises(ModuleNotFoundError):
+        importlib.import_module("jaxvs.model.arm")
+    assert not hasattr(study_plots, "worst_runs") and callable(study_plots.worst_runs_figure)
+    assert jaxvs.PlanarArm is importlib.import_module("jaxvs.model.planar").PlanarArm
