@@ -174,10 +174,10 @@ def test_camera_base_is_the_realistic_preset_and_takes_gains_from_a_file(tmp_pat
     np.testing.assert_array_equal(sc.controller.Lambda, np.diag([10.0, 12.0]))
     np.testing.assert_array_equal(sc.gains.Kk, [20.0, 25.0])
     f.write_text(json.dumps({"Kp": 1.0}))
-    with pytest.raises(studies.StudyError, match="--gains: unknown gain 'Kp'"):
+    with pytest.raises(studies.StudyError, match="--gains .*: unknown field name 'Kp'"):
         camera.base_scenario("realistic", duration=0.2, gains_file=f)
     f.write_text(json.dumps({"K": [1.0, 2.0, 3.0]}))
-    with pytest.raises(studies.StudyError, match=r"--gains: K has shape \(3,\); give \(2, 2\) "
+    with pytest.raises(studies.StudyError, match=r"--gains .*: K has shape \(3,\); give \(2, 2\) "
                                                  r"or its diagonal"):
         camera.base_scenario("realistic", duration=0.2, gains_file=f)
 

@@ -17,7 +17,6 @@ classes, and the nominal plant's run.
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -116,10 +115,12 @@ def base_scenario(hardware="realistic", *, task=None, control_period=1e-3, frame
     buffer of ``frame_buffer`` frames, on the realistic preset's hardware
     (``hardware="realistic"``, :func:`jaxvs.presets.hardware_scenario`) or the paper's ideal loop
     (``"ideal"``: only the camera timing changes); ``pixel_noise`` (px, None: the hardware's),
-    ``gains_file`` (a JSON file of gains, :func:`load_gains`; None: the task's gains),
+    ``gains_file`` (a JSON file of gains, :func:`jaxvs.studies.axes.read_gains`; None: the
+    task's gains),
     ``control_update`` (None: ``"rk4"``). Validated."""
     from ..presets import control_update as set_update, hardware_scenario
     from ..sim.scenario import paper_scenario, validate
+    from .axes import read_gains
 
     if hardware not in HARDWARE:
         raise StudyError(f"hardware must be one of {HARDWARE}, got {hardware!r}")
@@ -129,7 +130,7 @@ def base_scenario(hardware="realistic", *, task=None, control_period=1e-3, frame
     if pixel_noise is not None:
         base = base.replace(sensor=base.sensor.replace(pixel_noise=float(pixel_noise)))
     if gains_file is not None:
-        base = load_gains(gains_file, base)
+        base = read_gains(gains_file, base)
     if control_update is not None:
         base = set_update(base, control_update, "--control-updates")
     return validate(base)
@@ -175,7 +176,7 @@ def run_camera_study(base, frame_rates, latencies, model, runs, *, seed=0, chunk
 
 
 # The gains by their short names (the law's and the filters', jaxvs.sim.fields.ALIASES): what
-# a gains file and the study's summary name.
+# the study's summary names.
 GAIN_NAMES = ("Lambda", "K", "Gamma", "L", "Mm", "Bb", "Kk", "b0", "b1")
 
 
@@ -185,40 +186,6 @@ def gain_values(sc) -> dict:
     shapes = _fields.shapes(sc)
     return {k: np.asarray(_fields.get(sc, k)).tolist() for k in GAIN_NAMES
             if _fields.canonical(k) in shapes}
-
-
-def load_gains(path, base, what="--gains"):
-    """The scenario ``base`` with gains from a JSON file ``{name: value or diagonal}`` (or
-    ``{"tuned": {...}}``, as ``tuned_gains.json`` of the tuners writes): a name is a short
-    gain name (:data:`GAIN_NAMES`) or the dotted name of a leaf of the law or the filters
-    (``controller.K``, ``gains.b0``; :mod:`jaxvs.sim.fields`), a square matrix may be given
-    by its diagonal; the other leaves are ``base``'s. A :class:`~jaxvs.StudyError` names
-    ``what`` and the problem."""
-    try:
-        data = json.loads(Path(path).read_text())
-    except (OSError, ValueError) as exc:
-        raise StudyError(f"{what}: cannot read {path}: {exc}") from exc
-    if isinstance(data, dict) and isinstance(data.get("tuned"), dict):
-        data = data["tuned"]
-    if not isinstance(data, dict) or not data:
-        raise StudyError(f"{what}: {path} must hold a JSON object {{gain: value}}")
-    shapes = _fields.shapes(base)
-    sc = base
-    for name, v in data.items():
-        field = _fields.canonical(name)
-        if field not in shapes or not field.startswith(("controller.", "gains.")):
-            raise StudyError(f"{what}: unknown gain {name!r} in {path}; gains are "
-                             f"{', '.join(gain_values(base))} (or a dotted name of a leaf of "
-                             f"the law or the filters, e.g. controller.K)")
-        a, shape = np.asarray(v, np.float64), shapes[field]
-        if a.shape == shape:
-            sc = _fields.set_leaf(sc, field, a)
-        elif len(shape) == 2 and shape[0] == shape[1] and a.shape == shape[:1]:
-            sc = _fields.set_leaf(sc, field, np.diag(a))
-        else:
-            raise StudyError(f"{what}: {name} has shape {a.shape}; give {shape}"
-                             + (" or its diagonal" if len(shape) == 2 else ""))
-    return sc
 
 
 def _num(x):
