@@ -6,9 +6,10 @@ vmap-able over any array leaf of a :class:`Scenario`, and differentiable.
 
 The package, by concept (docs/model.md gives the equations):
 
-- :mod:`jaxvs.model`: one module per stage of the loop: the arm (``dynamics``, ``arm``,
-  ``kinematics``), ``camera``, the object's ``target`` path, the velocity ``filters``,
-  ``impedance`` (obstacle, fictitious force, impedance filter), ``controller``,
+- :mod:`jaxvs.model`: one module per stage of the loop: the arm (``robot``, the interface;
+  ``dynamics``, ``kinematics``, ``two_link``, the paper's; ``planar``, the n-link arm),
+  ``camera``, the object's ``target`` path, the velocity ``filters``, ``impedance``
+  (obstacle, fictitious force, impedance filter), ``controller``,
   ``adaptation``, ``features``, ``sensor``, ``actuator`` and the compared ``baselines``;
 - :mod:`jaxvs.sim`: the ``scenario`` and its ``validation``, the ``closed_loop`` right-hand
   side, the ``digital`` controller, the ``integrators``, the ``rollout`` and its ``status``
@@ -33,6 +34,7 @@ from . import sim as sim
 from ._pytree import array_field as array_field
 from ._pytree import static_field as static_field
 from ._speed import compiler_options as compiler_options
+from ._version import __version__ as __version__
 from .control import AdaptiveLaw as AdaptiveLaw
 from .control import AdaptiveState as AdaptiveState
 from .control import Controller as Controller
@@ -48,15 +50,14 @@ from .errors import TheoryError as TheoryError
 from .errors import TuningError as TuningError
 from .errors import UncertaintyError as UncertaintyError
 from .model import adaptation as adaptation
-from .model import arm as arm
 from .model import baselines as baselines
 from .model import camera as camera
 from .model import controller as controller
 from .model import dynamics as dynamics
 from .model import impedance as impedance
 from .model.actuator import Actuator as Actuator
-from .model.arm import PlanarArm as PlanarArm
-from .model.arm import planar_arm as planar_arm
+from .model.planar.params import PlanarArm as PlanarArm
+from .model.planar.params import planar_arm as planar_arm
 from .model.camera import Camera as Camera
 from .model.controller import Gains as Gains
 from .model.dynamics import Plant as Plant
@@ -86,10 +87,8 @@ from .sim.scenario import wall_scenario as wall_scenario
 from .sim.status import Status as Status
 from .sim.status import describe_status as describe_status
 
-__version__ = "0.1.0"
 
 _LAZY_MODULES = {"analysis": "analysis", "cli": "cli", "plots": "plots", "studies": "studies",
-                 "study_plots": "plots.studies", "theory": "analysis.theory",
                  "tuning": "tuning"}
 _LAZY_NAMES = {
     "Fixed": "studies.uncertainty",

@@ -21,7 +21,7 @@ from jax.typing import ArrayLike
 import jax.numpy as jnp
 
 from .._pytree import array_field, components, pytree_dataclass
-from . import arm
+from .planar import dynamics as planar_dynamics
 from .camera import image_jacobian_rate_terms, image_jacobian_terms, rotate_t
 from .dynamics import gravity_terms, inverse2, regressor_apply, regressor_terms
 from .kinematics import Trig, trig
@@ -151,20 +151,21 @@ def matvec(A, x):
 def arm_torque_terms(K, l, gravity, tr, dq, dqr, ddqr, theta_hat):
     """Eq. (15) on a planar arm, ``tau = K nu' + Y(q, q', qr'', qr') theta^`` (n-tuple, N m):
     ``K`` nested n×n tuple, ``l`` n-tuple (m), ``tr`` the
-    :class:`~jaxvs.model.arm.ArmTrig` of ``q``, ``dq``, ``dqr``, ``ddqr`` n-tuples,
+    :class:`~jaxvs.model.planar.kinematics.ArmTrig` of ``q``, ``dq``, ``dqr``, ``ddqr`` n-tuples,
     ``theta_hat`` 3n components. Returns ``(tau, nu', rows)`` with the regressor rows of
-    :func:`jaxvs.model.arm.regressor_terms` for the adaptation law."""
+    :func:`jaxvs.model.planar.dynamics.regressor_terms` for the adaptation law."""
     nu = tuple(a - b for a, b in zip(dqr, dq))                      # nu' (eq. 16)
-    rows = arm.regressor_terms(l, gravity, tr, dq, ddqr, dqr)
-    y = arm.regressor_apply(rows, theta_hat)
+    rows = planar_dynamics.regressor_terms(l, gravity, tr, dq, ddqr, dqr)
+    y = planar_dynamics.regressor_apply(rows, theta_hat)
     return tuple(a + b for a, b in zip(matvec(K, nu), y)), nu, rows
 
 
 def arm_ibvs_torque_terms(K, l, gravity, tr, dq, dqr, theta_hat):
     """IBVS on a planar arm (docs/model.md §12): ``tau = K (qr' - q') + g(q; theta^)`` with
-    the arm's gravity model (:func:`jaxvs.model.arm.gravity_terms`). Returns ``(tau, nu)``."""
+    the arm's gravity model (:func:`jaxvs.model.planar.dynamics.gravity_terms`). Returns
+    ``(tau, nu)``."""
     nu = tuple(a - b for a, b in zip(dqr, dq))
-    g = arm.gravity_terms(theta_hat, l, gravity, tr)
+    g = planar_dynamics.gravity_terms(theta_hat, l, gravity, tr)
     return tuple(a + b for a, b in zip(matvec(K, nu), g)), nu
 
 
@@ -178,37 +179,40 @@ def _stack(*parts):
     return jnp.stack(jnp.broadcast_arrays(*parts), -1)
 
 
-def reference_rates(gains, plant, camera, q, dq, xi, xi_o, dxi_o, ddxi_o, v_hat,
-                    dv_hat, xi_d=(0.0, 0.0)):
-    """``(qr', qr'')`` (rad/s, rad/s²; each ``(..., 2)``) of eq. (14)–(17) for the measured
-    image ``xi`` (px), the impedance output ``xi_o`` and its rates (px, px/s, px/s²), and the
-    estimated object velocity ``v_hat`` and acceleration ``dv_hat`` (m/s, m/s²); ``camera``
-    is the controller's camera model. ``gains`` is the law holding ``Lambda`` (the paper's
-    :class:`jaxvs.AdaptiveLaw` or :class:`jaxvs.IBVS`, e.g. ``Scenario.controller``; the
-    filters' :class:`Gains` do not hold it)."""
+def reference_rates(law, plant, camera, q, dq, xi, xi_o, dxi_o, ddxi_o, v_hat, dv_hat,
+                    xi_d=(0.0, 0.0)):
+    """``(qr', qr'')`` (rad/s, rad/s²; each ``(..., 2)``) of eq. (14)–(17) on the paper's
+    two-link arm ``plant`` (its known ``l1``, ``l2``) for the gain ``law.Lambda`` (2, 2) 1/s
+    (``law``: the paper's :class:`jaxvs.AdaptiveLaw`, :class:`jaxvs.IBVS`, or anything with a
+    ``Lambda``), the measured image ``xi`` (px), the impedance output ``xi_o`` and its rates
+    (px, px/s, px/s²), and the estimated object velocity ``v_hat`` and acceleration
+    ``dv_hat`` (m/s, m/s²); ``camera`` is the controller's camera model. (A law of your own
+    reads the same rates from its observation: :func:`jaxvs.reference_rates`.)"""
     xi_d = jnp.asarray(xi_d)
     e = xi_d + jnp.asarray(xi_o) - jnp.asarray(xi)
-    dqr, ddqr, _ = reference_terms(components(jnp.asarray(gains.Lambda), 2), camera.kc,
+    dqr, ddqr, _ = reference_terms(components(jnp.asarray(law.Lambda), 2), camera.kc,
                                    plant.l1, plant.l2, trig(q[..., 0], q[..., 1]), _pair(dq),
                                    _pair(xi), _pair(e), _pair(dxi_o), _pair(ddxi_o),
                                    _pair(v_hat), _pair(dv_hat))
     return _stack(*dqr), _stack(*ddqr)
 
 
-def torque(gains, plant, q, dq, dqr, ddqr, theta_hat):
-    """Joint torque ``K (qr' - q') + Y(q, q', qr'', qr') theta^`` (eq. 15), ``(..., 2)`` N m;
-    ``theta_hat`` (..., 7); only the known ``l1`` and gravity of ``plant`` are used. ``gains``
-    is the law holding ``K`` (:class:`jaxvs.AdaptiveLaw`)."""
+def torque(law, plant, q, dq, dqr, ddqr, theta_hat):
+    """Joint torque ``K (qr' - q') + Y(q, q', qr'', qr') theta^`` (eq. 15), ``(..., 2)`` N m,
+    of the paper's law with the gain ``law.K`` (2, 2) (``law``: a :class:`jaxvs.AdaptiveLaw`
+    or anything with a ``K``); ``theta_hat`` (..., 7); only the known ``l1`` and gravity of
+    the two-link ``plant`` are used."""
     th = tuple(theta_hat[..., i] for i in range(7))
-    tau, _, _ = torque_terms(components(jnp.asarray(gains.K), 2), plant.l1, plant.gravity,
+    tau, _, _ = torque_terms(components(jnp.asarray(law.K), 2), plant.l1, plant.gravity,
                              trig(q[..., 0], q[..., 1]), _pair(dq), _pair(dqr), _pair(ddqr), th)
     return _stack(*tau)
 
 
-def ibvs_torque(gains, plant, q, dq, dqr, theta_hat):
-    """IBVS torque ``K (qr' - q') + g(q; theta^)`` (docs/model.md §12), ``(..., 2)`` N m;
-    ``gains`` the law holding ``K`` (:class:`jaxvs.IBVS`)."""
+def ibvs_torque(law, plant, q, dq, dqr, theta_hat):
+    """IBVS torque ``K (qr' - q') + g(q; theta^)`` (docs/model.md §12), ``(..., 2)`` N m, with
+    the gain ``law.K`` (2, 2) (``law``: a :class:`jaxvs.IBVS` or anything with a ``K``) on the
+    paper's two-link ``plant``; ``theta_hat`` (..., 7)."""
     th = tuple(theta_hat[..., i] for i in range(7))
-    tau, _ = ibvs_torque_terms(components(jnp.asarray(gains.K), 2), plant.l1, plant.gravity,
+    tau, _ = ibvs_torque_terms(components(jnp.asarray(law.K), 2), plant.l1, plant.gravity,
                                trig(q[..., 0], q[..., 1]), _pair(dq), _pair(dqr), th)
     return _stack(*tau)

@@ -11,7 +11,7 @@ Two objects per arm kind:
   dynamics as linear functions of a parameter vector (Property 3.2), so the same object
   evaluates the true plant (with ``theta``) and a controller's model (with ``theta^``):
   :class:`jaxvs.model.two_link.TwoLinkModel` (the paper's closed forms) and
-  :class:`jaxvs.model.planar_model.PlanarModel` (the general planar arm). The closed loop
+  :class:`jaxvs.model.planar.model.PlanarModel` (the general planar arm). The closed loop
   calls its methods and never asks which kind it holds.
 
 The model's methods work in the loop's component form (a vector is a tuple of scalar arrays,
@@ -21,7 +21,11 @@ the ``*_array`` helpers and :class:`jaxvs.Observation`'s methods give the same i
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
+import numpy as np
+
+from .._pytree import pairs
 
 
 class Arm:
@@ -47,6 +51,17 @@ class Arm:
 
     def model(self) -> "ArmModel":
         """The arm's :class:`ArmModel` (loop form): known kinematics, dynamics in ``theta``."""
+        raise NotImplementedError
+
+    def check(self, field: str = "plant") -> "Arm":
+        """Static checks of the arm's own fields beyond the shape and value tables (``SHAPES``,
+        ``RULES``), raising :class:`~jaxvs.errors.ScenarioError` that names ``field``;
+        returns the arm. Default: none."""
+        return self
+
+    def link_lengths(self):
+        """The link lengths ``(..., n)`` (m), base to tip (NumPy float64 for NumPy leaves):
+        what host-side geometry (reach, drawn links) needs."""
         raise NotImplementedError
 
     def theta(self):
@@ -164,3 +179,30 @@ def dense(rows, like):
     """A nested tuple with ``None`` structural zeros made dense (zeros like ``like``)."""
     zero = jnp.zeros_like(like)
     return tuple(tuple(zero if y is None else y for y in r) for r in rows)
+
+
+def _vec(parts):
+    return jnp.stack(jnp.broadcast_arrays(*parts), -1)
+
+
+def stack(parts):
+    """The components ``parts`` stacked on a new trailing axis: a JAX array if any is one,
+    NumPy float64 otherwise (the form of a kind's host-side values)."""
+    if any(isinstance(p, jax.Array) for p in parts):
+        return _vec(parts)
+    return np.stack(np.broadcast_arrays(*(np.asarray(p, dtype=np.float64) for p in parts)), -1)
+
+
+def hcg(arm: Arm, q, dq):
+    """``(H, C, g)`` of the arm ``arm`` (any :class:`Arm`: the paper's closed forms for a
+    :class:`jaxvs.Plant`, docs/model.md §2; §14's for a :class:`jaxvs.PlanarArm`) at the true
+    parameters and ``(q, q')`` (..., n) each: shapes ``(..., n, n)``, ``(..., n, n)``,
+    ``(..., n)`` (kg m², kg m²/s, N m); ``C`` in Christoffel form. From the arm's
+    :class:`ArmModel` (:meth:`ArmModel.inertia`, :meth:`ArmModel.coriolis`,
+    :meth:`ArmModel.gravity`)."""
+    model, th = arm.model(), arm.theta_terms()
+    q, dq = jnp.asarray(q), jnp.asarray(dq)
+    tr = model.trig(pairs(q))
+    mat = lambda rows: jnp.stack([_vec(r) for r in rows], -2)  # noqa: E731
+    return (mat(model.inertia(th, tr)), mat(model.coriolis(th, tr, pairs(dq))),
+            _vec(model.gravity(th, tr)))

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..studies import zone_entered
+from .._zone import zone_entered
 from . import figure
 
 LABELS = {"ise": "ISE ∫|e|² dt (px² s)", "max_err": "max |e| after transient (px)",
@@ -118,8 +118,6 @@ def worst_runs_figure(nominal, worst, labels, obstacle=None):
     ax_e.grid(alpha=0.3, which="both")
     return fig
 
-
-worst_runs = worst_runs_figure  # old name, kept for now (it clashes with studies.worst_runs)
 
 
 def grid_heatmap(table, x, y, value="mean_ise", *, best=None, log=True):
