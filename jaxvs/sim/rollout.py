@@ -155,12 +155,12 @@ def simulate(scenario: Scenario, *, save_every: int = 1, key=None, checkpoint_ev
     if not is_integer(checkpoint_every) or checkpoint_every < 0:
         raise ScenarioError(f"checkpoint_every must be an integer >= 0, got "
                             f"{checkpoint_every!r}")
+    if tile is not None and (not is_integer(tile) or tile < 1):
+        raise ScenarioError(f"tile must be an integer >= 1 (runs per tile), got {tile!r}")
+    validate_static(scenario)  # (first: the default tile reads the arm)
     if tile is None:
         tile = TILE if scenario.plant.n_params == 7 else ARM_TILE
-    if not is_integer(tile) or tile < 1:
-        raise ScenarioError(f"tile must be an integer >= 1 (runs per tile), got {tile!r}")
     save_every, checkpoint_every, tile = int(save_every), int(checkpoint_every), int(tile)
-    validate_static(scenario)
     check_simulate_args(scenario, save_every, key)
     if is_concrete(scenario):
         check_unbatched(scenario)
