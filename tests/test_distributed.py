@@ -249,3 +249,65 @@ def test_watchdog_verdicts(monkeypatch, capfd, case):
         f"error: process 1 of 3 is lost ({why}); process 0 stops too. The finished chunks of a "
         f"study are kept in its output folder: start every process again with --resume to "
         f"continue"]
+
+
+def test_a_start_whose_peer_never_comes_gives_up_with_one_message(tmp_path):
+    """Two processes are asked for, one is started: process 0 alone (its timeout from
+    --distributed-timeout) and, on another port, process 1 alone (no coordinator; its timeout
+    from JAXVS_DISTRIBUTED_TIMEOUT). Each says what it waits for, then gives up after its 3 s
+    with one message, exit 1 (before: silence, then jaxlib's fatal error after 300 s, exit
+    134)."""
+    from jaxvs.studies import watchdog
+
+    env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
+    env.pop("XLA_FLAGS", None)
+    ports = [_free_port(), _free_port()]
+    argv = [sys.executable, str(ROOT / "sweeps" / "monte_carlo.py"), *MC, *COMMON, "--out",
+            str(tmp_path / "mc"), "--distributed", "--num-processes", "2"]
+    t0 = time.monotonic()
+    procs = [subprocess.Popen(
+        argv + ["--coordinator", f"127.0.0.1:{ports[i]}", "--process-id", str(i)]
+        + (["--distributed-timeout", "3"] if i == 0 else []),
+        cwd=ROOT, env=env if i == 0 else dict(env, JAXVS_DISTRIBUTED_TIMEOUT="3"),
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+        for i in range(2)]
+    outs = wait_all(procs, 120, what="the processes left alone")
+    assert time.monotonic() - t0 < 60
+    for i, (p, text) in enumerate(zip(procs, outs)):
+        where = f"the coordinator 127.0.0.1:{ports[i]}"
+        assert p.returncode == watchdog.EXIT_LOST, text[-3000:]
+        assert text.strip().splitlines()[-2:] == [
+            f"jaxvs: process {i} of 2: waiting for all 2 processes to connect to {where} "
+            f"(process 0 runs it); giving up after 3 s (--distributed-timeout, "
+            f"JAXVS_DISTRIBUTED_TIMEOUT)",
+            f"error: process {i} of 2: not every process connected to {where} within 3 s "
+            f"(--distributed-timeout, JAXVS_DISTRIBUTED_TIMEOUT); start every process, "
+            f"--process-id 0 to 1, with the same --coordinator and --num-processes, or give a "
+            f"longer timeout"], text[-3000:]
+        assert "Terminating process" not in text and "Traceback" not in text
+    assert not (tmp_path / "mc").exists()  # nothing written
+
+
+def test_a_bad_start_timeout_is_named(monkeypatch, capsys):
+    from jaxvs import studies
+    from jaxvs.cli import args as cli
+
+    for bad in (0, -1.0, float("nan"), True, "3"):
+        with pytest.raises(studies.StudyError, match=r"^timeout \(of the jax\.distributed "
+                                                     r"start\) must be a number of seconds > "
+                                                     r"0, got "):
+            studies.init_distributed(timeout=bad, coordinator_address="127.0.0.1:1",
+                                     num_processes=2, process_id=0)
+    monkeypatch.setenv("JAXVS_DISTRIBUTED_TIMEOUT", "soon")
+    with pytest.raises(studies.StudyError, match=r"^the environment variable "
+                                                 r"JAXVS_DISTRIBUTED_TIMEOUT \(of the "
+                                                 r"jax\.distributed start\) must be a number "
+                                                 r"of seconds > 0, got 'soon'$"):
+        studies.init_distributed(coordinator_address="127.0.0.1:1", num_processes=2,
+                                 process_id=0)
+    p = cli.parser("monte_carlo.py", "doc", out="results/x")
+    with pytest.raises(SystemExit) as exc:
+        cli.parse(p, ["--distributed", "--distributed-timeout", "0"])
+    assert exc.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        "monte_carlo.py: error: argument --distributed-timeout: must be a number > 0, got '0'")

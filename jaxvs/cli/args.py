@@ -214,6 +214,10 @@ def _distributed(p, default, help):
                    help="coordinator address (process 0's host)")
     g.add_argument("--num-processes", type=integer(1), default=None)
     g.add_argument("--process-id", type=integer(0), default=None)
+    g.add_argument("--distributed-timeout", type=number(0, strict=True), default=None,
+                   metavar="S", help="give up after S seconds when not every process has "
+                   "connected (default: the environment variable JAXVS_DISTRIBUTED_TIMEOUT, "
+                   "else 300)")
 
 
 def _control_update(p, default, help):
@@ -329,7 +333,7 @@ def start(args, *, x64=None) -> bool:
         kw = {k: v for k, v in dict(coordinator_address=args.coordinator,
                                     num_processes=args.num_processes,
                                     process_id=args.process_id).items() if v is not None}
-        init_distributed(**kw)
+        init_distributed(timeout=args.distributed_timeout, **kw)
         _same_options(args)
     if x64 or (x64 is None and getattr(args, "dtype", None) == "float64"):
         jax.config.update("jax_enable_x64", True)
@@ -343,14 +347,14 @@ def start(args, *, x64=None) -> bool:
 def _same_options(args):
     """Every process must run the same study: compare a checksum of the options across
     processes (all but --process-id, --host-devices, whose default is the host's core count
-    and which the engine checks as equal device counts, and --no-progress); all of them stop
-    with the same message if they differ."""
+    and which the engine checks as equal device counts, --no-progress and
+    --distributed-timeout); all of them stop with the same message if they differ."""
     import numpy as np
     from jax.experimental import multihost_utils
 
     from jaxvs.studies.watchdog import collective
 
-    local = ("process_id", "host_devices", "no_progress")
+    local = ("process_id", "host_devices", "no_progress", "distributed_timeout")
     opts = {k: v for k, v in sorted(vars(args).items()) if k not in local}
     crc = np.array([zlib.crc32(repr(opts).encode()) & 0x7FFFFFFF], np.int32)
     all_crc = np.asarray(collective(multihost_utils.process_allgather, crc, tiled=True))

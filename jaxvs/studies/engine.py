@@ -48,6 +48,7 @@ import functools
 import hashlib
 import io
 import json
+import math
 import os
 import re
 import time
@@ -78,12 +79,18 @@ from .watchdog import collective
 LANE = 8
 
 
-def init_distributed(**kwargs):
+def init_distributed(timeout=None, **kwargs):
     """``jax.distributed.initialize(**kwargs)`` (coordinator address, process count and id;
     on SLURM / cloud TPU they are detected) before any JAX work, and this process's watchdog
     of lost processes (:mod:`jaxvs.studies.watchdog`); returns ``(process index, process
     count)``. Once started, a second call only checks ``num_processes`` and ``process_id``
-    against the running setup (so that several studies can run in one process)."""
+    against the running setup (so that several studies can run in one process).
+
+    While it waits for every process to connect, each process says on stderr what it waits
+    for (coordinator address, process id, number of processes); after ``timeout`` seconds
+    (default: the environment variable ``JAXVS_DISTRIBUTED_TIMEOUT``, else 300 s; the
+    scripts' ``--distributed-timeout``) it gives up with one message and ends (exit 1)
+    (:func:`jaxvs.studies.watchdog.start_deadline`)."""
     kwargs = {k: int(v) if is_integer(v) else v for k, v in kwargs.items()}  # np.int64 too
     if jax.distributed.is_initialized():
         now = {"num_processes": jax.process_count(), "process_id": jax.process_index()}
@@ -91,7 +98,15 @@ def init_distributed(**kwargs):
         if bad:
             raise StudyError(f"jax.distributed already runs with {now}, not {bad}")
     else:
-        jax.distributed.initialize(**kwargs)
+        timeout = watchdog.start_timeout(timeout)
+        # jaxlib's own limit ends the process with a fatal error: ours speaks first
+        kwargs.setdefault("initialization_timeout",
+                          int(math.ceil(timeout)) + watchdog.JAX_TIMEOUT_MARGIN_S)
+        coordinator = (kwargs.get("coordinator_address")
+                       or os.environ.get("JAX_COORDINATOR_ADDRESS"))
+        with watchdog.start_deadline(coordinator, kwargs.get("process_id"),
+                                     kwargs.get("num_processes"), timeout):
+            jax.distributed.initialize(**kwargs)
     watchdog.ensure_started()
     return jax.process_index(), jax.process_count()
 

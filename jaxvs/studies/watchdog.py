@@ -27,11 +27,21 @@ Python code can run: the client's ``missed_heartbeat_callback`` would have to be
 a Python callback given to it aborts (``std::bad_cast`` on its ``absl::Status`` argument).
 What process 0 finished is kept all the same, and ``--resume`` continues (reporting and
 taking over the lock it left, docs/bad_inputs.md).
+
+The start (:func:`start_deadline`, used by :func:`jaxvs.studies.init_distributed`): every
+process says on stderr what it waits for (the coordinator's address, its process id, the
+number of processes) and gives up after a timeout (:data:`START_TIMEOUT_S`, 300 s; set by
+the ``timeout`` argument, the scripts' ``--distributed-timeout`` or the environment variable
+:data:`START_TIMEOUT_ENV`) with one message naming them (exit :data:`EXIT_LOST`), before
+jaxlib's own ``initialization_timeout`` (set 60 s later) would end it with a fatal error
+(exit 134) while a peer never comes.
 """
 
 from __future__ import annotations
 
 import atexit
+import contextlib
+import math
 import os
 import sys
 import threading
@@ -42,6 +52,9 @@ TIMEOUT_S = 10.0  # s without a new heartbeat after which a process is lost
 START_GRACE = 6   # a process never heard from is lost after START_GRACE * TIMEOUT_S
 EXIT_LOST = 1     # exit code of the survivors (as a file error: the chunks are kept)
 _KEY = "jaxvs/heartbeat/{}"
+START_TIMEOUT_S = 300.0  # s a process waits at the start for every process to connect
+START_TIMEOUT_ENV = "JAXVS_DISTRIBUTED_TIMEOUT"
+JAX_TIMEOUT_MARGIN_S = 60  # jaxlib's initialization_timeout: this much after ours
 
 _WATCHDOG = None
 _OUT = [None]  # the folder whose finished chunks the message names
@@ -201,3 +214,77 @@ def collective(fn, *args, **kwargs):
         if _WATCHDOG is not None:
             _WATCHDOG.wait_verdict()
         raise
+
+
+# --- the start --------------------------------------------------------------------------------
+
+def start_timeout(timeout=None) -> float:
+    """The start's timeout in seconds: ``timeout`` if given, else the environment variable
+    :data:`START_TIMEOUT_ENV`, else :data:`START_TIMEOUT_S`; a number > 0 (a bad one raises
+    :class:`~jaxvs.errors.StudyError` naming where it came from)."""
+    from .._checks import is_integer
+    from ..errors import StudyError
+
+    where = "timeout"
+    if timeout is None:
+        text = os.environ.get(START_TIMEOUT_ENV, "").strip()
+        if not text:
+            return START_TIMEOUT_S
+        where = f"the environment variable {START_TIMEOUT_ENV}"
+        try:
+            timeout = float(text)
+        except ValueError:
+            timeout = text
+    ok = (not isinstance(timeout, bool) and (is_integer(timeout) or isinstance(
+        timeout, float)) and math.isfinite(timeout) and timeout > 0)
+    if not ok:
+        raise StudyError(f"{where} (of the jax.distributed start) must be a number of "
+                         f"seconds > 0, got {timeout!r}")
+    return float(timeout)
+
+
+def _who(process_id, num_processes):
+    if process_id is None or num_processes is None:
+        return "this process"
+    return f"process {process_id} of {num_processes}"
+
+
+@contextlib.contextmanager
+def start_deadline(coordinator, process_id, num_processes, timeout):
+    """For the block (``jax.distributed.initialize``): say on stderr what this process waits
+    for, and if the block has not ended after ``timeout`` seconds print one message naming
+    the coordinator and the processes, release the folder locks and end the process
+    (``os._exit(EXIT_LOST)``: the wait inside jaxlib cannot be cancelled)."""
+    who = _who(process_id, num_processes)
+    coordinator = coordinator or "(detected from the cluster's environment)"
+    n = "every process" if num_processes is None else f"all {num_processes} processes"
+    os.write(2, (f"jaxvs: {who}: waiting for {n} to connect to the coordinator "
+                 f"{coordinator} (process 0 runs it); giving up after {timeout:g} s "
+                 f"(--distributed-timeout, {START_TIMEOUT_ENV})\n").encode())
+    done = threading.Event()
+
+    def give_up():
+        if done.wait(timeout):
+            return
+        ids = ("every process" if num_processes is None else
+               f"every process, --process-id 0 to {num_processes - 1},")
+        msg = (f"error: {who}: not every process connected to the coordinator {coordinator} "
+               f"within {timeout:g} s (--distributed-timeout, {START_TIMEOUT_ENV}); start "
+               f"{ids} with the same --coordinator and --num-processes, or give a longer "
+               f"timeout")
+        try:
+            sys.stdout.flush()
+        except Exception:  # noqa: BLE001
+            pass
+        os.write(2, (msg + "\n").encode())
+        from .._io import release_all_locks
+
+        release_all_locks()
+        os._exit(EXIT_LOST)
+
+    thread = threading.Thread(target=give_up, name="jaxvs-start-deadline", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        done.set()
