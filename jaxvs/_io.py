@@ -1,12 +1,21 @@
-"""Atomic result files, the output folder's checks and lock, and the run facts written
-beside them.
+"""Atomic result files, the output folder's checks, marker and lock, the code's fingerprint
+and the run facts written beside them.
 
 An output folder (``--out``, ``run_study(out_dir=...)``) is checked before any work
-(:func:`check_out_dir`: a folder of its own, creatable, writable) and locked while a command
-writes to it (:func:`lock_folder`): an exclusive ``fcntl.flock`` on ``OUT/.jaxvs-lock``,
-which names its holder (pid, host, start time, command). The kernel drops the lock when its
-process ends, however it ends; a holder that ended without clearing the file (a crash, a
-kill) leaves a stale lock, which is reported, never silently broken (docs/bad_inputs.md).
+(:func:`check_out_dir`: a folder of its own, creatable, writable, new or empty or made by
+jaxvs, no symbolic link in it) and locked while a command writes to it (:func:`lock_folder`):
+an exclusive ``fcntl.flock`` on ``OUT/.jaxvs-lock``, which names its holder (pid, host, start
+time, command). The kernel drops the lock when its process ends, however it ends; a holder
+that ended without clearing the file (a crash, a kill) leaves a stale lock, which is
+reported, never silently broken (docs/bad_inputs.md).
+
+A folder jaxvs made carries its marker ``OUT/.jaxvs-folder.json``, ``{"command": ...,
+"jaxvs": version, "created": UTC time}``, written when a command first claims the folder
+(:func:`mark_folder`). jaxvs writes only into a folder that is new, empty (a lone lock file
+counts as empty) or marked; a script only into a folder marked by itself (a Monte Carlo
+folder is refused to the tuner, naming ``monte_carlo``). No link is followed out of the
+folder: an entry of it (or of its ``chunks/``) that is a symbolic link is refused, the lock
+is opened with ``O_NOFOLLOW`` and an atomic write replaces no link.
 """
 
 from __future__ import annotations
@@ -14,10 +23,13 @@ from __future__ import annotations
 import atexit
 import contextlib
 import fcntl
+import functools
+import hashlib
 import json
 import os
 import platform
 import socket
+import stat
 import sys
 import tempfile
 import time
@@ -27,9 +39,18 @@ from pathlib import Path
 import numpy as np
 
 
+def _refuse_link(path):
+    """Raise ``OSError`` when ``path`` is a symbolic link: jaxvs writes no file through one
+    (``os.replace`` would replace the link, silently)."""
+    if os.path.islink(path):
+        raise OSError(f"{path} is a symbolic link (to {os.readlink(path)}); jaxvs writes no "
+                      f"file through a link: remove the link")
+
+
 def _atomic(path, write, mode):
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    _refuse_link(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, mode) as fh:
@@ -62,39 +83,143 @@ def _jsonable(obj):
     return obj
 
 
-# What a jaxvs command writes into its output folder: a folder holding anything else (the
-# current directory of a project, a home folder) is refused, so that results never mix with
-# other files. A folder that holds the lock file was an output folder before.
+# The files of an output folder. A folder is jaxvs's when it carries the marker MARKER_NAME
+# (written when a command first claims it); a folder holding anything without the marker
+# (the current directory of a project, a home folder, a user's own runs.csv) is refused, so
+# that results never mix with other files and no file of the user's is overwritten.
 LOCK_NAME = ".jaxvs-lock"
+MARKER_NAME = ".jaxvs-folder.json"
+LIBRARY_COMMAND = "run_study"  # the marker's command of a folder made by the library
+# What jaxvs writes (to tell a user's files from a folder that looks like jaxvs's).
 OUTPUT_SUFFIXES = (".json", ".csv", ".npz", ".png")
 OUTPUT_FOLDERS = ("chunks",)
+_WRITE_CHECK = ".jaxvs-write-check-"
 
 
-def _foreign(path, depth=1):
-    """The entries of the folder ``path`` that no jaxvs command writes (sorted names; a
-    sub-folder counts as jaxvs's if its own entries do, ``depth`` levels down)."""
-    if (path / LOCK_NAME).exists():
-        return []
-    bad = []
-    for entry in sorted(path.iterdir()):
-        name = entry.name
-        if entry.is_dir() and not entry.is_symlink():
-            if name in OUTPUT_FOLDERS or (depth > 0 and not _foreign(entry, depth - 1)):
-                continue
-        elif entry.is_file() and (name.endswith(OUTPUT_SUFFIXES) or (
-                name.startswith(".") and name.endswith(".tmp"))):  # left by an atomic write
-            continue
-        bad.append(name + ("/" if entry.is_dir() else ""))
-    return bad
+def _is_transient(entry):
+    """An entry that does not make a folder non-empty: a lock file (a regular file, no link)
+    and what an interrupted write check left."""
+    if entry.is_symlink():
+        return False
+    return ((entry.name == LOCK_NAME and entry.is_file(follow_symlinks=False))
+            or entry.name.startswith(_WRITE_CHECK))
 
 
-def check_out_dir(out, what="--out", *, own=True) -> Path:
+def _looks_like_output(entry, depth=1):
+    """Whether ``entry`` has a name and kind jaxvs writes (a sub-folder: its own entries do,
+    ``depth`` levels down)."""
+    name = entry.name
+    if entry.is_dir(follow_symlinks=False):
+        if name in OUTPUT_FOLDERS:
+            return True
+        return depth > 0 and all(_looks_like_output(e, depth - 1) or _is_transient(e)
+                                 for e in os.scandir(entry.path))
+    return entry.is_file(follow_symlinks=False) and (
+        name.endswith(OUTPUT_SUFFIXES) or name == MARKER_NAME
+        or (name.startswith(".") and name.endswith(".tmp")))  # left by an atomic write
+
+
+def _links(path):
+    """The entries of ``path`` and of ``path/chunks`` that are symbolic links (relative
+    names, sorted)."""
+    found = []
+    for entry in sorted(os.scandir(path), key=lambda e: e.name):
+        if entry.is_symlink():
+            found.append(entry.name)
+        elif entry.name in OUTPUT_FOLDERS and entry.is_dir(follow_symlinks=False):
+            found += [f"{entry.name}/{e.name}" for e in
+                      sorted(os.scandir(entry.path), key=lambda e: e.name) if e.is_symlink()]
+    return found
+
+
+def _open_nofollow(path, flags, mode=0o666):
+    """``os.open`` that refuses a symbolic link (``O_NOFOLLOW``) and waits on no FIFO."""
+    return os.open(path, flags | os.O_NOFOLLOW | getattr(os, "O_NONBLOCK", 0), mode)
+
+
+def read_marker(folder, what="--out"):
+    """The marker of ``folder`` (``{"command", "jaxvs", ...}``), or None when it has none.
+    A marker that is a link, not a regular file or not a marker's JSON raises
+    :class:`~jaxvs.errors.StudyError`."""
+    from .errors import StudyError
+
+    path = Path(folder) / MARKER_NAME
+    try:
+        fd = _open_nofollow(path, os.O_RDONLY)
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        raise StudyError(f"{what} {folder}: cannot read its marker {MARKER_NAME} "
+                         f"({exc.strerror or exc}); it is a link or unreadable: give another "
+                         f"{what}") from exc
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise StudyError(f"{what} {folder}: {MARKER_NAME} is not a regular file; give "
+                             f"another {what}")
+        raw = os.read(fd, 1 << 16)
+    finally:
+        os.close(fd)
+    try:
+        rec = json.loads(raw.decode())
+    except (UnicodeDecodeError, ValueError):
+        rec = None
+    if not (isinstance(rec, dict) and isinstance(rec.get("command"), str) and rec["command"]):
+        raise StudyError(f"{what} {folder}: {MARKER_NAME} is not the marker of a jaxvs folder "
+                         f"(JSON with a \"command\"); jaxvs writes only into folders it made: "
+                         f"give another {what}")
+    return rec
+
+
+def _made_by(rec):
+    return f"{rec['command']} (jaxvs {rec.get('jaxvs', '?')})"
+
+
+def _check_own(path, what, out, command):
+    """The checks of a folder of its own (:func:`check_out_dir`)."""
+    from .errors import StudyError
+
+    here = " (the current directory)" if path.resolve() == Path.cwd() else ""
+    links = _links(path)
+    if links:
+        target = os.readlink(path / links[0])
+        more = f" (and {len(links) - 1} more)" if len(links) > 1 else ""
+        raise StudyError(f"{what} {out}{here}: {links[0]} is a symbolic link (to {target})"
+                         f"{more}; jaxvs follows no link out of its output folder: replace "
+                         f"the link by the file or folder itself, or give another {what}")
+    rec = read_marker(path, what)
+    if rec is not None:
+        if command is not None and rec["command"] != command:
+            raise StudyError(f"{what} {out}{here}: a folder made by {_made_by(rec)}, not by "
+                             f"{command}; the results of {command} go into a folder of their "
+                             f"own: give a new or empty folder")
+        return
+    entries = sorted((e for e in os.scandir(path) if not _is_transient(e)),
+                     key=lambda e: e.name)
+    if not entries:
+        return
+    shown = lambda names: ", ".join(names[:5]) + (  # noqa: E731
+        f", ... ({len(names)} entries)" if len(names) > 5 else "")
+    names = [e.name + ("/" if e.is_dir(follow_symlinks=False) else "") for e in entries]
+    foreign = [n for e, n in zip(entries, names) if not _looks_like_output(e)]
+    if foreign:
+        raise StudyError(f"{what} {out}{here}: holds files that no jaxvs command writes "
+                         f"({shown(foreign)}); results go into a folder of their own: give a "
+                         f"new or empty folder")
+    raise StudyError(f"{what} {out}{here}: holds files ({shown(names)}) but no {MARKER_NAME}, "
+                     f"the marker of a folder jaxvs made, so jaxvs does not write into it "
+                     f"(your own files, or a folder of an earlier jaxvs, which wrote no "
+                     f"marker: its study cannot be resumed by this one); give a new or empty "
+                     f"folder, or move these files out")
+
+
+def check_out_dir(out, what="--out", *, own=True, command=None) -> Path:
     """Make sure ``out`` is (or can be made) a writable folder: create it, then create and
     remove a temporary file in it. With ``own`` (an output folder of its own: results,
-    chunks) it must be new, empty or hold only what jaxvs writes (``.json``, ``.csv``,
-    ``.npz``, ``.png`` files, ``chunks/``, study sub-folders, or the lock file of an earlier
-    command), never an empty path. Raises :class:`~jaxvs.errors.StudyError` naming ``what``
-    (the option or argument) and the reason; returns the path."""
+    chunks) it must be new, empty (a lone lock file counts as empty) or carry the marker of a
+    folder jaxvs made (:data:`MARKER_NAME`; with ``command``, made by that command), never an
+    empty path, and no entry of it or of its ``chunks/`` may be a symbolic link. Raises
+    :class:`~jaxvs.errors.StudyError` naming ``what`` (the option or argument) and the
+    reason; returns the path."""
     from .errors import StudyError
 
     if isinstance(out, bytes) or not isinstance(out, (str, os.PathLike)):
@@ -113,7 +238,7 @@ def check_out_dir(out, what="--out", *, own=True) -> Path:
         raise StudyError(f"{what} {out}: cannot create the folder "
                          f"({exc.strerror or exc})") from exc
     try:
-        fd, tmp = tempfile.mkstemp(dir=path, prefix=".jaxvs-write-check-")
+        fd, tmp = tempfile.mkstemp(dir=path, prefix=_WRITE_CHECK)
         os.close(fd)
         os.unlink(tmp)
     except OSError as exc:
@@ -121,17 +246,30 @@ def check_out_dir(out, what="--out", *, own=True) -> Path:
                          f"({exc.strerror or exc})") from exc
     if own:
         try:
-            bad = _foreign(path)
+            _check_own(path, what, out, command)
         except OSError as exc:
             raise StudyError(f"{what} {out}: cannot list the folder "
                              f"({exc.strerror or exc})") from exc
-        if bad:
-            here = " (the current directory)" if path.resolve() == Path.cwd() else ""
-            shown = ", ".join(bad[:5]) + (f", ... ({len(bad)} entries)" if len(bad) > 5 else "")
-            raise StudyError(f"{what} {out}{here}: holds files that no jaxvs command writes "
-                             f"({shown}); results go into a folder of their own: give a new "
-                             f"or empty folder")
     return path
+
+
+def mark_folder(folder, what="--out", *, command=None):
+    """Write the marker of ``folder`` (``{"command": command or "run_study", "jaxvs":
+    version, "created": UTC time}``) unless it has one; called with the folder's lock held.
+    A marker of another command (written since the check) raises
+    :class:`~jaxvs.errors.StudyError`. Returns the marker."""
+    from . import __version__
+    from .errors import StudyError
+
+    rec = read_marker(folder, what)
+    if rec is None:
+        rec = {"command": command or LIBRARY_COMMAND, "jaxvs": __version__,
+               "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        write_json(Path(folder) / MARKER_NAME, rec)
+    elif command is not None and rec["command"] != command:
+        raise StudyError(f"{what} {folder}: a folder made by {_made_by(rec)}, not by "
+                         f"{command}; give a new or empty folder")
+    return rec
 
 
 # --- the folder lock --------------------------------------------------------------------------
@@ -170,11 +308,16 @@ def _acquire(folder, what, take_over):
 
     path = Path(folder) / LOCK_NAME
     try:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        fd = _open_nofollow(path, os.O_RDWR | os.O_CREAT)
     except OSError as exc:
+        link = " (it is a symbolic link: jaxvs follows no link out of its folder)" if (
+            os.path.islink(path)) else ""
         raise StudyError(f"{what} {folder}: cannot create the lock file {LOCK_NAME} "
-                         f"({exc.strerror or exc})") from exc
+                         f"({exc.strerror or exc}){link}") from exc
     try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise StudyError(f"{what} {folder}: the lock file {LOCK_NAME} is not a regular "
+                             f"file; remove it, or give another {what}")
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -248,13 +391,20 @@ def release_lock(key):
         _release(key)
 
 
-def claim_out_dir(out, what="--out", *, take_over=True) -> Path:
+def claim_out_dir(out, what="--out", *, take_over=True, command=None) -> Path:
     """An output folder of a command: :func:`check_out_dir` (a folder of its own, created if
-    needed, writable), then :func:`acquire_lock` until the process ends (``take_over``: a
-    stale lock is taken over with a :class:`~jaxvs.errors.StudyWarning`; otherwise it is
-    refused). Raises :class:`~jaxvs.errors.StudyError` naming ``what``; returns the path."""
-    path = check_out_dir(out, what)
-    acquire_lock(path, what, take_over=take_over)
+    needed, writable, new or empty or made by ``command``), then :func:`acquire_lock` until
+    the process ends (``take_over``: a stale lock is taken over with a
+    :class:`~jaxvs.errors.StudyWarning`; otherwise it is refused), then :func:`mark_folder`
+    (a new folder gets the marker naming ``command``). Raises
+    :class:`~jaxvs.errors.StudyError` naming ``what``; returns the path."""
+    path = check_out_dir(out, what, command=command)
+    key = acquire_lock(path, what, take_over=take_over)
+    try:
+        mark_folder(path, what, command=command)
+    except BaseException:
+        release_lock(key)
+        raise
     return path
 
 
@@ -302,6 +452,45 @@ def savefig(fig, path, **kwargs):
     return _atomic(path, lambda fh: fig.savefig(fh, format=fmt, **kwargs), "wb")
 
 
+def source_fingerprint(root=None) -> str:
+    """SHA-256 (hex) of a package's source: every ``*.py`` file under ``root`` (default: the
+    installed ``jaxvs`` package), in the order of their relative paths, each as its path, its
+    size and its bytes. An edit of any module changes it; a study records it (with the
+    version) and a resume with another one is refused (docs/bad_inputs.md). Computed once per
+    process for the installed package (:func:`code_identity`)."""
+    root = Path(__file__).resolve().parent if root is None else Path(root)
+    files = sorted((p.relative_to(root).as_posix(), p) for p in root.rglob("*.py")
+                   if p.is_file())
+    h = hashlib.sha256()
+    for rel, p in files:
+        data = p.read_bytes()
+        h.update(f"{rel}\0{len(data)}\0".encode())
+        h.update(data)
+    return h.hexdigest()
+
+
+@functools.lru_cache(maxsize=None)
+def _own_fingerprint():
+    return source_fingerprint()
+
+
+def code_identity() -> dict:
+    """The code a result comes from: ``{"jaxvs": version, "source_sha256": fingerprint}``
+    (:func:`source_fingerprint` of the installed package, computed once per process)."""
+    from . import __version__
+
+    return {"jaxvs": __version__, "source_sha256": _own_fingerprint()}
+
+
+def describe_code(code) -> str:
+    """``jaxvs 0.1.0 (source 1a2b3c4d5e6f)`` for a :func:`code_identity`; what a folder of an
+    earlier jaxvs, which recorded none, gets."""
+    if not isinstance(code, dict):
+        return "a jaxvs that recorded neither its version nor its source"
+    return (f"jaxvs {code.get('jaxvs', '?')} (source "
+            f"{str(code.get('source_sha256', '?'))[:12]})")
+
+
 def run_info():
     """Host, device and package facts of this run (kept apart from results so that two runs
     of the same study compare equal outside this block)."""
@@ -312,7 +501,8 @@ def run_info():
     from . import __version__
 
     return {
-        "jaxvs": __version__, "jax": jax.__version__, "jaxlib": _version("jaxlib"),
+        "jaxvs": __version__, "jaxvs_source_sha256": _own_fingerprint(),
+        "jax": jax.__version__, "jaxlib": _version("jaxlib"),
         "numpy": np.__version__, "optax": optax.__version__, "matplotlib": matplotlib.__version__,
         "python": sys.version.split()[0], "platform": platform.platform(),
         "host": socket.gethostname(), "cpu_count": os.cpu_count(),

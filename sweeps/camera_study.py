@@ -109,7 +109,7 @@ def main(argv=None):
             pixel_noise=args.pixel_noise, gains_file=args.gains, control_update=form)
             for form in forms}
         model = camera.sample_model(args.model, args.spread)
-        out = cli.prepare_out(args)
+        out = cli.prepare_out(args, command="camera_study")
         folder = {form: out if len(forms) == 1 else out / form for form in forms}
         done, budget = {}, args.max_chunks
         for form in forms:  # a study per form (a static field), the same plants

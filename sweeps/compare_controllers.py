@@ -102,7 +102,7 @@ def main(argv=None):
                                     control_updates=args.control_updates,
                                     task=cli.preset(args.scenario), duration=args.duration,
                                     dt=args.dt, dtype=args.dtype)
-        out = cli.prepare_out(args)
+        out = cli.prepare_out(args, command="compare_controllers")
         compare.check_before_running(plan, out, chunk=args.chunk, check_step=args.check_step,
                                      resume=args.resume, overwrite=args.overwrite)
         results = compare.run_comparison(plan, out, chunk=args.chunk, resume=args.resume,

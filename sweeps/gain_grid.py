@@ -85,7 +85,7 @@ def main(argv=None):
             studies.GainGrid(base, args.axes, args.mode, model, args.mc_runs)
         except jaxvs.ScenarioError as exc:
             raise jaxvs.ScenarioError(f"--axis: {exc}") from exc
-        out = cli.prepare_out(args)
+        out = cli.prepare_out(args, command="gain_grid")
         grid, res = studies.gain_grid(base, args.axes, mode=args.mode, model=model,
                                       mc_runs=args.mc_runs, **cli.study_options(args))
         cli.require_complete(res)

@@ -66,7 +66,7 @@ def main(argv=None):
     with cli.errors(args):
         base = cli.scenario(args)
         model = studies.default_model(args.spread, base=base)
-        out = cli.prepare_out(args)
+        out = cli.prepare_out(args, command="monte_carlo")
         t0 = time.perf_counter()
         mc, res = studies.monte_carlo(base, model, args.runs, **cli.study_options(args))
         cli.require_complete(res)

@@ -140,7 +140,7 @@ def main(argv=None):
         for base, model, _ in presets.values():
             study.with_design(model, args.design, args.runs).sample(base, args.seed,
                                                                     list(range(min(args.runs, 2))))
-        out = cli.prepare_out(args)
+        out = cli.prepare_out(args, command="sensitivity")
         blocks, files = {}, ["summary.json"]
         for name, (base, model, text) in presets.items():
             block, sob, loc, arrays = study.analyse(

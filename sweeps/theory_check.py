@@ -61,7 +61,7 @@ def main(argv=None):
     args = cli.parse(build_parser(), argv, checks)
     cli.start(args, x64=True)
     with cli.errors(args):
-        out = cli.prepare_out(args)
+        out = cli.prepare_out(args, command="theory_check")
         base = cli.scenario(args, dt=DT, dtype="float64")
         sweep = theory_study.theory_sweep(base, studies.plant_model(), args.runs,
                                           seed=args.seed, save_every=args.save_every,

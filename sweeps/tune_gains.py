@@ -79,7 +79,7 @@ def main(argv=None):
     t_start = time.perf_counter()
     cli.start(args)
     with cli.errors(args):
-        out = cli.prepare_out(args)
+        out = cli.prepare_out(args, command="tune_gains")
         docs = args.docs and cli.prepare_out(args, "--docs", own=False)  # beside other files
         base = cli.scenario(args)
         for opt, v in (("--horizon", args.horizon), ("--plot-duration", args.plot_duration)):

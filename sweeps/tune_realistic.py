@@ -114,7 +114,7 @@ def main(argv=None):
     # Everything is checked before anything compiles: the stage and evaluation scenarios, the
     # update forms, the parametrisation (bounds, starting values) and the objectives.
     with cli.errors(args):
-        out = cli.prepare_out(args)
+        out = cli.prepare_out(args, command="tune_realistic")
         base = jaxvs.presets.hardware_scenario(cli.preset(args.scenario), dtype=args.dtype)
         if args.control_update is not None:
             base = cli.control_update(base, args.form, f"--control-update {args.form}")

@@ -117,6 +117,7 @@ def test_a_bad_input_stops_both_processes_with_one_message(tmp_path, case):
     if case == "saved config differs":
         (out / "chunks").mkdir(parents=True)
         (out / "study_config.json").write_text(json.dumps({"study": "monte_carlo", "seed": 9}))
+        (out / ".jaxvs-folder.json").write_text(json.dumps({"command": "monte_carlo"}))
         extra = [["--resume"], ["--resume"]]
         message = f"error: cannot resume in {out}: the saved study config differs in"
     else:

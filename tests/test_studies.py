@@ -180,18 +180,21 @@ def test_corrupt_chunk_is_set_aside_and_recomputed(full, tmp_path, kind):
 
 
 def test_corrupt_config_is_named_and_nothing_is_lost(tmp_path):
+    """A truncated or missing study_config.json and a resume whose config no chunk file
+    records: refused, naming it (the same config rebuilds it: tests/test_folders.py)."""
     out = tmp_path / "mc"
     studies.monte_carlo(base(), model(), N, seed=SEED, chunk=CHUNK, out_dir=out,
                         max_chunks=1, progress=False)
     cfg = out / "study_config.json"
     cfg.write_text(cfg.read_text()[:20])
-    with pytest.raises(studies.StudyError, match=r"study_config\.json is unreadable"):
-        studies.monte_carlo(base(), model(), N, seed=SEED, chunk=CHUNK, out_dir=out,
+    with pytest.raises(studies.StudyError, match=r"study_config\.json is unreadable .*none "
+                                                 r"of its 1 chunk files records"):
+        studies.monte_carlo(base(), model(), N, seed=SEED + 1, chunk=CHUNK, out_dir=out,
                             resume=True, progress=False)
     assert (out / "chunks" / "chunk_000000.npz").exists()
     cfg.unlink()
-    with pytest.raises(studies.StudyError, match="no study_config.json"):
-        studies.monte_carlo(base(), model(), N, seed=SEED, chunk=CHUNK, out_dir=out,
+    with pytest.raises(studies.StudyError, match="there is no study_config.json, and none"):
+        studies.monte_carlo(base(), model(), N, seed=SEED + 1, chunk=CHUNK, out_dir=out,
                             resume=True, progress=False)
 
 
@@ -217,10 +220,11 @@ def test_bad_out_dir_is_named_before_compiling(tmp_path, kind, monkeypatch):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f"]  # nothing written
 
 
-def test_out_dir_of_an_earlier_study_is_accepted(tmp_path):
-    """A folder holding only what jaxvs writes (reports, figures, chunks, study folders) is
-    an output folder; so is any folder with the lock file of an earlier command."""
-    from jaxvs._io import LOCK_NAME, check_out_dir
+def test_out_dir_of_an_earlier_study_needs_its_marker(tmp_path):
+    """A folder holding what jaxvs writes (reports, figures, chunks, study folders) is an
+    output folder when it carries jaxvs's marker (whatever else it holds); without the
+    marker it is refused, and so is any folder that holds other files, lock file or not."""
+    from jaxvs._io import LOCK_NAME, check_out_dir, mark_folder
 
     old = tmp_path / "old"
     (old / "chunks").mkdir(parents=True)
@@ -228,12 +232,17 @@ def test_out_dir_of_an_earlier_study_is_accepted(tmp_path):
     for name in ("summary.json", "runs.csv", "monte_carlo_ecdf.png", "trajectories.npz",
                  ".runs.csv.x1y2.tmp", "ideal/study_config.json"):
         (old / name).write_text("")
-    assert check_out_dir(old, "out_dir") == old
+    with pytest.raises(studies.StudyError, match=r"holds files \(\.runs\.csv\.x1y2\.tmp, "
+                                                 r"chunks/, ideal/, monte_carlo_ecdf\.png, "
+                                                 r"runs\.csv, \.\.\. \(7 entries\)\) but no "
+                                                 r"\.jaxvs-folder\.json"):
+        check_out_dir(old, "out_dir")
     (old / "notes.txt").write_text("mine")
+    (old / LOCK_NAME).write_text("")
     with pytest.raises(studies.StudyError, match=r"holds files that no jaxvs command writes "
                                                  r"\(notes\.txt\)"):
         check_out_dir(old, "out_dir")
-    (old / LOCK_NAME).write_text("")
+    mark_folder(old, "out_dir", command="monte_carlo")
     assert check_out_dir(old, "out_dir") == old
 
 

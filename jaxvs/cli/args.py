@@ -10,7 +10,7 @@ A script is flags plus library calls (docs/bad_inputs.md states what each bad in
     is_main = args.start(a)        # host devices, jax.distributed, x64, matplotlib Agg
     with args.errors(a):           # bad input exit 2, file error 1, Ctrl-C 130
         base = args.scenario(a)    # --scenario, --duration/--dt/--dtype, validated
-        out = args.prepare_out(a)  # --out checked and locked (process 0, told to all)
+        out = args.prepare_out(a, command="monte_carlo")  # --out checked, locked, marked
         ...                        # the study: jaxvs.studies, jaxvs.tuning, jaxvs.analysis
 
 Every option is checked before anything is simulated: a value while it is parsed (the
@@ -409,10 +409,11 @@ def _take_over(args):
     return True
 
 
-def prepare_out(args, what="--out", *, own=True) -> Path:
-    """Check ``--out`` (a folder of its own, created if needed, writable,
-    :func:`jaxvs._io.claim_out_dir`) and lock it until the script ends (a second command
-    writing to it is refused, naming this one) on process 0, and tell every process; raises
+def prepare_out(args, what="--out", *, own=True, command=None) -> Path:
+    """Check ``--out`` (a folder of its own, created if needed, writable, new or empty or
+    made by ``command``, the script's name: :func:`jaxvs._io.claim_out_dir`), lock it until
+    the script ends (a second command writing to it is refused, naming this one) and mark a
+    new folder as ``command``'s, on process 0, and tell every process; raises
     :class:`~jaxvs.StudyError` (exit 2 under :func:`errors`). A stale lock (a crashed
     command's) is taken over with ``--resume`` or ``--overwrite`` and refused otherwise,
     saying so; a script without ``--resume`` takes it over with a warning. With ``own=False``
@@ -423,10 +424,12 @@ def prepare_out(args, what="--out", *, own=True) -> Path:
     path = getattr(args, what.lstrip("-").replace("-", "_"))
     if not own:  # a folder of files beside others (tune_gains.py --docs): no lock
         return check_out_dir(path, what, own=False)
+    if not command:
+        raise TypeError("prepare_out needs command=, the script's name (the folder's marker)")
     take_over = _take_over(args)
 
     def check():
-        return str(claim_out_dir(path, what, take_over=take_over)), {}
+        return str(claim_out_dir(path, what, take_over=take_over, command=command)), {}
 
     on_main(check)
     watchdog.set_out(path)

@@ -32,7 +32,7 @@ def _check_out_dir(out) -> Path:
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", StudyWarning)
-            path = claim_out_dir(out, "--out", take_over=True)
+            path = claim_out_dir(out, "--out", take_over=True, command="paper")
     except StudyError as exc:
         raise UsageError(str(exc)) from exc
     for w in caught:

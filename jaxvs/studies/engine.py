@@ -16,7 +16,8 @@ partition of it, and a run's lane in a vector of :data:`LANE` runs does not chan
 rounding, so a study's metrics are bitwise the same whatever the chunk size, the device count
 or the process count, on the same platform and jaxlib (checked by tests/test_studies.py and
 tests/test_distributed.py). The config saved beside the chunks records the platform, device
-kind and jaxlib (``numerics``) and a resume refuses to mix them.
+kind and jaxlib (``numerics``) and the jaxvs version and SHA-256 of its source (``code``,
+:func:`jaxvs._io.code_identity`), and a resume refuses to mix them.
 
 Chunks are built and validated as they come up (sampling streamed with the simulation): a
 study of any size starts at once and holds one chunk's scenarios at a time.
@@ -62,8 +63,8 @@ from jax.experimental import multihost_utils
 from jax.sharding import SingleDeviceSharding
 
 from .._checks import is_integer
-from .._io import (_jsonable, acquire_lock, check_out_dir, release_lock, write_json,
-                   write_npz)
+from .._io import (_jsonable, acquire_lock, check_out_dir, code_identity, describe_code,
+                   mark_folder, release_lock, write_json, write_npz)
 from ..sim.batch import broadcast, pad, take, validate_batch
 from ..errors import StudyError, StudyWarning
 from ..sim.rollout import METRIC_NAMES
@@ -305,6 +306,9 @@ def _write_chunk(path, idx, res, config_sum):
     """A chunk file: ``indices``, the metrics, ``config_checksum`` (the study's) and
     ``checksum`` (of the rest, :func:`chunk_checksum`)."""
     arrays = {"indices": idx, **res}
+    if os.path.islink(path.parent):  # (refused when the study started: no link is followed)
+        raise OSError(f"{path.parent} is a symbolic link; jaxvs writes no chunk file through "
+                      f"a link: replace it by the folder itself")
     write_npz(path, **arrays, config_checksum=np.array(config_sum),
               checksum=np.array(chunk_checksum(config_sum, arrays)))
 
@@ -357,64 +361,152 @@ def _config_diff(saved, config):
 
 def saved_config(config, n_runs, chunk):
     """The config a study saves as ``study_config.json`` (and compares on resume):
-    ``config`` with ``n_runs``, ``chunk`` and :func:`numerics`, as JSON stores it."""
+    ``config`` with ``n_runs``, ``chunk``, :func:`numerics` and ``code`` (the jaxvs version
+    and the SHA-256 of its source, :func:`jaxvs._io.code_identity`), as JSON stores it."""
     return _jsonable({**(config or {}), "n_runs": n_runs, "chunk": chunk,
-                      "numerics": numerics()})
+                      "numerics": numerics(), "code": code_identity()})
+
+
+def _chunk_entries(out_dir):
+    """The entries ``chunks/chunk_NNNNNN.npz`` of ``out_dir`` (sorted); raises
+    :class:`StudyError` when ``chunks`` is not a folder (a file, a link) or an entry is not
+    a regular file (a folder, a link): jaxvs reads, moves and deletes only its own chunk
+    files, and nothing has been touched."""
+    chunks = Path(out_dir) / "chunks"
+    if not os.path.lexists(chunks):
+        return []
+    if chunks.is_symlink() or not chunks.is_dir():
+        kind = "a symbolic link" if chunks.is_symlink() else "not a folder"
+        raise StudyError(f"{out_dir}: {chunks} is {kind}; jaxvs keeps its chunk files in a "
+                         f"folder chunks/ of its own: move it away, or give another --out "
+                         f"(nothing was changed)")
+    existing = sorted(p for p in chunks.iterdir() if _CHUNK_NAME.fullmatch(p.name))
+    for p in existing:
+        if p.is_symlink() or not p.is_file():
+            kind = ("a symbolic link" if p.is_symlink() else
+                    "a folder" if p.is_dir() else "not a regular file")
+            raise StudyError(f"{out_dir}: {p} is {kind}, not a chunk file; jaxvs reads, "
+                             f"moves and deletes only the chunk files it wrote: move it out "
+                             f"of {chunks}, or give another --out (nothing was changed)")
+    return existing
+
+
+def _embedded_config_sums(existing):
+    """``{path: the config checksum a chunk file records}`` of the readable chunk files."""
+    sums = {}
+    for p in existing:
+        try:
+            with np.load(p, allow_pickle=False) as z:
+                if "config_checksum" in z.files:
+                    sums[p] = str(z["config_checksum"])
+        except Exception:  # noqa: BLE001 (unreadable: set aside on resume, if it comes to it)
+            continue
+    return sums
+
+
+def _code_mismatch(out_dir, saved, config, diff):
+    others = [k for k in diff if k != "code"]
+    also = f" (and its config differs in {others})" if others else ""
+    return (f"cannot resume in {out_dir}: its chunks were computed by "
+            f"{describe_code(saved.get('code'))}, this is {describe_code(config.get('code'))}"
+            f"{also}; a study is never continued by other code (its runs would mix two "
+            f"versions): rerun with --overwrite (overwrite=True) to start over, give another "
+            f"--out, or resume with the code that made it")
 
 
 def check_saved_study(out_dir, config, *, resume=False, overwrite=False):
     """What the folder ``out_dir`` holds, checked against a study of ``config``
-    (:func:`saved_config`) before anything runs; raises :class:`StudyError`: with ``resume``
-    a ``study_config.json`` that is unreadable or differs (named keys), chunk files without
-    one; without ``resume`` or ``overwrite`` chunk files of an earlier study. Returns
-    ``(the chunk files, whether they are resumed)``."""
+    (:func:`saved_config`) before anything runs; raises :class:`StudyError`: a ``chunks``
+    entry that is not a regular file; with ``resume`` a ``study_config.json`` that differs
+    (named keys; another jaxvs version or source named with both), or one that is
+    unreadable or missing while no chunk file records this study's config checksum; without
+    ``resume`` or ``overwrite`` chunk files of an earlier study. Returns ``(the chunk files,
+    whether they are resumed, why study_config.json is written again or None)``: an
+    unreadable or missing ``study_config.json`` is rebuilt from ``config`` when chunk files
+    record its checksum (they were made by this very config)."""
     out_dir = Path(out_dir)
     cfg_path = out_dir / "study_config.json"
-    existing = sorted((out_dir / "chunks").glob("chunk_*.npz"))
-    if resume and cfg_path.exists():
-        try:
-            saved = json.loads(cfg_path.read_text())
-        except (OSError, ValueError) as exc:
-            raise StudyError(f"cannot resume in {out_dir}: {cfg_path} is unreadable ({exc}); "
-                             f"its chunks cannot be matched to a study: use another --out, "
-                             f"or --overwrite to start over") from exc
-        if not isinstance(saved, dict) or saved != config:
-            diff = _config_diff(saved, config) if isinstance(saved, dict) else ["(all)"]
-            hint = (" (the results were computed with other numerics: platform, device kind "
-                    "or jaxlib; mixing them would not be bitwise reproducible)"
-                    if diff == ["numerics"] else "")
-            raise StudyError(f"cannot resume in {out_dir}: the saved study config differs "
-                             f"in {diff}{hint}; use the same settings or another --out")
-        return existing, True
+    existing = _chunk_entries(out_dir)
+    if resume and (cfg_path.exists() or existing):
+        problem = None
+        if not cfg_path.exists():
+            problem = "there is no study_config.json"
+        else:
+            try:
+                saved = json.loads(cfg_path.read_text())
+            except (OSError, ValueError) as exc:
+                problem = f"{cfg_path} is unreadable ({exc})"
+            else:
+                if not isinstance(saved, dict):
+                    problem = f"{cfg_path} holds no study config (a JSON {type(saved).__name__})"
+        if problem is None:
+            if saved != config:
+                diff = _config_diff(saved, config)
+                if "code" in diff:
+                    raise StudyError(_code_mismatch(out_dir, saved, config, diff))
+                hint = (" (the results were computed with other numerics: platform, device "
+                        "kind or jaxlib; mixing them would not be bitwise reproducible)"
+                        if diff == ["numerics"] else "")
+                raise StudyError(f"cannot resume in {out_dir}: the saved study config "
+                                 f"differs in {diff}{hint}; use the same settings or "
+                                 f"another --out")
+            return existing, True, None
+        sums = _embedded_config_sums(existing)
+        mine = sum(v == config_checksum(config) for v in sums.values())
+        if mine:
+            return existing, True, (f"{problem}; the config checksum recorded in {mine} of "
+                                    f"its {len(existing)} chunk files is this study's, so "
+                                    f"they were made by this very config: writing "
+                                    f"study_config.json again from it")
+        raise StudyError(f"cannot resume in {out_dir}: {problem}, and none of its "
+                         f"{len(existing)} chunk files records the checksum of this study's "
+                         f"config ({len(sums)} readable), so they cannot be matched to this "
+                         f"study: rerun with the very options (and jaxvs) that made them, "
+                         f"which rebuilds study_config.json from them; or --overwrite to "
+                         f"start over; or use another --out")
     if existing and not overwrite:
-        if resume:
-            raise StudyError(f"cannot resume in {out_dir}: it holds {len(existing)} chunk "
-                             f"files but no study_config.json, so they cannot be matched to "
-                             f"this study; use another --out, or --overwrite to start over")
         raise StudyError(f"{out_dir} already holds {len(existing)} chunk files of a "
                          f"study; pass resume=True (--resume) to continue it or "
                          f"overwrite=True (--overwrite) to start over")
-    return existing, False
+    return existing, False, None
+
+
+def _delete_chunks(out_dir, existing):
+    """``--overwrite``: delete the chunk files ``existing`` (regular files, checked by
+    :func:`_chunk_entries`) and say so; a deletion that fails raises :class:`StudyError`
+    saying how many were deleted."""
+    for k, p in enumerate(existing):
+        try:
+            p.unlink()
+        except OSError as exc:
+            raise StudyError(f"overwrite (--overwrite) in {out_dir}: deleted {k} of the "
+                             f"{len(existing)} chunk files of the earlier study, then could "
+                             f"not delete {p.name} ({exc.strerror or exc}); the earlier study "
+                             f"is no longer whole: fix this and rerun with --overwrite") from exc
+    if existing:
+        warnings.warn(f"overwrite (--overwrite): deleted the {len(existing)} chunk files of "
+                      f"the earlier study in {out_dir / 'chunks'}", StudyWarning, stacklevel=5)
 
 
 def _prepare_out_dir(out_dir, config, n_runs, chunk, resume, overwrite, held):
-    """Process 0: check and lock the folder (the lock's key is appended to ``held``), write
-    or check ``study_config.json`` (:func:`check_saved_study`), load the finished chunks.
-    Returns ``(info, arrays)``: ``info = {"done": [chunk, ...], "set_aside": [...]}`` and
-    ``arrays = {"<chunk>/<metric>": values}``."""
+    """Process 0: check, lock and mark the folder (the lock's key is appended to ``held``),
+    write or check ``study_config.json`` (:func:`check_saved_study`), load the finished
+    chunks. Returns ``(info, arrays)``: ``info = {"done": [chunk, ...], "set_aside":
+    [...]}`` and ``arrays = {"<chunk>/<metric>": values}``."""
     out_dir = check_out_dir(out_dir, "out_dir")
     held.append(acquire_lock(out_dir, "out_dir", take_over=resume or overwrite))
+    mark_folder(out_dir, "out_dir")
     cfg_path = out_dir / "study_config.json"
-    existing, resumed = check_saved_study(out_dir, config, resume=resume, overwrite=overwrite)
+    existing, resumed, rebuilt = check_saved_study(out_dir, config, resume=resume,
+                                                   overwrite=overwrite)
+    if rebuilt:
+        warnings.warn(f"resume in {out_dir}: {rebuilt}", StudyWarning, stacklevel=4)
     done, set_aside, arrays = [], [], {}
     n_chunks = -(-n_runs // chunk)
     if resumed:
         config_sum = config_checksum(config)
         for path in existing:
-            m = _CHUNK_NAME.fullmatch(path.name)
-            if m is None or not (path.is_file() or path.is_symlink()):
-                continue  # not a chunk file's name (or a folder): not ours to read or move
-            c = int(m.group(1))
+            c = int(_CHUNK_NAME.fullmatch(path.name).group(1))
             idx = np.arange(c * chunk, min((c + 1) * chunk, n_runs))
             try:
                 if c >= n_chunks:
@@ -434,8 +526,7 @@ def _prepare_out_dir(out_dir, config, n_runs, chunk, resume, overwrite, held):
             done.append(c)
             arrays.update({f"{c}/{k}": v for k, v in res.items()})
     else:
-        for p in existing:
-            p.unlink()
+        _delete_chunks(out_dir, existing)
     write_json(cfg_path, config)
     return {"done": done, "set_aside": set_aside}, arrays
 
