@@ -111,6 +111,14 @@ def test_a_resume_with_other_code_is_refused_naming_both(full, tmp_path, monkeyp
            f"resume with the code that made it")
     with pytest.raises(studies.StudyError, match=f"^{re.escape(msg)}$"):
         study(out, resume=True)
+    mixed = (f"cannot resume in {out}: the saved study config differs in ['code', 'study'] "
+             f"(its chunks were computed by jaxvs {jaxvs.__version__} (source {old[:12]}), "
+             f"this is jaxvs {jaxvs.__version__} (source {new[:12]}): a study is never "
+             f"continued by other code); rerun with --overwrite (overwrite=True) to start "
+             f"over, or give another --out")
+    with pytest.raises(studies.StudyError, match=f"^{re.escape(mixed)}$"):
+        studies.run_study(build(), N, chunk=CHUNK, config={"study": "other"}, out_dir=out,
+                          resume=True, progress=False)
     assert (out / "chunks" / "chunk_000000.npz").read_bytes() == chunk0  # untouched
     with pytest.warns(studies.StudyWarning, match=r"deleted the 1 chunk files"):
         done = study(out, overwrite=True)

@@ -404,14 +404,25 @@ def _embedded_config_sums(existing):
     return sums
 
 
-def _code_mismatch(out_dir, saved, config, diff):
-    others = [k for k in diff if k != "code"]
-    also = f" (and its config differs in {others})" if others else ""
-    return (f"cannot resume in {out_dir}: its chunks were computed by "
-            f"{describe_code(saved.get('code'))}, this is {describe_code(config.get('code'))}"
-            f"{also}; a study is never continued by other code (its runs would mix two "
-            f"versions): rerun with --overwrite (overwrite=True) to start over, give another "
-            f"--out, or resume with the code that made it")
+def _resume_refused(out_dir, saved, config):
+    """The message of a resume whose saved config differs from ``config``."""
+    diff = _config_diff(saved, config)
+    codes = (describe_code(saved.get("code")), describe_code(config.get("code")))
+    if diff == ["code"]:
+        return (f"cannot resume in {out_dir}: its chunks were computed by {codes[0]}, this is "
+                f"{codes[1]}; a study is never continued by other code (its runs would mix "
+                f"two versions): rerun with --overwrite (overwrite=True) to start over, give "
+                f"another --out, or resume with the code that made it")
+    if "code" in diff:
+        return (f"cannot resume in {out_dir}: the saved study config differs in {diff} (its "
+                f"chunks were computed by {codes[0]}, this is {codes[1]}: a study is never "
+                f"continued by other code); rerun with --overwrite (overwrite=True) to start "
+                f"over, or give another --out")
+    hint = (" (the results were computed with other numerics: platform, device kind or "
+            "jaxlib; mixing them would not be bitwise reproducible)"
+            if diff == ["numerics"] else "")
+    return (f"cannot resume in {out_dir}: the saved study config differs in {diff}{hint}; "
+            f"use the same settings or another --out")
 
 
 def check_saved_study(out_dir, config, *, resume=False, overwrite=False):
@@ -441,15 +452,7 @@ def check_saved_study(out_dir, config, *, resume=False, overwrite=False):
                     problem = f"{cfg_path} holds no study config (a JSON {type(saved).__name__})"
         if problem is None:
             if saved != config:
-                diff = _config_diff(saved, config)
-                if "code" in diff:
-                    raise StudyError(_code_mismatch(out_dir, saved, config, diff))
-                hint = (" (the results were computed with other numerics: platform, device "
-                        "kind or jaxlib; mixing them would not be bitwise reproducible)"
-                        if diff == ["numerics"] else "")
-                raise StudyError(f"cannot resume in {out_dir}: the saved study config "
-                                 f"differs in {diff}{hint}; use the same settings or "
-                                 f"another --out")
+                raise StudyError(_resume_refused(out_dir, saved, config))
             return existing, True, None
         sums = _embedded_config_sums(existing)
         mine = sum(v == config_checksum(config) for v in sums.values())
