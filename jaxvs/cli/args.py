@@ -10,7 +10,7 @@ A script is flags plus library calls (docs/bad_inputs.md states what each bad in
     is_main = args.start(a)        # host devices, jax.distributed, x64, matplotlib Agg
     with args.errors(a):           # bad input exit 2, file error 1, Ctrl-C 130
         base = args.scenario(a)    # --scenario, --duration/--dt/--dtype, validated
-        out = args.prepare_out(a)  # --out checked and locked (process 0, told to all)
+        out = args.prepare_out(a, command="monte_carlo")  # --out checked, locked, marked
         ...                        # the study: jaxvs.studies, jaxvs.tuning, jaxvs.analysis
 
 Every option is checked before anything is simulated: a value while it is parsed (the
@@ -214,6 +214,10 @@ def _distributed(p, default, help):
                    help="coordinator address (process 0's host)")
     g.add_argument("--num-processes", type=integer(1), default=None)
     g.add_argument("--process-id", type=integer(0), default=None)
+    g.add_argument("--distributed-timeout", type=number(0, strict=True), default=None,
+                   metavar="S", help="give up after S seconds when not every process has "
+                   "connected (default: the environment variable JAXVS_DISTRIBUTED_TIMEOUT, "
+                   "else 300)")
 
 
 def _control_update(p, default, help):
@@ -329,7 +333,7 @@ def start(args, *, x64=None) -> bool:
         kw = {k: v for k, v in dict(coordinator_address=args.coordinator,
                                     num_processes=args.num_processes,
                                     process_id=args.process_id).items() if v is not None}
-        init_distributed(**kw)
+        init_distributed(timeout=args.distributed_timeout, **kw)
         _same_options(args)
     if x64 or (x64 is None and getattr(args, "dtype", None) == "float64"):
         jax.config.update("jax_enable_x64", True)
@@ -343,14 +347,14 @@ def start(args, *, x64=None) -> bool:
 def _same_options(args):
     """Every process must run the same study: compare a checksum of the options across
     processes (all but --process-id, --host-devices, whose default is the host's core count
-    and which the engine checks as equal device counts, and --no-progress); all of them stop
-    with the same message if they differ."""
+    and which the engine checks as equal device counts, --no-progress and
+    --distributed-timeout); all of them stop with the same message if they differ."""
     import numpy as np
     from jax.experimental import multihost_utils
 
     from jaxvs.studies.watchdog import collective
 
-    local = ("process_id", "host_devices", "no_progress")
+    local = ("process_id", "host_devices", "no_progress", "distributed_timeout")
     opts = {k: v for k, v in sorted(vars(args).items()) if k not in local}
     crc = np.array([zlib.crc32(repr(opts).encode()) & 0x7FFFFFFF], np.int32)
     all_crc = np.asarray(collective(multihost_utils.process_allgather, crc, tiled=True))
@@ -405,10 +409,11 @@ def _take_over(args):
     return True
 
 
-def prepare_out(args, what="--out", *, own=True) -> Path:
-    """Check ``--out`` (a folder of its own, created if needed, writable,
-    :func:`jaxvs._io.claim_out_dir`) and lock it until the script ends (a second command
-    writing to it is refused, naming this one) on process 0, and tell every process; raises
+def prepare_out(args, what="--out", *, own=True, command=None) -> Path:
+    """Check ``--out`` (a folder of its own, created if needed, writable, new or empty or
+    made by ``command``, the script's name: :func:`jaxvs._io.claim_out_dir`), lock it until
+    the script ends (a second command writing to it is refused, naming this one) and mark a
+    new folder as ``command``'s, on process 0, and tell every process; raises
     :class:`~jaxvs.StudyError` (exit 2 under :func:`errors`). A stale lock (a crashed
     command's) is taken over with ``--resume`` or ``--overwrite`` and refused otherwise,
     saying so; a script without ``--resume`` takes it over with a warning. With ``own=False``
@@ -419,10 +424,12 @@ def prepare_out(args, what="--out", *, own=True) -> Path:
     path = getattr(args, what.lstrip("-").replace("-", "_"))
     if not own:  # a folder of files beside others (tune_gains.py --docs): no lock
         return check_out_dir(path, what, own=False)
+    if not command:
+        raise TypeError("prepare_out needs command=, the script's name (the folder's marker)")
     take_over = _take_over(args)
 
     def check():
-        return str(claim_out_dir(path, what, take_over=take_over)), {}
+        return str(claim_out_dir(path, what, take_over=take_over, command=command)), {}
 
     on_main(check)
     watchdog.set_out(path)
