@@ -161,7 +161,10 @@ def test_the_netcdf_file_opens_as_the_same_dataset(mc, crossed, tmp_path):
         assert back["ise"].dtype == ds["ise"].dtype
     assert back["plant.m2"].dims == ("sample",)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["grid.nc", "mc.nc"]  # no temp file
-    check_out_dir(tmp_path)  # .nc files are jaxvs's: a study may use this folder (no lock file)
+    # .nc files are jaxvs's: a folder a study marked as its own may hold them
+    (tmp_path / ".jaxvs-folder.json").write_text(json.dumps({"command": "run_study",
+                                                             "jaxvs": jaxvs.__version__}))
+    check_out_dir(tmp_path)
 
 
 def test_grids_without_a_sample_and_one_at_a_time(tmp_path):
