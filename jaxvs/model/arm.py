@@ -102,14 +102,25 @@ def arm_n(arm) -> int:
 def planar_arm(l, m, lc, I, **fields) -> PlanarArm:  # noqa: E741
     """A :class:`PlanarArm` with the given link arrays (n,) and zero friction of length n
     unless given; other ``fields`` as :class:`PlanarArm`'s. Validated by :func:`validate_arm`."""
-    n = int(np.shape(l)[-1])
-    f = lambda v: np.array(v, dtype=np.float64)  # noqa: E731
+    shape = _shape_of(l, "l", "plant")
+    n = shape[-1] if shape else 0
     fields.setdefault("friction_viscous", np.zeros(n))
     fields.setdefault("friction_coulomb", np.zeros(n))
+    validate_arm(PlanarArm(l=l, m=m, lc=lc, I=I, **fields))  # names a bad field first
+    f = lambda v: np.array(v, dtype=np.float64)  # noqa: E731
     return validate_arm(PlanarArm(l=f(l), m=f(m), lc=f(lc), I=f(I), **fields))
 
 
 # --- validation ---------------------------------------------------------------------------------
+
+def _shape_of(v, name, field):
+    """``np.shape(v)``; a ragged sequence is a :class:`ScenarioError` naming the field."""
+    try:
+        return np.shape(v)
+    except ValueError:
+        raise ScenarioError(f"{field}.{name} must be an array of real numbers (one per link), "
+                            f"got a ragged sequence {v!r:.80}") from None
+
 
 def _is_traced(x) -> bool:
     return any(isinstance(v, jax.core.Tracer) for v in jax.tree_util.tree_leaves(x))
@@ -127,7 +138,7 @@ def validate_arm(arm: PlanarArm, field: str = "plant") -> PlanarArm:
     if not isinstance(arm, PlanarArm):
         raise ScenarioError(f"{field} must be a jaxvs.model.arm.PlanarArm, got "
                             f"{type(arm).__name__}")
-    shapes = {k: np.shape(getattr(arm, k)) for k in
+    shapes = {k: _shape_of(getattr(arm, k), k, field) for k in
               ("l", "m", "lc", "I", "friction_viscous", "friction_coulomb")}
     if len(shapes["l"]) < 1 or shapes["l"][-1] < 2:
         raise ScenarioError(f"{field}.l must be an array of n >= 2 link lengths (m), "
@@ -143,7 +154,15 @@ def validate_arm(arm: PlanarArm, field: str = "plant") -> PlanarArm:
              "friction_coulomb": "N m", "gravity": "m/s²", "payload": "kg",
              "payload_step": "kg", "payload_time": "s"}
     for k, unit in units.items():
-        v = np.asarray(getattr(arm, k), dtype=np.float64)
+        raw = getattr(arm, k)
+        try:
+            kind = np.asarray(raw).dtype.kind
+            v = np.asarray(raw, dtype=np.float64)
+        except (TypeError, ValueError):
+            kind = "O"
+        if kind not in "biuf":
+            raise ScenarioError(f"{field}.{k} must be real numbers ({unit}), got "
+                                f"{type(raw).__name__} {raw!r:.80}")
         positive = k in ("l", "m", "lc", "I")
         bad = ~np.isfinite(v) | ((v <= 0) if positive else (v < 0))
         if np.any(bad):

@@ -107,6 +107,19 @@ class Scenario:
         return int(round(self.control_period / self.dt)) if self.control_period else 1
 
 
+def check_changes(changes, preset="paper_scenario"):
+    """Raise :class:`ScenarioError` when a keyword of ``changes`` (a preset's ``**changes``)
+    is not a field of :class:`Scenario`, naming it and listing the fields."""
+    names = [f.name for f in dataclasses.fields(Scenario)]
+    bad = [k for k in changes if k not in names]
+    if bad:
+        verb = "is not a field" if len(bad) == 1 else "are not fields"
+        raise ScenarioError(
+            f"{preset}: {', '.join(map(repr, bad))} {verb} of jaxvs.Scenario; its fields are "
+            f"{', '.join(names)} (a group's own fields through the group, e.g. "
+            f"sensor=Sensor(latency=0.02) or plant=sc.plant.replace(m1=25.0))")
+
+
 def paper_scenario(**changes) -> Scenario:
     """The Section 6 simulation of the paper (docs/model.md defaults), optionally with fields
     changed.
@@ -115,6 +128,7 @@ def paper_scenario(**changes) -> Scenario:
     (0.5, -0.45) m, camera depth 0.5 m, obstacle radius 0 and force stiffness 300,
     ``theta_hat0 = 0.6 theta``, ``dt = 1 ms`` RK4, 20 s.
     """
+    check_changes(changes, "paper_scenario")
     sc = Scenario(**changes)
     validate(sc)
     return sc
@@ -129,6 +143,7 @@ def contour_scenario(**changes) -> Scenario:
     from the surface). The arm starts on the contour (distance r from the surface, where the
     force is zero) next to the object's start point, elbow up. Every other value as
     :func:`paper_scenario`."""
+    check_changes(changes, "contour_scenario")
     base = Scenario()
     start = np.asarray(base.path.center) + [0.12 + float(base.obstacle.r), 0.0]
     sc = base.replace(force_mode="attractive", q0=_inverse_kinematics(base.plant, start),
@@ -151,6 +166,7 @@ def wall_scenario(**changes) -> Scenario:
     equilibrium a' = a + (r - a) k / (k + K_k) = 9.82 cm from the wall. The arm starts on the
     contour (distance r from the wall, force zero) 2 cm above the object's start point,
     elbow up. Every other value as :func:`paper_scenario`."""
+    check_changes(changes, "wall_scenario")
     base = Scenario()
     c, u, n = np.asarray(base.path.center, np.float64), (1.0, 0.0), np.array([0.0, 1.0])
     gap = 0.08  # m, object to wall
@@ -181,6 +197,7 @@ def three_link_scenario(**changes) -> Scenario:
     0)`` m from the object with the desired images of docs/model.md §10 (the pattern seen with
     the camera centred on ``s_o`` at the initial camera angle, 8.50°). ``changes`` replace
     top-level fields afterwards (the pattern keeps the preset's desired images)."""
+    check_changes(changes, "three_link_scenario")
     plant = PlanarArm()
     theta = np.asarray(theta_from_arm(plant), np.float64)
     base = Scenario(plant=plant, q0=np.array(THREE_LINK_Q0), dq0=np.zeros(3),
@@ -208,6 +225,7 @@ def realistic_scenario(**changes) -> Scenario:
     0.5 px noise, quantised to whole pixels, 640 × 480 px, torque limits (250, 100) N m,
     joint friction ``F_v = (0.5, 0.2)`` N m s/rad, ``F_c = (1.0, 0.5)`` N m; every other value
     as :func:`paper_scenario`. ``changes`` replace top-level fields afterwards."""
+    check_changes(changes, "realistic_scenario")
     base = Scenario()
     sc = base.replace(
         control_period=1e-3, hardware=True,

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..model.controller import CONTROLLERS
+from ..model.controller import CONTROLLERS, GAIN_SHAPES
 from .digital import CONTROL_UPDATES
 from ..errors import ScenarioError
 from ..model.filters import velocity_filter_poles
@@ -40,6 +40,16 @@ _MAY_BE_INF = ("sensor.image_size", "actuator.tau_max")  # +inf: unbounded
 _POS_DEF = ("gains.Lambda", "gains.K")
 _POS_SEMIDEF = ("gains.Gamma", "gains.L")  # Gamma = 0: no adaptation (jaxvs.model.baselines)
 MIN_DIRECTION = 1e-6  # smallest |obstacle.normal| of a wall, |path.direction| of a line path
+# The loop's step index is an int32 (``t = k dt``, ``lax.scan`` over ``arange(n, int32)``).
+MAX_STEPS = 2**31 - 1
+# Frames the latency ring buffer may hold (static ``Scenario.frame_buffer``). Each frame is
+# one slot of the unrolled buffer: every tick writes and reads through all slots, so the
+# program and its compile grow with the buffer, faster than linearly. Measured for one run of
+# the realistic preset (jit of simulate, 0.05 s) on a loaded 2-core CPU: 4 slots compiled in
+# 7 s (peak RSS 541 MiB), 64 in 13 s (836 MiB), 128 in 124 s (2.7 GB); 256 had passed 6 GB
+# after 2 min; 501 (a 10 s latency at 50 Hz) took 8.5 GB and more than 200 s. 64 holds the
+# camera study's default product grid (60 ms at 1 kHz: 61 frames).
+MAX_FRAME_BUFFER = 64
 ARM_LINKS = (2, 3)  # the closed loop's planar arms (docs/model.md §14)
 _ARM_POSITIVE = ("plant.l", "plant.m", "plant.lc", "plant.I")
 
@@ -105,6 +115,78 @@ def _unused(sc):
         {"path.direction"} if sc.path.kind != "line" else set())
 
 
+def unread_fields(sc: Scenario) -> dict:
+    """``{dotted field name: why}`` of the array leaves whose values the runs of ``sc`` never
+    read: its static structure decides (the obstacle and path kinds, ``control_period``,
+    ``hardware``, the pattern, ``controller``, ``force_mode``), so a value set there changes
+    nothing. A study axis, a sampled field or a tuned gain on one of them is refused
+    (:func:`check_read`). A field read only under some condition is listed only where that
+    condition does not hold:
+
+    - ``obstacle.normal``: read by a wall (``obstacle.kind='wall'``) only;
+      ``obstacle.radius``: by a circle only (a wall is the line through its centre);
+    - ``path.direction``: read by a line path (``path.kind='line'``) only;
+    - ``sensor.frame_rate``, ``sensor.latency``: by a digital controller
+      (``control_period > 0``) only;
+    - the real-hardware leaves (quantisation, image size, torque limits, friction, the
+      payload step and its time ``plant.payload_time``): with ``hardware=True`` only;
+    - ``xi_d``: not with a pattern (``pattern.xi_d`` holds every point's desired image);
+    - ``gains.Gamma``: not by the IBVS baseline (``controller='ibvs'``, no adaptation), nor
+      ``gains.L`` there, except in the ``"rk4_held"`` update form of a digital controller,
+      which applies the leakage ``-L theta^`` to the held estimate;
+    - ``obstacle.stiffness``, ``gains.Mm``, ``gains.Bb``, ``gains.Kk``: not with
+      ``force_mode='off'`` (no fictitious force: the impedance filter, started at rest, is
+      never driven and ``xi_o`` stays 0)."""
+    out = {}
+    if sc.obstacle.kind != "wall":
+        out["obstacle.normal"] = (f"read only by a wall obstacle (obstacle.kind='wall'); this "
+                                  f"obstacle is a {sc.obstacle.kind}")
+    else:
+        out["obstacle.radius"] = ("read only by a circle obstacle; this obstacle is a wall "
+                                  "(obstacle.kind='wall', the line through obstacle.center)")
+    if sc.path.kind != "line":
+        out["path.direction"] = (f"read only by a line path (path.kind='line'); this path is a "
+                                 f"{sc.path.kind}")
+    if not sc.control_period:
+        for name in ("sensor.frame_rate", "sensor.latency"):
+            out[name] = ("read only by a digital controller (control_period > 0, docs/model.md "
+                         "§11); this scenario runs the continuous loop")
+    if not sc.hardware:
+        for name in _HARDWARE + ("plant.payload_time",):
+            out[name] = ("read only with Scenario.hardware=True (the real-hardware effects, "
+                         "docs/model.md §11); this scenario runs the paper's ideal loop")
+    if sc.pattern is not None:
+        out["xi_d"] = (f"not read with a pattern of feature points (docs/model.md §10): "
+                       f"pattern.xi_d holds the desired images of its {sc.pattern.m} points")
+    if sc.controller == "ibvs":
+        why = ("not read by the IBVS baseline (controller='ibvs', docs/model.md §12), which "
+               "does not adapt theta^")
+        out["gains.Gamma"] = why
+        if not (sc.control_period and sc.control_update == "rk4_held"):
+            out["gains.L"] = why
+    if sc.force_mode == "off":
+        out["obstacle.stiffness"] = ("read only by the fictitious force; force_mode='off' "
+                                     "applies none")
+        for name in ("gains.Mm", "gains.Bb", "gains.Kk"):
+            out[name] = ("not read with force_mode='off' (the fictitious force alone drives "
+                         "the impedance filter: xi_o stays 0)")
+    return out
+
+
+def check_read(sc: Scenario, names, what, error=ScenarioError):
+    """Raise ``error`` when a name of ``names`` (dotted fields, gains by their short name,
+    entries as ``"plant.m[2]"``) is a leaf the scenario ``sc`` does not read
+    (:func:`unread_fields`): ``"{what} 'NAME': FIELD is READ..., so ... changes nothing"``."""
+    unread = unread_fields(sc)
+    for name in names:
+        field = str(name).strip().partition("[")[0]
+        if field in GAIN_SHAPES:
+            field = f"gains.{field}"
+        if field in unread:
+            raise error(f"{what} {name!r}: {field} is {unread[field]}, so its values change "
+                        f"nothing")
+
+
 def is_concrete(tree) -> bool:
     """True when no leaf of ``tree`` is a JAX tracer (so values can be checked)."""
     return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
@@ -147,6 +229,7 @@ def validate_static(sc: Scenario) -> Scenario:
         raise ScenarioError(f"control_update is static: one of {CONTROL_UPDATES} (how a "
                             f"digital controller's states advance over a tick, docs/model.md "
                             f"§11), got {sc.control_update!r}")
+    info = np.finfo(sc.dtype)
     for name in ("dt", "duration"):
         v = getattr(sc, name)
         if not _real_number(v):
@@ -154,6 +237,15 @@ def validate_static(sc: Scenario) -> Scenario:
                                 f"not {type(v).__name__} {v!r}")
         if v <= 0:
             raise ScenarioError(f"{name} must be a positive finite number (s), got {v!r}")
+        if not float(info.tiny) <= v <= float(info.max):
+            raise ScenarioError(f"{name}={v!r} s is not a normal {sc.dtype} number, the "
+                                f"scenario's dtype (from {float(info.tiny):.4g} to "
+                                f"{float(info.max):.4g}): the run would step by 0 or inf")
+    steps = sc.duration / sc.dt
+    if steps > MAX_STEPS + 0.5:
+        raise ScenarioError(f"duration / dt = {sc.duration:g} / {sc.dt:g} = {steps:.4g} steps; "
+                            f"a run takes at most {MAX_STEPS} steps (2**31 - 1: the loop's "
+                            f"step index is an int32): give a shorter duration or a larger dt")
     if sc.n_steps < 1 or abs(sc.n_steps * sc.dt - sc.duration) > 1e-9 * max(sc.duration, 1):
         raise ScenarioError(f"duration must be a whole number of steps (>= 1) of dt={sc.dt}, "
                             f"got duration={sc.duration}")
@@ -164,6 +256,12 @@ def validate_static(sc: Scenario) -> Scenario:
     if tc > 0 and not (_whole(tc, sc.dt) and _whole(sc.duration, tc)):
         raise ScenarioError(f"control_period={tc} s must be a whole multiple of dt={sc.dt} s "
                             f"and divide duration={sc.duration} s")
+    if not tc and sc.control_update != CONTROL_UPDATES[0]:
+        raise ScenarioError(f"control_update={sc.control_update!r} needs a digital controller "
+                            f"(control_period > 0, docs/model.md §11): the continuous loop "
+                            f"(control_period = 0) has no controller update form, so it would "
+                            f"change nothing; keep control_update={CONTROL_UPDATES[0]!r} or set "
+                            f"control_period")
     if not isinstance(sc.hardware, bool):
         raise ScenarioError(f"hardware is static: True or False, got {sc.hardware!r}")
     if sc.pattern is not None:
@@ -175,6 +273,11 @@ def validate_static(sc: Scenario) -> Scenario:
     fb = sc.frame_buffer
     if isinstance(fb, bool) or not isinstance(fb, (int, np.integer)) or fb < 1:
         raise ScenarioError(f"frame_buffer is static: an integer >= 1 (frames), got {fb!r}")
+    if fb > MAX_FRAME_BUFFER:
+        raise ScenarioError(f"frame_buffer={fb} frames: at most {MAX_FRAME_BUFFER} (the buffer "
+                            f"is unrolled in the compiled program, which grows with it; a "
+                            f"latency needs ceil(latency x frame rate) + 1 frames): lower the "
+                            f"latency or the frame rate")
     return sc
 
 
@@ -208,6 +311,11 @@ def _check_timing(sc, v):
     if np.any(np.abs(lag - np.round(lag)) > 1e-6 * np.maximum(lag, 1)):
         raise ScenarioError(f"sensor.latency must be a whole multiple of control_period="
                             f"{sc.control_period} s, got {np.unique(lat)} s")
+    if np.any(lat >= sc.duration):
+        raise ScenarioError(f"sensor.latency must be shorter than the run (duration="
+                            f"{sc.duration:g} s): a frame arrives a latency after it is taken, "
+                            f"so with {np.max(lat):g} s the controller would see only the frame "
+                            f"of t = 0; give a latency in [0, {sc.duration:g}) s")
     if np.any(need > sc.frame_buffer):
         raise ScenarioError(f"sensor.latency {np.max(lat):g} s spans {int(np.max(need))} frames at "
                             f"the frame rate, more than frame_buffer={sc.frame_buffer}: raise "
@@ -221,7 +329,7 @@ def _timing_ok(sc, v):
     per, lag, need = _frames(sc, v, jnp)
     return (jnp.all(jnp.abs(per - jnp.round(per)) <= 1e-4 * per) & jnp.all(jnp.round(per) >= 1)
             & jnp.all(jnp.abs(lag - jnp.round(lag)) <= 1e-4 * jnp.maximum(lag, 1))
-            & jnp.all(need <= sc.frame_buffer))
+            & jnp.all(need <= sc.frame_buffer) & jnp.all(lat < sc.duration))
 
 
 def _shape(sc, name):
