@@ -104,6 +104,8 @@ def check_out_dir(out, what="--out", *, own=True) -> Path:
         raise StudyError(f"{what} {os.fspath(out)!r}: an empty path; give the folder for the "
                          f"results (an empty path would write them into the current "
                          f"directory)")
+    if "\0" in os.fspath(out):
+        raise StudyError(f"{what} {os.fspath(out)!r}: a path cannot hold a NUL character (\\0)")
     path = Path(out)
     if path.exists() and not path.is_dir():
         raise StudyError(f"{what} {out}: exists and is not a folder")

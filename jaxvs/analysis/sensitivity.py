@@ -56,6 +56,7 @@ from ..sim.rollout import simulate
 from ..sim.scenario import Scenario, validate
 from ..studies.uncertainty import UncertaintyModel, get_value, set_value
 from ..model.workspace import start_clearance
+from .._checks import RUNS_MAX, is_integer
 from ..studies.engine import check_chunk, run_study
 from ..studies.monte_carlo import MonteCarlo, check_base, check_seed
 
@@ -226,6 +227,17 @@ def censor(y, failed, name, bounds):
     return y, n_out, n_cens
 
 
+def check_sobol_size(n, d):
+    """Raise :class:`StudyError` when ``n`` Sobol' base samples of ``d`` quantities would run
+    more than a study's runs (:data:`jaxvs._checks.RUNS_MAX`) in their largest call (the
+    ``d`` AB matrices, ``n d`` runs)."""
+    if is_integer(n) and is_integer(d) and n * d > RUNS_MAX:
+        most = 2 ** int(np.floor(np.log2(max(RUNS_MAX // max(d, 1), 2))))
+        raise StudyError(f"n = {n} Sobol' base samples of d = {d} quantities run n x d = "
+                         f"{n * d} closed loops in one call, more than the {RUNS_MAX} runs of "
+                         f"one study: give n <= {most}")
+
+
 def sobol_study(base: Scenario, model: UncertaintyModel, n, *, seed=0,
                 metrics=SOBOL_METRICS, chunk=128, condition_starts=True,
                 confidence=CONFIDENCE, n_resamples=N_RESAMPLES, progress=True) -> SobolStudy:
@@ -259,6 +271,7 @@ def sobol_study(base: Scenario, model: UncertaintyModel, n, *, seed=0,
     labels = model.dimension_labels(base)
     if not labels:
         raise StudyError("the uncertainty model samples no quantity (only Fixed fields)")
+    check_sobol_size(n, len(labels))
     unknown = [k for k in metrics if k not in SOBOL_METRICS]
     if unknown:
         raise StudyError(f"unknown metrics {unknown}; choose from {SOBOL_METRICS}")

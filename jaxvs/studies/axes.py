@@ -33,6 +33,7 @@ import jax
 import numpy as np
 
 from ..model.controller import GAIN_SHAPES, Gains  # noqa: F401 (GAIN_SHAPES: the one table)
+from .._checks import RUNS_MAX
 from ..errors import StudyError
 from ..model.dynamics import Plant
 from ..sim.scenario import FIELD_SHAPES, field_shapes, is_arm
@@ -318,22 +319,28 @@ def set_diagonal(gains, name: str, values):
 def parse_range(text: str):
     """Values from ``"a:b:n"`` (linspace), ``"log:a:b:n"`` (logspace, a, b > 0) or
     ``"v1,v2,…"``; raises :class:`StudyError` on an empty or malformed range."""
-    s = text.strip()
+    s = str(text).strip()
+    log = s.startswith("log:")
     try:
-        if s.startswith("log:"):
-            a, b, n = s[4:].split(":")
+        if ":" in s:
+            a, b, n = (s[4:] if log else s).split(":")
             a, b, n = float(a), float(b), int(n)
-            if a <= 0 or b <= 0:
-                raise StudyError(f"log range needs positive ends, got {text!r}")
-            v = np.geomspace(a, b, n) if n > 0 else np.array([])
-        elif ":" in s:
-            a, b, n = s.split(":")
-            v = np.linspace(float(a), float(b), int(n)) if int(n) > 0 else np.array([])
         else:
             v = np.array([float(x) for x in s.split(",") if x.strip()])
-    except ValueError as exc:
+    except ValueError as exc:  # not numbers, or not three parts
         raise StudyError(f"cannot parse range {text!r}: use a:b:n, log:a:b:n or v1,v2,...") \
             from exc
+    if ":" in s:
+        if not (np.isfinite(a) and np.isfinite(b)):
+            raise StudyError(f"range ends must be finite numbers, got {text!r}")
+        if log and (a <= 0 or b <= 0):
+            raise StudyError(f"log range needs positive ends a, b (log:a:b:n, a geometric "
+                             f"range), got {text!r}")
+        if n > RUNS_MAX:
+            raise StudyError(f"range {text!r} has n = {n} values: at most {RUNS_MAX} (the runs "
+                             f"of one study)")
+        v = (np.array([]) if n <= 0 else np.geomspace(a, b, n) if log
+             else np.linspace(a, b, n))
     if v.size == 0:
         raise StudyError(f"empty range {text!r}")
     return v

@@ -75,6 +75,33 @@ def check_timing(frame_rates, latencies_ms, control_period):
                              f"({tc * 1e3:g} ms)")
 
 
+def check_latencies(frame_rates, latencies_ms, duration, grid="cross", latency_rate=50.0):
+    """Raise :class:`~jaxvs.StudyError` naming ``--latencies`` when a latency (ms) is not
+    shorter than the run (``duration``, s: a frame arrives a latency after it is taken, so
+    the controller would see only the frame of t = 0), or when a point of the grid
+    (:func:`camera_points`) needs a latency buffer (:func:`frames_in_flight`) of more than
+    :data:`jaxvs.sim.validation.MAX_FRAME_BUFFER` frames; before anything is built."""
+    from ..sim.validation import MAX_FRAME_BUFFER
+
+    for lat in latencies_ms:
+        if lat * 1e-3 >= duration:
+            raise StudyError(
+                f"--latencies: a latency of {lat:g} ms is not shorter than the run (--duration "
+                f"{duration:g} s): a frame arrives a latency after it is taken, so the "
+                f"controller would see only the frame of t = 0; give latencies in [0, "
+                f"{duration * 1e3:g}) ms")
+    f, lat = camera_points(frame_rates, latencies_ms, grid, latency_rate)
+    need = np.ceil(lat * f - 1e-9) + 1
+    if need.size and need.max() > MAX_FRAME_BUFFER:
+        k = int(np.argmax(need))
+        raise StudyError(
+            f"--latencies: a latency of {lat[k] * 1e3:g} ms at {f[k]:g} Hz needs a latency "
+            f"buffer of ceil(latency x frame rate) + 1 = {int(need[k])} frames, more than the "
+            f"{MAX_FRAME_BUFFER} a scenario may hold (Scenario.frame_buffer: the buffer is "
+            f"unrolled in the compiled program, which grows with it); lower the latencies or "
+            f"the frame rates")
+
+
 def camera_points(frame_rates, latencies_ms, grid="cross", latency_rate=50.0):
     """``(frame rates (n,) Hz, latencies (n,) s)`` of the grid without duplicates:
     ``"cross"``: the frame rates at zero latency, then the latencies at ``latency_rate`` Hz;
@@ -192,7 +219,12 @@ def load_gains(path, base_gains, what="--gains"):
         if name not in GAIN_SHAPES:
             raise StudyError(f"{what}: unknown gain {name!r} in {path}; gains are "
                              f"{', '.join(GAIN_SHAPES)}")
-        a = np.asarray(v, np.float64)
+        a = _gain_value(v)
+        if a is None:
+            shape = GAIN_SHAPES[name]
+            raise StudyError(f"{what}: {name} in {path} must be a number or a (nested) list of "
+                             f"numbers: of shape {shape} or its diagonal (one number or "
+                             f"{shape[0] if shape else 1} numbers), got {json.dumps(v):.80}")
         if a.shape == GAIN_SHAPES[name]:
             g = g.replace(**{name: a})
         else:
@@ -202,6 +234,22 @@ def load_gains(path, base_gains, what="--gains"):
                 raise StudyError(f"{what}: {name} has shape {a.shape}; give "
                                  f"{GAIN_SHAPES[name]} or its diagonal") from None
     return g
+
+
+def _gain_value(v):
+    """A JSON value as a float64 array: a number or a rectangular (nested) list of numbers;
+    ``None`` for anything else (a string, a bool, an object, a ragged list, null)."""
+    def numbers(x):
+        if isinstance(x, list):
+            return all(numbers(y) for y in x)
+        return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+    if not numbers(v):
+        return None
+    try:
+        return np.asarray(v, np.float64)
+    except ValueError:  # ragged
+        return None
 
 
 def _num(x):

@@ -60,7 +60,7 @@ import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import SingleDeviceSharding
 
-from .._checks import is_integer
+from .._checks import CHUNK_MAX, RUNS_MAX, is_integer
 from .._io import (_jsonable, acquire_lock, check_out_dir, release_lock, write_json,
                    write_npz)
 from ..sim.batch import broadcast, pad, take, validate_batch
@@ -259,6 +259,8 @@ def per_device_batch(n, n_devices):
 def check_chunk(chunk):
     if not is_integer(chunk) or chunk < 1:
         raise StudyError(f"chunk (runs per chunk) must be an integer >= 1, got {chunk!r}")
+    if chunk > CHUNK_MAX:
+        raise StudyError(f"chunk (runs per chunk) must be at most {CHUNK_MAX}, got {chunk}")
 
 
 def _chunk_path(out_dir, c):
@@ -479,6 +481,8 @@ def run_study(build, n_runs, *, chunk=256, config=None, out_dir=None, resume=Fal
     check_chunk(chunk)
     if not is_integer(n_runs) or n_runs < 1:
         raise StudyError(f"n_runs must be an integer >= 1, got {n_runs!r}")
+    if n_runs > RUNS_MAX:
+        raise StudyError(f"n_runs must be at most {RUNS_MAX} (runs of one study), got {n_runs}")
     if max_chunks is not None and (not is_integer(max_chunks) or max_chunks < 0):
         raise StudyError(f"max_chunks must be an integer >= 0, got {max_chunks!r}")
     if resume and overwrite:

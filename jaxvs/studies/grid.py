@@ -8,6 +8,8 @@ program of the base scenario's static fields."""
 from __future__ import annotations
 
 import dataclasses
+import math
+from collections.abc import Mapping
 
 import jax
 import numpy as np
@@ -18,7 +20,8 @@ from .axes import axis_targets, set_axis
 from ..sim.scenario import Scenario, scenario_to_dict, validate
 from .uncertainty import UncertaintyModel
 from .engine import StudyResult, check_chunk, constant_build, run_study
-from .._checks import is_integer
+from .._checks import RUNS_MAX, is_integer
+from ..sim.validation import check_read
 from .monte_carlo import check_base, check_seed, may_draw_noise
 
 
@@ -34,7 +37,10 @@ def grid_points(axes: dict, mode="product", *, center=None, unique=False, base=N
     the points (equal lengths; NaN: the base value). With ``unique`` a point that comes again
     is dropped (the first kept). Axis names as in
     :func:`jaxvs.studies.axes.parse_axis_name`, with the fields and sizes of the scenario
-    ``base`` (the paper's without: ``plant.m[2]`` needs a three-link ``base``)."""
+    ``base`` (the paper's without: ``plant.m[2]`` needs a three-link ``base``); with ``base``
+    an axis on a field it never reads is refused
+    (:func:`jaxvs.sim.validation.unread_fields`). Values are real numbers; at most
+    :data:`jaxvs._checks.RUNS_MAX` points (a product or sweep)."""
     points = _grid_points(axes, mode, center, base)
     if not unique:
         return points
@@ -44,22 +50,30 @@ def grid_points(axes: dict, mode="product", *, center=None, unique=False, base=N
 
 
 def _grid_points(axes, mode, center, base):
-    if not axes:
-        raise StudyError("a grid needs at least one axis")
+    if not isinstance(axes, Mapping) or not axes:
+        raise StudyError(f"a grid needs at least one axis: axes must be a dict {{name: "
+                         f"values}}, e.g. {{'K': [50.0, 100.0]}}, got {axes!r:.80}")
     if mode not in MODES:
         raise StudyError(f"mode must be one of {MODES}, got {mode!r}")
-    owner = {}
-    for name, vals in axes.items():
+    owner, vals = {}, {}
+    for name, values in axes.items():
         for t in axis_targets(name, base):
             if t in owner:
                 raise StudyError(f"grid axes {owner[t]!r} and {name!r} set the same entry")
             owner[t] = name
-        v = np.asarray(vals, np.float64).reshape(-1)
+        vals[name] = v = _axis_values(name, values)
         if v.size == 0:
             raise StudyError(f"grid axis {name!r} has an empty range")
         if not np.all(np.isfinite(v) | ((mode == "zip") & np.isnan(v))):
             raise StudyError(f"grid axis {name!r} has non-finite values: {v}")
-    vals = {k: np.asarray(v, np.float64).reshape(-1) for k, v in axes.items()}
+    if base is not None:
+        check_read(base, list(axes), "grid axis", StudyError)
+    sizes = [v.size for v in vals.values()]
+    total = math.prod(sizes) if mode == "product" else sum(sizes)
+    if mode != "zip" and total > RUNS_MAX:
+        count = " x ".join(map(str, sizes)) if mode == "product" else " + ".join(map(str, sizes))
+        raise StudyError(f"the grid has {count} = {total} points: at most {RUNS_MAX} (the runs "
+                         f"of one study)")
     if mode == "product":
         mesh = np.meshgrid(*vals.values(), indexing="ij")
         return {k: m.reshape(-1) for k, m in zip(vals, mesh)}
@@ -76,6 +90,23 @@ def _grid_points(axes, mode, center, base):
         out[k][start:start + v.size] = v
         start += v.size
     return out
+
+
+def _axis_values(name, values):
+    """The values of grid axis ``name`` as float64 (n,): real numbers (a sequence or an
+    array, NumPy scalars too); a :class:`StudyError` names the axis otherwise (a range text
+    such as ``"1,2"`` goes through :func:`jaxvs.studies.axes.parse_range` first)."""
+    hint = ("; a range text goes through jaxvs.studies.axes.parse_range first, e.g. "
+            "parse_range('log:10:1000:5')" if isinstance(values, str) else "")
+    try:
+        raw = np.asarray(values)
+        v = np.asarray(values, np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raw = None
+    if raw is None or raw.dtype.kind not in "iuf":
+        raise StudyError(f"grid axis {name!r} must be real numbers (a sequence or array), got "
+                         f"{type(values).__name__} {values!r:.80}{hint}")
+    return v
 
 
 @dataclasses.dataclass
@@ -103,6 +134,10 @@ class GainGrid:
             raise StudyError(f"mc_runs must be an integer >= 0, got {self.mc_runs!r}")
         self.points = grid_points(self.axes, self.mode, base=self.base)
         self.n_points = next(iter(self.points.values())).size
+        if self.mc_runs > 0 and self.n_points * self.mc_runs > RUNS_MAX:
+            raise StudyError(f"the grid's {self.n_points} points x mc_runs={self.mc_runs} = "
+                             f"{self.n_points * self.mc_runs} runs: at most {RUNS_MAX} runs of "
+                             f"one study")
         if self.mc_runs < 0 or (self.mc_runs > 0) != (self.model is not None):
             raise StudyError("give both an uncertainty model and mc_runs >= 1, or neither")
         if self.model is not None and not isinstance(self.model, UncertaintyModel):

@@ -25,8 +25,10 @@ same model form serves the paper's :class:`~jaxvs.Plant` and a planar n-link arm
 (the mass of link 3 alone: a scalar distribution; the other entries keep the base's values),
 or one diagonal entry of a matrix gain, ``"gains.K[1]"``; ``"plant.m"`` samples every entry,
 independently. A field and one of its entries, a field the base's plant does not have
-(``"plant.m1"`` on an arm) or an index out of range is refused, naming the field and its
-valid range (:meth:`UncertaintyModel.check_shapes`, before anything is sampled).
+(``"plant.m1"`` on an arm), an index out of range, or a field the base never reads (a
+circle's ``obstacle.normal``, :func:`jaxvs.sim.validation.unread_fields`) is refused, naming
+the field and its valid range or why (:meth:`UncertaintyModel.check_shapes`, before anything
+is sampled).
 
 ``camera.*`` is the *true* camera; the controller's ``camera_model`` stays nominal, so
 sampling it is a calibration error (docs/model.md §3). Sampling ``plant.*`` changes the true plant
@@ -81,6 +83,7 @@ from .._io import _jsonable
 from ..sim.batch import broadcast, validate_batch  # noqa: F401 (validate_batch re-exported)
 from ..errors import UncertaintyError
 from ..sim.scenario import Scenario, _field_values
+from ..sim.validation import check_read
 from ..model.arm import PlanarArm
 from ..model.workspace import start_clearance
 from .axes import (MATRIX_FIELDS, get_field, get_value, plant_hint,  # noqa: F401 (re-exported)
@@ -383,8 +386,10 @@ class UncertaintyModel:
     def check_shapes(self, base: Scenario):
         """Raise if a name is not a field of ``base`` (a plant field of the other plant
         kind: ``"plant.m1"`` on a planar arm, ``"plant.m"`` on the paper's plant), indexes a
-        scalar or a field out of range (``"plant.m[3]"`` on three links), or if a
-        distribution's parameters do not broadcast to the shape of what it samples."""
+        scalar or a field out of range (``"plant.m[3]"`` on three links), is a field that
+        ``base`` does not read (:func:`jaxvs.sim.validation.unread_fields`: a circle's
+        ``obstacle.normal``, ...), or if a distribution's parameters do not broadcast to the
+        shape of what it samples."""
         from .axes import _axis_size
 
         shapes = scenario_shapes(base)
@@ -407,6 +412,7 @@ class UncertaintyModel:
             if entry >= size:
                 raise UncertaintyError(f"{name}: index {entry} out of range for {field} (size "
                                        f"{size}: indices 0 to {size - 1})")
+        check_read(base, list(self.dists), "uncertainty model field", UncertaintyError)
         for name, d in self.dists.items():
             shape = np.shape(get_value(base, name))
             for f in dataclasses.fields(d):

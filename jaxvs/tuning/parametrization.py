@@ -34,6 +34,7 @@ from ..model.controller import Gains
 from ..errors import TuningError
 from ..studies.axes import DIAGONAL_GAINS, GAIN_SHAPES, MATRIX_GAINS, diagonal, diagonal_size
 from ..sim.scenario import Scenario
+from ..sim.validation import check_read
 
 # name -> (kind, size): "matrix" gains are tuned on their diagonal, "vector" gains entirely,
 # "scalar" gains (the velocity filter's b0, b1) as one value (size 1).
@@ -267,6 +268,7 @@ def parametrize(tune, base: Gains | Scenario | None = None, *, transform: str = 
     if base is None:
         base = Gains()
     elif isinstance(base, Scenario):
+        check_read(base, names, "tuned gain", TuningError)
         base = base.gains
         if np.ndim(base.Mm) == 2:  # batched scenario: start from the first run's gains
             base = take(base, 0)
