@@ -14,7 +14,8 @@ default 1 ms, 30 Hz (33.33 ms) is not; the default grid uses 25 Hz (40 ms) inste
 
 Grid (--grid): ``cross`` (default) sweeps the frame rate at zero latency and the latency at
 --latency-rate Hz; ``product`` runs every pair (needs a latency buffer of
-ceil(latency x frame rate) + 1 frames for every run, which costs time at high frame rates).
+ceil(latency x frame rate) + 1 frames for every run, at most 64, which costs time at high
+frame rates). Every latency must be shorter than --duration.
 The update form of the digital controller (--control-updates: rk4, rk4_held, euler; how its
 states advance over a tick) is a study of its own per form, on the same plants.
 
@@ -42,6 +43,7 @@ from pathlib import Path
 
 from jaxvs import studies
 from jaxvs.cli import args as cli
+from jaxvs.sim.validation import MAX_FRAME_BUFFER
 from jaxvs.studies import camera
 
 
@@ -49,13 +51,16 @@ def build_parser():
     p = cli.parser("camera_study.py", __doc__, out="results/camera_study", chunk=192,
                    scenarios=("paper", "contour", "wall"),
                    help={"scenario": "the task (default: paper)"})
-    p.add_argument("--runs", type=cli.integer(1), default=64,
+    p.add_argument("--runs", type=cli.runs(), default=64,
                    help="Monte Carlo samples per grid point (the same at every point) "
                         "(default: 64)")
     p.add_argument("--frame-rates", type=cli.numbers(), default="1000,200,100,50,25",
                    help="camera frame rates, Hz (default: %(default)s)")
     p.add_argument("--latencies", type=cli.numbers(), default="0,10,20,40,60",
-                   help="camera latencies, ms (default: %(default)s)")
+                   help=f"camera latencies, ms, each shorter than --duration (a frame arrives "
+                        f"a latency after it is taken); a point's latency buffer, "
+                        f"ceil(latency x frame rate) + 1 frames, holds at most "
+                        f"{MAX_FRAME_BUFFER} (default: %(default)s)")
     p.add_argument("--grid", choices=("cross", "product"), default="cross",
                    help="cross: frame rates at zero latency and latencies at --latency-rate; "
                         "product: every pair (default: cross)")
@@ -96,6 +101,14 @@ def main(argv=None):
     with cli.errors(args):  # before any JAX work
         camera.check_timing(args.frame_rates + [args.latency_rate], args.latencies,
                             args.control_period)
+        camera.check_latencies(args.frame_rates, args.latencies, args.duration, args.grid,
+                               args.latency_rate)
+        n = len(camera.camera_points(args.frame_rates, args.latencies, args.grid,
+                                     args.latency_rate)[0])
+        if n * args.runs > cli.RUNS_MAX:
+            cli.fail(f"--runs {args.runs}: {n} grid points x {args.runs} runs = "
+                     f"{n * args.runs} runs, more than the {cli.RUNS_MAX} of one study; give "
+                     f"--runs <= {cli.RUNS_MAX // n}")
     is_main = cli.start(args)
     t0 = time.perf_counter()
     forms = args.control_updates

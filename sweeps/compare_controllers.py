@@ -56,7 +56,7 @@ def build_parser():
                                      f"{compare.DEFAULT_DURATION:g} s, so that the slowest "
                                      f"default speed, 0.25 rad/s, also passes the obstacle's "
                                      f"r-zone, at 20-24 s; the paper's runs are 20 s)"})
-    p.add_argument("--runs", type=cli.integer(1), default=16,
+    p.add_argument("--runs", type=cli.runs(), default=16,
                    help="plants of the Monte Carlo sample (runs per controller, speed and "
                         "setting) (default: %(default)s)")
     p.add_argument("--speeds", default=",".join(f"{w:g}" for w in compare.DEFAULT_SPEEDS),

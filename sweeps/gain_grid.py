@@ -47,7 +47,7 @@ def build_parser():
     p.add_argument("--mode", choices=("product", "one_at_a_time"), default="product",
                    help="cartesian product of the axes, or each axis alone (default: "
                         "%(default)s)")
-    p.add_argument("--mc-runs", type=cli.integer(0), default=0,
+    p.add_argument("--mc-runs", type=cli.runs(0), default=0,
                    help="Monte Carlo samples per grid point (the same at every point; 0: the "
                         "nominal scenario only) (default: %(default)s)")
     p.add_argument("--spread", type=cli.nonnegative, default=1.0,

@@ -35,7 +35,7 @@ def build_parser():
                    epilog="Uncertainty model: " + studies.default_model_text() + "\n\nOn a "
                           "planar arm (--scenario three_link): " + studies.default_model_text(
                               arm=True))
-    p.add_argument("--runs", type=cli.integer(1), default=1000,
+    p.add_argument("--runs", type=cli.runs(), default=1000,
                    help="number of runs (default: %(default)s)")
     p.add_argument("--spread", type=cli.nonnegative, default=1.0,
                    help="scale every spread of the uncertainty model (default: %(default)g)")

@@ -46,11 +46,18 @@ realistic hardware is the paper's two joints'), under the default model in the a
 import sys
 import time
 
+from jaxvs.analysis import sensitivity as sens
 from jaxvs.analysis import sensitivity_study as study
 from jaxvs.cli import args as cli
 from jaxvs.presets import ARM_SCENARIOS
 
 PRESETS = study.PRESETS
+
+
+# The most Sobol' base samples (the power of two below the 1e8 runs of a study,
+# jaxvs._checks.RUNS_MAX); the study also checks its largest call, n x d runs for d sampled
+# quantities, before it runs (jaxvs.analysis.sensitivity.sobol_study).
+RUNS_MAX = 2**26
 
 
 def build_parser():
@@ -69,9 +76,12 @@ def build_parser():
               "no-progress": "no progress bars",
               "control-update": "the realistic preset's update form of the digital controller "
                                 "(docs/model.md §11): rk4, rk4_held or euler (default: rk4)"})
-    p.add_argument("--runs", type=cli.integer(2), default=128,
-                   help="Sobol' base samples n, a power of two: n (d + 2) runs per preset; "
-                        "also the size of the gradient sample (default: %(default)s)")
+    p.add_argument("--runs", type=cli.integer(2, cap=RUNS_MAX, why=(
+                       "a power of two; the Sobol' study runs --runs x (d + 2) closed loops")),
+                   default=128,
+                   help=f"Sobol' base samples n, a power of two up to {RUNS_MAX} (2**26): "
+                        f"n (d + 2) runs per preset; also the size of the gradient sample "
+                        f"(default: %(default)s)")
     p.add_argument("--design", choices=("random", "lhs", "sobol"), default="sobol",
                    help="sampling design of the gradient sample: keyed random draws, Latin "
                         "hypercube or scrambled Sobol' (default: sobol)")
@@ -94,7 +104,7 @@ def build_parser():
                    help="confidence level of the bootstrap intervals (default: 0.95)")
     p.add_argument("--resamples", type=cli.integer(2), default=999,
                    help="bootstrap resamples (default: 999)")
-    p.add_argument("--jac-chunk", type=cli.integer(1), default=64,
+    p.add_argument("--jac-chunk", type=cli.chunk_size(), default=64,
                    help="runs per compiled call of the gradient runs (default: %(default)s)")
     return p
 
@@ -138,6 +148,8 @@ def main(argv=None):
                                       control_update=args.control_update)
                    for name in args.presets}  # every scenario and model built and validated
         for base, model, _ in presets.values():
+            cli.named(f"--runs {args.runs}", sens.check_sobol_size, args.runs,
+                      len(model.dimension_labels(base)))
             study.with_design(model, args.design, args.runs).sample(base, args.seed,
                                                                     list(range(min(args.runs, 2))))
         out = cli.prepare_out(args)

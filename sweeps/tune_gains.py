@@ -80,7 +80,8 @@ def main(argv=None):
     cli.start(args)
     with cli.errors(args):
         out = cli.prepare_out(args)
-        docs = args.docs and cli.prepare_out(args, "--docs", own=False)  # beside other files
+        docs = (None if args.docs is None  # a folder of figures beside other files
+                else cli.prepare_out(args, "--docs", own=False))
         base = cli.scenario(args)
         for opt, v in (("--horizon", args.horizon), ("--plot-duration", args.plot_duration)):
             cli.named(f"{opt} {v:g}", cli.make_scenario, args.scenario, duration=float(v))

@@ -35,15 +35,17 @@ import warnings
 import zlib
 from pathlib import Path
 
-from .._checks import SEED_MAX  # one bound for --seed and the studies' seed
+from .._checks import CHUNK_MAX, RUNS_MAX, SEED_MAX  # the bounds of --chunk, --runs, --seed
 from ..presets import (CONTROL_UPDATES, SCENARIOS, control_update,  # noqa: F401
                        make_scenario, preset, with_hardware)
 from ..studies.reports import plural  # noqa: F401 (counts in words, for the scripts)
 
 # --- argument types: checked while parsing, before anything else --------------------------------
 
-def integer(lo=None, hi=None, allowed=()):
-    """An argparse type: an integer in ``[lo, hi]`` (or one of ``allowed``)."""
+def integer(lo=None, hi=None, allowed=(), *, cap=None, why=None):
+    """An argparse type: an integer in ``[lo, hi]`` (or one of ``allowed``); ``cap``: an upper
+    bound named only for a value above it, with the reason ``why`` (``must be an integer in
+    [lo, cap] (why)``), so that the message below ``lo`` stays ``>= lo``."""
     def parse(text):
         try:
             v = int(text)
@@ -51,6 +53,10 @@ def integer(lo=None, hi=None, allowed=()):
             raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
         if v in allowed:
             return v
+        if cap is not None and v > cap:
+            because = f" ({why})" if why else ""
+            raise argparse.ArgumentTypeError(f"must be an integer in [{lo}, {cap}]{because}, "
+                                             f"got {text!r}")
         if (lo is not None and v < lo) or (hi is not None and v > hi):
             rng = (f"in [{lo}, {hi}]" if lo is not None and hi is not None
                    else f">= {lo}" if lo is not None else f"<= {hi}")
@@ -126,6 +132,20 @@ nonnegative = number(0)
 seed = integer(0, SEED_MAX)
 
 
+def runs(lo=1, cap=RUNS_MAX):
+    """An argparse type for a study's number of runs: an integer in ``[lo, cap]``
+    (:data:`jaxvs._checks.RUNS_MAX`: run indices stay int32 and the metrics of every run fit
+    in memory)."""
+    return integer(lo, cap=cap, why="runs of one study: their metrics are kept in memory, "
+                                    "72 bytes a run")
+
+
+def chunk_size(lo=1):
+    """An argparse type for runs simulated at once (a chunk, a tuning batch): an integer in
+    ``[lo, CHUNK_MAX]`` (:data:`jaxvs._checks.CHUNK_MAX`)."""
+    return integer(lo, cap=CHUNK_MAX, why="runs simulated at once")
+
+
 # --- the parser preamble and the common options -------------------------------------------------
 
 def _out(p, default, help):
@@ -140,8 +160,9 @@ def _seed(p, default, help):
 
 
 def _chunk(p, default, help):
-    p.add_argument("--chunk", type=integer(1), default=default, help=help or (
-        "runs per chunk: bounds memory; one npz per chunk (default: %(default)s)"))
+    p.add_argument("--chunk", type=chunk_size(), default=default, help=help or (
+        f"runs per chunk, at most {CHUNK_MAX}: bounds memory; one npz per chunk (default: "
+        f"%(default)s)"))
 
 
 def _duration(p, default, help):
@@ -487,9 +508,9 @@ def plant_options(p, *, batch, heldout):
     """A tuner's plants: ``--batch`` training plants (default ``batch``), ``--heldout``
     held-out plants (default ``heldout``) and their ``--spread`` (%,
     :func:`jaxvs.tuning.plant_batch`)."""
-    p.add_argument("--batch", type=integer(1), default=batch,
+    p.add_argument("--batch", type=chunk_size(), default=batch,
                    help="training plants per gradient step (default: %(default)s)")
-    p.add_argument("--heldout", type=integer(1), default=heldout,
+    p.add_argument("--heldout", type=chunk_size(), default=heldout,
                    help="held-out plants (default: %(default)s)")
     p.add_argument("--spread", type=number(0, hi=99.0), default=20.0,
                    help="plant uncertainty, percent, 0 to 99 (uniform on m1, m2, lc1, lc2, I1, "
@@ -497,11 +518,17 @@ def plant_options(p, *, batch, heldout):
                         "(default: %(default)g)")
 
 
+# The largest --lr: in log-gain units a step of 10 multiplies a gain by e**10 = 22026, so a
+# larger rate only throws the gains against their bounds (1e308 overflowed NumPy).
+LR_MAX = 10.0
+
+
 def optimizer_options(p, units="log-gain units"):
     """A tuner's ``--lr``, ``--schedule``, ``--clip`` and ``--mode``
     (:func:`jaxvs.tuning.tune`)."""
-    p.add_argument("--lr", type=positive, default=0.1,
-                   help=f"peak learning rate, {units} (default: %(default)g)")
+    p.add_argument("--lr", type=number(0, strict=True, hi=LR_MAX), default=0.1,
+                   help=f"peak learning rate, {units}, in (0, {LR_MAX:g}] (default: "
+                        f"%(default)g)")
     p.add_argument("--schedule", default="cosine", choices=("cosine", "warmup_cosine", "constant"),
                    help="learning-rate schedule (default: %(default)s)")
     p.add_argument("--clip", type=positive, default=1.0,
