@@ -83,8 +83,9 @@ def test_invalid_frame_rate_points_are_rejected_before_compiling(tmp_path):
         studies.gain_grid(base, {"sensor.latency": [0.02, 0.0125]}, progress=False)
     with pytest.raises(jaxvs.ScenarioError, match=r"grid point 1 .*raise Scenario.frame_buffer"):
         studies.gain_grid(base, {"sensor.frame_rate": [50.0, 1000.0]}, progress=False)
-    # Frame timing needs the digital controller.
-    with pytest.raises(jaxvs.ScenarioError, match="need a digital controller"):
+    # Frame timing needs the digital controller: the continuous loop does not read it.
+    with pytest.raises(jaxvs.StudyError, match="sensor.frame_rate is read only by a digital "
+                                               "controller"):
         studies.gain_grid(jaxvs.paper_scenario(duration=0.2), {"sensor.frame_rate": [50.0]},
                           progress=False)
     # The script refuses 30 Hz with a hint, before building anything.

@@ -627,10 +627,13 @@ def test_a_stale_lock_is_refused_or_taken_over(tmp_path, capsys, tripwire, scrip
 
 
 def test_every_row_of_the_bad_input_tables_is_a_case():
-    """docs/bad_inputs.md's tables of commands are this file's cases: every row's message is
-    the message of a case (or of the current-directory test), and every case is a row."""
+    """docs/bad_inputs.md's tables of commands are this file's cases and those of
+    tests/test_inputs.py: every row's message is the message of a case (or of the
+    current-directory test), and every case is a row."""
+    from test_inputs import CASES as INPUT_CASES  # the cases of issue 29, in their own file
+
     text = (ROOT / "docs" / "bad_inputs.md").read_text()
-    messages = {m for *_, m in CASES} | {
+    messages = {m for *_, m in CASES + INPUT_CASES} | {
         "error: --out . (the current directory): holds files that no jaxvs command writes "
         "(notes.txt); results go into a folder of their own: give a new or empty folder"}
     rows, table = [], False
