@@ -30,6 +30,7 @@ from jaxvs.sim.validation import (MAX_FRAME_BUFFER, MAX_STEPS, check_read, trace
 from jaxvs.studies import camera
 from jaxvs.studies.axes import parse_range
 from jaxvs.studies.uncertainty import Normal, UncertaintyModel, Uniform
+from jaxvs.tuning.training import tune as _tune  # the tripwire replaces the module's name
 
 
 @pytest.fixture(autouse=True)
@@ -345,13 +346,13 @@ def test_tuned_gains_the_scenario_does_not_read_are_refused(sc, tripwire):
     with pytest.raises(tuning.TuningError, match=r"^tuned gain 'Gamma': gains.Gamma is not read "
                                                  r"by the IBVS baseline"):
         tuning.parametrize("K,Gamma", ib)
-    pz = tuning.parametrize("K,L")  # from the paper's gains: the scenario is checked later
-    batch = broadcast(ib, 2)
+    batch = broadcast(ib, 2)  # tune() builds the parametrisation from its first scenario
     with pytest.raises(tuning.TuningError, match=r"^tuned gain 'L': gains.L is not read by the "
                                                  r"IBVS baseline"):
-        tuning.BatchObjective(pz, batch, tuning.Objective(horizon=0.1))
-    tuning.BatchObjective(tuning.parametrize("K"), batch, tuning.Objective(horizon=0.1))
+        _tune(batch, "K,L", tuning.Objective(horizon=0.1), iters=1, progress=False)
     tuning.parametrize("Gamma,Kk", sc["paper"])
+    held = sc["realistic"].replace(controller="ibvs", control_update="rk4_held")
+    tuning.parametrize("L", held)  # the held form applies the leakage: read
 
 
 def test_raw_tracebacks_are_named_errors(sc, tmp_path, tripwire):

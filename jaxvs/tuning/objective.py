@@ -68,7 +68,6 @@ from ..errors import ScenarioError, TuningError
 from .._speed.fusion import compiler_options
 from ..sim.rollout import simulate
 from ..sim.scenario import validate
-from ..sim.validation import check_read, unread_fields
 from .parametrization import GainParametrization
 
 MODES = ("reverse", "forward", "auto")
@@ -320,10 +319,6 @@ class BatchObjective:
                        for b in tuning_groups(scenarios, self.objective.horizon)]
         self.batch = self.groups[0]
         self.n = sum(batch_size(b) for b in self.groups)
-        unread = [unread_fields(b) for b in self.groups]
-        for name in parametrization.names:  # a gain no group reads has no gradient to follow
-            if all(f"gains.{name}" in u for u in unread):
-                check_read(self.groups[0], [name], "tuned gain", TuningError)
         if mode == "auto":
             largest = max(batch_size(b) for b in self.groups)
             mode = "forward" if largest * parametrization.size <= AUTO_FORWARD_MAX else "reverse"
