@@ -193,7 +193,8 @@ def test_a_lost_frame_fails_the_run_at_its_capture_time():
     outside the 640 x 480 image; with 20 ms latency it would arrive at 2.08 s. A run of
     2.07 s fails at 2.06 s (the frame is checked when it is taken, also in the run's last
     latency seconds), its state is frozen at 2.06 s and its metrics cover [0, 2.06 s]
-    (the left-rectangle sum of the saved true errors up to and including 2.06 s)."""
+    (the left-rectangle sum of the saved true errors of the plant steps before 2.06 s: the
+    step that starts at 2.06 s is not counted)."""
     sc = jaxvs.realistic_scenario(dtype="float64", duration=2.07)
     sc = sc.replace(sensor=sc.sensor.replace(pixel_noise=0.0))
     r = jaxvs.simulate(sc, save_every=1)
@@ -205,5 +206,5 @@ def test_a_lost_frame_fails_the_run_at_its_capture_time():
     np.testing.assert_array_equal(r.final.q, r.q[k])
     np.testing.assert_array_equal(r.final.theta_hat, r.theta_hat[k])
     assert np.all(np.isnan(np.asarray(r.q[k + 1:])))
-    e2 = np.sum(np.asarray(r.xi_err[:k + 1]) ** 2, -1)
+    e2 = np.sum(np.asarray(r.xi_err[:k]) ** 2, -1)
     np.testing.assert_allclose(float(m.ise), e2.sum() * sc.dt, rtol=1e-12)

@@ -87,6 +87,57 @@ def test_object_out_of_view_is_flagged_with_its_capture_time():
     assert int(m3.status) == int(jaxvs.Status.OUT_OF_VIEW) and float(m3.t_fail) == 0.0
 
 
+# A desired image xi_d = (-150, 0) px drives the image from x1 = 75 px out of a 200 px wide
+# view at about 0.11 s; the path passes inside the zone of r = 0.12 m (a zone penalty).
+LOSE_VIEW = dict(dtype="float64", duration=0.12, hardware=True, xi_d=np.array([-150.0, 0.0]),
+                 obstacle=jaxvs.Obstacle(r=0.12),
+                 sensor=jaxvs.Sensor(image_size=np.array([200.0, 400.0])))
+
+
+def test_out_of_view_metrics_cover_up_to_the_capture_time():
+    """On an out-of-view failure at t_j the metrics cover [0, t_j] (docs/model.md §11): the
+    integrals are the left-rectangle sums over the plant steps of [0, t_j), without the step
+    that starts at t_j; the maxima and minima include the state at t_j, where the state is
+    frozen. The continuous loop, against the saved true errors, torques and clearances."""
+    sc = jaxvs.paper_scenario(**LOSE_VIEW)
+    r = jaxvs.simulate(sc, save_every=1)
+    m = r.metrics
+    assert int(m.status) == int(jaxvs.Status.OUT_OF_VIEW)
+    k = int(round(float(m.t_fail) / sc.dt))
+    assert 50 < k < 120 and np.isnan(np.asarray(r.q[k + 1])).all()
+    np.testing.assert_array_equal(r.final.q, r.q[k])
+    e2 = np.sum(np.asarray(r.xi_err) ** 2, -1)
+    tau2 = np.sum(np.asarray(r.tau) ** 2, -1)
+    intr = np.maximum(0.12 - np.asarray(r.clearance), 0.0) ** 2
+    assert intr[:k].sum() > 0
+    for name, v in (("ise", e2), ("effort", tau2), ("zone_penalty", intr)):
+        np.testing.assert_allclose(float(getattr(m, name)), v[:k].sum() * sc.dt, rtol=1e-12,
+                                   err_msg=name)
+    np.testing.assert_allclose(float(m.min_clearance), np.min(np.asarray(r.clearance[:k + 1])),
+                               rtol=1e-12)
+    np.testing.assert_allclose(float(m.max_tau), np.abs(np.asarray(r.tau[:k + 1])).max(),
+                               rtol=1e-12)
+
+
+def test_out_of_view_metrics_of_a_digital_loop_leave_out_the_failing_tick():
+    """The same rule with a digital controller (2 ms ticks of two plant steps, a frame every
+    second tick): no plant step of the tick that takes the lost frame is counted, so the run
+    has the metrics and the final state of a run that stops at t_j."""
+    dig = dict(LOSE_VIEW, control_period=2e-3,
+               sensor=LOSE_VIEW["sensor"].replace(frame_rate=250.0))
+    a = jaxvs.simulate(jaxvs.paper_scenario(**dig), save_every=0)
+    assert int(a.metrics.status) == int(jaxvs.Status.OUT_OF_VIEW)
+    ticks = int(round(float(a.metrics.t_fail) / 2e-3))
+    assert ticks % 2 == 0 and 25 < ticks < 60   # a capture tick
+    b = jaxvs.simulate(jaxvs.paper_scenario(**dict(dig, duration=ticks * 2e-3)), save_every=0)
+    assert int(b.metrics.status) == 0 and float(b.metrics.zone_penalty) > 0
+    np.testing.assert_allclose(np.asarray(a.final.flat()), np.asarray(b.final.flat()),
+                               rtol=1e-12, atol=1e-12)
+    for name in ("ise", "effort", "zone_penalty", "min_clearance", "param_error"):
+        np.testing.assert_allclose(float(getattr(a.metrics, name)),
+                                   float(getattr(b.metrics, name)), rtol=1e-12, err_msg=name)
+
+
 def test_latency_beyond_the_buffer_is_refused_before_compiling():
     before = rollout.TRACE_COUNT[0]
     sc = jaxvs.realistic_scenario()

@@ -209,13 +209,16 @@ def tick(P: Params, integrate, update, tc, dt, substeps, x: State, buf, k, noise
     """One control tick from state ``x`` (component view) and frame buffer ``buf`` at tick
     index ``k`` (int32). ``integrate`` is the plant's integrator, ``update`` the controller's
     form (:data:`CONTROL_UPDATES`). ``noise_of(j)`` is the noise pair of frame ``j``
-    (``None``: no noise); ``fold(acc, out, t, ok=True)`` folds a plant step's observation
-    into the metrics ``acc`` (weighted zero where not ``ok``).
+    (``None``: no noise); ``fold(acc, out, t, ok=True, span=True)`` folds a plant step's
+    observation into the metrics ``acc``: not at all where not ``ok``, and where not
+    ``span`` into the maxima and minima only (the integrals weight it zero).
 
     Returns ``(x_next, buf_next, acc, det_rel, in_view)``: the singularity measure of the
     tick's Jacobian and whether the frame taken at this tick (if one is) shows the object;
-    when it does not, the run fails at this tick (its capture time) and the metrics cover
-    the plant steps up to it, the tick's own start included.
+    when it does not, the run fails at this tick (its capture time ``t_j``) and the metrics
+    cover ``[0, t_j]`` (docs/model.md §11): the state at ``t_j`` counts in the maxima and
+    minima, as a run's final state does, and no plant step of the tick counts in the
+    integrals, which are the left-rectangle sums over the steps of ``[0, t_j)``.
     """
     t = k.astype(jnp.result_type(tc, x.q[0])) * tc
     n_slots = len(buf)
@@ -252,8 +255,11 @@ def tick(P: Params, integrate, update, tc, dt, substeps, x: State, buf, k, noise
     def sub(carry, i, first=False):
         y, acc = carry
         s = t + i.astype(t.dtype) * dt
-        if first:  # the tick's start: the state the step began from
-            acc = fold(acc, observe_plant(P, y, x.xi_o, tau_a, s), s)
+        if first:
+            # The tick's start: the state the step began from. When a frame taken now lost the
+            # object, the run ends here (at t_j): the state counts in the maxima and minima,
+            # the step that starts at t_j not in the integrals.
+            acc = fold(acc, observe_plant(P, y, x.xi_o, tau_a, s), s, span=in_view)
         else:
             # A substep after the plant overflowed inside the tick is not observed (the run
             # fails at the tick's end): its observation is taken at the tick's start state and

@@ -47,7 +47,9 @@ class Metrics:
     ``transient``); ``min_clearance`` = min ``|d|`` (m); ``max_tau`` = max ``|tau_i|`` (N m);
     ``param_error`` = ``|theta^(T) - theta|`` / ``|theta|``; ``status`` = failure bit mask (0 = ok,
     see :class:`jaxvs.Status`); ``t_fail`` = time of failure (s, +inf if none). Quantities
-    stop accumulating when a run fails; with ``Status.INVALID_INPUT`` every metric is NaN.
+    stop accumulating when a run fails: on an out-of-view failure the integrals cover the
+    steps before ``t_fail`` and the extremes the states up to it (docs/model.md §8.4); with
+    ``Status.INVALID_INPUT`` every metric is NaN.
     """
 
     ise: Array
@@ -198,9 +200,11 @@ def _continuous(sc, params, key, dtype, x0):
         noise = None if key is None else noise_at(i)
         P = plant_step(params, t)  # the true plant of the step that starts at t
         xn, out = integrate(lambda y, s: _rhs_stage(P, y, s, noise), x, t, dt)
-        acc = _accumulate(acc, out, t, dt, alive, sc)
         view = (in_view_terms(params.half_view[0], params.half_view[1], out.xi_meas)
                 if params.hardware else True)
+        # A measurement out of view ends the run at t (docs/model.md §11): the state at t
+        # counts in the maxima and minima, the step that starts at t not in the integrals.
+        acc = _accumulate(acc, out, t, dt, alive, sc, span=view)
         return xn, acc, out.det_rel, view, t
 
     def observe(x, i):
@@ -233,7 +237,8 @@ def _digital(sc, params, key, dtype, x0):
 
     def advance(xb, k, acc, alive):
         x, buf = xb
-        fold = lambda a, out, t, ok=True: _accumulate(a, out, t, dt, alive & ok, sc)  # noqa
+        fold = lambda a, out, t, ok=True, span=True: _accumulate(  # noqa: E731
+            a, out, t, dt, alive & ok, sc, span)
         xn, buf, acc, det_rel, view = tick(params, integrate, sc.control_update, tc, dt, m, x,
                                            buf, k, None if key is None else noise_of, fold,
                                            acc)
@@ -376,12 +381,14 @@ def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Roll
     return Rollout(final=x.stacked(), metrics=metrics, **traj)
 
 
-def _accumulate(acc, out, t, dt, alive, sc):
-    """Fold one observation (the state at time ``t``, weight ``dt``) into the metrics."""
+def _accumulate(acc, out, t, dt, alive, sc, span=True):
+    """Fold one observation (the state at time ``t``, weight ``dt``) into the metrics; none
+    where not ``alive``, and where not ``span`` (bool; ``True``: everywhere) into the maxima
+    and minima only (weight zero in the integrals: the state at the time a run ends)."""
     e2 = out.e[0] ** 2 + out.e[1] ** 2
     tau2 = functools.reduce(lambda a, b: a + b, [v ** 2 for v in out.tau])  # n joints
     intr = jnp.maximum(sc.obstacle.r - out.clearance, 0.0)
-    w = jnp.where(alive, dt, 0.0)
+    w = jnp.where(alive if span is True else alive & span, dt, 0.0)
     acc = dict(acc)
     acc["ise"] = acc["ise"] + w * e2
     acc["effort"] = acc["effort"] + w * tau2
