@@ -428,10 +428,10 @@ def run_jacobians(batch: Scenario, x, spec, metrics=GRADIENT_METRICS, *, keys=No
     padded = max(2, -(-chunk // n_dev)) * n_dev
     fn = _jac_fn(tuple(spec), tuple(metrics), noisy, devices)
     dtype = np.dtype(batch.dtype)
-    from tqdm.auto import tqdm
+    from .._progress import bar as progress_bar
 
     vals, jacs, stats = [], [], []
-    with tqdm(total=n, unit="run", desc="jacobians", disable=not progress) as bar:
+    with progress_bar(total=n, unit="run", desc="jacobians", show=progress) as bar:
         for start in range(0, n, chunk):
             idx = np.arange(start, min(start + chunk, n))
             b = pad(take(batch, idx), padded)

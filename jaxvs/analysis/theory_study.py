@@ -337,7 +337,7 @@ def theory_sweep(base, model, runs, *, seed=0, save_every=10, chunk=CHUNK, progr
     call; first :func:`identity_scaling` of the preset ``make``. Everything is validated
     before the first compiled call (:func:`sweep_batches`)."""
     import jax
-    from tqdm.auto import tqdm
+    from .._progress import bar as progress_bar
 
     from ..sim import rollout
     from . import theory
@@ -352,8 +352,8 @@ def theory_sweep(base, model, runs, *, seed=0, save_every=10, chunk=CHUNK, progr
     sim = jax.jit(jax.vmap(lambda s: rollout.simulate(s, save_every=save_every)))
     per_point, curves, betas = [], None, None
     t0 = time.perf_counter()
-    for (label, axis, value, g), batch in tqdm(batches, desc="theory check", unit="point",
-                                               disable=not progress):
+    for (label, axis, value, g), batch in progress_bar(batches, desc="theory check",
+                                                       unit="point", show=progress):
         t1 = time.perf_counter()
         parts = []
         for lo in range(0, runs, chunk):

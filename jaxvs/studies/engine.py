@@ -637,13 +637,13 @@ def _stream(todo, first, prepared, runs_of, local, n_dev, noisy, noise_index, ba
         store(c, res)
         bar.update(idx.size)
 
-    from tqdm.auto import tqdm
+    from .._progress import bar as progress_bar
 
     t_compile = 0.0
     simulated = 0  # runs simulated, padding included (devices with real runs only)
     t_run0 = time.perf_counter()
-    bar = tqdm(total=n_runs, initial=n_done, unit="run", desc=desc, disable=not show,
-               smoothing=0.05)
+    bar = progress_bar(total=n_runs, initial=n_done, unit="run", desc=desc, show=show,
+                       smoothing=0.05)
     try:
         pending = None  # dispatch chunk k+1 before waiting on chunk k (async dispatch)
         for c in todo:

@@ -125,7 +125,7 @@ def tune(scenarios, tune_spec="Lambda,K", objective: Objective | None = None, *,
       A :class:`TuneResult` holding the best parameters seen and the history.
     """
     import optax
-    from tqdm.auto import tqdm
+    from .._progress import bar as progress_bar
 
     parametrization = _renamed(parametrization, pmap, "tune")
     _check_iters(iters)
@@ -160,7 +160,7 @@ def tune(scenarios, tune_spec="Lambda,K", objective: Objective | None = None, *,
     best = (math.inf, params, -1)
     t0 = time.perf_counter()
     compile_s = 0.0
-    bar = tqdm(range(iters), desc="tune", disable=not progress, leave=True)
+    bar = progress_bar(range(iters), desc="tune", show=progress, leave=True)
     for i in bar:
         val, g, info = fobj.value_and_grad(params)
         new_params, opt_state, gnorm = update(params, opt_state, g)
