@@ -102,6 +102,35 @@ _LAZY_NAMES = {
 }
 
 
+# Every public name, for ``from jaxvs import *`` and for the API reference (docs/api.md has a
+# ``jaxvs.<name>`` entry for each; ``tests/test_api_docs.py``). Not in it: ``study_plots`` and
+# ``theory``, the old module names of ``jaxvs.plots.studies`` and ``jaxvs.analysis.theory``
+# (kept so that old code runs), and ``__version__``.
+__all__ = [
+    # the package's parts, and the model's stages (``jaxvs.camera`` is ``jaxvs.model.camera``)
+    "model", "sim", "studies", "tuning", "analysis", "plots", "cli",
+    "adaptation", "arm", "baselines", "camera", "controller", "dynamics", "impedance",
+    # a run
+    "Scenario", "paper_scenario", "realistic_scenario", "contour_scenario", "wall_scenario",
+    "three_link_scenario", "pattern_scenario", "square_pattern", "line_path", "validate",
+    "simulate", "Rollout", "Metrics", "State", "Status", "describe_status",
+    "compiler_options",
+    # the scenario's parts
+    "Plant", "theta_from_plant", "PlanarArm", "planar_arm", "Camera", "CirclePath",
+    "Obstacle", "Gains", "Pattern", "Sensor", "Actuator",
+    # errors
+    "JaxvsError", "ScenarioError", "StatusError", "UncertaintyError", "StudyError",
+    "TuningError", "TheoryError",
+    # studies (loaded on first use)
+    "monte_carlo", "gain_grid", "run_study", "StudyResult", "simulate_runs", "plant_batch",
+    "summarize", "worst_runs", "grid_table", "best_point", "init_distributed",
+    "UncertaintyModel", "Uniform", "Normal", "LogNormal", "Fixed",
+    # tuning (loaded on first use)
+    "tune", "TuneResult", "Objective", "evaluate", "grid_search",
+]
+_LEGACY_MODULES = ("study_plots", "theory")
+
+
 def __getattr__(name):
     if name in _LAZY_MODULES:
         return _importlib.import_module(f".{_LAZY_MODULES[name]}", __name__)
