@@ -31,6 +31,13 @@ nb_execution_timeout = 900
 nb_execution_raise_on_error = True
 nb_execution_show_tb = True
 
+# The source pages' [docs] links go back to an object's entry under its own module
+# (``jaxvs.model.camera.rotate``). Following imported names, viewcode would take the first
+# documented name of a module's objects (``jaxvs.Camera``) as the prefix of every link from
+# that module's page (``api.html#jaxvs.rotate``, an id that does not exist); so the entries
+# ``jaxvs.<name>`` have no [source] link, their module's entries have.
+viewcode_follow_imported_members = False
+
 autodoc_default_options = {"members": True, "undoc-members": False, "show-inheritance": False}
 autodoc_member_order = "bysource"
 autodoc_typehints = "none"
