@@ -46,8 +46,8 @@ def build_parser():
                    help="gradient steps (default: %(default)s)")
     p.add_argument("--horizon", type=cli.positive, default=6.0,
                    help="simulated seconds per run, a whole number of 1 ms steps (default: "
-                        "%(default)g; 6 s includes the r-zone entry at ~4.4 s and the exit at "
-                        "~5.4 s)")
+                        "%(default)g; 6 s includes the r-zone entry at ~4.9 s and the exit at "
+                        "~5.7 s)")
     cli.plant_options(p, batch=8, heldout=32)
     p.add_argument("--tune", default="Lambda,K,Kk",
                    help="comma-separated gains to tune (Lambda, K, Gamma, L, Mm, Bb, Kk) "

@@ -10,11 +10,11 @@ sample of pixel noise, in stages of growing horizon (--horizons), each stage sta
 previous one's best gains (jaxvs.tuning.staged). The paper's gains lose the object out of
 view at about 2 s, so over a horizon past that every run fails, is masked (with the
 objective's penalty) and gives no gradient: the first stage stops short of it (1.5 s), the
-second (6 s) includes the obstacle encounter (r-zone entry at ~4.4 s) so that the impedance
-gains see a gradient. The digital controller's states advance over a tick by the update form
---control-update (rk4, rk4_held, euler; docs/model.md §11); --tune-control-updates also tunes
-over several forms at once (the objective the mean over the forms' batches) and reports what
-that costs in the objective against the gains tuned under one form.
+second (6 s) includes the obstacle encounter (r-zone entry at ~4.9 s, exit at ~5.7 s) so that
+the impedance gains see a gradient. The digital controller's states advance over a tick by the
+update form --control-update (rk4, rk4_held, euler; docs/model.md §11); --tune-control-updates
+also tunes over several forms at once (the objective the mean over the forms' batches) and
+reports what that costs in the objective against the gains tuned under one form.
 
 The gain sets then run the nominal plant and held-out plants (another seed, another noise
 sample) over --eval-duration s, under each update form of --eval-control-updates on the same
