@@ -6,6 +6,7 @@ the session (a temporary folder, removed at the end), so that a program that sev
 compile is compiled once. A ``JAX_COMPILATION_CACHE_DIR`` set by the user is used instead
 and kept."""
 
+import gc
 import os
 import shutil
 import tempfile
@@ -18,6 +19,19 @@ import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+
+
+def pytest_sessionfinish(session):
+    """A worker collects the garbage of its session now, before it reports that it has
+    finished, and freezes what survives, so that it ends within the 5 s that execnet gives a
+    finished worker before interrupting it (SIGINT). Without this, pytest's last collection,
+    made after that report over the heap of a worker that ran half the suite (its JAX
+    programs' objects; 0.7 s after 9 tests), ran past the 5 s, and the interrupt, raised in
+    jax's gc callback (``_xla_gc_callback``), ended a green suite with a
+    ``PytestUnraisableExceptionWarning`` and a ``KeyboardInterrupt`` traceback."""
+    if hasattr(session.config, "workerinput"):
+        gc.collect()
+        gc.freeze()
 
 
 def pytest_unconfigure(config):
