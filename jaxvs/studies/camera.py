@@ -153,10 +153,11 @@ def model_text(kind):
 
 def run_camera_study(base, frame_rates, latencies, model, runs, *, seed=0, chunk=192,
                      out_dir=None, resume=False, overwrite=False, max_chunks=None,
-                     progress=True):
+                     progress=True, executor=None):
     """Run the grid (points ``frame_rates`` (n,) Hz, ``latencies`` (n,) s, zipped) over
     ``runs`` plants of ``model`` (the same at every point) and the nominal plant at every
-    point (the same compiled program). Returns ``(grid, result, nominal metrics)``."""
+    point (the same compiled program); ``executor``: the chunks as tasks of an executor
+    (:func:`~jaxvs.studies.run_study`). Returns ``(grid, result, nominal metrics)``."""
     from .engine import run_study
     from .grid import gain_grid
 
@@ -164,12 +165,13 @@ def run_camera_study(base, frame_rates, latencies, model, runs, *, seed=0, chunk
             AXES[1]: np.asarray(latencies, np.float64)}
     grid, res = gain_grid(base, axes, mode="zip", model=model, mc_runs=runs, seed=seed,
                           chunk=chunk, out_dir=out_dir, resume=resume, overwrite=overwrite,
-                          max_chunks=max_chunks, progress=progress)
+                          max_chunks=max_chunks, progress=progress, executor=executor)
     if not res.complete:
         return grid, res, None
     nominal_grid = GainGrid(base, axes, mode="zip")
     nominal = run_study(nominal_grid.build, nominal_grid.n_runs, chunk=chunk,
-                        noise_seed=seed + 1, progress=False, desc="nominal")
+                        noise_seed=seed + 1, progress=False, desc="nominal",
+                        executor=executor)
     return grid, res, nominal.metrics
 
 

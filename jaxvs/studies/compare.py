@@ -268,10 +268,11 @@ def check_before_running(plan, out, *, chunk, check_step=0, resume=False, overwr
 
 
 def run_comparison(plan, out, *, chunk, resume=False, overwrite=False, max_chunks=None,
-                   progress=True):
+                   progress=True, executor=None):
     """Run every study of ``plan`` (:func:`make_studies`), each resumable in ``out/NAME``,
     sharing one ``max_chunks`` budget; pixel noise keyed by the run's index in its study
-    (noise seed ``seed + 1``). Returns ``{name: StudyResult}``."""
+    (noise seed ``seed + 1``); ``executor``: the chunks as tasks of an executor
+    (:func:`~jaxvs.studies.run_study`). Returns ``{name: StudyResult}``."""
     from .engine import run_study
 
     results, budget = {}, max_chunks
@@ -279,7 +280,7 @@ def run_comparison(plan, out, *, chunk, resume=False, overwrite=False, max_chunk
         res = run_study(st.build, st.n_runs, chunk=chunk_of(st.n_runs, chunk),
                         config=st.config(), out_dir=Path(out) / name, resume=resume,
                         overwrite=overwrite, max_chunks=budget, noise_seed=st.seed + 1,
-                        progress=progress, desc=name)
+                        progress=progress, desc=name, executor=executor)
         if budget is not None:
             budget = max(0, budget - res.chunks_run)
         results[name] = res

@@ -35,14 +35,15 @@ FAILURE_CLASSES = ("controller_divergence", "step_limited", "started_in_zone", "
 NOT_RUN = -1  # fine_status of a run that was not re-run
 
 
-def step_check(study, runs, *, factor=4, chunk=256, progress=False):
+def step_check(study, runs, *, factor=4, chunk=256, progress=False, executor=None):
     """Re-run runs ``runs`` of a study (a :class:`~jaxvs.studies.MonteCarlo` or
     :class:`~jaxvs.studies.GainGrid`: anything with ``base``, ``seed`` and ``build``) with
     the step ``dt / factor``, pixel noise keyed by the run's index in the study as there
     (noise seed ``seed + 1``: a camera frame gets the study's noise; a continuous loop draws
     per step, so ``dt / F`` draws other samples). A study over every device and process:
-    every process must call it. Returns their metrics ``{name: (len(runs),)}`` (``None`` for no
-    runs)."""
+    every process must call it; ``executor``: its chunks as tasks of an executor, as for
+    :func:`~jaxvs.studies.run_study`. Returns their metrics ``{name: (len(runs),)}``
+    (``None`` for no runs)."""
     _check_factor(factor)
     runs = np.asarray(runs, np.int64).reshape(-1)
     if runs.size == 0:
@@ -51,7 +52,7 @@ def step_check(study, runs, *, factor=4, chunk=256, progress=False):
     res = run_study(lambda idx: fine.build(runs[np.asarray(idx)]), runs.size, chunk=chunk,
                     config={"step_check": factor}, noise_seed=study.seed + 1,
                     noise_index=runs, noisy=getattr(study, "noisy", None), progress=progress,
-                    desc=f"step check dt/{factor}")
+                    desc=f"step check dt/{factor}", executor=executor)
     return res.metrics
 
 
@@ -113,7 +114,8 @@ class Failures:
         return out
 
 
-def check_failures(study, result, *, factor=4, chunk=256, progress=False, block=4096):
+def check_failures(study, result, *, factor=4, chunk=256, progress=False, block=4096,
+                   executor=None):
     """Classify every run of a finished study (module docstring).
 
     Args:
@@ -124,6 +126,7 @@ def check_failures(study, result, *, factor=4, chunk=256, progress=False, block=
       chunk: runs per chunk of the step check.
       progress: progress bar of the step check.
       block: runs built at a time to compute the start clearances.
+      executor: the step check's chunks as tasks of an executor (:func:`step_check`).
 
     Returns:
       A :class:`Failures`.
@@ -142,8 +145,8 @@ def check_failures(study, result, *, factor=4, chunk=256, progress=False, block=
     reach = np.full(n, np.nan)
     if failed.size:
         reach[failed] = reach_margin(study.build(failed))
-    fine = step_check(study, failed, factor=factor, chunk=chunk, progress=progress) \
-        if factor else None
+    fine = step_check(study, failed, factor=factor, chunk=chunk, progress=progress,
+                      executor=executor) if factor else None
     fine_status = np.full(n, NOT_RUN, np.int64)
     if fine is not None:
         fine_status[failed] = fine["status"]
@@ -153,13 +156,15 @@ def check_failures(study, result, *, factor=4, chunk=256, progress=False, block=
                     checked=failed if factor else failed[:0], fine=fine)
 
 
-def check_grid(grid, table, best, failures, *, metric="ise", chunk=256, progress=False):
+def check_grid(grid, table, best, failures, *, metric="ise", chunk=256, progress=False,
+               executor=None):
     """The step check of a grid (:class:`~jaxvs.studies.GainGrid` with its
     :func:`~jaxvs.studies.grid_table` ``table``, :func:`~jaxvs.studies.best_point` ``best``
     and :func:`check_failures` ``failures``): the points with a failed run, how many of them
     have no run that fails at ``dt / factor`` (integrator-limited), and the best point's runs
     re-run at ``dt / factor`` (:func:`step_check`: a study, every process takes part) with
-    their mean ``metric``. Returns a dict for ``summary.json``."""
+    their mean ``metric`` (``executor``: as for :func:`step_check`). Returns a dict for
+    ``summary.json``."""
     diverged = np.flatnonzero(table["frac_diverged"] > 0)
     classes = failures.classes.reshape(grid.n_points, grid.runs_per_point)
     limited = [p for p in diverged
@@ -169,7 +174,8 @@ def check_grid(grid, table, best, failures, *, metric="ise", chunk=256, progress
            "diverged_points_ok_at_fine_step": len(limited)}
     if best is not None:
         runs = best["point"] * grid.runs_per_point + np.arange(grid.runs_per_point)
-        m = step_check(grid, runs, factor=failures.factor, chunk=chunk, progress=progress)
+        m = step_check(grid, runs, factor=failures.factor, chunk=chunk, progress=progress,
+                       executor=executor)
         v = np.asarray(m[metric], np.float64)
         v = v[np.isfinite(v)]
         out["best_metric_dt"] = float(best[f"mean_{metric}"])

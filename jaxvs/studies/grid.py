@@ -188,7 +188,7 @@ class GainGrid:
 
 def gain_grid(base: Scenario, axes: dict, *, mode="product", model=None, mc_runs=0, seed=0,
               chunk=256, out_dir=None, resume=False, overwrite=False, max_chunks=None,
-              progress=True) -> tuple[GainGrid, StudyResult]:
+              progress=True, executor=None) -> tuple[GainGrid, StudyResult]:
     """Run a grid over gains and scenario fields, optionally crossed with a Monte Carlo
     sample at every point.
 
@@ -208,8 +208,8 @@ def gain_grid(base: Scenario, axes: dict, *, mode="product", model=None, mc_runs
       mc_runs: Monte Carlo samples per point (0 with ``model=None``).
       seed: sample ``j`` draws from ``fold_in(PRNGKey(seed), j)`` at every point; pixel noise
         is keyed by run from ``seed + 1``.
-      chunk, out_dir, resume, overwrite, max_chunks, progress: the study's chunks, its
-        folder and progress bar, as for :func:`~jaxvs.studies.monte_carlo`.
+      chunk, out_dir, resume, overwrite, max_chunks, progress, executor: the study's chunks,
+        its folder, progress bar and executor, as for :func:`~jaxvs.studies.monte_carlo`.
 
     Returns:
       ``(GainGrid, StudyResult)``; run ``r = p * runs_per_point + j`` is point ``p``, sample
@@ -220,5 +220,5 @@ def gain_grid(base: Scenario, axes: dict, *, mode="product", model=None, mc_runs
     res = run_study(grid.build, grid.n_runs, chunk=chunk, config=grid.config(),
                     out_dir=out_dir, resume=resume, overwrite=overwrite,
                     max_chunks=max_chunks, noise_seed=seed + 1, noisy=grid.noisy,
-                    progress=progress, desc="gain grid")
+                    progress=progress, desc="gain grid", executor=executor)
     return grid, res

@@ -86,8 +86,8 @@ def may_draw_noise(base: Scenario, model: UncertaintyModel | None) -> bool:
 
 
 def monte_carlo(base: Scenario, model, n_runs, *, seed=0, chunk=256, out_dir=None,
-                resume=False, overwrite=False, max_chunks=None,
-                progress=True) -> tuple[MonteCarlo, StudyResult]:
+                resume=False, overwrite=False, max_chunks=None, progress=True,
+                executor=None) -> tuple[MonteCarlo, StudyResult]:
     """Run a Monte Carlo robustness study.
 
     Args:
@@ -104,6 +104,9 @@ def monte_carlo(base: Scenario, model, n_runs, *, seed=0, chunk=256, out_dir=Non
       overwrite: discard an earlier study's chunks in ``out_dir``.
       max_chunks: stop after this many new chunks.
       progress: show a progress bar.
+      executor: run the chunks as tasks of a Dask cluster (a ``dask.distributed.Client`` or
+        a scheduler address) or of another executor; this process writes ``out_dir``
+        (:func:`~jaxvs.studies.run_study`, :mod:`jaxvs.studies.executor`).
 
     Returns:
       ``(MonteCarlo, StudyResult)``: the study (``build`` replays its runs) and its metrics.
@@ -113,7 +116,7 @@ def monte_carlo(base: Scenario, model, n_runs, *, seed=0, chunk=256, out_dir=Non
     res = run_study(mc.build, n_runs, chunk=chunk, config=mc.config(), out_dir=out_dir,
                     resume=resume, overwrite=overwrite, max_chunks=max_chunks,
                     noise_seed=seed + 1, noisy=mc.noisy, progress=progress,
-                    desc="monte carlo")
+                    desc="monte carlo", executor=executor)
     return mc, res
 
 
