@@ -211,6 +211,9 @@ class _Futures:
     def n_workers(self):
         return None  # unknown
 
+    def release(self, future):
+        pass
+
     def cancel(self, futures):
         for f in futures:
             f.cancel()
@@ -272,6 +275,9 @@ class _Dask(_Futures):
         except TimeoutError:
             return []
 
+    def release(self, future):
+        future.release()
+
     def n_workers(self):
         try:
             return len(self.executor.nthreads())
@@ -288,9 +294,11 @@ class _Dask(_Futures):
     def explain(self, exc, c, runs):
         name = type(exc).__name__
         if name == "KilledWorker":
-            import dask
+            n = getattr(exc, "allowed_failures", None)
+            if not isinstance(n, int):
+                import dask
 
-            n = dask.config.get("distributed.scheduler.allowed-failures")
+                n = dask.config.get("distributed.scheduler.allowed-failures")
             return StudyError(f"chunk {c} (runs {runs}) was lost with its Dask worker more "
                               f"often than distributed.scheduler.allowed-failures ({n}) "
                               f"allows ({name}: {exc}): every worker that ran it died (out of "
@@ -383,7 +391,9 @@ def stream(todo, opts, pool, task, store, t_validate):
             futures[pool.submit(task, int(c))] = int(c)
         while futures:
             done = pool.wait(list(futures), POLL_S)
-            for f in done:
+            got = bool(done)
+            while done:
+                f = done.pop()
                 c = futures.pop(f)
                 idx = opts.runs_of(c)
                 runs = f"{idx[0]}-{idx[-1]}"
@@ -404,7 +414,11 @@ def stream(todo, opts, pool, task, store, t_validate):
                 workers.add(out.get("worker"))
                 facts.setdefault("devices", out.get("devices"))
                 facts.setdefault("per_device_batch", out.get("per_device_batch"))
-            if done or not futures:
+                # no reference left to a fetched result: a worker that dies holding it
+                # does not make the scheduler compute it again
+                pool.release(f)
+                f = None
+            if got or not futures:
                 none_since = None
                 continue
             n = pool.n_workers()
