@@ -121,7 +121,8 @@ def main(argv=None):
             # Every process takes part in the step check; process 0 alone writes.
             failures = studies.check_failures(grid, res, factor=args.check_step,
                                               chunk=args.chunk,
-                                              progress=not args.no_progress and is_main)
+                                              progress=not args.no_progress and is_main,
+                                              executor=cli.executor(args))
             done[form] = (grid, res, nominal, failures)
     if not is_main:
         return 0

@@ -107,14 +107,16 @@ def main(argv=None):
                                      resume=args.resume, overwrite=args.overwrite)
         results = compare.run_comparison(plan, out, chunk=args.chunk, resume=args.resume,
                                          overwrite=args.overwrite, max_chunks=args.max_chunks,
-                                         progress=not args.no_progress)
+                                         progress=not args.no_progress,
+                                         executor=cli.executor(args))
         cli.require_complete(*results.values())
         # Every process takes part in the step checks (studies over every device); process 0
         # alone writes. The re-runs at dt/F draw the pixel noise of the study's own runs.
         t1 = time.perf_counter()
         failures = {name: studies.check_failures(st, results[name], factor=args.check_step,
                                                  chunk=args.chunk,
-                                                 progress=not args.no_progress and is_main)
+                                                 progress=not args.no_progress and is_main,
+                                                 executor=cli.executor(args))
                     for name, st in plan}
         t_check = time.perf_counter() - t1
     if not is_main:

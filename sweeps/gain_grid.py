@@ -95,11 +95,12 @@ def main(argv=None):
         # alone writes.
         progress = not args.no_progress
         failures = studies.check_failures(grid, res, factor=args.check_step, chunk=args.chunk,
-                                          progress=progress)
+                                          progress=progress, executor=cli.executor(args))
         table = studies.grid_table(grid, res, zone_margin=args.zone_margin, failures=failures)
         best = studies.best_point(table, metric=args.metric)
         check = (studies.check_grid(grid, table, best, failures, metric=args.metric,
-                                    chunk=args.chunk, progress=progress)
+                                    chunk=args.chunk, progress=progress,
+                                    executor=cli.executor(args))
                  if args.check_step else None)
         if is_main:
             info = reports.study_info(res, command=cli.command("gain_grid.py", argv), t0=t0)

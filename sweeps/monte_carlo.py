@@ -74,7 +74,8 @@ def main(argv=None):
         # Every process takes part in the step check (a study over all devices) and makes
         # the replay; process 0 alone writes.
         failures = studies.check_failures(mc, res, factor=args.check_step, chunk=args.chunk,
-                                          progress=not args.no_progress and is_main)
+                                          progress=not args.no_progress and is_main,
+                                          executor=cli.executor(args))
         worst = studies.worst_runs(res.metrics, args.worst, classes=failures.classes)
         t1 = time.perf_counter()
         nominal, trajs = studies.replay(

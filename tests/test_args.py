@@ -51,7 +51,8 @@ def test_the_parser_preamble_and_its_checks(capsys):
         ("results/x", 7, "paper", None, 4)
     assert p.description == "First line." and p.epilog == "The rest."
     assert cli.study_options(a) == dict(seed=0, chunk=7, out_dir="results/x", resume=False,
-                                        overwrite=False, max_chunks=None, progress=True)
+                                        overwrite=False, max_chunks=None, progress=True,
+                                        executor=None)
     with pytest.raises(ValueError, match="not added"):
         cli.parser("x.py", "Doc.", out="o", options=("seed",), chunk=3)
     with pytest.raises(ValueError, match="unknown scenario presets"):

@@ -220,6 +220,15 @@ def _distributed(p, default, help):
                    "else 300)")
 
 
+def _scheduler(p, default, help):
+    g = p.add_argument_group("a Dask cluster (pip install -e '.[cluster]')")
+    g.add_argument("--scheduler", default=None, metavar="ADDRESS", help=help or (
+        "run the chunks as tasks of the Dask scheduler at ADDRESS (tcp://HOST:8786): its "
+        "workers simulate, this process writes --out and shows progress; every worker needs "
+        "this jaxvs, jax and jaxlib (checked first); not with --distributed "
+        "(docs/guides/monte_carlo.md)"))
+
+
 def _control_update(p, default, help):
     p.add_argument("--control-update", choices=CONTROL_UPDATES, default=default,
                    help=help or (
@@ -234,10 +243,10 @@ OPTIONS = {"seed": _seed, "chunk": _chunk, "duration": _duration, "dt": _dt, "dt
            "zone-margin": _zone_margin, "check-step": _check_step, "resume": _resume,
            "max-chunks": _max_chunks, "no-progress": _no_progress, "no-plots": _no_plots,
            "host-devices": _host_devices, "distributed": _distributed,
-           "control-update": _control_update}
+           "scheduler": _scheduler, "control-update": _control_update}
 # The options of a study script (resumable chunks, several devices and processes).
 STUDY = ("seed", "chunk", "duration", "dt", "dtype", "zone-margin", "check-step", "resume",
-         "max-chunks", "no-progress", "no-plots", "host-devices", "distributed")
+         "max-chunks", "no-progress", "no-plots", "host-devices", "distributed", "scheduler")
 
 
 def parser(prog: str, doc: str, *, out: str, options=STUDY, scenarios=None, epilog=None,
@@ -289,6 +298,20 @@ def parse(p: argparse.ArgumentParser, argv=None, checks=None):
         except jaxvs.ScenarioError as exc:
             p.error(f"argument --duration/--dt: {exc}")
     problems = list(checks(args) if checks is not None else ())
+    scheduler = getattr(args, "scheduler", None)
+    if scheduler is not None:
+        import importlib.util
+
+        problems.append((getattr(args, "distributed", False),
+                         "--scheduler and --distributed exclude each other: --distributed runs "
+                         "one study over the devices of processes started together "
+                         "(jax.distributed), --scheduler sends its chunks as tasks to the "
+                         "workers of a Dask scheduler; give one of them"))
+        problems.append((not scheduler.strip(), "argument --scheduler: give the scheduler's "
+                                                "address, tcp://HOST:PORT"))
+        problems.append((importlib.util.find_spec("distributed") is None,
+                         "argument --scheduler: needs dask.distributed, which is not "
+                         "installed: pip install -e '.[cluster]'"))
     if not getattr(args, "distributed", False):
         given = [o for o, v in (("--coordinator", getattr(args, "coordinator", None)),
                                 ("--num-processes", getattr(args, "num_processes", None)),
@@ -534,10 +557,17 @@ def objective_options(p, remat="steps"):
 
 
 def study_options(args) -> dict:
-    """The keyword arguments every study takes from the common command-line options."""
+    """The keyword arguments every study takes from the common command-line options
+    (``executor``: ``--scheduler``, None without)."""
     return dict(seed=args.seed, chunk=args.chunk, out_dir=args.out, resume=args.resume,
                 overwrite=args.overwrite, max_chunks=args.max_chunks,
-                progress=not args.no_progress)
+                progress=not args.no_progress, executor=executor(args))
+
+
+def executor(args):
+    """The executor of a script's studies: ``--scheduler`` (a Dask scheduler's address;
+    jaxvs connects once per process), or None (this process's devices)."""
+    return getattr(args, "scheduler", None)
 
 
 def require_complete(*results):
