@@ -354,10 +354,18 @@ def test_a_chunk_that_raises_stops_the_study_with_its_error_and_keeps_the_others
     assert cfg == json.loads((ref_out / "study_config.json").read_text())
 
 
-def test_a_bad_executor_and_distributed_are_refused(capsys):
+def test_a_bad_executor_and_distributed_are_refused(capsys, monkeypatch):
     with pytest.raises(studies.StudyError, match="executor must be a dask.distributed.Client, "
                        "the address of a Dask scheduler"):
         run(study().build, None, executor=42)
+    import jax
+
+    with monkeypatch.context() as m:
+        m.setattr(jax, "process_count", lambda: 2)
+        with pytest.raises(studies.StudyError, match=r"^executor= \(chunks as the tasks of a "
+                           r"Dask cluster or another executor\) and jax.distributed \(2 "
+                           r"processes\) exclude each other: give one of them$"):
+            run(study().build, None, executor="tcp://h:1")
     p = cli.parser("x.py", "Doc.", out="o")
     with pytest.raises(SystemExit) as exit_:
         cli.parse(p, ["--scheduler", "tcp://h:8786", "--distributed"])

@@ -1,7 +1,11 @@
 """Batched studies: Monte Carlo robustness and gain grids, streamed in chunks over devices.
 
-``engine``: chunked streaming over every device with resume and a compile cache
-(:func:`run_study`; bitwise independent of chunk size and device count, docs/bad_inputs.md);
+``engine``: chunked streaming over every device with resume (:func:`run_study`; bitwise
+independent of chunk size and device count, docs/bad_inputs.md), over ``programs`` (a chunk on
+this process's devices, the compile cache), ``chunks`` (the study's folder: chunk files,
+checksums, saved config), ``processes`` (``jax.distributed``) and ``executor`` (chunks as
+the tasks of a Dask cluster or another executor, ``executor=``; the optional ``cluster``
+extra, imported only when used);
 ``monte_carlo``: :class:`MonteCarlo`, :func:`monte_carlo` and the default uncertainty model;
 ``grid``: :class:`GainGrid`, :func:`gain_grid`; ``failures``: the step check and the failure
 classes; ``reports``: headline figures, tables and the files of a study; ``labelled``: a
