@@ -418,3 +418,25 @@ def test_a_broken_process_pool_is_named():
     assert str(why).startswith("a worker process of the executor died while the study ran "
                                "(chunk 1, runs 8-15; BrokenProcessPool: a child process")
     assert str(why).endswith("kept in results/mc: rerun with --resume (resume=True)")
+
+
+@pytest.mark.slow
+def test_monte_carlo_py_with_scheduler_writes_what_one_process_writes(cluster, tmp_path):
+    from helpers import run_script
+
+    c, _ = cluster
+    argv = ["--host-devices", "1", "--duration", "0.1", "--runs", "16", "--chunk", "8",
+            "--check-step", "0", "--worst", "0", "--no-plots", "--no-progress"]
+    assert run_script("monte_carlo", [*argv, "--out", tmp_path / "one"]) == 0
+    try:
+        assert run_script("monte_carlo", [*argv, "--out", tmp_path / "dask",
+                                          "--scheduler", c.scheduler_address]) == 0
+    finally:
+        executors._CLIENTS.pop(c.scheduler_address).close()
+    for name in ("runs.csv", "percentiles.csv", "study_config.json"):
+        assert (tmp_path / "dask" / name).read_text() == (tmp_path / "one" / name).read_text()
+    one, dask = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("one", "dask"))
+    assert dask.pop("run_info")["timings"]["executor"] == "dask"
+    one.pop("run_info")
+    assert dask == one
+    assert chunk_files(tmp_path / "dask") == chunk_files(tmp_path / "one")
