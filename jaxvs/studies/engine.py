@@ -57,6 +57,7 @@ from .programs import programs as _programs
 from .programs import check_noise, has_noise, launch, local_metrics, noise_keys, result
 from .watchdog import collective
 
+
 @dataclasses.dataclass
 class StudyResult:
     """Per-run results of a batched study.
