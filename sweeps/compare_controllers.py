@@ -58,7 +58,7 @@ def build_parser():
                                      f"{compare.DEFAULT_DURATION:g} s, so that the slowest "
                                      f"default speed, 0.25 rad/s, also passes the obstacle's "
                                      f"r-zone, at 20-24 s; the paper's runs are 20 s)"})
-    p.add_argument("--runs", type=cli.integer(1), default=16,
+    p.add_argument("--runs", type=cli.runs(), default=16,
                    help="plants of the Monte Carlo sample (runs per controller, speed and "
                         "setting) (default: %(default)s)")
     p.add_argument("--speeds", default=",".join(f"{w:g}" for w in compare.DEFAULT_SPEEDS),
@@ -105,19 +105,21 @@ def main(argv=None):
                                     control_updates=args.control_updates,
                                     task=cli.preset(args.scenario), duration=args.duration,
                                     dt=args.dt, dtype=args.dtype)
-        out = cli.prepare_out(args)
+        out = cli.prepare_out(args, command="compare_controllers")
         compare.check_before_running(plan, out, chunk=args.chunk, check_step=args.check_step,
                                      resume=args.resume, overwrite=args.overwrite)
         results = compare.run_comparison(plan, out, chunk=args.chunk, resume=args.resume,
                                          overwrite=args.overwrite, max_chunks=args.max_chunks,
-                                         progress=not args.no_progress)
+                                         progress=not args.no_progress,
+                                         executor=cli.executor(args))
         cli.require_complete(*results.values())
         # Every process takes part in the step checks (studies over every device); process 0
         # alone writes. The re-runs at dt/F draw the pixel noise of the study's own runs.
         t1 = time.perf_counter()
         failures = {name: studies.check_failures(st, results[name], factor=args.check_step,
                                                  chunk=args.chunk,
-                                                 progress=not args.no_progress and is_main)
+                                                 progress=not args.no_progress and is_main,
+                                                 executor=cli.executor(args))
                     for name, st in plan}
         t_check = time.perf_counter() - t1
     if not is_main:

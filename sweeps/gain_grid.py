@@ -50,7 +50,7 @@ def build_parser():
     p.add_argument("--mode", choices=("product", "one_at_a_time"), default="product",
                    help="cartesian product of the axes, or each axis alone (default: "
                         "%(default)s)")
-    p.add_argument("--mc-runs", type=cli.integer(0), default=0,
+    p.add_argument("--mc-runs", type=cli.runs(0), default=0,
                    help="Monte Carlo samples per grid point (the same at every point; 0: the "
                         "nominal scenario only) (default: %(default)s)")
     p.add_argument("--spread", type=cli.nonnegative, default=1.0,
@@ -88,7 +88,7 @@ def main(argv=None):
             studies.GainGrid(base, args.axes, args.mode, model, args.mc_runs)
         except jaxvs.ScenarioError as exc:
             raise jaxvs.ScenarioError(f"--axis: {exc}") from exc
-        out = cli.prepare_out(args)
+        out = cli.prepare_out(args, command="gain_grid")
         grid, res = studies.gain_grid(base, args.axes, mode=args.mode, model=model,
                                       mc_runs=args.mc_runs, **cli.study_options(args))
         cli.require_complete(res)
@@ -96,11 +96,12 @@ def main(argv=None):
         # alone writes.
         progress = not args.no_progress
         failures = studies.check_failures(grid, res, factor=args.check_step, chunk=args.chunk,
-                                          progress=progress)
+                                          progress=progress, executor=cli.executor(args))
         table = studies.grid_table(grid, res, zone_margin=args.zone_margin, failures=failures)
         best = studies.best_point(table, metric=args.metric)
         check = (studies.check_grid(grid, table, best, failures, metric=args.metric,
-                                    chunk=args.chunk, progress=progress)
+                                    chunk=args.chunk, progress=progress,
+                                    executor=cli.executor(args))
                  if args.check_step else None)
         if is_main:
             info = reports.study_info(res, command=cli.command("gain_grid.py", argv), t0=t0)

@@ -36,7 +36,7 @@ def build_parser():
                    epilog="Uncertainty model: " + studies.default_model_text() + "\n\nOn a "
                           "planar arm (--scenario three_link): " + studies.default_model_text(
                               arm=True))
-    p.add_argument("--runs", type=cli.integer(1), default=1000,
+    p.add_argument("--runs", type=cli.runs(), default=1000,
                    help="number of runs (default: %(default)s)")
     p.add_argument("--spread", type=cli.nonnegative, default=1.0,
                    help="scale every spread of the uncertainty model (default: %(default)g)")
@@ -67,14 +67,15 @@ def main(argv=None):
     with cli.errors(args):
         base = cli.scenario(args)
         model = studies.default_model(args.spread, base=base)
-        out = cli.prepare_out(args)
+        out = cli.prepare_out(args, command="monte_carlo")
         t0 = time.perf_counter()
         mc, res = studies.monte_carlo(base, model, args.runs, **cli.study_options(args))
         cli.require_complete(res)
         # Every process takes part in the step check (a study over all devices) and makes
         # the replay; process 0 alone writes.
         failures = studies.check_failures(mc, res, factor=args.check_step, chunk=args.chunk,
-                                          progress=not args.no_progress and is_main)
+                                          progress=not args.no_progress and is_main,
+                                          executor=cli.executor(args))
         worst = studies.worst_runs(res.metrics, args.worst, classes=failures.classes)
         t1 = time.perf_counter()
         nominal, trajs = studies.replay(

@@ -10,7 +10,7 @@ A script is flags plus library calls (docs/bad_inputs.md states what each bad in
     is_main = args.start(a)        # host devices, jax.distributed, x64, matplotlib Agg
     with args.errors(a):           # bad input exit 2, file error 1, Ctrl-C 130
         base = args.scenario(a)    # --scenario, --duration/--dt/--dtype, validated
-        out = args.prepare_out(a)  # --out checked and locked (process 0, told to all)
+        out = args.prepare_out(a, command="monte_carlo")  # --out checked, locked, marked
         ...                        # the study: jaxvs.studies, jaxvs.tuning, jaxvs.analysis
 
 Every option is checked before anything is simulated: a value while it is parsed (the
@@ -35,15 +35,17 @@ import warnings
 import zlib
 from pathlib import Path
 
-from .._checks import SEED_MAX  # one bound for --seed and the studies' seed
+from .._checks import CHUNK_MAX, RUNS_MAX, SEED_MAX  # the bounds of --chunk, --runs, --seed
 from ..presets import (CONTROL_UPDATES, SCENARIOS, control_update,  # noqa: F401
                        make_scenario, preset, with_hardware)
 from ..studies.reports import plural  # noqa: F401 (counts in words, for the scripts)
 
 # --- argument types: checked while parsing, before anything else --------------------------------
 
-def integer(lo=None, hi=None, allowed=()):
-    """An argparse type: an integer in ``[lo, hi]`` (or one of ``allowed``)."""
+def integer(lo=None, hi=None, allowed=(), *, cap=None, why=None):
+    """An argparse type: an integer in ``[lo, hi]`` (or one of ``allowed``); ``cap``: an upper
+    bound named only for a value above it, with the reason ``why`` (``must be an integer in
+    [lo, cap] (why)``), so that the message below ``lo`` stays ``>= lo``."""
     def parse(text):
         try:
             v = int(text)
@@ -51,6 +53,10 @@ def integer(lo=None, hi=None, allowed=()):
             raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
         if v in allowed:
             return v
+        if cap is not None and v > cap:
+            because = f" ({why})" if why else ""
+            raise argparse.ArgumentTypeError(f"must be an integer in [{lo}, {cap}]{because}, "
+                                             f"got {text!r}")
         if (lo is not None and v < lo) or (hi is not None and v > hi):
             rng = (f"in [{lo}, {hi}]" if lo is not None and hi is not None
                    else f">= {lo}" if lo is not None else f"<= {hi}")
@@ -126,6 +132,20 @@ nonnegative = number(0)
 seed = integer(0, SEED_MAX)
 
 
+def runs(lo=1, cap=RUNS_MAX):
+    """An argparse type for a study's number of runs: an integer in ``[lo, cap]``
+    (:data:`jaxvs._checks.RUNS_MAX`: run indices stay int32 and the metrics of every run fit
+    in memory)."""
+    return integer(lo, cap=cap, why="runs of one study: their metrics are kept in memory, "
+                                    "72 bytes a run")
+
+
+def chunk_size(lo=1):
+    """An argparse type for runs simulated at once (a chunk, a tuning batch): an integer in
+    ``[lo, CHUNK_MAX]`` (:data:`jaxvs._checks.CHUNK_MAX`)."""
+    return integer(lo, cap=CHUNK_MAX, why="runs simulated at once")
+
+
 # --- the parser preamble and the common options -------------------------------------------------
 
 def _out(p, default, help):
@@ -140,8 +160,9 @@ def _seed(p, default, help):
 
 
 def _chunk(p, default, help):
-    p.add_argument("--chunk", type=integer(1), default=default, help=help or (
-        "runs per chunk: bounds memory; one npz per chunk (default: %(default)s)"))
+    p.add_argument("--chunk", type=chunk_size(), default=default, help=help or (
+        f"runs per chunk, at most {CHUNK_MAX}: bounds memory; one npz per chunk (default: "
+        f"%(default)s)"))
 
 
 def _duration(p, default, help):
@@ -214,6 +235,19 @@ def _distributed(p, default, help):
                    help="coordinator address (process 0's host)")
     g.add_argument("--num-processes", type=integer(1), default=None)
     g.add_argument("--process-id", type=integer(0), default=None)
+    g.add_argument("--distributed-timeout", type=number(0, strict=True), default=None,
+                   metavar="S", help="give up after S seconds when not every process has "
+                   "connected (default: the environment variable JAXVS_DISTRIBUTED_TIMEOUT, "
+                   "else 300)")
+
+
+def _scheduler(p, default, help):
+    g = p.add_argument_group("a Dask cluster (pip install -e '.[cluster]')")
+    g.add_argument("--scheduler", default=None, metavar="ADDRESS", help=help or (
+        "run the chunks as tasks of the Dask scheduler at ADDRESS (tcp://HOST:8786): its "
+        "workers simulate, this process writes --out and shows progress; every worker needs "
+        "this jaxvs, jax and jaxlib (checked first); not with --distributed "
+        "(docs/guides/monte_carlo.md)"))
 
 
 def _control_update(p, default, help):
@@ -230,10 +264,10 @@ OPTIONS = {"seed": _seed, "chunk": _chunk, "duration": _duration, "dt": _dt, "dt
            "zone-margin": _zone_margin, "check-step": _check_step, "resume": _resume,
            "max-chunks": _max_chunks, "no-progress": _no_progress, "no-plots": _no_plots,
            "host-devices": _host_devices, "distributed": _distributed,
-           "control-update": _control_update}
+           "scheduler": _scheduler, "control-update": _control_update}
 # The options of a study script (resumable chunks, several devices and processes).
 STUDY = ("seed", "chunk", "duration", "dt", "dtype", "zone-margin", "check-step", "resume",
-         "max-chunks", "no-progress", "no-plots", "host-devices", "distributed")
+         "max-chunks", "no-progress", "no-plots", "host-devices", "distributed", "scheduler")
 
 
 def parser(prog: str, doc: str, *, out: str, options=STUDY, scenarios=None, epilog=None,
@@ -286,6 +320,20 @@ def parse(p: argparse.ArgumentParser, argv=None, checks=None):
         except ScenarioError as exc:
             p.error(f"argument --duration/--dt: {exc}")
     problems = list(checks(args) if checks is not None else ())
+    scheduler = getattr(args, "scheduler", None)
+    if scheduler is not None:
+        import importlib.util
+
+        problems.append((getattr(args, "distributed", False),
+                         "--scheduler and --distributed exclude each other: --distributed runs "
+                         "one study over the devices of processes started together "
+                         "(jax.distributed), --scheduler sends its chunks as tasks to the "
+                         "workers of a Dask scheduler; give one of them"))
+        problems.append((not scheduler.strip(), "argument --scheduler: give the scheduler's "
+                                                "address, tcp://HOST:PORT"))
+        problems.append((importlib.util.find_spec("distributed") is None,
+                         "argument --scheduler: needs dask.distributed, which is not "
+                         "installed: pip install -e '.[cluster]'"))
     if not getattr(args, "distributed", False):
         given = [o for o, v in (("--coordinator", getattr(args, "coordinator", None)),
                                 ("--num-processes", getattr(args, "num_processes", None)),
@@ -330,7 +378,7 @@ def start(args, *, x64=None) -> bool:
         kw = {k: v for k, v in dict(coordinator_address=args.coordinator,
                                     num_processes=args.num_processes,
                                     process_id=args.process_id).items() if v is not None}
-        init_distributed(**kw)
+        init_distributed(timeout=args.distributed_timeout, **kw)
         _same_options(args)
     if x64 or (x64 is None and getattr(args, "dtype", None) == "float64"):
         jax.config.update("jax_enable_x64", True)
@@ -344,14 +392,14 @@ def start(args, *, x64=None) -> bool:
 def _same_options(args):
     """Every process must run the same study: compare a checksum of the options across
     processes (all but --process-id, --host-devices, whose default is the host's core count
-    and which the engine checks as equal device counts, and --no-progress); all of them stop
-    with the same message if they differ."""
+    and which the engine checks as equal device counts, --no-progress and
+    --distributed-timeout); all of them stop with the same message if they differ."""
     import numpy as np
     from jax.experimental import multihost_utils
 
     from ..studies.watchdog import collective
 
-    local = ("process_id", "host_devices", "no_progress")
+    local = ("process_id", "host_devices", "no_progress", "distributed_timeout")
     opts = {k: v for k, v in sorted(vars(args).items()) if k not in local}
     crc = np.array([zlib.crc32(repr(opts).encode()) & 0x7FFFFFFF], np.int32)
     all_crc = np.asarray(collective(multihost_utils.process_allgather, crc, tiled=True))
@@ -406,10 +454,11 @@ def _take_over(args):
     return True
 
 
-def prepare_out(args, what="--out", *, own=True) -> Path:
-    """Check ``--out`` (a folder of its own, created if needed, writable,
-    :func:`jaxvs._io.claim_out_dir`) and lock it until the script ends (a second command
-    writing to it is refused, naming this one) on process 0, and tell every process; raises
+def prepare_out(args, what="--out", *, own=True, command=None) -> Path:
+    """Check ``--out`` (a folder of its own, created if needed, writable, new or empty or
+    made by ``command``, the script's name: :func:`jaxvs._io.claim_out_dir`), lock it until
+    the script ends (a second command writing to it is refused, naming this one) and mark a
+    new folder as ``command``'s, on process 0, and tell every process; raises
     :class:`~jaxvs.StudyError` (exit 2 under :func:`errors`). A stale lock (a crashed
     command's) is taken over with ``--resume`` or ``--overwrite`` and refused otherwise,
     saying so; a script without ``--resume`` takes it over with a warning. With ``own=False``
@@ -420,10 +469,12 @@ def prepare_out(args, what="--out", *, own=True) -> Path:
     path = getattr(args, what.lstrip("-").replace("-", "_"))
     if not own:  # a folder of files beside others (tune_gains.py --docs): no lock
         return check_out_dir(path, what, own=False)
+    if not command:
+        raise TypeError("prepare_out needs command=, the script's name (the folder's marker)")
     take_over = _take_over(args)
 
     def check():
-        return str(claim_out_dir(path, what, take_over=take_over)), {}
+        return str(claim_out_dir(path, what, take_over=take_over, command=command)), {}
 
     on_main(check)
     watchdog.set_out(path)
@@ -488,9 +539,9 @@ def plant_options(p, *, batch, heldout):
     """A tuner's plants: ``--batch`` training plants (default ``batch``), ``--heldout``
     held-out plants (default ``heldout``) and their ``--spread`` (%,
     :func:`jaxvs.tuning.plant_batch`)."""
-    p.add_argument("--batch", type=integer(1), default=batch,
+    p.add_argument("--batch", type=chunk_size(), default=batch,
                    help="training plants per gradient step (default: %(default)s)")
-    p.add_argument("--heldout", type=integer(1), default=heldout,
+    p.add_argument("--heldout", type=chunk_size(), default=heldout,
                    help="held-out plants (default: %(default)s)")
     p.add_argument("--spread", type=number(0, hi=99.0), default=20.0,
                    help="plant uncertainty, percent, 0 to 99 (uniform on m1, m2, lc1, lc2, I1, "
@@ -498,11 +549,17 @@ def plant_options(p, *, batch, heldout):
                         "(default: %(default)g)")
 
 
+# The largest --lr: in log-gain units a step of 10 multiplies a gain by e**10 = 22026, so a
+# larger rate only throws the gains against their bounds (1e308 overflowed NumPy).
+LR_MAX = 10.0
+
+
 def optimizer_options(p, units="log-gain units"):
     """A tuner's ``--lr``, ``--schedule``, ``--clip`` and ``--mode``
     (:func:`jaxvs.tuning.tune`)."""
-    p.add_argument("--lr", type=positive, default=0.1,
-                   help=f"peak learning rate, {units} (default: %(default)g)")
+    p.add_argument("--lr", type=number(0, strict=True, hi=LR_MAX), default=0.1,
+                   help=f"peak learning rate, {units}, in (0, {LR_MAX:g}] (default: "
+                        f"%(default)g)")
     p.add_argument("--schedule", default="cosine", choices=("cosine", "warmup_cosine", "constant"),
                    help="learning-rate schedule (default: %(default)s)")
     p.add_argument("--clip", type=positive, default=1.0,
@@ -528,10 +585,17 @@ def objective_options(p, remat="steps"):
 
 
 def study_options(args) -> dict:
-    """The keyword arguments every study takes from the common command-line options."""
+    """The keyword arguments every study takes from the common command-line options
+    (``executor``: ``--scheduler``, None without)."""
     return dict(seed=args.seed, chunk=args.chunk, out_dir=args.out, resume=args.resume,
                 overwrite=args.overwrite, max_chunks=args.max_chunks,
-                progress=not args.no_progress)
+                progress=not args.no_progress, executor=executor(args))
+
+
+def executor(args):
+    """The executor of a script's studies: ``--scheduler`` (a Dask scheduler's address;
+    jaxvs connects once per process), or None (this process's devices)."""
+    return getattr(args, "scheduler", None)
 
 
 def require_complete(*results):

@@ -75,6 +75,33 @@ def check_timing(frame_rates, latencies_ms, control_period):
                              f"({tc * 1e3:g} ms)")
 
 
+def check_latencies(frame_rates, latencies_ms, duration, grid="cross", latency_rate=50.0):
+    """Raise :class:`~jaxvs.StudyError` naming ``--latencies`` when a latency (ms) is not
+    shorter than the run (``duration``, s: a frame arrives a latency after it is taken, so
+    the controller would see only the frame of t = 0), or when a point of the grid
+    (:func:`camera_points`) needs a latency buffer (:func:`frames_in_flight`) of more than
+    :data:`jaxvs.sim.validation.MAX_FRAME_BUFFER` frames; before anything is built."""
+    from ..sim.validation import MAX_FRAME_BUFFER
+
+    for lat in latencies_ms:
+        if lat * 1e-3 >= duration:
+            raise StudyError(
+                f"--latencies: a latency of {lat:g} ms is not shorter than the run (--duration "
+                f"{duration:g} s): a frame arrives a latency after it is taken, so the "
+                f"controller would see only the frame of t = 0; give latencies in [0, "
+                f"{duration * 1e3:g}) ms")
+    f, lat = camera_points(frame_rates, latencies_ms, grid, latency_rate)
+    need = np.ceil(lat * f - 1e-9) + 1
+    if need.size and need.max() > MAX_FRAME_BUFFER:
+        k = int(np.argmax(need))
+        raise StudyError(
+            f"--latencies: a latency of {lat[k] * 1e3:g} ms at {f[k]:g} Hz needs a latency "
+            f"buffer of ceil(latency x frame rate) + 1 = {int(need[k])} frames, more than the "
+            f"{MAX_FRAME_BUFFER} a scenario may hold (Scenario.frame_buffer: the buffer is "
+            f"unrolled in the compiled program, which grows with it); lower the latencies or "
+            f"the frame rates")
+
+
 def camera_points(frame_rates, latencies_ms, grid="cross", latency_rate=50.0):
     """``(frame rates (n,) Hz, latencies (n,) s)`` of the grid without duplicates:
     ``"cross"``: the frame rates at zero latency, then the latencies at ``latency_rate`` Hz;
@@ -155,10 +182,11 @@ def model_text(kind):
 
 def run_camera_study(base, frame_rates, latencies, model, runs, *, seed=0, chunk=192,
                      out_dir=None, resume=False, overwrite=False, max_chunks=None,
-                     progress=True):
+                     progress=True, executor=None):
     """Run the grid (points ``frame_rates`` (n,) Hz, ``latencies`` (n,) s, zipped) over
     ``runs`` plants of ``model`` (the same at every point) and the nominal plant at every
-    point (the same compiled program). Returns ``(grid, result, nominal metrics)``."""
+    point (the same compiled program); ``executor``: the chunks as tasks of an executor
+    (:func:`~jaxvs.studies.run_study`). Returns ``(grid, result, nominal metrics)``."""
     from .engine import run_study
     from .grid import gain_grid
 
@@ -166,12 +194,13 @@ def run_camera_study(base, frame_rates, latencies, model, runs, *, seed=0, chunk
             AXES[1]: np.asarray(latencies, np.float64)}
     grid, res = gain_grid(base, axes, mode="zip", model=model, mc_runs=runs, seed=seed,
                           chunk=chunk, out_dir=out_dir, resume=resume, overwrite=overwrite,
-                          max_chunks=max_chunks, progress=progress)
+                          max_chunks=max_chunks, progress=progress, executor=executor)
     if not res.complete:
         return grid, res, None
     nominal_grid = GainGrid(base, axes, mode="zip")
     nominal = run_study(nominal_grid.build, nominal_grid.n_runs, chunk=chunk,
-                        noise_seed=seed + 1, progress=False, desc="nominal")
+                        noise_seed=seed + 1, progress=False, desc="nominal",
+                        executor=executor)
     return grid, res, nominal.metrics
 
 

@@ -94,6 +94,7 @@ from ..model.impedance import Wall
 from ..model.planar.params import PlanarArm
 from ..model.target import LinePath
 from ..model.workspace import start_clearance
+from ..sim.validation import check_read
 from ..sim import fields
 from .axes import (get_field, get_value, plant_hint,  # noqa: F401 (re-exported)
                    scenario_shapes, set_field, set_value)
@@ -427,6 +428,7 @@ class UncertaintyModel:
                 fields.resolve(name, base, error=UncertaintyError)
             except UncertaintyError as exc:
                 raise UncertaintyError(f"{name}: {exc}") from None
+        check_read(base, list(self.dists), "uncertainty model field", UncertaintyError)
         for name, d in self.dists.items():
             shape = np.shape(get_value(base, name))
             for f in dataclasses.fields(d):

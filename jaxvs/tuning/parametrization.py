@@ -43,6 +43,7 @@ from ..model.controller import Gains
 from ..errors import TuningError
 from ..sim import fields
 from ..sim.scenario import Scenario
+from ..sim.validation import check_read
 
 
 def _kind(addr) -> str:
@@ -337,6 +338,7 @@ def parametrize(tune, base: Scenario | Gains | None = None, *, transform: str = 
         tune = [t.strip() for t in tune.split(",") if t.strip()]
     if isinstance(tune, Mapping):
         tune = [GainSpec(name=k, **dict(v or {})) for k, v in tune.items()]
+    given = isinstance(base, Scenario)  # (a Gains base is the paper's scenario: not checked)
     if base is None:
         base = Scenario()
     elif isinstance(base, Gains):
@@ -373,6 +375,8 @@ def parametrize(tune, base: Scenario | Gains | None = None, *, transform: str = 
     if bounds:
         raise TuningError(f"bounds given for gains that are not tuned: "
                           f"{sorted(k for k, _ in bounds.values())}")
+    if given:
+        check_read(base, names, "tuned gain", TuningError)
     init, sizes = {}, []
     for s in specs:
         d = np.atleast_1d(fields.diagonal(base, s.name))
