@@ -36,6 +36,8 @@ import zlib
 from pathlib import Path
 
 from .._checks import CHUNK_MAX, RUNS_MAX, SEED_MAX  # the bounds of --chunk, --runs, --seed
+from .cache import add_flag as add_cache_flag
+from .cache import enable as enable_cache
 from ..presets import (CONTROL_UPDATES, SCENARIOS, control_update,  # noqa: F401
                        make_scenario, preset, with_hardware)
 from ..studies.reports import plural  # noqa: F401 (counts in words, for the scripts)
@@ -284,6 +286,7 @@ def parser(prog: str, doc: str, *, out: str, options=STUDY, scenarios=None, epil
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     help = dict(help or {})
     _out(p, out, help.pop("out", None))
+    add_cache_flag(p)
     if scenarios:
         bad = [s for s in scenarios if s not in SCENARIOS]
         if bad:
@@ -360,12 +363,15 @@ def parse(p: argparse.ArgumentParser, argv=None, checks=None):
 # --- the start ----------------------------------------------------------------------------------
 
 def start(args, *, x64=None) -> bool:
-    """Before any JAX work: set the CPU host-device count (``--host-devices``), start
+    """Before any JAX work: turn on JAX's persistent compilation cache
+    (:mod:`jaxvs.cli.cache`; off with ``--no-compile-cache``), set the CPU host-device count
+    (``--host-devices``), start
     jax.distributed if asked (``--distributed``) and check that every process got the same
     options, enable x64 (``--dtype float64``, or ``x64=True``), select matplotlib's file-only
     backend and print a study's warnings as ``warning: ...``. Returns whether this is
     process 0."""
     n = getattr(args, "host_devices", 1)
+    enable_cache(getattr(args, "no_compile_cache", False))  # before any compile (cli.cache)
     flags = os.environ.get("XLA_FLAGS", "")
     if n > 1 and "xla_force_host_platform_device_count" not in flags:
         flags = f"{flags} --xla_force_host_platform_device_count={n}".strip()
@@ -399,7 +405,8 @@ def _same_options(args):
 
     from ..studies.watchdog import collective
 
-    local = ("process_id", "host_devices", "no_progress", "distributed_timeout")
+    local = ("process_id", "host_devices", "no_progress", "distributed_timeout",
+             "no_compile_cache")
     opts = {k: v for k, v in sorted(vars(args).items()) if k not in local}
     crc = np.array([zlib.crc32(repr(opts).encode()) & 0x7FFFFFFF], np.int32)
     all_crc = np.asarray(collective(multihost_utils.process_allgather, crc, tiled=True))

@@ -80,6 +80,9 @@ def _paper(args) -> int:
 
     if args.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
+    from .cache import enable
+
+    enable(args.no_compile_cache)  # the second run compiles nothing (jaxvs.cli.cache)
     sc = _scenario(args)
     out = _check_out_dir(args.out)
 
@@ -208,6 +211,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "three_link: the paper's task on a planar three-link arm with two "
                         "feature points (docs/model.md §14; the path figure draws the links) "
                         "(default paper)")
+    from .cache import add_flag
+
+    add_flag(p)
     p.set_defaults(func=_paper)
     return parser
 

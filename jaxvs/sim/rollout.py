@@ -19,7 +19,7 @@ from jax import lax
 
 from .._checks import is_integer
 from .._pytree import pytree_dataclass
-from .._speed import NAME, TILE, finite_cotangents, materialize_step, spread, tiled
+from .._speed import TILE, finite_cotangents, materialize_step, spread, tiled
 from ..errors import ScenarioError
 from ..model.actuator import saturate_terms
 from ..model.sensor import in_view_terms
@@ -324,10 +324,13 @@ def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Roll
 
     body = step
     if checkpoint_every:
-        # under reverse mode a step keeps only the values of its fusion points (one kernel
-        # each, ``jaxvs._speed.fusion``) and recomputes the rest from them
-        body = jax.checkpoint(step, prevent_cse=False,
-                              policy=jax.checkpoint_policies.save_only_these_names(NAME))
+        # Under reverse mode a step keeps nothing but its carry (the state and the metrics)
+        # and is recomputed in the backward pass: the forward pass then costs what it costs
+        # without reverse mode, where a step that kept the values of its fusion points (one
+        # kernel each, ``jaxvs._speed.fusion``) wrote about a hundred arrays a step and ran
+        # 6.8x slower, and one that kept every residual 15x (benchmarks/README.md,
+        # "Gradients"); the backward pass is as fast either way.
+        body = jax.checkpoint(step, prevent_cse=False)
 
     def run(carry, i0, length):
         """``length`` steps from step index ``i0`` without outputs."""

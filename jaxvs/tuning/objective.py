@@ -24,12 +24,15 @@ robust tuning) with ``V`` the runs that neither diverged nor gave a non-finite `
 ``P`` (``Objective.diverged_loss``) charges each diverged run without giving it a gradient, so
 the gradient is exactly that of the batch without the masked runs. (A diverged run stops
 accumulating its metrics, so its raw ``J_i`` would look *good*: it must not be averaged in.)
-Masking uses the double-``where`` trick: a forward pre-pass finds ``V``; in the differentiated
-pass a masked run is fed its own (stop-gradient) values of the tuned leaves instead of the
-tuned ones, and
-its value is replaced by 0 afterwards, so neither a NaN value nor a NaN cotangent/tangent
-reaches the parameters (``jnp.where``'s derivative is a select, which drops the other branch
-exactly). The pre-pass costs one extra forward simulation of the batch per gradient.
+Masking in one pass: the simulation that gives the value also gives the mask ``V``
+(held fixed, stop-gradient, for the derivative) and a masked run's value is replaced by 0,
+so its cotangent is zero (``jnp.where``'s derivative is a select, which drops the other
+branch exactly). A diverged run's state is frozen at its last good state and the closed
+loop's reverse-mode guard (``jaxvs._speed.guard``) turns the ``0 * inf`` of its zero
+cotangent meeting an overflowed partial derivative into 0, so neither a NaN value nor a NaN
+cotangent/tangent reaches the parameters (``tests/test_tuning.py``, ``tests/test_rollout.py``).
+(An earlier form ran a forward pre-pass to find ``V`` first: one more simulation of the
+batch per gradient.)
 
 Reverse vs forward mode
 -----------------------
@@ -254,18 +257,32 @@ def _value_impl(parametrization, objective, params, batch):
     return batch_loss(objective, J, valid), info
 
 
-def _grad_impl(parametrization, objective, mode, params, batch, valid):
-    """Gradient of the batch objective with the mask ``valid`` (n,) held fixed."""
+def _grad_impl(parametrization, objective, mode, params, batch):
+    """``(J_batch, gradient, info)`` in one pass: the mask ``valid`` (n,) is found in the
+    same simulation and held fixed (stop-gradient) for the derivative. A masked run's value
+    is replaced by 0 (the second ``where``), so its cotangent is zero; the closed loop's
+    reverse-mode guard (``jaxvs._speed.guard``) keeps the zero cotangent of a failed run
+    from meeting an infinite partial derivative, and forward mode selects its tangents away
+    with its frozen state: neither mode lets a diverged run's NaN reach the parameters
+    (``tests/test_tuning.py``)."""
 
     def loss(p):
-        J, metrics = _run_losses(parametrization, objective, p, batch, valid)
-        return batch_loss(objective, J, valid), (J, metrics)
+        J, metrics = _run_losses(parametrization, objective, p, batch)
+        valid = jax.lax.stop_gradient(_validity(J, metrics))
+        info = {"J": J, "valid": valid, "n_masked": jnp.sum(~valid), "metrics": metrics}
+        return batch_loss(objective, J, valid), info
 
     if mode == "reverse":
-        (val, (J, metrics)), g = jax.value_and_grad(loss, has_aux=True)(params)
-        return val, g
+        (val, info), g = jax.value_and_grad(loss, has_aux=True)(params)
+        return val, g, info
     flat, unravel = ravel_pytree(params)
-    return None, unravel(jax.jacfwd(lambda f: loss(unravel(f))[0])(flat))
+
+    def both(f):
+        v, info = loss(unravel(f))
+        return v, (v, info)
+
+    g, (val, info) = jax.jacfwd(both, has_aux=True)(flat)
+    return val, unravel(g), info
 
 
 # Module-level jits with the parametrisation, objective and mode static: every BatchObjective
@@ -287,11 +304,9 @@ def _grad_jit(*args):
 
 
 def _value_and_grad(parametrization, objective, mode, params, batch):
-    # Pre-pass (forward only, its own compiled program) decides which runs are masked at
-    # these parameters; the gradient program then holds that mask fixed.
-    val0, info = _value_jit(parametrization, objective, params, batch)
-    val, g = _grad_jit(parametrization, objective, mode, params, batch, info["valid"])
-    return (val0 if val is None else val), g, info
+    # One compiled program: the value, the mask of the diverged runs and the gradient with
+    # that mask held fixed (a forward pre-pass would cost one more simulation of the batch).
+    return _grad_jit(parametrization, objective, mode, params, batch)
 
 
 class BatchObjective:
