@@ -117,24 +117,26 @@ _LAZY_NAMES = {
 
 
 # Every public name, for ``from jaxvs import *`` and for the API reference (docs/api.md has a
-# ``jaxvs.<name>`` entry for each; ``tests/test_api_docs.py``). Not in it: ``study_plots`` and
-# ``theory``, the old module names of ``jaxvs.plots.studies`` and ``jaxvs.analysis.theory``
-# (kept so that old code runs), and ``__version__``.
+# ``jaxvs.<name>`` entry for each; ``tests/test_api_docs.py``). Not in it: ``__version__``.
 __all__ = [
     # the package's parts, and the model's stages (``jaxvs.camera`` is ``jaxvs.model.camera``)
     "model", "sim", "studies", "tuning", "analysis", "plots", "cli",
-    "adaptation", "arm", "baselines", "camera", "controller", "dynamics", "impedance",
+    "control", "adaptation", "baselines", "camera", "controller", "dynamics", "impedance",
     # a run
     "Scenario", "paper_scenario", "realistic_scenario", "contour_scenario", "wall_scenario",
     "three_link_scenario", "pattern_scenario", "square_pattern", "line_path", "validate",
     "simulate", "Rollout", "Metrics", "State", "Status", "describe_status",
     "compiler_options",
-    # the scenario's parts
+    # the control law (docs/guides/custom_controller.md)
+    "Controller", "Observation", "AdaptiveLaw", "AdaptiveState", "IBVS", "reference_rates",
+    "static_field", "array_field",
+    # the scenario's parts and options
     "Plant", "theta_from_plant", "PlanarArm", "planar_arm", "Camera", "CirclePath",
-    "Obstacle", "Gains", "Pattern", "Sensor", "Actuator",
+    "LinePath", "Obstacle", "Wall", "Gains", "Pattern", "Sensor", "Actuator", "ForceMode",
+    "Integrator", "ControlUpdate",
     # errors
-    "JaxvsError", "ScenarioError", "StatusError", "UncertaintyError", "StudyError",
-    "TuningError", "TheoryError",
+    "JaxvsError", "ScenarioError", "ControllerError", "StatusError", "UncertaintyError",
+    "StudyError", "TuningError", "TheoryError",
     # studies (loaded on first use)
     "monte_carlo", "gain_grid", "run_study", "StudyResult", "simulate_runs", "plant_batch",
     "summarize", "worst_runs", "grid_table", "best_point", "init_distributed",
@@ -142,7 +144,6 @@ __all__ = [
     # tuning (loaded on first use)
     "tune", "TuneResult", "Objective", "evaluate", "grid_search",
 ]
-_LEGACY_MODULES = ("study_plots", "theory")
 
 
 def __getattr__(name):

@@ -260,7 +260,7 @@ def mark_folder(folder, what="--out", *, command=None):
     version, "created": UTC time}``) unless it has one; called with the folder's lock held.
     A marker of another command (written since the check) raises
     :class:`~jaxvs.errors.StudyError`. Returns the marker."""
-    from . import __version__
+    from ._version import __version__
     from .errors import StudyError
 
     rec = read_marker(folder, what)
@@ -479,7 +479,7 @@ def _own_fingerprint():
 def code_identity() -> dict:
     """The code a result comes from: ``{"jaxvs": version, "source_sha256": fingerprint}``
     (:func:`source_fingerprint` of the installed package, computed once per process)."""
-    from . import __version__
+    from ._version import __version__
 
     return {"jaxvs": __version__, "source_sha256": _own_fingerprint()}
 

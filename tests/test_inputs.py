@@ -23,12 +23,12 @@ import jaxvs
 from jaxvs import studies, tuning
 from jaxvs.errors import UncertaintyError
 from jaxvs.model import baselines
-from jaxvs.model.arm import PlanarArm, planar_arm, validate_arm
+from jaxvs.model.planar.params import PlanarArm, planar_arm, validate_arm
 from jaxvs.sim.batch import broadcast
 from jaxvs.sim.validation import (MAX_FRAME_BUFFER, MAX_STEPS, check_read, traced_validity,
                                   unread_fields, validate_static)
 from jaxvs.studies import camera
-from jaxvs.studies.axes import parse_range
+from jaxvs.studies.axes import parse_range, read_gains
 from jaxvs.studies.uncertainty import Normal, UncertaintyModel, Uniform
 from jaxvs.tuning.training import tune as _tune  # the tripwire replaces the module's name
 
@@ -57,8 +57,7 @@ DT = ("argument --duration/--dt: dt=1e-300 s is not a normal float32 number, the
 DURATION = ("argument --duration/--dt: duration / dt = 1e+30 / 0.001 = 1e+33 steps; a run takes "
             "at most 2147483647 steps (2**31 - 1: the loop's step index is an int32): give a "
             "shorter duration or a larger dt")
-GAINS = ("error: --gains: K in GAINS must be a number or a (nested) list of numbers: of shape "
-         "(2, 2) or its diagonal (one number or 2 numbers), got ")
+GAINS = "error: --gains GAINS: K must be a number or an array of numbers, got "
 
 # (id, script, argv, exact last line of stderr); GAINS is a file holding GAIN_FILES[id].
 CASES = [
@@ -90,13 +89,24 @@ CASES = [
     ("tune_realistic lr 1e308", "tune_realistic", OUT + ["--lr", "1e308"],
      "tune_realistic.py: error: argument --lr: must be a number <= 10, got '1e308'"),
     ("grid axis on a circle's normal", "gain_grid", MC + ["--axis", "obstacle.normal[0]=0,1"],
-     "error: --axis: grid axis 'obstacle.normal[0]': obstacle.normal is read only by a wall "
-     "obstacle (obstacle.kind='wall'); this obstacle is a circle, so its values change "
-     "nothing"),
+     "gain_grid.py: error: argument --axis: unknown field name 'obstacle.normal[0]': give a "
+     'gain (Lambda, K, Gamma, L, Mm, Bb, Kk, b0, b1; matrices and vectors also as e.g. '
+     "'K[0]', 'Kk[1]'), a leaf of the control law AdaptiveLaw (controller.Lambda, "
+     'controller.K, controller.Gamma, controller.L, controller.theta_hat0) or another array '
+     "leaf of the scenario by its dotted name (e.g. 'sensor.frame_rate', 'sensor.latency', "
+     "'actuator.tau_max[0]', 'plant.m1'); obstacle.normal is a leaf of a wall obstacle "
+     "(jaxvs.Wall), read only by one: this scenario's obstacle is a circle (jaxvs.Obstacle), "
+     'whose leaves are obstacle.center, obstacle.radius, obstacle.r, obstacle.stiffness'),
     ("grid axis on a circle path's direction", "gain_grid",
      MC + ["--axis", "path.direction[1]=0,1"],
-     "error: --axis: grid axis 'path.direction[1]': path.direction is read only by a line path "
-     "(path.kind='line'); this path is a circle, so its values change nothing"),
+     "gain_grid.py: error: argument --axis: unknown field name 'path.direction[1]': give a "
+     'gain (Lambda, K, Gamma, L, Mm, Bb, Kk, b0, b1; matrices and vectors also as e.g. '
+     "'K[0]', 'Kk[1]'), a leaf of the control law AdaptiveLaw (controller.Lambda, "
+     'controller.K, controller.Gamma, controller.L, controller.theta_hat0) or another array '
+     "leaf of the scenario by its dotted name (e.g. 'sensor.frame_rate', 'sensor.latency', "
+     "'actuator.tau_max[0]', 'plant.m1'); path.direction is a leaf of a line path "
+     "(jaxvs.LinePath), read only by one: this scenario's path is a circle "
+     '(jaxvs.CirclePath), whose leaves are path.center, path.radius, path.omega, path.phase'),
     ("grid axis on the latency of the continuous loop", "gain_grid",
      MC + ["--axis", "sensor.latency=0,0.02"],
      "error: --axis: grid axis 'sensor.latency': sensor.latency is read only by a digital "
@@ -126,10 +136,10 @@ CASES = [
     ("camera points x runs", "camera_study", MC + ["--runs", "20000000"],
      "error: --runs 20000000: 9 grid points x 20000000 runs = 180000000 runs, more than the "
      "100000000 of one study; give --runs <= 11111111"),
-    ("camera gains not a number", "camera_study", MC + ["--gains", "GAINS"], GAINS + '"abc"'),
+    ("camera gains not a number", "camera_study", MC + ["--gains", "GAINS"], GAINS + "'abc'"),
     ("camera gains ragged", "camera_study", MC + ["--gains", "GAINS"], GAINS + "[[1, 2], [3]]"),
     ("camera gains nested object", "camera_study", MC + ["--gains", "GAINS"],
-     GAINS + '{"a": 1}'),
+     GAINS + "{'a': 1}"),
     ("compare runs huge", "compare_controllers", MC + ["--runs", HUGE],
      f"compare_controllers.py: error: argument --runs: {RUNS}"),
     ("tune batch huge", "tune_gains", OUT + ["--batch", HUGE],
@@ -272,20 +282,13 @@ def test_an_arm_of_strings_or_ragged_lists_is_named():
 def test_unread_fields_follow_the_static_structure(sc):
     p, w, r, t = sc["paper"], sc["wall"], sc["realistic"], sc["three_link"]
     u = unread_fields(p)
-    assert {"obstacle.normal", "path.direction", "sensor.frame_rate", "sensor.latency",
-            "plant.payload_time", "sensor.quantize", "actuator.tau_max"} <= set(u)
-    assert not {"obstacle.radius", "xi_d", "gains.Gamma", "gains.Kk"} & set(u)
-    uw = unread_fields(w)  # a wall on a line path reads both directions, not a radius
-    assert "obstacle.normal" not in uw and "path.direction" not in uw
-    assert "obstacle.radius" in uw
+    assert {"sensor.frame_rate", "sensor.latency", "plant.payload_time", "sensor.quantize",
+            "actuator.tau_max"} <= set(u)
+    assert not {"obstacle.radius", "xi_d", "controller.Gamma", "gains.Kk"} & set(u)
     ur = unread_fields(r)  # the digital controller on real hardware
     assert not {"sensor.frame_rate", "sensor.latency", "plant.payload_time",
                 "sensor.quantize"} & set(ur)
     assert "xi_d" in unread_fields(t) and "xi_d" not in u  # a pattern's desired images
-    ib = baselines.ibvs(p)
-    assert {"gains.Gamma", "gains.L"} <= set(unread_fields(ib))
-    held = baselines.ibvs(r).replace(control_update="rk4_held")  # the held form's leakage
-    assert "gains.Gamma" in unread_fields(held) and "gains.L" not in unread_fields(held)
     off = unread_fields(p.replace(force_mode="off"))
     assert {"obstacle.stiffness", "gains.Mm", "gains.Bb", "gains.Kk"} <= set(off)
     assert "obstacle.r" not in off  # the zone penalty reads it
@@ -293,22 +296,31 @@ def test_unread_fields_follow_the_static_structure(sc):
                                                   r"with force_mode='off'"):
         check_read(p.replace(force_mode="off"), ["Kk[1]"], "tuned gain")
     check_read(p, ["Kk[1]", "q0[0]", "plant.m1", "transient"], "x")  # read: no error
+    # The kinds carry only the leaves they read: a circle obstacle has no normal, a circle
+    # path no direction, a wall no radius, the IBVS law no Gamma or L.
+    names = lambda sc: set(jaxvs.sim.fields.shapes(sc))  # noqa: E731
+    assert not {"obstacle.normal", "path.direction"} & names(p)
+    assert {"obstacle.normal", "path.direction"} <= names(w) and "obstacle.radius" not in names(w)
+    assert not {"controller.Gamma", "controller.L"} & names(baselines.ibvs(p))
 
 
 def test_grid_axes_on_unread_fields_are_refused(sc):
     p, w, r = sc["paper"], sc["wall"], sc["realistic"]
-    with pytest.raises(studies.StudyError, match=r"^grid axis 'obstacle.normal\[0\]': "
-                                                 r"obstacle.normal is read only by a wall"):
+    with pytest.raises(studies.StudyError, match=r"^unknown field name 'obstacle.normal\[0\]'.*"
+                                                 r"; obstacle.normal is a leaf of a wall "
+                                                 r"obstacle \(jaxvs.Wall\), read only by one: "
+                                                 r"this scenario's obstacle is a circle"):
         studies.GainGrid(p, {"obstacle.normal[0]": [0.0, 1.0]})
-    with pytest.raises(studies.StudyError, match=r"^grid axis 'path.direction\[1\]': "
-                                                 r"path.direction is read only by a line path"):
+    with pytest.raises(studies.StudyError, match=r"^unknown field name 'path.direction\[1\]'.*"
+                                                 r"; path.direction is a leaf of a line path "
+                                                 r"\(jaxvs.LinePath\), read only by one"):
         studies.grid_points({"path.direction[1]": [0.0, 1.0]}, base=p)
     with pytest.raises(studies.StudyError, match=r"^grid axis 'plant.payload_time': "
                                                  r"plant.payload_time is read only with "
                                                  r"Scenario.hardware=True"):
         studies.GainGrid(p, {"plant.payload_time": [1.0, 2.0]})
-    with pytest.raises(studies.StudyError, match=r"^grid axis 'Gamma': gains.Gamma is not read "
-                                                 r"by the IBVS baseline"):
+    with pytest.raises(studies.StudyError, match=r"^unknown field name 'Gamma'.*the control law "
+                                                 r"IBVS"):
         studies.GainGrid(baselines.ibvs(p), {"Gamma": [0.5, 1.0]})
     # read under the conditions that hold there: accepted
     studies.GainGrid(w, {"obstacle.normal[0]": [0.1, 0.2], "path.direction[1]": [0.1, 0.2]})
@@ -318,12 +330,10 @@ def test_grid_axes_on_unread_fields_are_refused(sc):
 def test_sampled_fields_the_scenario_does_not_read_are_refused(sc, tripwire):
     p, w = sc["paper"], sc["wall"]
     model = UncertaintyModel({"plant.m1": Uniform(10), "obstacle.normal": Normal(0.1)})
-    with pytest.raises(UncertaintyError, match=r"^uncertainty model field 'obstacle.normal': "
-                                                 r"obstacle.normal is read only by a wall"):
+    with pytest.raises(UncertaintyError, match=r"obstacle.normal is a leaf of a wall obstacle"):
         model.check_shapes(p)
     model.check_shapes(w)
-    with pytest.raises(UncertaintyError, match=r"^uncertainty model field 'path.direction\[1\]'"
-                                                 r": path.direction is read only by a line"):
+    with pytest.raises(UncertaintyError, match=r"path.direction is a leaf of a line path"):
         studies.monte_carlo(p, UncertaintyModel({"path.direction[1]": Uniform(10)}), 8,
                             progress=False)
     with pytest.raises(UncertaintyError, match=r"^uncertainty model field 'plant.payload_time'"):
@@ -331,7 +341,7 @@ def test_sampled_fields_the_scenario_does_not_read_are_refused(sc, tripwire):
                           model=UncertaintyModel({"plant.payload_time": Uniform(10)}))
     from jaxvs.analysis import sensitivity as sens
 
-    with pytest.raises(UncertaintyError, match=r"^uncertainty model field 'obstacle.normal'"):
+    with pytest.raises(UncertaintyError, match=r"obstacle.normal is a leaf of a wall obstacle"):
         sens.sobol_study(p, model, 8, progress=False)
     with pytest.raises(studies.StudyError, match=r"^n = 2097152 Sobol' base samples of d = 49 "
                                                  r"quantities run n x d = 102760448 closed loops "
@@ -343,16 +353,16 @@ def test_sampled_fields_the_scenario_does_not_read_are_refused(sc, tripwire):
 
 def test_tuned_gains_the_scenario_does_not_read_are_refused(sc, tripwire):
     ib = baselines.ibvs(sc["paper"])
-    with pytest.raises(tuning.TuningError, match=r"^tuned gain 'Gamma': gains.Gamma is not read "
-                                                 r"by the IBVS baseline"):
+    with pytest.raises(tuning.TuningError, match=r"Gamma.*IBVS"):
         tuning.parametrize("K,Gamma", ib)
     batch = broadcast(ib, 2)  # tune() builds the parametrisation from its first scenario
-    with pytest.raises(tuning.TuningError, match=r"^tuned gain 'L': gains.L is not read by the "
-                                                 r"IBVS baseline"):
+    with pytest.raises(tuning.TuningError, match=r"L.*IBVS"):
         _tune(batch, "K,L", tuning.Objective(horizon=0.1), iters=1, progress=False)
     tuning.parametrize("Gamma,Kk", sc["paper"])
-    held = sc["realistic"].replace(controller="ibvs", control_update="rk4_held")
-    tuning.parametrize("L", held)  # the held form applies the leakage: read
+    off = sc["paper"].replace(force_mode="off")
+    with pytest.raises(tuning.TuningError, match=r"^tuned gain 'Kk': gains.Kk is not read with "
+                                                 r"force_mode='off'"):
+        tuning.parametrize("K,Kk", off)
 
 
 def test_raw_tracebacks_are_named_errors(sc, tmp_path, tripwire):
@@ -386,10 +396,12 @@ def test_raw_tracebacks_are_named_errors(sc, tmp_path, tripwire):
         studies.GainGrid(p, {"K": [50.0, 100.0]}, model=studies.plant_model(), mc_runs=6 * 10**7)
     good = tmp_path / "g.json"
     good.write_text(json.dumps({"K": [120.0, 80.0], "Lambda": 20}))
-    g = camera.load_gains(good, p.gains)
-    assert np.allclose(np.diag(g.K), [120, 80]) and np.allclose(np.diag(g.Lambda), 20)
-    for bad in ({"K": True}, {"K": None}, {"K": [1, "2"]}):
+    g = read_gains(good, p)
+    assert np.allclose(np.diag(g.controller.K), [120, 80])
+    assert np.allclose(np.diag(g.controller.Lambda), 20)
+    for bad in ({"K": "abc"}, {"K": True}, {"K": None}, {"K": [1, "2"]}, {"K": [[1, 2], [3]]},
+                {"K": {"a": 1}}):
         good.write_text(json.dumps(bad))
-        with pytest.raises(studies.StudyError, match=r"^--gains: K in .* must be a number or a "
-                                                     r"\(nested\) list of numbers"):
-            camera.load_gains(good, p.gains)
+        with pytest.raises(studies.StudyError, match=r"^--gains .*: K must be a number or an "
+                                                     r"array of numbers, got "):
+            read_gains(good, p)

@@ -12,7 +12,8 @@ import pytest
 import jaxvs
 from jaxvs._speed import fastmath, fusion as _fusion
 from jaxvs.sim import closed_loop, digital, rollout
-from jaxvs.model import planar_model, two_link
+from jaxvs.model import two_link
+from jaxvs.model.planar import model as planar_model
 from jaxvs.model.features import square_pattern
 
 

@@ -59,6 +59,7 @@ from ..model.workspace import start_clearance
 from .._checks import RUNS_MAX, is_integer
 from ..studies.engine import check_chunk, run_study
 from ..studies.monte_carlo import MonteCarlo, check_base, check_seed
+from .drivers import failure_drivers  # noqa: F401 (re-exported: the third analysis)
 
 # Continuous metrics of a run (jaxvs.Metrics) used by the analyses; "failed" is status != 0.
 GRADIENT_METRICS = ("ise", "effort", "zone_penalty", "max_err", "min_clearance", "max_tau",
@@ -583,26 +584,3 @@ def compare_rankings(sobol: SobolIndices, local: LocalSensitivities):
                                       for j in np.argsort(-np.nan_to_num(g, nan=-1))[:3]]}
     return out
 
-
-def failure_drivers(x, failed, labels, *, min_runs=3):
-    """Quantities that separate failed from healthy runs: the two-sample Kolmogorov–Smirnov
-    statistic of each quantity's values (``scipy.stats.ks_2samp``), sorted from the
-    strongest. ``x`` (n, D), ``failed`` (n,) bool. Returns ``{"failed", "healthy",
-    "drivers": [{"quantity", "ks", "p_value", "median_failed", "median_healthy"}, …]}``;
-    ``drivers`` is None with fewer than ``min_runs`` failed or healthy runs."""
-    from scipy.stats import ks_2samp
-
-    x = np.asarray(x, np.float64)
-    failed = np.asarray(failed, bool)
-    nf, nh = int(failed.sum()), int((~failed).sum())
-    out = {"failed": nf, "healthy": nh, "drivers": None}
-    if nf < min_runs or nh < min_runs:
-        return out
-    rows = []
-    for j, q in enumerate(labels):
-        a, b = x[failed, j], x[~failed, j]
-        r = ks_2samp(a, b)
-        rows.append({"quantity": q, "ks": float(r.statistic), "p_value": float(r.pvalue),
-                     "median_failed": float(np.median(a)), "median_healthy": float(np.median(b))})
-    out["drivers"] = sorted(rows, key=lambda r: (-r["ks"], r["p_value"]))
-    return out

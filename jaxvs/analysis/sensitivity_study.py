@@ -39,7 +39,8 @@ def preset(name, *, task=None, duration=8.0, dt=1e-3, dtype="float32", spread=1.
     docs/model.md §14) takes the paper preset with :func:`jaxvs.studies.default_model`'s arm
     form (:func:`jaxvs.studies.arm_default_model`); its realistic preset is refused
     (:class:`~jaxvs.StudyError`): the realistic hardware is the paper's two joints'."""
-    import jaxvs
+    from ..errors import ScenarioError, StudyError
+    from ..sim.scenario import paper_scenario
     from ..presets import (check_paper_arm, control_update as set_update, hardware_scenario,
                            with_hardware)
     from ..sim.scenario import is_arm
@@ -47,24 +48,24 @@ def preset(name, *, task=None, duration=8.0, dt=1e-3, dtype="float32", spread=1.
     from ..studies.uncertainty import UncertaintyModel, Uniform
 
     if name not in PRESETS:
-        raise jaxvs.StudyError(f"preset must be one of {PRESETS}, got {name!r}")
-    task = task or jaxvs.paper_scenario
+        raise StudyError(f"preset must be one of {PRESETS}, got {name!r}")
+    task = task or paper_scenario
     common = dict(duration=duration, dt=dt, dtype=dtype)
     try:  # the options' scenario of each preset, validated (named by the options)
         sc = task(**common)
-    except jaxvs.ScenarioError as exc:
-        raise jaxvs.ScenarioError(f"--duration/--dt ({name} preset): {exc}") from exc
+    except ScenarioError as exc:
+        raise ScenarioError(f"--duration/--dt ({name} preset): {exc}") from exc
     if name == "realistic":
         try:
             check_paper_arm(sc, "the realistic preset's hardware")
-        except jaxvs.ScenarioError as exc:
-            raise jaxvs.StudyError(f"{exc}; give the paper preset alone") from exc
+        except ScenarioError as exc:
+            raise StudyError(f"{exc}; give the paper preset alone") from exc
         try:
             with_hardware(sc)
-        except jaxvs.ScenarioError as exc:
-            raise jaxvs.ScenarioError(f"--duration/--dt ({name} preset): {exc}") from exc
+        except ScenarioError as exc:
+            raise ScenarioError(f"--duration/--dt ({name} preset): {exc}") from exc
     model = default_model(spread, base=sc)
-    what = "" if task is jaxvs.paper_scenario else f" ({task.__name__}'s task)"
+    what = "" if task is paper_scenario else f" ({task.__name__}'s task)"
     if name == "paper":
         which = ("arm_default_model(base)" if is_arm(sc.plant)
                  else "default_model()")
@@ -185,7 +186,7 @@ def write_summary(out, blocks, *, config, seed, files, info=None):
     "sobol", "gradient_ranking", "rank_agreement", "failure_drivers", "timings"}}``
     (:func:`analyse`'s blocks with the preset's description), ``config``, ``seed``, the
     files written, ``info`` as ``run_info``."""
-    from .. import __version__
+    from .._version import __version__
     from .._io import write_json
 
     write_json(Path(out) / "summary.json", {

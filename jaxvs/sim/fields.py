@@ -255,7 +255,31 @@ def unknown(name, field, sc=None) -> str:
             f"also as e.g. 'K[0]', 'Kk[1]'), a leaf of the control law {law} ({own}) or "
             f"another array leaf of the scenario by its dotted name (e.g. "
             f"'sensor.frame_rate', 'sensor.latency', 'actuator.tau_max[0]', {example})"
-            + plant_hint(field, sc))
+            + plant_hint(field, sc) + kind_hint(field, sc))
+
+
+def kind_hint(field, sc) -> str:
+    """``"; obstacle.normal is a leaf of a wall (jaxvs.Wall): this scenario's obstacle is a
+    circle ..."``: why a ``path.*`` or ``obstacle.*`` name that the other shipped kind has is
+    not a leaf of ``sc``'s (a circle path reads no direction, a circle obstacle no normal:
+    the kinds carry only what they read); ``""`` for any other name."""
+    from ..model.impedance import Obstacle, Wall
+    from ..model.target import CirclePath, LinePath
+
+    role, _, leaf = (field or "").partition(".")
+    kinds = {"path": (CirclePath, LinePath), "obstacle": (Obstacle, Wall)}.get(role)
+    if not kinds or not leaf:
+        return ""
+    mine = type(getattr(sc, role)) if sc is not None else kinds[0]
+    others = [k for k in kinds if k is not mine
+              and leaf in {f.name for f in dataclasses.fields(k)}]
+    if not others:
+        return ""
+    other = others[0]
+    own = ", ".join(f"{role}.{f.name}" for f in dataclasses.fields(mine))
+    return (f"; {field} is a leaf of a {other.KIND} {role} (jaxvs.{other.__name__}), read "
+            f"only by one: this scenario's {role} is a {getattr(mine, 'KIND', mine.__name__)} "
+            f"(jaxvs.{mine.__name__}), whose leaves are {own}")
 
 
 def plant_hint(field, sc) -> str:

@@ -141,6 +141,26 @@ def set_diagonal(tree, name: str, values):
     return fields.set_diagonal(tree, name, values)
 
 
+def _real_array(value):
+    """``value`` as a float64 array when it is real numbers (a number, a rectangular nested
+    sequence or an array of them; NumPy scalars too), else None: a string, a bool, None, an
+    object, a ragged list."""
+    def real(x):
+        if isinstance(x, (list, tuple)):
+            return all(real(y) for y in x)
+        if isinstance(x, np.ndarray):
+            return x.dtype.kind in "iuf"
+        return (isinstance(x, (int, float, np.integer, np.floating))
+                and not isinstance(x, (bool, np.bool_)))
+
+    if not real(value):
+        return None
+    try:
+        return np.asarray(value, np.float64)
+    except ValueError:  # ragged
+        return None
+
+
 def with_gains(tree, gains: Mapping, what="gains"):
     """``tree`` (a scenario, batched or not) with a gain set ``{name: value}`` put in: each
     name as :func:`parse_axis_name` (``"K"``, ``"b0"``, ``"controller.Kd"``,
@@ -158,11 +178,10 @@ def with_gains(tree, gains: Mapping, what="gains"):
             addr = resolve(name, tree)
         except StudyError as exc:
             raise StudyError(f"{pre}{exc}") from None
-        try:
-            a = np.asarray(value, np.float64)
-        except (TypeError, ValueError):
+        a = _real_array(value)
+        if a is None or not np.all(np.isfinite(a)):
             raise StudyError(f"{pre}{name} must be a number or an array of numbers, got "
-                             f"{value!r:.60}") from None
+                             f"{value!r:.60}")
         old = np.asarray(fields.get(tree, addr.field))
         nb = old.ndim - len(addr.shape)
         if addr.entry is None and a.shape == addr.shape:

@@ -280,7 +280,7 @@ def to_xarray(result, study=None, failures=None):
 def _dataset_attrs(result, extra):
     import jax
 
-    from .. import __version__
+    from .._version import __version__
     from .._io import _version
 
     cfg = result.config

@@ -261,16 +261,15 @@ class RealisticTuning:
     task: str = "paper_scenario"
 
     def __post_init__(self):
-        import jaxvs
-
+        from ..sim.validation import validate
         from ..studies.monte_carlo import plant_batch
 
         self.form = self.base.control_update
         self.evalb = self.base.replace(duration=float(self.eval_duration))
         self.train = plant_batch(self.base, self.seed, self.batch, self.spread)
         self.held = plant_batch(self.evalb, self.heldout_seed, self.heldout, self.spread)
-        jaxvs.validate(self.train)
-        jaxvs.validate(self.held)
+        validate(self.train)
+        validate(self.held)
         self.joint = None if not self.tune_forms else with_forms(self.train, self.tune_forms)
         self.held_by_form = dict(zip(self.eval_forms, with_forms(self.held, self.eval_forms)))
         self.eval_by_form = dict(zip(self.eval_forms, with_forms(self.evalb, self.eval_forms)))

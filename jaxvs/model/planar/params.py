@@ -161,11 +161,11 @@ def validate_arm(arm: PlanarArm, field: str = "plant") -> PlanarArm:
     for k, unit in units.items():
         raw = getattr(arm, k)
         try:
-            kind = np.asarray(raw).dtype.kind
+            dtype_kind = np.asarray(raw).dtype.kind
             v = np.asarray(raw, dtype=np.float64)
         except (TypeError, ValueError):
-            kind = "O"
-        if kind not in "biuf":
+            dtype_kind = "O"
+        if dtype_kind not in "biuf":
             raise ScenarioError(f"{field}.{k} must be real numbers ({unit}), got "
                                 f"{type(raw).__name__} {raw!r:.80}")
         positive = k in ("l", "m", "lc", "I")
