@@ -178,8 +178,8 @@ def with_gains(tree, gains: Mapping, what="gains"):
             addr = resolve(name, tree)
         except StudyError as exc:
             raise StudyError(f"{pre}{exc}") from None
-        a = _real_array(value)
-        if a is None or not np.all(np.isfinite(a)):
+        a = _real_array(value)  # (a non-finite value is named by the scenario's validation)
+        if a is None:
             raise StudyError(f"{pre}{name} must be a number or an array of numbers, got "
                              f"{value!r:.60}")
         old = np.asarray(fields.get(tree, addr.field))
