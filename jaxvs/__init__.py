@@ -117,24 +117,28 @@ _LAZY_NAMES = {
 
 
 # Every public name, for ``from jaxvs import *`` and for the API reference (docs/api.md has a
-# ``jaxvs.<name>`` entry for each; ``tests/test_api_docs.py``). Not in it: ``study_plots`` and
-# ``theory``, the old module names of ``jaxvs.plots.studies`` and ``jaxvs.analysis.theory``
-# (kept so that old code runs), and ``__version__``.
+# ``jaxvs.<name>`` entry for each; ``tests/test_api_docs.py``). Not in it: ``__version__``, and
+# the modules ``errors`` and ``presets`` (their names are exported one by one).
 __all__ = [
     # the package's parts, and the model's stages (``jaxvs.camera`` is ``jaxvs.model.camera``)
-    "model", "sim", "studies", "tuning", "analysis", "plots", "cli",
-    "adaptation", "arm", "baselines", "camera", "controller", "dynamics", "impedance",
+    "model", "sim", "control", "studies", "tuning", "analysis", "plots", "cli",
+    "adaptation", "baselines", "camera", "controller", "dynamics", "impedance",
     # a run
     "Scenario", "paper_scenario", "realistic_scenario", "contour_scenario", "wall_scenario",
     "three_link_scenario", "pattern_scenario", "square_pattern", "line_path", "validate",
     "simulate", "Rollout", "Metrics", "State", "Status", "describe_status",
     "compiler_options",
+    # the control law (docs/guides/custom_controller.md)
+    "Controller", "Observation", "AdaptiveLaw", "AdaptiveState", "IBVS", "reference_rates",
+    "static_field", "array_field",
     # the scenario's parts
-    "Plant", "theta_from_plant", "PlanarArm", "planar_arm", "Camera", "CirclePath",
-    "Obstacle", "Gains", "Pattern", "Sensor", "Actuator",
+    "Plant", "theta_from_plant", "PlanarArm", "planar_arm", "Camera", "CirclePath", "LinePath",
+    "Obstacle", "Wall", "Gains", "Pattern", "Sensor", "Actuator",
+    # the static options
+    "ForceMode", "Integrator", "ControlUpdate",
     # errors
-    "JaxvsError", "ScenarioError", "StatusError", "UncertaintyError", "StudyError",
-    "TuningError", "TheoryError",
+    "JaxvsError", "ScenarioError", "ControllerError", "StatusError", "UncertaintyError",
+    "StudyError", "TuningError", "TheoryError",
     # studies (loaded on first use)
     "monte_carlo", "gain_grid", "run_study", "StudyResult", "simulate_runs", "plant_batch",
     "summarize", "worst_runs", "grid_table", "best_point", "init_distributed",
@@ -142,7 +146,7 @@ __all__ = [
     # tuning (loaded on first use)
     "tune", "TuneResult", "Objective", "evaluate", "grid_search",
 ]
-_LEGACY_MODULES = ("study_plots", "theory")
+_LEGACY_MODULES = ()
 
 
 def __getattr__(name):
