@@ -63,7 +63,7 @@ def describe_status(code: int) -> str:
 
 
 def all_finite(tree):
-    """Whether every leaf of ``tree`` is finite, elementwise over the leaves' common shape
-    (the test behind ``Status.NONFINITE``)."""
+    """Whether every leaf of ``tree`` is finite, every entry of a leaf with a shape (a law's
+    state of vectors, ``jaxvs.Controller``) reduced (the test behind ``Status.NONFINITE``)."""
     return functools.reduce(jnp.logical_and,
-                            [jnp.isfinite(a) for a in jax.tree_util.tree_leaves(tree)])
+                            [jnp.all(jnp.isfinite(a)) for a in jax.tree_util.tree_leaves(tree)])
