@@ -361,7 +361,7 @@ def check_torque(law, tau, obs: Observation):
     :class:`~jaxvs.errors.ControllerError` naming what is wrong."""
     try:
         tau = jnp.asarray(tau)
-    except TypeError as exc:
+    except (TypeError, ValueError) as exc:  # a str, an object, None (no return)
         raise ControllerError(f"{_name(law)}.torque must return an array of shape "
                               f"({obs.n},), got {type(tau).__name__}") from exc
     if tau.shape != (obs.n,):
