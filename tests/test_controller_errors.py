@@ -137,6 +137,10 @@ def test_laws_that_fit_are_accepted():
                       r"\(build constants from the observation or the law's gains, e\.g\. "
                       r"jnp\.asarray\(x, obs\.q\.dtype\)\)(?:\n|$)"),
     (IntTorque(), r"^IntTorque\.torque must return the run's dtype float64, got int32"),
+    (PD(Kd=np.full((2, 2), 60.0)), r"^PD\.torque must return shape \(2,\) \(one torque per "
+                                   r"joint, N m\), got shape \(2, 2\)(?:\n|$)"),
+    (PD(Kp=np.full(3, 0.03)), r"^PD\.torque failed while the loop was traced: TypeError: mul "
+                              r"got incompatible shapes for broadcasting: \(3,\), \(2,\)\."),
     (NoReturn(), r"^NoReturn\.torque must return an array of shape \(2,\), got NoneType(?:\n|$)"),
     (TextTorque(), r"^TextTorque\.torque must return an array of shape \(2,\), got str(?:\n|$)"),
 ])
