@@ -93,28 +93,30 @@ class Observation:
     for the paper's single point). Every image quantity is stacked point by point,
     ``(x_1, y_1, x_2, y_2, ...)``, so ``J.T @ e`` is the natural product.
 
-    Fields:
-      t: () time, s.
-      q, dq: (n,) joint angles (rad) and rates (rad/s), as the controller reads them (with a
-        digital controller: at the tick).
-      xi: (2m,) measured image features, px: the camera's frame as delivered (possibly
-        delayed, noisy and quantised, docs/model.md §11).
-      xi_d: (2m,) desired image features, px.
-      xi_o, dxi_o, ddxi_o: (2,) the impedance filter's output and its rates (px, px/s, px/s²;
-        eq. 10); the reference image is :attr:`xi_r` ``= xi_d + xi_o`` (each point).
-      e: (2m,) image error ``xi_r - xi`` (px, eq. 11).
-      v_hat, dv_hat: (2,) the velocity filter's estimates of the object's velocity and
-        acceleration (m/s, m/s², eq. 13).
-      J: (2m, n) image Jacobian ``d xi / d q`` at the measured image, with the controller's
-        camera model (px/rad); J_o: (2m, 2) ``d xi / d s_o`` (px/m).
-      dJ, dJ_o: their total time derivatives along ``(q', v_hat)`` (the image rate estimated
-        as ``J q' + J_o v_hat``, eq. 7).
-      f_img: (2,) the fictitious force in the image plane, ``J_o F`` (eq. 1, 10).
-      kc: () the controller's camera gain ``alpha f / Z`` (px/m).
-      model: the controller's model of the arm (:class:`~jaxvs.model.robot.ArmModel`: the
-        known link lengths and gravity; the dynamics take a parameter vector): see
-        :meth:`gravity`, :meth:`inertia`, :meth:`coriolis`, :meth:`regressor`.
-      n, m: (static) joints and image points.
+    The fields (docs/guides/custom_controller.md has them as a table):
+
+    - ``t``: () time, s.
+    - ``q``, ``dq``: (n,) joint angles (rad) and rates (rad/s), as the controller reads them
+      (with a digital controller: at the tick).
+    - ``xi``: (2m,) measured image features, px: the camera's frame as delivered (possibly
+      delayed, noisy and quantised, docs/model.md §11).
+    - ``xi_d``: (2m,) desired image features, px.
+    - ``xi_o``, ``dxi_o``, ``ddxi_o``: (2,) the impedance filter's output and its rates (px,
+      px/s, px/s²; eq. 10); the reference image is :attr:`xi_r` ``= xi_d + xi_o`` (each
+      point).
+    - ``e``: (2m,) image error ``xi_r - xi`` (px, eq. 11).
+    - ``v_hat``, ``dv_hat``: (2,) the velocity filter's estimates of the object's velocity
+      and acceleration (m/s, m/s², eq. 13).
+    - ``J``: (2m, n) image Jacobian ``d xi / d q`` at the measured image, with the
+      controller's camera model (px/rad); ``J_o``: (2m, 2) ``d xi / d s_o`` (px/m).
+    - ``dJ``, ``dJ_o``: their total time derivatives along ``(q', v_hat)`` (the image rate
+      estimated as ``J q' + J_o v_hat``, eq. 7).
+    - ``f_img``: (2,) the fictitious force in the image plane, ``J_o F`` (eq. 1, 10).
+    - ``kc``: () the controller's camera gain ``alpha f / Z`` (px/m).
+    - ``model``: the controller's model of the arm (:class:`~jaxvs.model.robot.ArmModel`:
+      the known link lengths and gravity; the dynamics take a parameter vector): see
+      :meth:`gravity`, :meth:`inertia`, :meth:`coriolis`, :meth:`regressor`.
+    - ``n``, ``m``: (static) joints and image points.
     """
 
     t: Array

@@ -354,7 +354,7 @@ def set_value(tree, name: str, value):
 
 
 def put(old, v, addr: Address):
-    """A float64 copy of the batched leaf ``old`` ((runs, *addr.shape)) with the values ``v``
+    """A float64 copy of the batched leaf ``old`` (``(runs, *addr.shape)``) with the values ``v``
     (runs,) put where ``addr`` points: ``v`` itself for a scalar, its entry (a matrix gain's
     diagonal entry), or every entry (a matrix gain: ``v`` times the identity)."""
     v = np.asarray(v, np.float64)

@@ -240,7 +240,7 @@ def to_xarray(result, study=None, failures=None):
 
     Raises:
       ImportError: xarray is not installed (the message names the extra).
-      StudyError: an incomplete result, a study or failures of another study, a sampling
+      ~jaxvs.StudyError: an incomplete result, a study or failures of another study, a sampling
         study without its study.
     """
     xr = _xarray()
