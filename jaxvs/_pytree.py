@@ -47,11 +47,21 @@ class Module:
     dataclass pytree when it is defined (:func:`pytree_dataclass`), as an ``equinox.Module``
     does, so ``class MyLaw(jaxvs.Controller): Kp: float = 10.0`` needs no decorator. Its
     fields are array leaves unless made with :func:`static_field`; a NumPy or list default
-    becomes a fresh float64 array per instance."""
+    becomes a fresh float64 array per instance, and so does a list given to the constructor
+    (``MyLaw(Kp=[1.0, 2.0])``; a tuple stays a tuple of leaves)."""
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
         pytree_dataclass(cls)
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, list) and not f.metadata.get("static"):
+                try:
+                    object.__setattr__(self, f.name, np.array(v, dtype=np.float64))
+                except (TypeError, ValueError):
+                    pass  # not numbers: the scenario's validation names the field
 
 
 def array_field(value):

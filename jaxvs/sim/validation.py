@@ -188,7 +188,7 @@ _KINDS = (("plant", Arm, "an arm: jaxvs.Plant() (the paper's) or jaxvs.PlanarArm
 
 def validate_static(sc: Scenario) -> Scenario:
     """Check the static fields and the kinds (always possible, also under ``jit``/``vmap``);
-    raise :class:`ScenarioError` naming the field. Returns ``sc``."""
+    raise :class:`~jaxvs.ScenarioError` naming the field. Returns ``sc``."""
     if sc.dtype not in DTYPES:
         raise ScenarioError(f"dtype must be one of {DTYPES}, got {sc.dtype!r}")
     for name, kind, what in _KINDS:
@@ -326,9 +326,9 @@ def _raw_key_shape():
 
 
 def check_key(key, what="key"):
-    """Raise :class:`ScenarioError` unless ``key`` is one PRNG key: a typed key of shape ``()``
-    (``jax.random.key(seed)``) or a raw key (``jax.random.PRNGKey(seed)``: uint32 of shape
-    (2,)); tracers are checked by shape and dtype."""
+    """Raise :class:`~jaxvs.ScenarioError` unless ``key`` is one PRNG key: a typed key of
+    shape ``()`` (``jax.random.key(seed)``) or a raw key (``jax.random.PRNGKey(seed)``: uint32
+    of shape (2,)); tracers are checked by shape and dtype."""
     dtype = getattr(key, "dtype", None)
     shape = tuple(np.shape(key)) if dtype is not None else None
     if dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key):
@@ -375,16 +375,19 @@ def check_unbatched(sc: Scenario) -> Scenario:
 
 def validate(sc: Scenario) -> Scenario:
     """Check a concrete scenario (leaves may carry leading batch axes); raise
-    :class:`ScenarioError` naming the first bad field and its valid range. Returns ``sc``."""
+    :class:`~jaxvs.ScenarioError` naming the first bad field and its valid range. Returns ``sc``."""
     validate_static(sc)
     vals = {}
     limit = float(np.finfo(sc.dtype).max)  # a value the run casts to +-inf is refused here
     rules = _rules(sc)
     for (name, v), (_, rule, may_inf) in zip(_field_values(sc), rules):
         try:
+            kind = np.asarray(v).dtype.kind
             a = np.asarray(v, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise ScenarioError(f"{name} must be a real number or array, got {v!r:.80}") from exc
+        except (TypeError, ValueError):
+            kind = "O"
+        if kind not in "biuf":  # a string ("0.03") is not a number, nor an object
+            raise ScenarioError(f"{name} must be a real number or array, got {v!r:.80}")
         finite = np.isfinite(a) | ((a == np.inf) & may_inf)
         if not np.all(finite):
             raise ScenarioError(f"{name} must be finite{' or +inf' if may_inf else ''}"
