@@ -7,8 +7,11 @@
     qr'' = (J^T J)^-1 (J'^T (a - J qr') + J^T (a' - J' qr'))
 
 the exact time derivative of ``qr'`` along the estimated motion (for a square ``J`` it is
-``J^-1 (a' - J' qr')``, eq. 17). The shipped laws use the same equations in the loop's
-scalar form; ``tests/test_controllers.py`` checks that the two agree.
+``J^-1 (a' - J' qr')``, eq. 17). The small systems are solved in closed form (the adjugate of
+the square ``J``, or of ``J^T J`` for 2 or 3 joints): a batched ``jnp.linalg.solve`` of 2 × 2
+systems made a law written with this function several times slower. The shipped laws use the
+same equations in the loop's scalar form; ``tests/test_controllers.py`` checks that the two
+agree.
 """
 
 from __future__ import annotations
@@ -26,7 +29,24 @@ def reference_rates(obs: Observation, Lambda):
     J, Jo, dJ, dJo = obs.J, obs.J_o, obs.dJ, obs.dJ_o
     a = obs.dxi_r - Jo @ obs.v_hat + Lam @ obs.e
     da = obs.ddxi_r - dJo @ obs.v_hat - Jo @ obs.dv_hat + Lam @ obs.de_hat
-    JtJ = J.T @ J
-    dqr = jnp.linalg.solve(JtJ, J.T @ a)
-    ddqr = jnp.linalg.solve(JtJ, dJ.T @ (a - J @ dqr) + J.T @ (da - dJ @ dqr))
-    return dqr, ddqr
+    if J.shape[0] == J.shape[1]:  # the square law (eq. 16-17)
+        Ji = _inverse(J)
+        dqr = Ji @ a
+        return dqr, Ji @ (da - dJ @ dqr)
+    JtJi = _inverse(J.T @ J)
+    dqr = JtJi @ (J.T @ a)
+    return dqr, JtJi @ (dJ.T @ (a - J @ dqr) + J.T @ (da - dJ @ dqr))
+
+
+def _inverse(A):
+    """``A^-1`` of a 2 × 2 or 3 × 3 matrix by its adjugate (a larger one by
+    ``jnp.linalg.inv``)."""
+    n = A.shape[-1]
+    if n == 2:
+        (a, b), (c, d) = A
+        return jnp.array([[d, -b], [-c, a]]) / (a * d - b * c)
+    if n == 3:
+        adj = jnp.stack([jnp.cross(A[1], A[2]), jnp.cross(A[2], A[0]),
+                         jnp.cross(A[0], A[1])], -1)  # columns: cofactors of the rows
+        return adj / jnp.dot(A[0], jnp.cross(A[1], A[2]))
+    return jnp.linalg.inv(A)
