@@ -13,7 +13,7 @@ ZONE_MARGIN = 0.01  # m: a run "entered the zone" when min_clearance < obstacle.
 
 
 def check_zone_margin(margin):
-    """Raise :class:`StudyError` unless ``margin`` is a finite number >= 0 (m)."""
+    """Raise :class:`~jaxvs.StudyError` unless ``margin`` is a finite number >= 0 (m)."""
     if not is_finite_number(margin) or margin < 0:
         raise StudyError(f"zone margin must be a finite number >= 0 (m), got {margin!r}")
     return float(margin)

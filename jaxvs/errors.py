@@ -1,4 +1,4 @@
-"""One error family: every bad input raises a subclass of :class:`JaxvsError` whose message
+"""One error family: every bad input raises a subclass of :class:`~jaxvs.JaxvsError` whose message
 names the field or option and its valid range (``docs/model.md`` gives the ranges)."""
 
 from __future__ import annotations

@@ -229,7 +229,7 @@ def censor(y, failed, name, bounds):
 
 
 def check_sobol_size(n, d):
-    """Raise :class:`StudyError` when ``n`` Sobol' base samples of ``d`` quantities would run
+    """Raise :class:`~jaxvs.StudyError` when ``n`` Sobol' base samples of ``d`` quantities would run
     more than a study's runs (:data:`jaxvs._checks.RUNS_MAX`) in their largest call (the
     ``d`` AB matrices, ``n d`` runs)."""
     if is_integer(n) and is_integer(d) and n * d > RUNS_MAX:

@@ -132,7 +132,7 @@ class Scenario:
 
 
 def check_changes(changes, preset="paper_scenario"):
-    """Raise :class:`ScenarioError` when a keyword of ``changes`` (a preset's ``**changes``)
+    """Raise :class:`~jaxvs.ScenarioError` when a keyword of ``changes`` (a preset's ``**changes``)
     is not a field of :class:`Scenario`, naming it and listing the fields."""
     names = [f.name for f in dataclasses.fields(Scenario)]
     bad = [k for k in changes if k not in names]

@@ -45,7 +45,7 @@ def scenario_shapes(base=None) -> dict:
 
 def resolve(name, base=None) -> fields.Address:
     """The :class:`~jaxvs.sim.fields.Address` of a study axis ``name`` in ``base`` (the
-    paper's without); raises :class:`StudyError`. A whole field must be a scalar, a vector
+    paper's without); raises :class:`~jaxvs.StudyError`. A whole field must be a scalar, a vector
     or a matrix gain (other arrays are not grid axes)."""
     addr = fields.resolve(name, base, error=StudyError)
     if addr.entry is None and addr.size is None:
@@ -59,7 +59,7 @@ def parse_axis_name(name: str, base=None):
     ``("controller.K", None)``, ``"Lambda[1]"`` → ``("controller.Lambda", 1)``,
     ``"controller.Kd"`` → ``("controller.Kd", None)``, ``"sensor.frame_rate"`` →
     ``("sensor.frame_rate", None)``, on a planar arm ``"plant.m[2]"`` → ``("plant.m", 2)``;
-    raises :class:`StudyError` (module docstring)."""
+    raises :class:`~jaxvs.StudyError` (module docstring)."""
     addr = resolve(name, base)
     return addr.field, addr.entry
 
@@ -87,7 +87,7 @@ targets = axis_targets
 def split_entry(name: str):
     """``"plant.m[2]"`` → ``("plant.m", 2)``, ``"K"`` → ``("controller.K", None)`` (syntax and
     aliases only; :func:`parse_axis_name` checks the field and the index); raises
-    :class:`StudyError` on a malformed name."""
+    :class:`~jaxvs.StudyError` on a malformed name."""
     try:
         return fields.split(name)
     except ValueError as exc:
@@ -166,7 +166,7 @@ def with_gains(tree, gains: Mapping, what="gains"):
     name as :func:`parse_axis_name` (``"K"``, ``"b0"``, ``"controller.Kd"``,
     ``"controller.K"``, ``"K[1]"``), each value the leaf's whole one-run value, or (matrix
     gains, vectors) its diagonal or entries, or one number for every entry of the diagonal
-    (off-diagonal entries kept); the same in every run. Raises :class:`StudyError` naming
+    (off-diagonal entries kept); the same in every run. Raises :class:`~jaxvs.StudyError` naming
     ``what`` (None: no prefix) and the gain. (The form of ``tuned_gains.json``, and of
     ``--gains`` files.)"""
     pre = "" if what is None else f"{what}: "
@@ -202,7 +202,7 @@ def read_gains(path, base, what="--gains"):
     """``base`` (a scenario) with the gain set of the JSON file ``path``: ``{name: value or
     diagonal}``, or ``{"tuned": {...}}`` as the tuners' ``tuned_gains.json``; names as
     :func:`with_gains` (``"K"``, ``"b0"``, ``"gains.K"``, ``"controller.Kd"``). Raises
-    :class:`StudyError` naming ``what``, the file and the problem."""
+    :class:`~jaxvs.StudyError` naming ``what``, the file and the problem."""
     import json
     from pathlib import Path
 
@@ -219,7 +219,7 @@ def read_gains(path, base, what="--gains"):
 
 def parse_range(text: str):
     """Values from ``"a:b:n"`` (linspace), ``"log:a:b:n"`` (logspace, a, b > 0) or
-    ``"v1,v2,…"``; raises :class:`StudyError` on an empty or malformed range."""
+    ``"v1,v2,…"``; raises :class:`~jaxvs.StudyError` on an empty or malformed range."""
     s = str(text).strip()
     log = s.startswith("log:")
     try:
@@ -251,7 +251,7 @@ def parse_axes(specs, mode="product", base=None, *, check_names=True):
     """Grid axes ``{name: values}`` from ``["NAME=RANGE", ...]`` (``--axis``): a name
     (:func:`parse_axis_name`: a gain, a leaf of the law ``controller.Kd``, ``sensor.latency``,
     ``plant.m[2]`` on a planar arm) and a range (:func:`parse_range`) each, names and sizes
-    those of the scenario ``base`` (the paper's without); raises :class:`StudyError` for a
+    those of the scenario ``base`` (the paper's without); raises :class:`~jaxvs.StudyError` for a
     spec without ``=``, an axis given twice, and (as :func:`jaxvs.studies.grid_points` with
     ``mode``) axes that set the same entry or hold non-finite values. ``check_names=False``:
     the syntax and the ranges alone (the scenario is not built yet; check the names against

@@ -133,7 +133,7 @@ def saved_config(config, n_runs, chunk):
 
 def _chunk_entries(out_dir):
     """The entries ``chunks/chunk_NNNNNN.npz`` of ``out_dir`` (sorted); raises
-    :class:`StudyError` when ``chunks`` is not a folder (a file, a link) or an entry is not
+    :class:`~jaxvs.StudyError` when ``chunks`` is not a folder (a file, a link) or an entry is not
     a regular file (a folder, a link): jaxvs reads, moves and deletes only its own chunk
     files, and nothing has been touched."""
     chunks = Path(out_dir) / "chunks"
@@ -191,7 +191,7 @@ def _resume_refused(out_dir, saved, config):
 
 def check_saved_study(out_dir, config, *, resume=False, overwrite=False):
     """What the folder ``out_dir`` holds, checked against a study of ``config``
-    (:func:`saved_config`) before anything runs; raises :class:`StudyError`: a ``chunks``
+    (:func:`saved_config`) before anything runs; raises :class:`~jaxvs.StudyError`: a ``chunks``
     entry that is not a regular file; with ``resume`` a ``study_config.json`` that differs
     (named keys; another jaxvs version or source named with both), or one that is
     unreadable or missing while no chunk file records this study's config checksum; without
@@ -240,7 +240,7 @@ def check_saved_study(out_dir, config, *, resume=False, overwrite=False):
 
 def _delete_chunks(out_dir, existing):
     """``--overwrite``: delete the chunk files ``existing`` (regular files, checked by
-    :func:`_chunk_entries`) and say so; a deletion that fails raises :class:`StudyError`
+    :func:`_chunk_entries`) and say so; a deletion that fails raises :class:`~jaxvs.StudyError`
     saying how many were deleted."""
     for k, p in enumerate(existing):
         try:

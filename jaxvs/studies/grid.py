@@ -95,7 +95,7 @@ def _grid_points(axes, mode, center, base):
 
 def _axis_values(name, values):
     """The values of grid axis ``name`` as float64 (n,): real numbers (a sequence or an
-    array, NumPy scalars too); a :class:`StudyError` names the axis otherwise (a range text
+    array, NumPy scalars too); a :class:`~jaxvs.StudyError` names the axis otherwise (a range text
     such as ``"1,2"`` goes through :func:`jaxvs.studies.axes.parse_range` first)."""
     hint = ("; a range text goes through jaxvs.studies.axes.parse_range first, e.g. "
             "parse_range('log:10:1000:5')" if isinstance(values, str) else "")

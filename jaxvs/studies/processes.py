@@ -70,7 +70,7 @@ def on_main(fn):
     ``fn`` returns ``(info, arrays)``: a JSON-able ``info`` and a dict of NumPy arrays (sent
     bit for bit, any dtype). With one process this is just ``fn()``. With several, an
     exception in ``fn`` is re-raised on process 0 and raised on every other process as a
-    :class:`StudyError` with the same message, so no process waits for one that stopped.
+    :class:`~jaxvs.StudyError` with the same message, so no process waits for one that stopped.
     """
     if jax.process_count() == 1:
         return fn()

@@ -119,7 +119,7 @@ def planar_arm(l, m, lc, I, **fields) -> PlanarArm:  # noqa: E741
 # --- validation ---------------------------------------------------------------------------------
 
 def _shape_of(v, name, field):
-    """``np.shape(v)``; a ragged sequence is a :class:`ScenarioError` naming the field."""
+    """``np.shape(v)``; a ragged sequence is a :class:`~jaxvs.ScenarioError` naming the field."""
     try:
         return np.shape(v)
     except ValueError:
