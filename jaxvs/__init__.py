@@ -117,11 +117,12 @@ _LAZY_NAMES = {
 
 
 # Every public name, for ``from jaxvs import *`` and for the API reference (docs/api.md has a
-# ``jaxvs.<name>`` entry for each; ``tests/test_api_docs.py``). Not in it: ``__version__``.
+# ``jaxvs.<name>`` entry for each; ``tests/test_api_docs.py``). Not in it: ``__version__``, and
+# the modules ``errors`` and ``presets`` (their names are exported one by one).
 __all__ = [
     # the package's parts, and the model's stages (``jaxvs.camera`` is ``jaxvs.model.camera``)
-    "model", "sim", "studies", "tuning", "analysis", "plots", "cli",
-    "control", "adaptation", "baselines", "camera", "controller", "dynamics", "impedance",
+    "model", "sim", "control", "studies", "tuning", "analysis", "plots", "cli",
+    "adaptation", "baselines", "camera", "controller", "dynamics", "impedance",
     # a run
     "Scenario", "paper_scenario", "realistic_scenario", "contour_scenario", "wall_scenario",
     "three_link_scenario", "pattern_scenario", "square_pattern", "line_path", "validate",
@@ -130,10 +131,11 @@ __all__ = [
     # the control law (docs/guides/custom_controller.md)
     "Controller", "Observation", "AdaptiveLaw", "AdaptiveState", "IBVS", "reference_rates",
     "static_field", "array_field",
-    # the scenario's parts and options
-    "Plant", "theta_from_plant", "PlanarArm", "planar_arm", "Camera", "CirclePath",
-    "LinePath", "Obstacle", "Wall", "Gains", "Pattern", "Sensor", "Actuator", "ForceMode",
-    "Integrator", "ControlUpdate",
+    # the scenario's parts
+    "Plant", "theta_from_plant", "PlanarArm", "planar_arm", "Camera", "CirclePath", "LinePath",
+    "Obstacle", "Wall", "Gains", "Pattern", "Sensor", "Actuator",
+    # the static options
+    "ForceMode", "Integrator", "ControlUpdate",
     # errors
     "JaxvsError", "ScenarioError", "ControllerError", "StatusError", "UncertaintyError",
     "StudyError", "TuningError", "TheoryError",
