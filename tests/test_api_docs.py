@@ -45,7 +45,7 @@ def test_every_name_of_all_has_an_api_entry():
 
 def test_all_holds_every_public_name():
     """Every name of ``__all__`` resolves, once; every public attribute of ``jaxvs`` but its
-    modules and every lazily loaded name but the two old module names is in ``__all__``
+    modules and every lazily loaded name and module is in ``__all__``
     (a module is in it by choice: ``jaxvs.errors``, bound by the import of its classes, and
     ``jaxvs.presets`` are not)."""
     names = jaxvs.__all__
@@ -56,4 +56,4 @@ def test_all_holds_every_public_name():
     public = {n for n in dir(jaxvs) if not n.startswith("_") and not is_module(n)}
     assert public == {n for n in names if not is_module(n)}
     assert set(jaxvs._LAZY_NAMES) <= set(names)
-    assert set(jaxvs._LAZY_MODULES) - set(names) == set(jaxvs._LEGACY_MODULES)
+    assert set(jaxvs._LAZY_MODULES) <= set(names)

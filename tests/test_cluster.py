@@ -226,18 +226,18 @@ sys.meta_path[:] = [f for f in sys.meta_path if type(f).__name__ != "NoJaxvs"]
 sys.modules.update(sys.__dict__.pop("_jaxvs_saved"))
 """
 PATCH = """
-import jaxvs, jaxvs._io as io
-io._test_saved = (jaxvs.__version__, io._own_fingerprint, io._version)
+import jaxvs, jaxvs._io as io, jaxvs._version as v
+io._test_saved = (v.__version__, io._own_fingerprint, io._version)
 if WHAT == "version":
-    jaxvs.__version__ = "0.0.9"
+    v.__version__ = "0.0.9"
 elif WHAT == "source":
     io._own_fingerprint = lambda: "ab" * 32
 else:
     io._version = lambda name, real=io._version: "0.0.1" if name == "jaxlib" else real(name)
 """
 UNPATCH = """
-import jaxvs, jaxvs._io as io
-jaxvs.__version__, io._own_fingerprint, io._version = io.__dict__.pop("_test_saved")
+import jaxvs, jaxvs._io as io, jaxvs._version as v
+v.__version__, io._own_fingerprint, io._version = io.__dict__.pop("_test_saved")
 """
 
 

@@ -32,7 +32,9 @@ def default_dir() -> str:
 def enable(disabled: bool = False) -> str | None:
     """Turn JAX's persistent compilation cache on (module docstring) unless ``disabled``
     (``--no-compile-cache``) or ``JAXVS_COMPILATION_CACHE`` says off; returns the folder
-    used, or None. Programs of any compile time are kept (the second run compiles nothing).
+    used, or None. In jaxvs's own folder programs of any compile time are kept (the second
+    run compiles nothing); a folder set for JAX itself keeps JAX's thresholds (this process's
+    other programs, a test session's, are not all written because a command ran).
     Call before the first compiled call."""
     env = os.environ.get("JAXVS_COMPILATION_CACHE", "").strip()
     if disabled or env.lower() in OFF:
@@ -40,15 +42,14 @@ def enable(disabled: bool = False) -> str | None:
     import jax
 
     current = jax.config.jax_compilation_cache_dir
-    if current:  # the user's own cache folder for JAX
-        path = current
-    else:
-        path = os.path.expanduser(env) if env else default_dir()
-        try:
-            os.makedirs(path, exist_ok=True)
-        except OSError:
-            return None  # a read-only home: run without the cache
-        jax.config.update("jax_compilation_cache_dir", path)
+    if current:  # the user's own cache for JAX: used with JAX's settings, as they are
+        return current
+    path = os.path.expanduser(env) if env else default_dir()
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError:
+        return None  # a read-only home: run without the cache
+    jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return path

@@ -382,11 +382,11 @@ def validate(sc: Scenario) -> Scenario:
     rules = _rules(sc)
     for (name, v), (_, rule, may_inf) in zip(_field_values(sc), rules):
         try:
-            kind = np.asarray(v).dtype.kind
+            code = np.asarray(v).dtype.kind
             a = np.asarray(v, dtype=np.float64)
         except (TypeError, ValueError):
-            kind = "O"
-        if kind not in "biuf":  # a string ("0.03") is not a number, nor an object
+            code = "O"
+        if code not in "biuf":  # a string ("0.03") is not a number, nor an object
             raise ScenarioError(f"{name} must be a real number or array, got {v!r:.80}")
         finite = np.isfinite(a) | ((a == np.inf) & may_inf)
         if not np.all(finite):
