@@ -1,10 +1,16 @@
 """Tests run with float64 available (jax_enable_x64); float32 runs cast explicitly.
 
-The suite runs on every core (pytest-xdist: ``-n auto`` in ``pyproject.toml``). Its
-processes, the workers and the scripts that tests start, share one JAX compilation cache for
-the session (a temporary folder, removed at the end), so that a program that several tests
+The suite runs on every core (pytest-xdist: ``-n auto`` in ``pyproject.toml``). The scripts
+and commands that tests start as subprocesses share one JAX compilation cache for the
+session (a temporary folder, removed at the end), so that a program that several of them
 compile is compiled once. A ``JAX_COMPILATION_CACHE_DIR`` set by the user is used instead
-and kept."""
+and kept.
+
+The test processes themselves (the xdist workers) write no cache: twice, late in a full run,
+a worker died of a segmentation fault inside jaxlib 0.10.2's ``executable.serialize()``
+while writing a program into the cache (a theory sweep once, a checkpointed tuning gradient
+once); each test passed alone, also with every program written to the cache, so the crash
+was not reproduced. A short-lived subprocess never showed it."""
 
 import gc
 import os
@@ -15,10 +21,15 @@ _OWN_CACHE = "JAX_COMPILATION_CACHE_DIR" not in os.environ
 if _OWN_CACHE:  # set before the workers start, which inherit it
     os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="jaxvs-tests-jit-")
 
+# a command run inside a test process (``main([...])``) leaves the cache to JAX's setting
+# (none here, the subprocesses' folder there) instead of turning on ~/.cache/jaxvs/jit
+os.environ.setdefault("JAXVS_COMPILATION_CACHE", "0")
+
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
-jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+# the subprocesses read JAX_COMPILATION_CACHE_DIR; this process uses no persistent cache
+jax.config.update("jax_compilation_cache_dir", None)
 
 
 def pytest_sessionfinish(session):
