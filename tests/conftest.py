@@ -10,11 +10,18 @@ The test processes themselves (the xdist workers) write no cache: twice, late in
 a worker died of a segmentation fault inside jaxlib 0.10.2's ``executable.serialize()``
 while writing a program into the cache (a theory sweep once, a checkpointed tuning gradient
 once); each test passed alone, also with every program written to the cache, so the crash
-was not reproduced. A short-lived subprocess never showed it."""
+was not reproduced. A short-lived subprocess never showed it.
+
+A worker also releases its compiled programs after each test module
+(:func:`_release_programs`): each compiled closed loop holds about 450 memory mappings of
+the process (its machine code), and a worker that kept every program of half the suite held
+33 000 of them, half of Linux's default ``vm.max_map_count`` (65 530), past which LLVM's
+code allocation fails; the crashes above were all late in a long-lived worker."""
 
 import gc
 import os
 import shutil
+import sys
 import tempfile
 
 _OWN_CACHE = "JAX_COMPILATION_CACHE_DIR" not in os.environ
@@ -26,10 +33,29 @@ if _OWN_CACHE:  # set before the workers start, which inherit it
 os.environ.setdefault("JAXVS_COMPILATION_CACHE", "0")
 
 import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 # the subprocesses read JAX_COMPILATION_CACHE_DIR; this process uses no persistent cache
 jax.config.update("jax_compilation_cache_dir", None)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_programs():
+    """After a test module: drop jax's compiled programs and jaxvs's caches of them (every
+    ``functools.lru_cache`` of a jaxvs module, the study engine's executables), so that a
+    worker's memory mappings stay bounded (module docstring)."""
+    yield
+    for name, mod in list(sys.modules.items()):
+        if name == "jaxvs" or name.startswith("jaxvs."):
+            for value in list(vars(mod).values()):
+                if callable(getattr(value, "cache_clear", None)):
+                    value.cache_clear()
+    programs = sys.modules.get("jaxvs.studies.programs")
+    if programs is not None:
+        programs._COMPILED.clear()
+    jax.clear_caches()
+    gc.collect()
 
 
 def pytest_sessionfinish(session):
