@@ -15,8 +15,11 @@ was not reproduced. A short-lived subprocess never showed it.
 A worker also releases its compiled programs after each test module
 (:func:`_release_programs`): each compiled closed loop holds about 450 memory mappings of
 the process (its machine code), and a worker that kept every program of half the suite held
-33 000 of them, half of Linux's default ``vm.max_map_count`` (65 530), past which LLVM's
-code allocation fails; the crashes above were all late in a long-lived worker."""
+33 000 of them, half of Linux's default ``vm.max_map_count`` (65 530). A process brought to
+100 mappings below that limit (small anonymous mappings) and then compiling one closed loop
+printed ``LLVM compilation error: Cannot allocate memory`` and died of a segmentation fault;
+with 5 000 left it compiled and ran. The crashes above were all late in long-lived
+workers."""
 
 import gc
 import os
