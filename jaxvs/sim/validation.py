@@ -382,12 +382,12 @@ def validate(sc: Scenario) -> Scenario:
     rules = _rules(sc)
     for (name, v), (_, rule, may_inf) in zip(_field_values(sc), rules):
         try:
-            code = np.asarray(v).dtype.kind
-            a = np.asarray(v, dtype=np.float64)
-        except (TypeError, ValueError):
-            code = "O"
-        if code not in "biuf":  # a string ("0.03") is not a number, nor an object
+            raw = np.asarray(v)
+        except (TypeError, ValueError):  # a ragged sequence
+            raw = np.asarray(None)
+        if raw.dtype.kind not in "biuf":  # a string ("0.03") is not a number, nor an object
             raise ScenarioError(f"{name} must be a real number or array, got {v!r:.80}")
+        a = raw.astype(np.float64)
         finite = np.isfinite(a) | ((a == np.inf) & may_inf)
         if not np.all(finite):
             raise ScenarioError(f"{name} must be finite{' or +inf' if may_inf else ''}"
