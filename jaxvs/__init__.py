@@ -33,6 +33,7 @@ from . import model as model
 from . import sim as sim
 from ._pytree import array_field as array_field
 from ._pytree import static_field as static_field
+from ._memory import release_programs as release_programs
 from ._speed import compiler_options as compiler_options
 from ._version import __version__ as __version__
 from .control import AdaptiveLaw as AdaptiveLaw
@@ -127,7 +128,7 @@ __all__ = [
     "Scenario", "paper_scenario", "realistic_scenario", "contour_scenario", "wall_scenario",
     "three_link_scenario", "pattern_scenario", "square_pattern", "line_path", "validate",
     "simulate", "Rollout", "Metrics", "State", "Status", "describe_status",
-    "compiler_options",
+    "compiler_options", "release_programs",
     # the control law (docs/guides/custom_controller.md)
     "Controller", "Observation", "AdaptiveLaw", "AdaptiveState", "IBVS", "reference_rates",
     "static_field", "array_field",

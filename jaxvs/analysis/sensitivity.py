@@ -50,6 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from .._memory import ensure_room
 from ..sim.batch import pad, take, validate_batch
 from ..errors import StudyError
 from ..sim.rollout import simulate
@@ -440,6 +441,7 @@ def run_jacobians(batch: Scenario, x, spec, metrics=GRADIENT_METRICS, *, keys=No
     devices = tuple(d.id for d in jax.devices())
     n_dev = len(devices)
     padded = max(2, -(-chunk // n_dev)) * n_dev
+    ensure_room()
     fn = _jac_fn(tuple(spec), tuple(metrics), noisy, devices)
     dtype = np.dtype(batch.dtype)
     from .._progress import bar as progress_bar

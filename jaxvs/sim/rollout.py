@@ -18,6 +18,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from .._checks import is_integer
+from .._memory import ensure_room
 from .._pytree import pytree_dataclass
 from .._speed import TILE, finite_cotangents, materialize_step, spread, tiled
 from ..errors import ScenarioError
@@ -167,6 +168,7 @@ def simulate(scenario: Scenario, *, save_every: int = 1, key=None, checkpoint_ev
     if is_concrete(scenario):
         check_unbatched(scenario)
         validate(scenario)
+        ensure_room()
         if key is None and float(scenario.sensor.pixel_noise) > 0:
             raise ScenarioError("sensor.pixel_noise > 0 needs a key: simulate(sc, "
                                 "key=jax.random.key(0)) (without one the run would be "

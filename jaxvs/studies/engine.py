@@ -42,6 +42,7 @@ from jax.experimental import multihost_utils
 
 from .._checks import RUNS_MAX, is_integer
 from .._io import release_lock
+from .._memory import ensure_room
 from ..errors import StudyError, StudyWarning  # noqa: F401 (StudyWarning: imported from here)
 from ..sim.batch import broadcast, pad, validate_batch
 from ..sim.rollout import simulate
@@ -386,6 +387,7 @@ def simulate_runs(build, indices, *, save_every=20, noise_seed=None):
     n = idx.size
     size = per_device_batch(n, 1)
     batch, idx = pad(batch, size), np.concatenate([idx, np.repeat(idx[:1], size - n)])
+    ensure_room()
     if np.any(np.asarray(batch.sensor.pixel_noise) > 0):
         if noise_seed is None:
             raise StudyError("pixel_noise > 0 needs a noise_seed")

@@ -21,6 +21,7 @@ import jax
 import numpy as np
 from jax.sharding import SingleDeviceSharding
 
+from .._memory import ensure_room, register
 from ..errors import StudyError
 from ..sim.batch import take
 from ..sim.rollout import METRIC_NAMES, simulate
@@ -80,7 +81,8 @@ def host(tree):
 
 # --- compiled programs -----------------------------------------------------------------------
 
-_COMPILED = {}  # {(signature, device id): executable}, for the life of the process
+_COMPILED = {}  # {(signature, device id): executable}, until jaxvs.release_programs()
+register(_COMPILED.clear)
 _OUT_SHAPES = {}
 _LOCK = threading.Lock()  # a worker with several threads compiles a program once
 
@@ -117,6 +119,7 @@ def programs(batch, noisy, devices):
     compile seconds)`` (0 on a cache hit). The devices compile in parallel threads."""
     sig = _signature(batch, noisy)
     t0 = time.perf_counter()
+    ensure_room()
     with _LOCK:
         todo = [(g, d) for g, d in devices if (sig, d.id) not in _COMPILED]
         if todo:

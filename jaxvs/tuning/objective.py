@@ -69,6 +69,7 @@ from typing import Mapping
 
 from ..sim.batch import batch_scenarios, batch_size
 from .._checks import is_finite_number, is_integer
+from .._memory import ensure_room
 from ..model.controller import Gains
 from ..errors import ScenarioError, StudyError, TuningError
 from .._speed.fusion import compiler_options
@@ -296,10 +297,12 @@ def _jits():
 
 
 def _value_jit(*args):
+    ensure_room()
     return _jits()[0](*args)
 
 
 def _grad_jit(*args):
+    ensure_room()
     return _jits()[1](*args)
 
 
