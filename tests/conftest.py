@@ -10,7 +10,10 @@ The test processes themselves (the xdist workers) write no cache: twice, late in
 a worker died of a segmentation fault inside jaxlib 0.10.2's ``executable.serialize()``
 while writing a program into the cache (a theory sweep once, a checkpointed tuning gradient
 once); each test passed alone, also with every program written to the cache, so the crash
-was not reproduced. A short-lived subprocess never showed it.
+was not reproduced. A short-lived subprocess never showed it. (Both were late in long-lived
+workers; the mapping limit below may explain them, not checked.) One full run with the
+workers writing the shared cache too (2026-12-24, other jobs beside it) took about 27 min
+against 28–29 min without: no gain told apart from the load, so they still write none.
 
 A worker also releases its compiled programs after each test module
 (:func:`_release_programs`): each compiled closed loop holds about 450 memory mappings of
@@ -45,20 +48,13 @@ jax.config.update("jax_compilation_cache_dir", None)
 
 @pytest.fixture(autouse=True, scope="module")
 def _release_programs():
-    """After a test module: drop jax's compiled programs and jaxvs's caches of them (every
-    ``functools.lru_cache`` of a jaxvs module, the study engine's executables), so that a
-    worker's memory mappings stay bounded (module docstring)."""
+    """After a test module: drop every compiled program (:func:`jaxvs.release_programs`:
+    JAX's caches and the study engine's executables), so that a worker's memory mappings
+    stay bounded (module docstring)."""
     yield
-    for name, mod in list(sys.modules.items()):
-        if name == "jaxvs" or name.startswith("jaxvs."):
-            for value in list(vars(mod).values()):
-                if callable(getattr(value, "cache_clear", None)):
-                    value.cache_clear()
-    programs = sys.modules.get("jaxvs.studies.programs")
-    if programs is not None:
-        programs._COMPILED.clear()
-    jax.clear_caches()
-    gc.collect()
+    memory = sys.modules.get("jaxvs._memory")
+    if memory is not None:
+        memory.release_programs()
 
 
 def pytest_sessionfinish(session):

@@ -121,6 +121,7 @@ def test_the_realistic_hardware_on_any_task_and_the_update_form():
     assert presets.CONTROL_UPDATES == jaxvs.sim.digital.CONTROL_UPDATES
 
 
+@pytest.mark.slow
 def test_every_preset_a_script_offers_builds_valid_studies():
     """The presets each script offers (--scenario) build studies whose runs are valid
     scenarios, without simulating anything."""

@@ -275,6 +275,7 @@ def central(f, x, dx):
     return (np.asarray(f(x + H_FD * dx)) - np.asarray(f(x - H_FD * dx))) / (2 * H_FD)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n", [2, 3, 4])
 def test_image_jacobian_against_autodiff_and_finite_differences(n):
     rng = np.random.default_rng(60 + n)
@@ -340,6 +341,7 @@ def test_inertia_extremes_two_links_equal_the_closed_form():
     close(inertia.sup_inertia_eig(a), hmax)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n", [3, 4])
 def test_inertia_extremes_bound_every_sample_and_are_attained(n):
     """sup lambda_max(H) is >= lambda_max at 3000 random poses, is lambda_max(H) at the
@@ -366,6 +368,7 @@ def test_inertia_extremes_bound_every_sample_and_are_attained(n):
 
 # --- batching ------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_jit_and_vmap_equal_single_evaluations():
     rng = np.random.default_rng(12)
     n, B = 3, 5

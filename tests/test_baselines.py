@@ -13,6 +13,7 @@ def _sc(**kw):
     return jaxvs.paper_scenario(**{"dtype": "float64", "duration": 1.0, **kw})
 
 
+@pytest.mark.slow
 def test_known_dynamics_keeps_the_true_parameters():
     sc = baselines.known_dynamics(_sc())
     r = jaxvs.simulate(sc, save_every=50)
@@ -22,6 +23,7 @@ def test_known_dynamics_keeps_the_true_parameters():
     assert float(r.metrics.param_error) < 1e-15 and int(r.metrics.status) == 0  # ulps
 
 
+@pytest.mark.slow
 def test_fixed_model_keeps_the_initial_estimate():
     sc = baselines.fixed_model(_sc())
     r = jaxvs.simulate(sc, save_every=50)
@@ -29,6 +31,7 @@ def test_fixed_model_keeps_the_initial_estimate():
                                   np.broadcast_to(sc.controller.theta_hat0, r.theta_hat.shape))
 
 
+@pytest.mark.slow
 def test_no_sigma_modification_is_L_zero():
     sc = _sc()
     a = jaxvs.simulate(baselines.no_sigma_modification(sc), save_every=0)
@@ -64,6 +67,7 @@ def test_ibvs_torque_at_a_state():
     assert dx.controller == () and dx.stacked().controller == ()
 
 
+@pytest.mark.slow
 def test_parameter_presets_batch_in_one_call():
     """The three parameter presets and the paper's law run as one vmapped batch (one
     program), equal to the runs one at a time; ibvs is its own program."""

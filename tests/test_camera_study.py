@@ -34,6 +34,7 @@ def test_axis_names():
         studies.grid_points({"actuator.tau_max": [1.0], "actuator.tau_max[1]": [2.0]})
 
 
+@pytest.mark.slow
 def test_grid_axes_on_sensor_fields_build_the_intended_scenarios():
     traces = rollout.TRACE_COUNT[0]
     base = _base()

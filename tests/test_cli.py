@@ -24,6 +24,7 @@ def no_simulation(monkeypatch):
     monkeypatch.setattr(jaxvs.sim.rollout, "simulate", simulate)
 
 
+@pytest.mark.slow
 def test_paper_command_writes_figures_and_metrics(tmp_path, capsys):
     assert main(["paper", "--out", str(tmp_path), "--duration", "2", "--save-every", "20"]) == 0
     assert FILES <= {p.name for p in tmp_path.iterdir()}
@@ -41,6 +42,7 @@ def test_paper_command_writes_figures_and_metrics(tmp_path, capsys):
     assert "n/a (run not longer than the 2 s transient)" in out
 
 
+@pytest.mark.slow
 def test_diverged_run_writes_results_and_exits_1(tmp_path, capsys):
     # RK4 at 10 ms passes the filter-pole check but the loop blows up in the first step.
     assert main(["paper", "--out", str(tmp_path), "--dt", "0.01", "--duration", "2",

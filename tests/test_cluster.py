@@ -156,6 +156,7 @@ def test_a_killed_worker_costs_one_chunk_and_the_study_is_bitwise_one_process(
     assert sorted({c for c, _ in builds}) == list(range(n_chunks))
 
 
+@pytest.mark.slow
 def test_an_address_and_other_executors_give_the_bits_of_one_process(cluster, one, tmp_path):
     c, _ = cluster
     ref, ref_out = one
@@ -173,6 +174,7 @@ def test_an_address_and_other_executors_give_the_bits_of_one_process(cluster, on
     assert chunk_files(tmp_path / "threads") == chunk_files(ref_out)
 
 
+@pytest.mark.slow
 def test_a_resume_on_the_cluster_completes_a_one_process_study(cluster, one, tmp_path):
     _, client = cluster
     ref, ref_out = one
@@ -194,6 +196,7 @@ def kept_copy(ref_out, tmp_path):
     return out, chunk_files(out)
 
 
+@pytest.mark.slow
 def test_an_unreachable_scheduler_is_named_and_the_chunks_are_kept(one, tmp_path,
                                                                     monkeypatch):
     _, ref_out = one
@@ -245,6 +248,7 @@ def on_workers(client, text, **names):
     client.run(exec, text, {"__name__": "jaxvs_test_patch", **names})
 
 
+@pytest.mark.slow
 def test_workers_without_jaxvs_are_refused_before_any_chunk(cluster, one, tmp_path):
     _, client = cluster
     _, ref_out = one
@@ -339,6 +343,7 @@ class Raises:
         return self.mc.build(idx)
 
 
+@pytest.mark.slow
 def test_a_chunk_that_raises_stops_the_study_with_its_error_and_keeps_the_others(
         cluster, one, tmp_path):
     _, client = cluster
@@ -376,6 +381,7 @@ def test_a_bad_executor_and_distributed_are_refused(capsys, monkeypatch):
     assert cli.study_options(a)["executor"] == "tcp://h:8786"
 
 
+@pytest.mark.slow
 def test_the_scripts_name_an_unreachable_scheduler_before_anything_runs(tmp_path, monkeypatch,
                                                                       capsys):
     from helpers import run_script, set_tripwire

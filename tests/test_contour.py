@@ -6,6 +6,7 @@ import pytest
 import jaxvs
 
 
+@pytest.mark.slow
 def test_attractive_force_holds_the_end_effector_near_the_contour():
     """The object moves 8 cm from a 0.12 m obstacle's surface; the attractive force pulls the
     end effector to r = 0.1 m. At the impedance filter's static equilibrium the end effector
@@ -80,6 +81,7 @@ def test_line_path_position_vmap_and_grad():
     np.testing.assert_allclose(dt_, 0.2 * 1.05 * np.cos(1.05 * t + 0.3), rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_attractive_force_holds_the_end_effector_near_the_wall():
     """The object moves back and forth along y = -0.45 m, 8 cm from the wall y = -0.53 m.
 
@@ -108,6 +110,7 @@ def test_attractive_force_holds_the_end_effector_near_the_wall():
         assert tg[:, 0].min() < 0.31 and tg[:, 0].max() > 0.69  # the whole stroke, 0.3-0.7 m
 
 
+@pytest.mark.slow
 def test_each_kind_holds_only_its_own_leaves():
     """A circle obstacle has no normal and a circle path no direction (each kind is its own
     class, so no unused leaf enters the program; a line path has no radius, a wall none

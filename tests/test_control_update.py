@@ -83,6 +83,7 @@ def _by_hand(sc, form):
     return y, c1, tau
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("form", FORMS)
 def test_one_tick_equals_the_equations_by_hand(form):
     """The final state after one 2 ms tick (2 plant substeps) equals the form's step written
@@ -148,6 +149,7 @@ def test_euler_form_checks_the_filter_poles_in_eulers_region():
         jaxvs.validate(sc.replace(control_update="euler"))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("period", [0.0, 1e-3])
 def test_velocity_filter_starts_from_the_first_frame_as_delivered(period):
     """With noise and quantisation, z(0) is the object reconstructed from the t = 0 frame as
@@ -168,6 +170,7 @@ def test_velocity_filter_starts_from_the_first_frame_as_delivered(period):
     assert np.abs(np.asarray(want - unrounded)).max() > 1e-5   # the rounding is seen
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("period", [0.0, 2e-3])
 def test_payload_step_acts_from_the_first_plant_step_that_starts_at_or_after_it(period):
     """The tip mass is added on every plant step whose start is >= payload_time, never inside

@@ -56,6 +56,7 @@ def _close(a, b):
     np.testing.assert_allclose(a, b, rtol=RTOL, atol=RTOL * np.abs(b).max())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["paper", "pattern", "three_link"])
 @pytest.mark.parametrize("held", [False, True])
 def test_the_paper_laws_scalar_form_is_its_array_form(case, held):
@@ -76,6 +77,7 @@ def test_the_paper_laws_scalar_form_is_its_array_form(case, held):
                 _close(jnp.stack(a), b)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["paper", "pattern", "three_link"])
 def test_reference_rates_are_the_arm_models_reference(case):
     from jaxvs.control.interface import observe

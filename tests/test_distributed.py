@@ -252,6 +252,7 @@ def test_watchdog_verdicts(monkeypatch, capfd, case):
         f"continue"]
 
 
+@pytest.mark.slow
 def test_a_start_whose_peer_never_comes_gives_up_with_one_message(tmp_path):
     """Two processes are asked for, one is started: process 0 alone (its timeout from
     --distributed-timeout) and, on another port, process 1 alone (no coordinator; its timeout

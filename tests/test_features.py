@@ -2,6 +2,7 @@
 
 import jax
 import numpy as np
+import pytest
 
 import jaxvs
 from jaxvs.model import camera, features
@@ -17,6 +18,7 @@ def _state(sc):
                              dxi_o=np.array([4.0, 2.0])).unstacked()
 
 
+@pytest.mark.slow
 def test_one_point_pattern_is_the_paper_law():
     """m = 1 at the object point with xi_d = 0: the least-squares law (J^T J)^-1 J^T and its
     jvp derivative equal the closed-form square law J^-1 (float64: rounding only, 1e-12)."""
@@ -50,6 +52,7 @@ def test_point_jacobian_rows_against_finite_differences():
         np.testing.assert_allclose(J, fd, rtol=1e-7, atol=1e-7 * np.abs(J).max())
 
 
+@pytest.mark.slow
 def test_square_pattern_run():
     """Four points, 4 cm square: a 2-link arm cannot zero all 8 errors while it tracks. The
     residual is the pattern's rotation in the image (the camera turns with phi = q1 + q2 as

@@ -93,6 +93,7 @@ def test_the_source_fingerprint_changes_with_any_module(tmp_path):
                    "source_sha256": _io.source_fingerprint(Path(_io.__file__).parent)}
 
 
+@pytest.mark.slow
 def test_a_resume_with_other_code_is_refused_naming_both(full, tmp_path, monkeypatch):
     """A study interrupted, then resumed by another jaxvs source: refused, naming both
     (version and short fingerprint); --overwrite starts over with the new code."""
@@ -272,6 +273,7 @@ def test_a_lock_file_that_is_a_link_is_refused_and_its_target_kept(tmp_path):
     assert victim.read_text() == "precious"
 
 
+@pytest.mark.slow
 def test_a_chunks_folder_that_is_a_link_is_refused_before_overwrite_deletes(tmp_path):
     """OUT/chunks -> another study's chunks/, then --overwrite (before: the other study's
     chunk files deleted)."""
@@ -331,6 +333,7 @@ def test_overwrite_with_a_chunk_that_is_a_folder_deletes_nothing_and_says_so(
     assert (chunks / "chunk_000000.npz").read_bytes() == b"chunk 0"
 
 
+@pytest.mark.slow
 def test_overwrite_says_what_it_deleted(full, tmp_path):
     out = tmp_path / "study"
     study(out, max_chunks=2)
@@ -341,6 +344,7 @@ def test_overwrite_says_what_it_deleted(full, tmp_path):
     assert not done.complete and not any((out / "chunks").iterdir())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("damage", ["truncated", "deleted"])
 def test_a_lost_config_is_rebuilt_from_the_command_when_the_chunks_match(full, tmp_path,
                                                                          damage):

@@ -22,6 +22,7 @@ def test_realistic_preset():
     np.testing.assert_array_equal(sc.plant.friction_coulomb, [1.0, 0.5])
 
 
+@pytest.mark.slow
 def test_frame_rate_of_the_tick_rate_is_no_hold():
     sc = _sc(control_period=5e-3)
     a = jaxvs.simulate(sc, save_every=10)
@@ -33,6 +34,7 @@ def test_frame_rate_of_the_tick_rate_is_no_hold():
     assert float(c.metrics.ise) != float(a.metrics.ise)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("period", [0.0, 1e-3])
 def test_zero_noise_equals_no_noise(period):
     sc = _sc(control_period=period)
@@ -42,6 +44,7 @@ def test_zero_noise_equals_no_noise(period):
         np.testing.assert_array_equal(x, y)
 
 
+@pytest.mark.slow
 def test_same_key_same_noisy_run_in_batches_of_1_and_1000():
     """Noise is drawn per frame from fold_in(key, frame): a run does not depend on its batch
     (float64; the batched program may round differently: 1e-12 relative)."""
@@ -58,6 +61,7 @@ def test_same_key_same_noisy_run_in_batches_of_1_and_1000():
         np.testing.assert_allclose(m.max_tau[i], one.max_tau, rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_applied_torque_never_exceeds_the_limit():
     lim = np.array([120.0, 40.0])  # the paper's start-up peak is 670 N m
     sc = _sc(hardware=True, actuator=jaxvs.Actuator(tau_max=lim))
@@ -69,6 +73,7 @@ def test_applied_torque_never_exceeds_the_limit():
     assert np.all(np.abs(np.asarray(d.tau)) <= lim + 1e-12)
 
 
+@pytest.mark.slow
 def test_object_out_of_view_is_flagged_with_its_capture_time():
     """With the paper's gains under the realistic preset the 50 Hz, 20 ms camera loses the
     object: status OUT_OF_VIEW at a frame capture time (a multiple of 20 ms)."""
@@ -94,6 +99,7 @@ LOSE_VIEW = dict(dtype="float64", duration=0.12, hardware=True, xi_d=np.array([-
                  sensor=jaxvs.Sensor(image_size=np.array([200.0, 400.0])))
 
 
+@pytest.mark.slow
 def test_out_of_view_metrics_cover_up_to_the_capture_time():
     """On an out-of-view failure at t_j the metrics cover [0, t_j] (docs/model.md §11): the
     integrals are the left-rectangle sums over the plant steps of [0, t_j), without the step
@@ -119,6 +125,7 @@ def test_out_of_view_metrics_cover_up_to_the_capture_time():
                                rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_out_of_view_metrics_of_a_digital_loop_leave_out_the_failing_tick():
     """The same rule with a digital controller (2 ms ticks of two plant steps, a frame every
     second tick): no plant step of the tick that takes the lost frame is counted, so the run
@@ -160,6 +167,7 @@ def test_latency_beyond_the_buffer_is_refused_before_compiling():
     assert rollout.TRACE_COUNT[0] == before
 
 
+@pytest.mark.slow
 def test_rounding_passes_the_gradient_straight_through():
     x = jnp.array([0.3, 2.5, -2.5, -0.7, 10.49])
     np.testing.assert_array_equal(sensor.round_half_away(x), [0.0, 3.0, -3.0, -1.0, 10.0])
@@ -183,6 +191,7 @@ def test_rounding_passes_the_gradient_straight_through():
     np.testing.assert_allclose(gq, g0, rtol=0.2)
 
 
+@pytest.mark.slow
 def test_friction_and_payload_step_act_on_the_true_plant_only():
     """At a state: the controller's torque and adaptation are unchanged; q'' is the plant's
     forward dynamics with tau - tau_f and, on a plant step that starts after payload_time

@@ -200,6 +200,7 @@ def sc():
             "three_link": jaxvs.three_link_scenario(duration=0.1)}
 
 
+@pytest.mark.slow
 def test_a_latency_not_shorter_than_the_run_is_refused(sc):
     r = sc["realistic"]
     jaxvs.validate(r.replace(sensor=r.sensor.replace(latency=0.06), frame_buffer=4))

@@ -74,6 +74,7 @@ def _check_attrs(ds, res, kind):
     assert ds.attrs["jaxlib_version"] == version("jaxlib")
 
 
+@pytest.mark.slow
 def test_a_monte_carlo_study_has_a_run_dimension_and_its_samples_as_coordinates(mc):
     study, res, failures = mc
     ds = res.to_xarray(study, failures)
@@ -99,6 +100,7 @@ def test_a_monte_carlo_study_has_a_run_dimension_and_its_samples_as_coordinates(
         assert _equal(ds[k], get_value(plants, k)), k
 
 
+@pytest.mark.slow
 def test_the_coordinates_are_the_runs_that_were_simulated(mc):
     """Runs built from the base and the dataset's coordinates alone give the study's metrics,
     bit for bit: the coordinates hold every sampled value, as it was simulated."""
@@ -122,6 +124,7 @@ def test_the_coordinates_are_the_runs_that_were_simulated(mc):
         assert _equal(again.metrics[k], v), k
 
 
+@pytest.mark.slow
 def test_a_product_grid_crossed_with_a_sample_has_axis_and_sample_dimensions(crossed):
     grid, res = crossed
     ds = res.to_xarray(grid)
@@ -150,6 +153,7 @@ def test_a_product_grid_crossed_with_a_sample_has_axis_and_sample_dimensions(cro
     assert float(one["ise"]) == res.metrics["ise"][int(one["run"])]
 
 
+@pytest.mark.slow
 def test_the_netcdf_file_opens_as_the_same_dataset(mc, crossed, tmp_path):
     for name, (study, res, *failures) in {"mc": mc, "grid": crossed}.items():
         ds = res.to_xarray(study, *failures)
@@ -167,6 +171,7 @@ def test_the_netcdf_file_opens_as_the_same_dataset(mc, crossed, tmp_path):
     check_out_dir(tmp_path)
 
 
+@pytest.mark.slow
 def test_grids_without_a_sample_and_one_at_a_time(tmp_path):
     """A product grid of the nominal scenario has the axes alone (no study needed); a
     one-at-a-time grid has a point dimension with the axes as coordinates along it."""
@@ -185,6 +190,7 @@ def test_grids_without_a_sample_and_one_at_a_time(tmp_path):
     _check_variables(ds, res, ("point",))
 
 
+@pytest.mark.slow
 def test_bad_arguments_are_named(mc, crossed):
     study, res, failures = mc
     with pytest.raises(jaxvs.StudyError, match=r"to_xarray of a Monte Carlo result needs its "
@@ -213,6 +219,7 @@ def test_bad_arguments_are_named(mc, crossed):
         part.to_xarray(study)
 
 
+@pytest.mark.slow
 def test_without_xarray_to_xarray_names_the_extra_and_nothing_is_written(mc, tmp_path,
                                                                          monkeypatch):
     study, res, failures = mc

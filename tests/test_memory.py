@@ -18,6 +18,7 @@ def _scenario():
     return jaxvs.paper_scenario(duration=0.01)
 
 
+@pytest.mark.slow
 @linux
 def test_release_programs_returns_the_mappings_of_a_compiled_loop():
     jaxvs.release_programs()
@@ -32,6 +33,7 @@ def test_release_programs_returns_the_mappings_of_a_compiled_loop():
     assert compiled - released > 100
 
 
+@pytest.mark.slow
 @linux
 def test_near_the_limit_a_run_releases_the_programs_and_gives_the_same_numbers(monkeypatch):
     sc = _scenario()

@@ -212,6 +212,7 @@ def test_three_link_preset_runs_20s_and_its_error_settles():
     assert np.abs(np.sin(q2)).min() > 0.7  # far from the singularity q2 = 0, pi (SPEC: 0.735)
 
 
+@pytest.mark.slow
 def test_ibvs_on_three_links():
     """IBVS (docs/model.md §12) with the arm's gravity model: tau = K (qr' - q') + g(q;
     theta^(0)), where g(q; theta^) = Y(q, 0, 0, 0) theta^ (Property 3.2, arm.regressor) and
@@ -248,6 +249,7 @@ def test_ibvs_on_three_links():
                                   np.broadcast_to(sc.controller.theta_hat0, (7, 9)))
 
 
+@pytest.mark.slow
 def test_three_link_digital_loop_with_hardware():
     """A 1 kHz digital controller on the three-link arm with every effect of §11: frames every
     tick with noise and quantisation, a field of view, torque limits, friction and a payload
@@ -278,6 +280,7 @@ def test_three_link_digital_loop_with_hardware():
     assert float(rs.metrics.t_fail) == 0.0
 
 
+@pytest.mark.slow
 def test_one_point_pattern_in_the_digital_loop_is_the_single_point_loop():
     """A pattern of one point at the object with xi_d = 0 runs the least-squares law, which
     is the square law when m = 1 (docs/model.md §10); in the digital loop (now open to
@@ -345,6 +348,7 @@ def test_refusals_name_the_field_before_compiling(scenario, pattern):
     assert rollout.TRACE_COUNT[0] == before
 
 
+@pytest.mark.slow
 def test_invalid_values_under_vmap_give_a_status_code():
     """Under vmap a bad arm value cannot raise: that run starts failed (INVALID_INPUT), the
     others run."""
@@ -359,6 +363,7 @@ def test_invalid_values_under_vmap_give_a_status_code():
 
 # --- batches, gradients, shapes ---------------------------------------------------------------
 
+@pytest.mark.slow
 def test_vmap_of_three_link_runs_equals_single_runs():
     """jit(vmap) over plant.m[2] and controller.K[1, 1] equals the single runs (BATCH_RTOL)."""
     sc = three_link(duration=0.3)
@@ -376,6 +381,7 @@ def test_vmap_of_three_link_runs_equals_single_runs():
                                    rtol=BATCH_RTOL)
 
 
+@pytest.mark.slow
 def test_gradient_through_a_three_link_run_matches_a_central_difference():
     """d ISE / d (log K diagonal, m_3) over 0.2 s (before any obstacle contact: the field is
     smooth) by reverse mode, against central differences (FD_RTOL)."""
@@ -425,6 +431,7 @@ def three_link_analysis():
     return sc, r, theory.analyze(r, sc)
 
 
+@pytest.mark.slow
 def test_identity_eq21_along_a_three_link_run(three_link_analysis):
     """Eq. (21), H nu'' = -(K + C) nu' + Y theta~ - eps, with nu'' the jvp of the law's qr'
     along the true state derivative, holds to rounding (measured 9e-15 of the largest term;
@@ -452,6 +459,7 @@ def test_identity_eq21_along_a_three_link_run(three_link_analysis):
                                    rtol=1e-12, atol=1e-10)
 
 
+@pytest.mark.slow
 def test_section5_constants_of_the_three_link_arm(three_link_analysis):
     """beta_1 = ½ sup_q sigma_max(H) (inertia.inertia_extremes) bounds ½ lambda_max(H) at 2000
     random poses and is attained within 1e-9 at its q_max; lam_H likewise from below; the

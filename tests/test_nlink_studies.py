@@ -139,6 +139,7 @@ def test_a_field_and_its_entry_or_an_unknown_field_are_refused_at_construction()
         UncertaintyModel({"plant.m": Uniform(10)}).check_shapes(jaxvs.paper_scenario())
 
 
+@pytest.mark.slow
 def test_the_default_models_of_the_arm_are_the_papers_in_its_fields():
     sc = three_link()
     d = studies.default_model(base=sc)

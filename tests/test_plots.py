@@ -52,6 +52,7 @@ def fake_rollout(n_finite, *, t_fail=None, max_tau=250.0, runs=None, estimate=Tr
     return ro
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n_finite,t_fail", [(N, None), (12, 0.57), (1, 0.02), (0, 0.0)])
 def test_run_figures_with_nan_tails(tmp_path, n_finite, t_fail):
     ro, sc = fake_rollout(n_finite, t_fail=t_fail), jaxvs.Scenario()

@@ -14,6 +14,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 ref = pytest.importorskip("reference_numpy")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["refractory", "attractive", "off"])
 def test_matches_numpy_reference_step_for_step(mode):
     """Same RK4, same dt, float64: only rounding differs, amplified by the closed loop over
@@ -25,6 +26,7 @@ def test_matches_numpy_reference_step_for_step(mode):
     np.testing.assert_allclose(x, x_ref, rtol=1e-9, atol=1e-9 * np.abs(x_ref).max())
 
 
+@pytest.mark.slow
 def test_outputs_match_numpy_reference():
     p = ref.paper_params()
     sc = jaxvs.paper_scenario(dtype="float64", duration=3.0)
@@ -36,6 +38,7 @@ def test_outputs_match_numpy_reference():
     np.testing.assert_allclose(r.clearance, out["clearance"], rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_rk4_at_1ms_matches_adaptive_integration():
     """docs/model.md §8: RK4 at 1 ms agrees with an adaptive solver to ~1e-8 rad in q. Over 2 s
     (before the obstacle), against RK45 at rtol = atol = 1e-10: observed 3.5e-10 rad."""
@@ -46,6 +49,7 @@ def test_rk4_at_1ms_matches_adaptive_integration():
     np.testing.assert_allclose(q, x_ivp[:2], atol=1e-8)
 
 
+@pytest.mark.slow
 def test_paper_run_matches_numpy_reference_over_20s():
     """The whole paper run (docs/model.md §8, revision 2: centre (0.5, -0.45), filter started
     from the first image), float64 RK4 1 ms, 20 s: final q within 1e-9 rad of the NumPy

@@ -105,6 +105,7 @@ def test_float32_matches_the_float64_reference(lib):
         assert relm(out["metrics"][k], m[k]) <= 1e-4, k
 
 
+@pytest.mark.slow
 def test_matches_jaxvs_metrics(lib):
     """Every field of jaxvs.Metrics of the paper run (float64, 0.3 s) and its final state
     (float64 is on in tests/conftest.py)."""

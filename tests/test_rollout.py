@@ -17,6 +17,7 @@ def paper64():
     return sc, jaxvs.simulate(sc, save_every=10)
 
 
+@pytest.mark.slow
 def test_rk4_converges_at_fourth_order():
     """Halving dt divides the error by ~16 (float64, 2 s, obstacle force off so the vector
     field is smooth; reference dt = 0.125 ms). Steps are kept small enough that the filter
@@ -30,6 +31,7 @@ def test_rk4_converges_at_fourth_order():
     assert np.all((orders > 3.7) & (orders < 4.4)), (err, orders)
 
 
+@pytest.mark.slow
 def test_float32_agrees_with_float64(paper64):
     """float32 rounding (~6e-8 relative) accumulated over 20 000 steps of an asymptotically
     stable loop stays far below these bounds: observed 5e-6 rad in q, 1e-3 px in the image
@@ -45,6 +47,7 @@ def test_float32_agrees_with_float64(paper64):
                                    rtol=1e-3, err_msg=name)
 
 
+@pytest.mark.slow
 def test_paper_qualitative_results(paper64):
     """Fig. 2–5: the image error settles into a small ball, the end effector bends around the
     obstacle's r-zone (at most 1 cm inside it; 7.1 mm observed), the estimates stay bounded."""
@@ -69,6 +72,7 @@ def test_paper_qualitative_results(paper64):
     assert float(off.metrics.max_err) < float(m.max_err)
 
 
+@pytest.mark.slow
 def test_trajectory_sampling(paper64):
     sc, r = paper64
     assert r.t.shape == (sc.n_steps // 10 + 1,)
@@ -92,6 +96,7 @@ def _short(**kw):
     return jaxvs.paper_scenario(dtype="float64", duration=1.0, **kw)
 
 
+@pytest.mark.slow
 def test_vmapped_batch_equals_single_runs():
     """Runs batched by vmap over several leaves agree with the same runs one at a time (to
     float64 rounding: the batched program may vectorise differently)."""
@@ -114,6 +119,7 @@ def test_vmapped_batch_equals_single_runs():
             np.testing.assert_allclose(np.asarray(b)[i], a, rtol=1e-10, atol=1e-10)
 
 
+@pytest.mark.slow
 def test_new_array_values_do_not_recompile():
     sc = jaxvs.paper_scenario(duration=0.1)
     jaxvs.simulate(sc, save_every=0)
@@ -126,6 +132,7 @@ def test_new_array_values_do_not_recompile():
     assert rollout.TRACE_COUNT[0] == before
 
 
+@pytest.mark.slow
 def test_checkpointing_changes_neither_values_nor_gradients():
     sc = jaxvs.paper_scenario(dtype="float64", duration=0.25)
 
@@ -142,6 +149,7 @@ def test_checkpointing_changes_neither_values_nor_gradients():
     np.testing.assert_allclose(g1, g0, rtol=1e-9)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("control_period,checkpoint_every", [(0.0, 25), (0.002, 0)])
 def test_a_failed_run_leaves_the_reverse_gradient_of_a_batch_finite(control_period,
                                                                     checkpoint_every):
@@ -172,6 +180,7 @@ def test_a_failed_run_leaves_the_reverse_gradient_of_a_batch_finite(control_peri
     np.testing.assert_allclose(g, 0.5 * alone, rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_diverging_run_is_flagged_and_frozen():
     """An adaptation gain 10⁴ times the paper's makes the joint speed explode at once; the run
     is flagged with its reason and time, its state stays finite, later samples are NaN, and
@@ -196,6 +205,7 @@ def test_diverging_run_is_flagged_and_frozen():
     assert np.all(np.isfinite(np.asarray(both.ise)))
 
 
+@pytest.mark.slow
 def test_noise_is_keyed():
     sc = _short(sensor=jaxvs.Sensor(pixel_noise=0.5))
     k = jax.random.key(3)

@@ -495,6 +495,7 @@ HOLD = ("import sys, time\n"
         "time.sleep(600)\n")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("script", ["monte_carlo", "jaxvs"])
 def test_a_folder_another_command_writes_to_is_refused(tmp_path, capsys, tripwire, script):
     """Two commands into one --out: the second is refused at once (exit 2), naming the
@@ -611,6 +612,7 @@ def test_a_study_of_the_realistic_preset_under_another_update_form(tmp_path, scr
     assert json.loads((out / "summary.json").read_text())["config"] == cfg
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("script", ["monte_carlo", "tune_gains"])
 def test_a_stale_lock_is_refused_or_taken_over(tmp_path, capsys, tripwire, script):
     """A lock left by a command that was killed: a study script without --resume or

@@ -60,6 +60,7 @@ def design_model(design, n, **kw):
 FIELDS = ("plant.m1", "plant.payload", "q0", "camera.scale", "path.omega")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("design", ["lhs", "sobol"])
 def test_designs_do_not_depend_on_the_chunking(design):
     base, n = jaxvs.paper_scenario(duration=DURATION), 40
@@ -204,6 +205,7 @@ def test_gradients_match_central_differences(local):
         np.testing.assert_allclose(local.values[:, i], ref[name], rtol=1e-12, err_msg=name)
 
 
+@pytest.mark.slow
 def test_sobol_keeps_healthy_values_and_puts_failed_runs_at_the_worst_end(monkeypatch):
     """The estimator sees every healthy value as it is, also outside the range of matrix A's
     healthy runs (before, every value was clipped to that range, also where no run failed);

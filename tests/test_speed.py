@@ -142,6 +142,7 @@ def _runs(sc, pay, tile):
     return f(pay)
 
 
+@pytest.mark.slow
 def test_tiles_change_no_bit(batch):
     """A batch of 21 runs in tiles of 8 (three tiles, the last padded) gives the same bits as
     one vmapped batch, trajectories, final states and metrics."""

@@ -65,6 +65,7 @@ def assert_same(a, b):
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
+@pytest.mark.slow
 def test_keyed_sampling_independent_of_batch():
     m, sc = model(), base()
     whole = m.sample(sc, 7, np.arange(12))
@@ -82,6 +83,7 @@ def test_keyed_sampling_independent_of_batch():
                                   np.broadcast_to(sc.controller.K, (12, 2, 2)))
 
 
+@pytest.mark.slow
 def test_chunk_size_does_not_change_results(full):
     """Chunks of 4 and 3 runs are run as 8 per device, a chunk of 10 as 16: bitwise equal."""
     assert full.complete and full.metrics["ise"].shape == (N,)
@@ -94,6 +96,7 @@ def test_chunk_size_does_not_change_results(full):
     assert other.timings["per_device_batch"] == 16
 
 
+@pytest.mark.slow
 def test_lane_does_not_change_results(full):
     """Runs 3..9 of the study as lanes 0..6 of one batch (in the study they were lanes 3, 0,
     1, 2, 3, 0, 1 of chunks of 4): bitwise the same metrics."""
@@ -103,6 +106,7 @@ def test_lane_does_not_change_results(full):
     assert_same({k: v[3:] for k, v in full.metrics.items()}, res.metrics)
 
 
+@pytest.mark.slow
 def test_padding_only_to_what_is_needed():
     """A chunk is padded to a multiple of LANE runs per device, not to the chunk size (the
     50 ms programs of the step-check tests below)."""
@@ -115,6 +119,7 @@ def test_padding_only_to_what_is_needed():
     assert fine["status"].shape == (1,) and fine["status"][0] == 0
 
 
+@pytest.mark.slow
 def test_resume_equals_uninterrupted(full, tmp_path):
     out = tmp_path / "mc"
     part = studies.monte_carlo(base(), model(), N, seed=SEED, chunk=CHUNK, out_dir=out,
@@ -137,6 +142,7 @@ def test_resume_equals_uninterrupted(full, tmp_path):
     assert saved["seed"] == SEED and saved["numerics"] == studies.numerics()
 
 
+@pytest.mark.slow
 def test_resume_refuses_other_numerics(tmp_path):
     """Results of another platform or jaxlib are not mixed into a resumed study."""
     out = tmp_path / "mc"
@@ -261,6 +267,7 @@ def hold_lock(folder):
     return p
 
 
+@pytest.mark.slow
 def test_a_second_writer_is_refused_and_a_stale_lock_is_reported(full, tmp_path):
     """Two studies into one folder: the second is refused at once, naming the holder. The
     holder killed (a crash): its lock is stale; a new study says so and how to go on, and a
@@ -342,6 +349,7 @@ def test_a_chunk_that_fails_its_checksum_is_recomputed(full, tmp_path, kind):
     assert (out / "chunks" / "chunk_000001.npz.corrupt").exists()
 
 
+@pytest.mark.slow
 def test_a_large_study_builds_only_the_chunks_it_runs():
     """10 million runs in chunks of 8: sampling and validation are streamed with the
     simulation, so two chunks run after building chunks 0 and 1 only (before, all 1.25
@@ -359,6 +367,7 @@ def test_a_large_study_builds_only_the_chunks_it_runs():
     assert not res.complete and res.chunks_run == 2 and res.timings["runs_computed"] == 16
 
 
+@pytest.mark.slow
 def test_a_bad_sample_fails_when_its_chunk_comes_up_and_finished_chunks_are_kept(full,
                                                                                   tmp_path):
     """Run 9 (chunk 2) is not a valid scenario: the study stops with its message when chunk 2
@@ -381,6 +390,7 @@ def test_a_bad_sample_fails_when_its_chunk_comes_up_and_finished_chunks_are_kept
     assert_same(full.metrics, done.metrics)
 
 
+@pytest.mark.slow
 def test_noise_is_decided_without_building_every_chunk():
     """Whether runs draw pixel noise (the compiled program takes keys) is the study's
     structure (MonteCarlo.noisy, GainGrid.noisy), or the first chunk's when run_study is not
@@ -434,6 +444,7 @@ def test_diverging_run_is_flagged_and_isolated(full):
     assert list(studies.worst_runs(m, 2)) in ([2, 3], [3, 2])
 
 
+@pytest.mark.slow
 def test_three_devices_equal_one_device(full, tmp_path):
     """3 host devices (a subprocess with XLA_FLAGS): chunks of 10 put 8 runs on device 0 and
     2 on device 1 (device 2 holds padding only and is not run), chunks of 4 use device 0
@@ -684,6 +695,7 @@ def test_plots_smoke(full):
     study_plots.grid_lines(table, ["a", "b"])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("script", ["monte_carlo.py", "gain_grid.py"])
 def test_script_help(script):
     out = subprocess.run([sys.executable, str(ROOT / "sweeps" / script), "--help"],
@@ -693,6 +705,7 @@ def test_script_help(script):
     assert ("--runs" in out) == (script == "monte_carlo.py")
 
 
+@pytest.mark.slow
 def test_step_check_tells_integrator_limits_from_controller_limits():
     """Lambda = 100 with K = 100 diverges at the first step at dt = 1 ms (the start-up
     adaptation is too stiff for the fixed step) but runs at dt / 4; the paper's gains are
@@ -718,6 +731,7 @@ def _start_clearance(batch):
     return np.linalg.norm(p - batch.obstacle.center, axis=-1) - batch.obstacle.radius
 
 
+@pytest.mark.slow
 def test_failure_classes_tell_step_limits_from_controller_limits():
     """The 50 ms runs of the step-check test (same compiled programs): Lambda = 100 fails at
     dt only (step_limited), Lambda = 3000 at dt / 4 too (controller_divergence)."""
@@ -744,6 +758,7 @@ def test_failure_classes_tell_step_limits_from_controller_limits():
     assert unchecked.fine is None
 
 
+@pytest.mark.slow
 def test_runs_started_in_the_zone_are_classed_apart():
     """q0 with 3 deg noise and no redraw: runs 0, 2 and 7 of seed 2 start inside the r-zone.
     With Lambda = 100 over 50 ms (as above) every run fails at dt; the ones that started in
@@ -773,6 +788,7 @@ def test_runs_started_in_the_zone_are_classed_apart():
     assert rep["n_controller_divergence"] == int((rest & ~fine_ok).sum())
 
 
+@pytest.mark.slow
 def test_default_model_starts_every_run_outside_the_zone():
     """Sampling only (no simulation), 2000 draws, the revision-2 circle centre."""
     base = jaxvs.paper_scenario(path=jaxvs.CirclePath(center=np.array([0.5, -0.45])))

@@ -42,6 +42,7 @@ def _max_norm(v, mask):
     return float(np.linalg.norm(np.asarray(v)[mask], axis=-1).max())
 
 
+@pytest.mark.slow
 def test_identity_eq21_exact(runs):
     """With the true derivatives (jvp of qr' along the true state derivative from rhs), eq. (21)
     is an identity of the closed loop: the residual H nu'' + (K + C) nu' - Y theta~ + eps is
@@ -66,6 +67,7 @@ def test_identity_eq21_exact(runs):
         np.testing.assert_allclose(np.array(tau), np.array(tau_rhs), rtol=1e-12, atol=1e-10)
 
 
+@pytest.mark.slow
 def test_identity_eq21_along_the_saved_run(runs):
     """Eq. (21) with nu'' from a 5-point central difference of nu' along the saved run.
 
@@ -85,6 +87,7 @@ def test_identity_eq21_along_the_saved_run(runs):
     assert res[2e-3] / res[1e-3] > 10.0
 
 
+@pytest.mark.slow
 def test_the_fd_residual_falls_like_dt4_only_after_the_start_up(runs):
     """The Section 5 guide's condition on the finite-difference check: over the whole run the max
     residual sits in the first milliseconds and falls slower than dt⁴ (measured order 2.7
@@ -122,6 +125,7 @@ def test_the_error_on_the_nominal_plant_rises_from_lambda_15_to_30():
     assert "the measured error falls with Λ" not in readme
 
 
+@pytest.mark.slow
 def test_eps_against_finite_difference(runs):
     """eps = H (qr'' - d/dt qr') with d/dt qr' from jvp, against the 5-point central difference
     of qr' along the saved trajectory. Same error budget as the identity: measured max
@@ -154,6 +158,7 @@ def _diag_scenario():
     return jaxvs.paper_scenario(controller=law, dtype="float64")
 
 
+@pytest.mark.slow
 def test_constants_diagonal_gains():
     """Hand-computed eq. (26)–(29) constants for diagonal gains, and beta_1 against a fine grid
     over q2 and the closed form (the sup at q2 = 0 or pi, which the arm-generic search finds
@@ -183,6 +188,7 @@ def test_constants_diagonal_gains():
     assert float(c.beta_1) == pytest.approx(0.5 * lmax, rel=1e-4)
 
 
+@pytest.mark.slow
 def test_tightest_delta_eta_against_grid():
     """The bisection minimum of rho/gamma over (delta, eta) against a dense log grid: no grid
     point is lower, and the best grid point is within the grid's resolution."""
@@ -206,6 +212,7 @@ def test_tightest_delta_eta_against_grid():
         assert R.min() <= float(b.ultimate) * (1 + 1e-2)   # grid steps of 0.9 %
 
 
+@pytest.mark.slow
 def test_envelope_known_answer_and_violation():
     """The envelope on a synthetic series with given delta, eta against the hand formula; a
     series that rises above it is reported violated, one just below is not; the running sup
@@ -246,6 +253,7 @@ def test_envelope_known_answer_and_violation():
     assert np.all(np.isinf(np.asarray(b0.envelope)))
 
 
+@pytest.mark.slow
 def test_refused_scenarios(runs):
     sc, r, _ = runs[1e-3]
     law = sc.controller
@@ -274,6 +282,7 @@ def test_refused_scenarios(runs):
     assert not bool(c.ok) and np.isnan(float(c.mu))
 
 
+@pytest.mark.slow
 def test_vmap_equals_one_at_a_time(runs):
     """analyze_batch (jit of vmap) over 3 sampled plants equals analyze of each run (the runs
     of the module's 1 ms configuration, so that no new simulation is compiled)."""

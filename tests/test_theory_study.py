@@ -47,6 +47,7 @@ def test_point_report_counts_failures_and_violations():
     assert rep["V_late"]["n"] == 2 and rep["V_late"]["max"] == 10.0
 
 
+@pytest.mark.slow
 def test_sweep_points_and_their_gains():
     pts = ts.sweep_points()
     labels = [p[0] for p in pts]

@@ -88,6 +88,7 @@ def _assert_close(g, ref, rtol):
     assert np.all(err <= tol), f"max rel err {np.max(err / np.maximum(np.abs(ref), 1e-300))}"
 
 
+@pytest.mark.slow
 def test_gradient_matches_fd_obstacle_active():
     f, _, g, info = _grad(NEAR)
     zone = np.asarray(info["metrics"].zone_penalty)
@@ -96,12 +97,14 @@ def test_gradient_matches_fd_obstacle_active():
     _assert_close(_flat(g), _fd(f), RTOL_ACTIVE)
 
 
+@pytest.mark.slow
 def test_gradient_matches_fd_obstacle_inactive():
     f, _, g, info = _grad(FAR)
     assert np.all(np.asarray(info["metrics"].zone_penalty) == 0)
     _assert_close(_flat(g), _fd(f), RTOL_SMOOTH)
 
 
+@pytest.mark.slow
 def test_gradient_matches_fd_force_off():
     # force_mode='off' through forward mode (cheaper to compile than another reverse program);
     # with the obstacle near, the zone metric still accumulates while no force acts.
@@ -115,6 +118,7 @@ def test_gradient_matches_fd_force_off():
     np.testing.assert_allclose(_flat(g_far), _flat(g_off_far), rtol=1e-9, atol=1e-14)
 
 
+@pytest.mark.slow
 def test_reverse_matches_forward_mode():
     _, v_rev, g_rev, _ = _grad(NEAR)
     _, v_fwd, g_fwd, _ = _grad(NEAR, mode="forward")
@@ -122,6 +126,7 @@ def test_reverse_matches_forward_mode():
     np.testing.assert_allclose(_flat(g_fwd), _flat(g_rev), rtol=1e-9, atol=1e-14)
 
 
+@pytest.mark.slow
 def test_checkpointed_equals_plain_gradient():
     _, v_ck, g_ck, _ = _grad(NEAR)
     _, v_pl, g_pl, _ = _grad(NEAR, checkpoint_every=0)
@@ -129,6 +134,7 @@ def test_checkpointed_equals_plain_gradient():
     np.testing.assert_allclose(_flat(g_ck), _flat(g_pl), rtol=1e-10, atol=1e-14)
 
 
+@pytest.mark.slow
 def test_diverging_run_is_masked():
     good, _ = _batch(NEAR)
     # A joint-speed limit of 1 rad/s: the start-up motion flags the run OVERSPEED at once.
@@ -223,6 +229,7 @@ def test_tuning_inputs_name_what_is_wrong_and_accept_numpy_scalars():
     assert rollout.TRACE_COUNT[0] == n0
 
 
+@pytest.mark.slow
 def test_tune_reduces_objective_and_reuses_compiled_gradient():
     # Same settings and batch shape as the gradient tests: tune() reuses their compiled program.
     res = tune(_batch(NEAR), parametrization=_parametrization(), objective=OBJ, iters=3, lr=0.05,
@@ -232,6 +239,7 @@ def test_tune_reduces_objective_and_reuses_compiled_gradient():
     assert res.n_simulations == 6 and set(res.gains) == {s.name for s in SPECS}
 
 
+@pytest.mark.slow
 def test_grid_search_runs_the_tuning_objective_through_the_study_engine():
     # budget 1: the only grid point is the starting gains, so its objective is the batch
     # objective there (computed from the runs' metrics instead of inside the jitted loss).
@@ -250,6 +258,7 @@ def _final_q1(rollout):
     return rollout.final.q[0]
 
 
+@pytest.mark.slow
 def test_pmap_keyword_still_accepted_with_a_warning():
     f = BatchObjective(_parametrization(), _batch(NEAR), OBJ)
     with pytest.warns(DeprecationWarning, match="parametrization"):

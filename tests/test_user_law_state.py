@@ -78,6 +78,7 @@ def assert_same_runs(a, b):
                                    rtol=RTOL, err_msg=k)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("digital", [None, "rk4", "rk4_held", "euler"])
 def test_a_law_with_a_vector_state_is_the_paper_law_with_its_term_off(digital):
     kw = {} if digital is None else {"control_period": 1e-3, "control_update": digital}
@@ -94,6 +95,7 @@ def test_a_law_with_a_vector_state_is_the_paper_law_with_its_term_off(digital):
     assert np.linalg.norm(emod.theta_hat[-1]) < np.linalg.norm(paper.theta_hat[-1])
 
 
+@pytest.mark.slow
 def test_a_discrete_time_law_with_a_vector_state():
     sc = jaxvs.paper_scenario(dtype="float64", duration=DURATION, control_period=1e-3,
                               control_update="euler")

@@ -170,6 +170,7 @@ def test_a_square_leaf_of_the_law_is_a_matrix_gain_on_its_diagonal(n):
 
 # --- simulate, a Monte Carlo study, a grid and an uncertainty model on the law's gains ----------
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n", [2, 3])
 def test_the_law_tracks_and_its_studies_equal_single_runs(n):
     """The law tracks (image error below 10 px over the last 0.1 s, from 116 px for n = 2);
@@ -241,6 +242,7 @@ def _fd(f, pz):
     return np.array(out)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n", [2, 3])
 def test_the_gradient_wrt_the_laws_gains_equals_a_central_difference_and_tune_steps(n):
     batch, pz, obj, f = _objective(n)

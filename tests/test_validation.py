@@ -146,6 +146,7 @@ def test_static_fields_are_checked_under_tracing():
         jaxvs.simulate(SC.replace(dt=jnp.float32(1e-3)))
 
 
+@pytest.mark.slow
 def test_numpy_float_dt_is_accepted():
     r = jaxvs.simulate(SC.replace(dt=np.float32(1e-3), duration=0.01), save_every=0)
     assert int(r.metrics.status) == 0
@@ -162,6 +163,7 @@ def test_noise_without_key_is_refused():
         jaxvs.simulate(SC.replace(sensor=SC.sensor.replace(pixel_noise=0.5), duration=0.01))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("change", [
     lambda s: s.replace(plant=s.plant.replace(m1=-1.0)),
     lambda s: s.replace(controller=s.controller.replace(K=np.diag([100.0, -5.0]))),
@@ -184,6 +186,7 @@ def test_invalid_values_under_vmap_give_a_status_code(change):
     np.testing.assert_allclose(m.ise[0], good.ise, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_wall_fields_under_vmap():
     """Under vmap a zero wall normal, or a zero direction of the line path, gives
     Status.INVALID_INPUT to its run only. (A circle has no normal and a circle path no
@@ -198,6 +201,7 @@ def test_wall_fields_under_vmap():
     assert [int(s) for s in m.status] == [0, bad, bad]
 
 
+@pytest.mark.slow
 def test_a_scenario_closed_over_by_a_jit_is_checked_and_runs():
     """A concrete scenario closed over by the caller's ``jit`` (only the noise key traced):
     the start check's arithmetic is evaluated eagerly, so a valid scenario runs (float64: to
