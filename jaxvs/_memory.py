@@ -10,21 +10,28 @@ process dies of a segmentation fault. Checked: a process brought to 100 mappings
 limit and then compiling one closed loop died so; with 5 000 left it compiled and ran.
 
 :func:`ensure_room`, called by jaxvs before it compiles or runs a program (a concrete
-``simulate``, a study's executables, the tuner's value and gradient), releases every compiled
-program when fewer than :data:`RESERVE` mappings are left, with a warning: the programs are
-compiled again when next used (from JAX's persistent cache when one is set). Elsewhere than
-Linux (no ``/proc``) nothing is counted and nothing is released.
+``simulate``, a study's executables, the tuner's value and gradient), releases every
+compiled program when fewer than :data:`RESERVE` mappings are left (counted at most once per
+:data:`INTERVAL` seconds), with a warning: the programs are compiled again when next used
+(from JAX's persistent cache when one is set). Elsewhere than Linux (no ``/proc``) nothing
+is counted and nothing is released.
 """
 
 from __future__ import annotations
 
 import gc
+import time
 import warnings
 
 import jax
 
 # Mappings kept free: about 35 closed loops of ~450, or a few gradient programs (larger).
 RESERVE = 16_000
+# Seconds between two counts: reading /proc/self/maps cost 2.7 ms at ~1 000 mappings (beside
+# another job), more with more, too much for every call of a tuning loop; a program takes
+# seconds to compile, so fewer than RESERVE mappings can be taken between two counts.
+INTERVAL = 1.0
+_last = [float("-inf")]  # time.monotonic() of the last count
 
 _MAPS = "/proc/self/maps"
 _LIMIT = "/proc/sys/vm/max_map_count"
@@ -68,8 +75,12 @@ def release_programs() -> None:
 def ensure_room(reserve: int | None = None) -> bool:
     """Release every compiled program (:func:`release_programs`) when fewer than ``reserve``
     (default :data:`RESERVE`) memory mappings are left to this process; returns whether it
-    did."""
+    did. Counts at most once per :data:`INTERVAL` seconds."""
     reserve = RESERVE if reserve is None else reserve
+    now = time.monotonic()
+    if now - _last[0] < INTERVAL:
+        return False
+    _last[0] = now
     limit = map_limit()
     count = map_count() if limit is not None else None
     if count is None or limit - count >= reserve:

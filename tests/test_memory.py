@@ -40,6 +40,7 @@ def test_near_the_limit_a_run_releases_the_programs_and_gives_the_same_numbers(m
     first = jaxvs.simulate(sc, save_every=0)
     study_programs._COMPILED[("a test's entry", 0)] = object()
     monkeypatch.setattr(_memory, "RESERVE", _memory.map_limit() + 1)  # always too few left
+    monkeypatch.setattr(_memory, "INTERVAL", 0.0)  # count at every call
     with pytest.warns(RuntimeWarning, match="vm.max_map_count.*releasing every compiled"):
         again = jaxvs.simulate(sc, save_every=0)
     assert not study_programs._COMPILED  # the engine's executables were released too
@@ -51,4 +52,15 @@ def test_without_proc_nothing_is_counted_or_released(monkeypatch):
     monkeypatch.setattr(_memory, "_MAPS", "/nonexistent/maps")
     monkeypatch.setattr(_memory, "_LIMIT", "/nonexistent/max_map_count")
     assert _memory.map_count() is None and _memory.map_limit() is None
+    monkeypatch.setattr(_memory, "INTERVAL", 0.0)
     assert _memory.ensure_room(reserve=10**9) is False
+
+
+def test_the_count_is_made_at_most_once_per_interval(monkeypatch):
+    reads = []
+    monkeypatch.setattr(_memory, "map_limit", lambda: reads.append(1) or 100)
+    monkeypatch.setattr(_memory, "map_count", lambda: 0)
+    monkeypatch.setattr(_memory, "INTERVAL", 3600.0)
+    monkeypatch.setattr(_memory, "_last", [float("-inf")])
+    assert [_memory.ensure_room(reserve=1) for _ in range(3)] == [False] * 3
+    assert len(reads) == 1
