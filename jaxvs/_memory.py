@@ -10,11 +10,11 @@ process dies of a segmentation fault. Checked: a process brought to 100 mappings
 limit and then compiling one closed loop died so; with 5 000 left it compiled and ran.
 
 :func:`ensure_room`, called by jaxvs before it compiles or runs a program (a concrete
-``simulate``, a study's executables, the tuner's value and gradient), releases every
-compiled program when fewer than :data:`RESERVE` mappings are left (counted at most once per
-:data:`INTERVAL` seconds), with a warning: the programs are compiled again when next used
-(from JAX's persistent cache when one is set). Elsewhere than Linux (no ``/proc``) nothing
-is counted and nothing is released.
+``simulate``, a study's executables, ``simulate_runs``, a sensitivity analysis, the tuner's
+value and gradient), releases every compiled program when fewer than :data:`RESERVE`
+mappings are left (counted at most once per :data:`INTERVAL` seconds), with a warning: the
+programs are compiled again when next used (from JAX's persistent cache when one is set).
+Elsewhere than Linux (no ``/proc``) nothing is counted and nothing is released.
 """
 
 from __future__ import annotations

@@ -21,8 +21,7 @@ the process (its machine code), and a worker that kept every program of half the
 33 000 of them, half of Linux's default ``vm.max_map_count`` (65 530). A process brought to
 100 mappings below that limit (small anonymous mappings) and then compiling one closed loop
 printed ``LLVM compilation error: Cannot allocate memory`` and died of a segmentation fault;
-with 5 000 left it compiled and ran. The crashes above were all late in long-lived
-workers."""
+with 5 000 left it compiled and ran."""
 
 import gc
 import os
