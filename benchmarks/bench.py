@@ -1,6 +1,8 @@
 """The jaxvs benchmark: forward throughput, baselines, gradient cost and scaling.
 
     python benchmarks/bench.py            # full run (about 10 min on 2 CPU cores)
+    python benchmarks/bench.py --suite    # the same, then the test suite's time (about 40 min):
+                                          # the committed benchmarks/results.json
     python benchmarks/bench.py --quick    # small run (about 1.5 min), used by
     tests/test_benchmarks.py
 
@@ -22,6 +24,13 @@ On CPU the process asks XLA for ``--host-devices`` host devices (default: the us
 with ``--xla_force_host_platform_device_count`` so that the "sharded" rows can split a batch
 over the cores with ``shard_map``; single-device rows use device 0 only. The library itself
 sets no flags.
+
+``--suite`` times, after the rows, the README's test command (``python -m pytest``: the full
+suite with the project's ``-n auto``) and the quick loop (``python -m pytest -m "not slow"``),
+each a fresh process from the repository root in this interpreter's environment (the
+process's own ``XLA_FLAGS`` are not passed on), so that the gradient ratio, the compile times
+and the suite's time are measured side by side in one run. The virtual environment and the
+install of the README's command are not timed.
 """
 
 from __future__ import annotations
@@ -45,6 +54,8 @@ def _parse(argv=None):
     ap.add_argument("--reps", type=int, default=None, help="timed repetitions (best is kept)")
     ap.add_argument("--host-devices", type=int, default=None,
                     help="XLA host devices for the sharded rows (default: usable cores)")
+    ap.add_argument("--suite", action="store_true",
+                    help="also time the test suite and its quick loop (about 30 min more)")
     ap.add_argument("--max-batch", type=int, default=None,
                     help="largest batch of the throughput table (default 16384; 1048576 on GPU)")
     return ap.parse_args(argv)
@@ -57,6 +68,7 @@ def output_path(args):
 
 
 ARGS = _parse() if __name__ == "__main__" else None
+ENV0 = dict(os.environ)  # the environment before the host-device flag below (for --suite)
 CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
 if ARGS is not None:
     _nd = ARGS.host_devices or CORES
@@ -417,6 +429,9 @@ def scipy_baseline(quick, fwd):
     return out
 
 
+TUNE_CKPT = jaxvs.Objective().checkpoint_every  # the tuner's default segment (250 steps)
+
+
 def gradient_cost(quick, reps):
     """Gradient of the tuning objective against its forward pass (float32)."""
     b = 4 if quick else 64
@@ -443,9 +458,11 @@ def gradient_cost(quick, reps):
     modes = [("forward (value)", jit(lambda v: objective(v, 0))),
              ("reverse, checkpoint_every=0", jit(jax.grad(lambda v: objective(v, 0)))),
              (f"reverse, checkpoint_every={c}", jit(jax.grad(lambda v: objective(v, c)))),
+             (f"reverse, checkpoint_every={TUNE_CKPT} (tune's default)",
+              jit(jax.grad(lambda v: objective(v, TUNE_CKPT)))),
              ("forward mode (jacfwd)", jit(jax.jacfwd(lambda v: objective(v, 0))))]
     if quick:  # reverse mode compiles in ~20 s; the quick run checks forward mode only
-        modes = [modes[0], modes[3]]
+        modes = [modes[0], modes[-1]]
     out, rows, results = [], [], {}
     for name, f in modes:
         comp, tc = compile_timed(f, x)
@@ -601,6 +618,54 @@ def scaling(quick, reps):
     return out
 
 
+def pytest_counts(text):
+    """``{"passed": 790, "failed": 1, ...}`` from the last summary line of pytest's output
+    (``"== 1 failed, 790 passed, 3 warnings in 1463.21s (0:24:23) =="`` or, under ``-q``,
+    the same without the ``=``)."""
+    import re
+    lines = [ln for ln in text.splitlines() if re.search(r"\b(passed|failed|error|errors|"
+                                                          r"deselected|skipped)\b.* in [0-9.]+s",
+                                                          ln)]
+    if not lines:
+        return {}
+    return {k if k != "error" else "errors": int(n)
+            for n, k in re.findall(r"(\d+) ([a-z]+)", lines[-1].split(" in ")[0])}
+
+
+def suite_time(argv, cwd):
+    """Wall time (s), return code and pytest's counts of the command ``argv`` run from
+    ``cwd`` in a fresh process (the environment before this process set its XLA flags)."""
+    import subprocess
+    env = dict(ENV0)
+    t0 = time.perf_counter()
+    proc = subprocess.run(argv, cwd=cwd, env=env, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    return dict(command=" ".join(argv[1:] if argv[0] == sys.executable else argv),
+                wall_s=wall, returncode=proc.returncode, counts=pytest_counts(proc.stdout),
+                tail=proc.stdout[-2000:] if proc.returncode else "")
+
+
+def suite_rows():
+    """The README's test command and the quick loop, timed (module docstring)."""
+    import subprocess
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    git = lambda *a: subprocess.run(["git", *a], cwd=root, capture_output=True,  # noqa: E731
+                                    text=True).stdout.strip()
+    rows = []
+    for name, extra in (("full suite (README)", []), ("quick loop", ["-m", "not slow"])):
+        print(f"  timing {name}: python -m pytest {' '.join(extra)}".rstrip(), flush=True)
+        r = suite_time([sys.executable, "-m", "pytest", *extra], root)
+        r["name"] = name
+        rows.append(r)
+    table("Test suite (wall time, this machine)", ["run", "command", "s", "min", "passed",
+                                                    "failed"],
+          [[r["name"], r["command"], g(r["wall_s"]), f"{r['wall_s'] / 60:.1f}",
+            r["counts"].get("passed", 0), r["counts"].get("failed", 0)
+            + r["counts"].get("errors", 0)] for r in rows])
+    return dict(commit=git("rev-parse", "HEAD"), dirty=bool(git("status", "--porcelain")),
+                rows=rows)
+
+
 def main():
     args = ARGS
     reps = args.reps or (2 if args.quick else 3)
@@ -626,6 +691,8 @@ def main():
     res["scaling"] = scaling(args.quick, reps)
     res["realistic"] = realistic_rows(args.quick, reps, host)
     res["three_link"] = three_link_rows(args.quick, reps, host)
+    if args.suite:
+        res["suite"] = suite_rows()
     res["all_agree"] = bool(
         all(v["agree"] for v in res["correctness"].values())
         and all(r["batch_agrees_with_single_run"] for r in res["forward"])
@@ -638,9 +705,12 @@ def main():
     out = output_path(args)
     if out is not None:
         write_json(out, res)
-    print(f"\nall implementations agree: {res['all_agree']}; total {res['total_s']:.0f} s; "
+    suite_ok = all(r["returncode"] == 0 for r in res.get("suite", {}).get("rows", []))
+    print(f"\nall implementations agree: {res['all_agree']}; "
+          + ("" if "suite" not in res else f"the test suite passed: {suite_ok}; ")
+          + f"total {res['total_s']:.0f} s; "
           + (f"wrote {out}" if out else "no JSON written (--quick without --out)"))
-    return 0 if res["all_agree"] else 1
+    return 0 if res["all_agree"] and suite_ok else 1
 
 
 def _version(name):

@@ -55,3 +55,23 @@ def test_the_benchmark_test_has_no_time_limit():
     calls = [n for n in ast.walk(fn) if isinstance(n, ast.Call)
              and ast.unparse(n.func) == "subprocess.run"]
     assert calls and all(k.arg != "timeout" for c in calls for k in c.keywords)
+
+
+def test_the_suite_timer_counts_a_real_pytest_run(tmp_path):
+    """``bench.py --suite``'s timer runs pytest in a fresh process and reads its counts from
+    the summary line: checked on a real run of a three-test file (one fails)."""
+    import runpy
+
+    bench = runpy.run_path(str(ROOT / "benchmarks" / "bench.py"), run_name="bench")
+    (tmp_path / "test_three.py").write_text(
+        "def test_a():\n    pass\n\ndef test_b():\n    pass\n\ndef test_c():\n    assert 0\n")
+    r = bench["suite_time"]([sys.executable, "-m", "pytest", "-q", "-p",
+                             "no:cacheprovider", "test_three.py"], str(tmp_path))
+    assert r["returncode"] == 1 and r["counts"] == {"passed": 2, "failed": 1}
+    assert r["wall_s"] > 0 and "test_c" in r["tail"]
+    assert r["command"] == "-m pytest -q -p no:cacheprovider test_three.py"
+    assert bench["pytest_counts"]("790 passed, 3 warnings in 1463.21s (0:24:23)") == {
+        "passed": 790, "warnings": 3}
+    assert bench["pytest_counts"]("== 1 failed, 2 passed, 1 error in 0.5s ==") == {
+        "failed": 1, "passed": 2, "errors": 1}
+    assert bench["pytest_counts"]("no summary here") == {}

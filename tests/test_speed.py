@@ -101,6 +101,53 @@ def test_materialize_mixed_batching_and_derivatives():
     np.testing.assert_allclose(jf, np.sin(xs) + 3.0, rtol=1e-6)
 
 
+def test_materialize_step_derivatives():
+    """``materialize_step`` is the identity on values, tangents and cotangents, under ``jit``,
+    ``vmap`` (also with a time per run), ``grad``, ``jacfwd`` and second order; its tangents
+    go through the conditional, its cotangents through one ``materialize_p`` kernel."""
+    xs = jnp.array([1.0, -2.0, 3.0], jnp.float32)
+    t = jnp.float32(0.25)
+
+    def f(x, t):
+        a, i = _fusion.materialize_step((jnp.sin(x) * x, jnp.int32(3)), t)
+        return a * i
+
+    want = 3 * (np.cos(xs) * xs + np.sin(xs))
+    np.testing.assert_allclose(jax.jit(jax.vmap(jax.grad(f), (0, None)))(xs, t), want,
+                               rtol=1e-6)
+    np.testing.assert_allclose(jax.vmap(jax.grad(f))(xs, t + xs * 0), want, rtol=1e-6)
+    np.testing.assert_allclose(jax.jit(jax.jacfwd(lambda x: jax.vmap(f, (0, None))(x, t)))(xs),
+                               np.diag(want), rtol=1e-6)
+    h = jax.vmap(jax.grad(jax.grad(f)), (0, None))(xs, t)  # d2/dx2 of 3 x sin x
+    np.testing.assert_allclose(h, 3 * (2 * np.cos(xs) - xs * np.sin(xs)), rtol=1e-5)
+    # forward mode: a conditional; reverse mode: none (one materialize_p on the cotangents)
+    conds = lambda g, *a: sum(jax.jit(g).lower(*a).as_text().count(op)  # noqa: E731
+                              for op in ("stablehlo.case", "stablehlo.if"))
+    assert conds(lambda x: jax.jvp(lambda y: f(y, t), (x,), (x,)), xs[0]) == 1
+    assert conds(jax.grad(lambda y: f(y, t)), xs[0]) == 0
+    grad_jaxpr = str(jax.make_jaxpr(jax.grad(lambda y: f(y, t)))(xs[0]))
+    assert grad_jaxpr.count("jaxvs_materialize") == 2  # the value and its cotangent
+
+
+def test_remat_stores_the_kept_values_only(capsys):
+    """``remat`` stores its arguments and the values marked ``keep`` (here a mask), nothing
+    else; the gradient is the plain one."""
+    from jax.ad_checkpoint import print_saved_residuals
+
+    from jaxvs._speed import keep, remat
+
+    def step(x):
+        m = keep(jnp.sin(x) > 0)
+        return jnp.sum(jnp.where(m, jnp.sin(x) * x, x))
+
+    x = jnp.array([1.0, -1.0, 4.0], jnp.float32)
+    print_saved_residuals(remat(step), x)
+    saved = capsys.readouterr().out.strip().splitlines()
+    assert len(saved) == 2 and "from the argument" in saved[0]
+    assert saved[1].startswith("bool[3] named 'jaxvs_keep'")
+    np.testing.assert_array_equal(jax.grad(remat(step))(x), jax.grad(step)(x))
+
+
 @pytest.fixture(scope="module")
 def batch():
     sc = jaxvs.paper_scenario(duration=0.1, dtype="float32")

@@ -9,6 +9,8 @@ interface only. Each is explained where it is defined, with what it bought
   CPU);
 - ``guard``: :func:`finite_cotangents`, which keeps a failed run's reverse pass from making
   a batch's gradient NaN (this one is for correctness of gradients, not speed);
+- ``remat``: :func:`remat` and :func:`keep`, what a checkpointed step recomputes in the
+  reverse pass and what it stores;
 - ``fastmath``: :func:`sincos`, a vectorisable float32 sine and cosine;
 - ``tiles``: :func:`tiled`, batches in cache-sized tiles under ``vmap`` on a CPU, and
   :func:`spread`, per-run tangents and carries for shared inputs.
@@ -20,6 +22,8 @@ from .fusion import compiler_options as compiler_options
 from .fusion import materialize as materialize
 from .fusion import materialize_step as materialize_step
 from .guard import finite_cotangents as finite_cotangents
+from .remat import keep as keep
+from .remat import remat as remat
 from .tiles import TILE as TILE
 from .tiles import spread as spread
 from .tiles import tiled as tiled

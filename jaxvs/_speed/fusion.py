@@ -16,8 +16,9 @@ fastest-varying axis, and values that are the same for every run stay unbatched)
 linear, its tangent (``jvp``) and its transpose (``grad``) are the same one-kernel identity
 on the tangents and cotangents. :func:`materialize_step` routes the tangents through a
 conditional on the (unbatched) time instead, for the new state at the end of a step, whose
-tangent kernel would otherwise hold the whole step's tangent update. The outputs carry the
-name :data:`NAME`, which the rollout's checkpointing keeps under reverse mode.
+tangent kernel would otherwise hold the whole step's tangent update; its cotangents (reverse
+mode) go through one kernel again (``cond_tangents_p`` below). The outputs carry the
+name :data:`NAME`, for a remat policy that would store them (the rollout's stores none).
 
 Deleting it: replace :func:`materialize` and :func:`materialize_step` by the identity; every
 result stays the same to rounding (``tests/test_speed.py``), only slower.
@@ -108,6 +109,48 @@ def _cond_identity(values, t):
     return lax.cond(t > -1.0, lambda v: v, never, values)
 
 
+# ``cond_tangents_p``: the identity on tangents ``(*xs, t)`` -> ``xs``, linear in ``xs``.
+# Forward mode lowers it to a conditional on the unbatched time ``t``, whose branch holds the
+# tangent update. Its transpose is not the transposed conditional but one ``materialize_p``
+# kernel on the cotangents: a conditional's operands are each computed by a kernel of their
+# own, and in the step's reverse pass those kernels each recomputed what the cotangents of
+# the state share (the checkpointed tuning gradient took 20-25 % longer that way;
+# benchmarks/README.md, "Gradients").
+cond_tangents_p = Primitive("jaxvs_cond_tangents")
+cond_tangents_p.multiple_results = True
+cond_tangents_p.def_impl(lambda *a: list(a[:-1]))
+cond_tangents_p.def_abstract_eval(lambda *avals: list(avals[:-1]))
+mlir.register_lowering(cond_tangents_p, mlir.lower_fun(
+    lambda *a: list(_cond_identity(list(a[:-1]), a[-1])), multiple_results=True))
+
+
+def _tangent(x):
+    return type(x) is not ad.Zero and jnp.issubdtype(x.dtype, jnp.inexact)
+
+
+def _bind_cond_tangents(xs, t):
+    """``cond_tangents_p`` on the non-zero float entries of ``xs``; the others pass."""
+    idx = [i for i, x in enumerate(xs) if _tangent(x)]
+    out = list(xs)
+    for i, y in zip(idx, cond_tangents_p.bind(*[xs[i] for i in idx], t) if idx else []):
+        out[i] = y
+    return out
+
+
+def _cond_tangents_batch(args, dims):
+    *xs, t = args
+    if dims[-1] is not None:  # a time per run (batched): one kernel, no conditional
+        return materialize_p.bind(*xs), list(dims[:-1])
+    return cond_tangents_p.bind(*xs, t), list(dims[:-1])
+
+
+batching.primitive_batchers[cond_tangents_p] = _cond_tangents_batch
+ad.primitive_jvps[cond_tangents_p] = lambda primals, tangents: (
+    cond_tangents_p.bind(*primals), _bind_cond_tangents(list(tangents[:-1]), primals[-1]))
+ad.primitive_transposes[cond_tangents_p] = lambda cts, *args: (
+    bind_nonzero(materialize_p, list(cts)) + [None])
+
+
 def materialize(values):
     """Identity on the pytree ``values``: XLA computes all its leaves in one kernel and
     stores them (module docstring)."""
@@ -133,7 +176,7 @@ def _cond_tangents(leaves, t):
 @_cond_tangents.defjvp
 def _cond_tangents_jvp(primals, tangents):
     leaves, t = primals
-    return _cond_tangents(leaves, t), _cond_identity(tangents[0], t)
+    return _cond_tangents(leaves, t), _bind_cond_tangents(list(tangents[0]), t)
 
 
 def compiler_options() -> dict:

@@ -12,6 +12,14 @@ the inputs of each stage of the integrator, it drops exactly the contributions t
 multiply a zero cotangent by an infinite partial derivative: a healthy run's cotangents are
 finite and pass unchanged, and reverse mode agrees with forward mode for batches with failed
 runs (``tests/test_rollout.py``).
+
+The masked cotangents are also a fusion point (``jaxvs._speed.fusion``): one kernel computes
+them all. They are the cotangents of a stage's inputs, which the reverse pass reads in
+several kernels (the state's total cotangent and the previous stage's); without the fusion
+point XLA copied their computation into each of those kernels: the checkpointed tuning
+gradient's program had 14 % more arithmetic operations and took 9-23 % longer
+(``benchmarks/README.md``, "Gradients"). Deleting that part: return the masked cotangents
+as they are.
 """
 
 from __future__ import annotations
@@ -21,7 +29,7 @@ import jax.numpy as jnp
 from jax.extend.core import Primitive
 from jax.interpreters import ad, batching, mlir
 
-from .fusion import bind_nonzero, bind_where
+from .fusion import bind_nonzero, bind_where, materialize_p
 
 _ident = lambda *xs: list(xs)  # noqa: E731
 
@@ -46,7 +54,16 @@ def _jvp(primals, tangents):
 
 
 ad.primitive_jvps[_pass_p] = _jvp
-ad.primitive_transposes[_pass_p] = lambda cts, *args: [_masked(c) for c in cts]
+
+
+def _transpose(cts, *args):
+    # the masked cotangents in one kernel (``fusion.materialize_p``): they are the cotangents
+    # of a stage's inputs, each read by several kernels of the reverse pass, which otherwise
+    # each recomputed them (module docstring)
+    return bind_nonzero(materialize_p, [_masked(c) for c in cts])
+
+
+ad.primitive_transposes[_pass_p] = _transpose
 
 
 def finite_cotangents(tree):

@@ -20,7 +20,7 @@ from jax import lax
 from .._checks import is_integer
 from .._memory import ensure_room
 from .._pytree import pytree_dataclass
-from .._speed import TILE, finite_cotangents, materialize_step, spread, tiled
+from .._speed import TILE, finite_cotangents, keep, materialize_step, remat, spread, tiled
 from ..errors import ScenarioError
 from ..model.actuator import saturate_terms
 from ..model.sensor import in_view_terms
@@ -304,7 +304,7 @@ def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Roll
                 | jnp.where(in_view, 0, OUT_OF_VIEW))
         # the new state and its failure code once, not in each of the selects below
         xn, code = materialize_step((xn, code), t)
-        ok = alive & (code == 0)
+        ok = keep(alive & (code == 0))  # stored by ``remat``, not recomputed
         x = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), xn, x)
         acc["status"] = jnp.where(alive, code, acc["status"]).astype(jnp.int32)
         acc["t_fail"] = jnp.where(alive & (code != 0), t, acc["t_fail"])
@@ -331,8 +331,9 @@ def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Roll
         # without reverse mode, where a step that kept the values of its fusion points (one
         # kernel each, ``jaxvs._speed.fusion``) wrote about a hundred arrays a step and ran
         # 6.8x slower, and one that kept every residual 15x (benchmarks/README.md,
-        # "Gradients"); the backward pass is as fast either way.
-        body = jax.checkpoint(step, prevent_cse=False)
+        # "Gradients"); the backward pass is as fast either way. ``remat`` stores one mask
+        # more (``jaxvs._speed.remat``).
+        body = remat(step)
 
     def run(carry, i0, length):
         """``length`` steps from step index ``i0`` without outputs."""
