@@ -75,3 +75,30 @@ def test_the_suite_timer_counts_a_real_pytest_run(tmp_path):
     assert bench["pytest_counts"]("== 1 failed, 2 passed, 1 error in 0.5s ==") == {
         "failed": 1, "passed": 2, "errors": 1}
     assert bench["pytest_counts"]("no summary here") == {}
+
+
+def test_the_arithmetic_counter_counts_each_instruction():
+    """``benchmarks/hlo_ops.py`` counts the arithmetic instructions of an HLO module's text:
+    two multiplies, an add and a sine here (and not the parameters or the tuple)."""
+    import runpy
+
+    ops = runpy.run_path(str(ROOT / "benchmarks" / "hlo_ops.py"), run_name="hlo_ops")
+    text = """HloModule m
+%fused (p0: f32[4]) -> f32[4] {
+  %p0 = f32[4]{0} parameter(0)
+  %a = f32[4]{0} multiply(f32[4]{0} %p0, f32[4]{0} %p0)
+  %b = f32[4]{0} sine(f32[4]{0} %a)
+  ROOT %c = f32[4]{0} add(f32[4]{0} %a, f32[4]{0} %b)
+}
+ENTRY %main (x: f32[4]) -> (f32[4]) {
+  %x = f32[4]{0} parameter(0)
+  %f = f32[4]{0} fusion(f32[4]{0} %x), kind=kLoop, calls=%fused
+  %m = f32[4]{0} multiply(f32[4]{0} %f, f32[4]{0} %x)
+  ROOT %t = (f32[4]{0}) tuple(f32[4]{0} %m)
+}
+"""
+    assert ops["arithmetic"](text) == 4
+    import jax
+    import jax.numpy as jnp
+    compiled = jax.jit(lambda x: jnp.sin(x * x) + x).lower(jnp.ones(4)).compile().as_text()
+    assert ops["arithmetic"](compiled) >= 3
