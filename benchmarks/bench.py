@@ -38,6 +38,7 @@ from __future__ import annotations
 import argparse
 import functools
 import os
+import subprocess
 import sys
 import time
 
@@ -432,11 +433,11 @@ def scipy_baseline(quick, fwd):
 TUNE_CKPT = jaxvs.Objective().checkpoint_every  # the tuner's default segment (250 steps)
 
 
-def gradient_cost(quick, reps):
-    """Gradient of the tuning objective against its forward pass (float32)."""
-    b = 4 if quick else 64
-    n = 50 if quick else 2000
-    c = 10 if quick else 50
+def tuning_objective(b, n):
+    """The benchmark's tuning objective and its point: ``objective(log_gains,
+    checkpoint_every)``, the mean weighted ISE, effort and zone penalty of the paper scenario
+    (float32, ``n`` steps) over ``b`` payloads (0-1 kg), with ``Lambda`` and ``K`` diagonal
+    at ``exp(log_gains)``; and the 4 log gains of the paper's values."""
     sc0 = scenario("float32", n)
     payload = jnp.linspace(0.0, 1.0, b, dtype=jnp.float32)  # a batch of different plants
     sc0 = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), sc0)
@@ -453,7 +454,15 @@ def gradient_cost(quick, reps):
 
         return jnp.mean(jax.vmap(one)(payload))
 
-    x = jnp.log(jnp.array([15.0, 15.0, 100.0, 100.0], jnp.float32))
+    return objective, jnp.log(jnp.array([15.0, 15.0, 100.0, 100.0], jnp.float32))
+
+
+def gradient_cost(quick, reps):
+    """Gradient of the tuning objective against its forward pass (float32)."""
+    b = 4 if quick else 64
+    n = 50 if quick else 2000
+    c = 10 if quick else 50
+    objective, x = tuning_objective(b, n)
     jit = functools.partial(jax.jit, compiler_options=jaxvs.compiler_options())
     modes = [("forward (value)", jit(lambda v: objective(v, 0))),
              ("reverse, checkpoint_every=0", jit(jax.grad(lambda v: objective(v, 0)))),
@@ -635,7 +644,6 @@ def pytest_counts(text):
 def suite_time(argv, cwd):
     """Wall time (s), return code and pytest's counts of the command ``argv`` run from
     ``cwd`` in a fresh process (the environment before this process set its XLA flags)."""
-    import subprocess
     env = dict(ENV0)
     t0 = time.perf_counter()
     proc = subprocess.run(argv, cwd=cwd, env=env, capture_output=True, text=True)
@@ -647,7 +655,6 @@ def suite_time(argv, cwd):
 
 def suite_rows():
     """The README's test command and the quick loop, timed (module docstring)."""
-    import subprocess
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     git = lambda *a: subprocess.run(["git", *a], cwd=root, capture_output=True,  # noqa: E731
                                     text=True).stdout.strip()

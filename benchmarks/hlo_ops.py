@@ -4,13 +4,13 @@ checkpointed reverse gradient (docs/performance.md, "Gradients").
     python benchmarks/hlo_ops.py
     XLA_FLAGS=--xla_disable_hlo_passes=fusion,multi_output_fusion python benchmarks/hlo_ops.py
 
-The objective is ``bench.py``'s gradient row (float32, the paper scenario over a batch of 64
-payloads, 4 gains) over ``--steps`` steps (default 200). Counted in XLA's optimised HLO text:
-the elementwise arithmetic, comparisons, selects and conversions, each instruction once
-wherever it stands (a loop body is counted once, not per iteration). With XLA's fusion passes
-off (the second command) each operation appears once; with them, an operation that XLA
-copies into several kernels is counted in each, so the ratio of the two counts is the
-duplication of the program.
+The objective is ``bench.py``'s gradient row (``bench.tuning_objective``: float32, the paper
+scenario over a batch of 64 payloads, 4 gains) over ``--steps`` steps (default 200). Counted
+in XLA's optimised HLO text: the elementwise arithmetic, comparisons, selects and
+conversions, each instruction once wherever it stands (a loop body is counted once, not per
+iteration). With XLA's fusion passes off (the second command) each operation appears once;
+with them, an operation that XLA copies into several kernels is counted in each, so the
+ratio of the two counts is the duplication of the program.
 """
 
 from __future__ import annotations
@@ -22,7 +22,6 @@ import re
 import sys
 
 import jax
-import jax.numpy as jnp
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
@@ -45,25 +44,10 @@ def main(argv=None):
                     help="the gradient's segment in steps (default 50)")
     args = ap.parse_args(argv)
     import jaxvs
-    from bench import scenario
+    from bench import tuning_objective
 
     b, n = 64, args.steps
-    sc0 = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), scenario("float32", n))
-    payload = jnp.linspace(0.0, 1.0, b, dtype=jnp.float32)
-    w = jnp.array([1e-4, 1e-3, 1e3], jnp.float32)
-
-    def objective(log_gains, checkpoint_every):
-        law = sc0.controller.replace(Lambda=jnp.diag(jnp.exp(log_gains[:2])),
-                                     K=jnp.diag(jnp.exp(log_gains[2:])))
-
-        def one(pl):
-            s = sc0.replace(controller=law, plant=sc0.plant.replace(payload=pl))
-            m = jaxvs.simulate(s, save_every=0, checkpoint_every=checkpoint_every).metrics
-            return w[0] * m.ise + w[1] * m.effort + w[2] * m.zone_penalty
-
-        return jnp.mean(jax.vmap(one)(payload))
-
-    x = jnp.log(jnp.array([15.0, 15.0, 100.0, 100.0], jnp.float32))
+    objective, x = tuning_objective(b, n)
     c = args.checkpoint_every
     counts = {}
     for name, f in (("forward pass", lambda v: objective(v, 0)),

@@ -76,12 +76,12 @@ mlir.register_lowering(materialize_p, mlir.lower_fun(_by_shape, multiple_results
 batching.primitive_batchers[materialize_p] = lambda args, dims: (materialize_p.bind(*args), dims)
 
 
-def bind_where(prim, xs, pick):
+def bind_where(prim, xs, pick, *extra):
     """The multiple-result primitive ``prim`` bound on the entries ``x`` of ``xs`` with
-    ``pick(x)``; the others pass as they are."""
+    ``pick(x)`` (followed by the operands ``extra``); the others pass as they are."""
     idx = [i for i, x in enumerate(xs) if pick(x)]
     out = list(xs)
-    for i, y in zip(idx, prim.bind(*[xs[i] for i in idx]) if idx else []):
+    for i, y in zip(idx, prim.bind(*[xs[i] for i in idx], *extra) if idx else []):
         out[i] = y
     return out
 
@@ -114,8 +114,8 @@ def _cond_identity(values, t):
 # tangent update. Its transpose is not the transposed conditional but one ``materialize_p``
 # kernel on the cotangents: a conditional's operands are each computed by a kernel of their
 # own, and in the step's reverse pass those kernels each recomputed what the cotangents of
-# the state share (the checkpointed tuning gradient took 20-25 % longer that way;
-# benchmarks/README.md, "Gradients").
+# the state share (the checkpointed tuning gradient took 9-12 % longer that way;
+# docs/performance.md, "Gradients").
 cond_tangents_p = Primitive("jaxvs_cond_tangents")
 cond_tangents_p.multiple_results = True
 cond_tangents_p.def_impl(lambda *a: list(a[:-1]))
@@ -130,11 +130,7 @@ def _tangent(x):
 
 def _bind_cond_tangents(xs, t):
     """``cond_tangents_p`` on the non-zero float entries of ``xs``; the others pass."""
-    idx = [i for i, x in enumerate(xs) if _tangent(x)]
-    out = list(xs)
-    for i, y in zip(idx, cond_tangents_p.bind(*[xs[i] for i in idx], t) if idx else []):
-        out[i] = y
-    return out
+    return bind_where(cond_tangents_p, xs, _tangent, t)
 
 
 def _cond_tangents_batch(args, dims):

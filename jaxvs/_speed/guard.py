@@ -18,8 +18,8 @@ them all. They are the cotangents of a stage's inputs, which the reverse pass re
 several kernels (the state's total cotangent and the previous stage's); without the fusion
 point XLA copied their computation into each of those kernels: the checkpointed tuning
 gradient's program had 14 % more arithmetic operations and took 9-23 % longer
-(``benchmarks/README.md``, "Gradients"). Deleting that part: return the masked cotangents
-as they are.
+(docs/performance.md, "Gradients"). Deleting that part: return the masked cotangents as
+they are.
 """
 
 from __future__ import annotations

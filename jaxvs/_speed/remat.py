@@ -13,8 +13,8 @@ state component (the new state is selected where ``ok``), and recomputing it mea
 whole failure code (every component finite, the joint speeds, the Jacobian's determinant,
 the field of view) inside each of those kernels: XLA copied it into all 19 of the two-link
 loop's. Kept, the checkpointed tuning gradient's program has 17 % fewer arithmetic
-operations and runs 13-21 % faster (batch 64 and 256; ``benchmarks/README.md``,
-"Gradients"), for one more byte per run and step in a segment's recomputation.
+operations and runs 13-21 % faster (batch 64 and 256; docs/performance.md, "Gradients"),
+for one more byte per run and step in a segment's recomputation.
 
 Deleting it: ``jax.checkpoint(step, prevent_cse=False)`` for :func:`remat` and the identity
 for :func:`keep`; gradients stay the same to rounding (``tests/test_rollout.py``).
