@@ -43,6 +43,9 @@ def main(argv=None):
     ap.add_argument("--checkpoint-every", type=int, default=50,
                     help="the gradient's segment in steps (default 50)")
     args = ap.parse_args(argv)
+    for name, v in (("--steps", args.steps), ("--checkpoint-every", args.checkpoint_every)):
+        if v < 1:
+            ap.error(f"{name} must be an integer >= 1, got {v}")
     import jaxvs
     from bench import tuning_objective
 

@@ -102,3 +102,14 @@ ENTRY %main (x: f32[4]) -> (f32[4]) {
     import jax.numpy as jnp
     compiled = jax.jit(lambda x: jnp.sin(x * x) + x).lower(jnp.ones(4)).compile().as_text()
     assert ops["arithmetic"](compiled) >= 3
+
+
+@pytest.mark.parametrize("argv", [["--steps", "0"], ["--checkpoint-every", "-1"]])
+def test_the_arithmetic_counter_refuses_bad_options(argv, capsys):
+    """``hlo_ops.py`` names a bad option and its range before anything compiles."""
+    import runpy
+
+    ops = runpy.run_path(str(ROOT / "benchmarks" / "hlo_ops.py"), run_name="hlo_ops")
+    with pytest.raises(SystemExit) as e:
+        ops["main"](argv)
+    assert e.value.code == 2 and f"{argv[0]} must be an integer >= 1" in capsys.readouterr().err
