@@ -12,7 +12,9 @@ it is given, so that it never replaces the committed full results. A *run-step* 
 step of one closed loop (docs/model.md §8), so throughput is
 ``batch * n_steps / seconds``. Compile time is measured apart from run time (``lower`` +
 ``compile``); run times are the best of ``--reps`` calls after one warm-up call, because the
-machine may be shared.
+machine may be shared. The gradient tables time their modes in turn (at least 5 rounds, each
+calling every mode once), so that a ratio to the forward pass compares calls made close
+together; each row also gives the lowest and highest ratio within a round.
 
 Before its time counts, every implementation is checked against jaxvs: the NumPy batch
 version (``reference_numpy.simulate_rk4``, same dt and steps), the C loop
@@ -139,6 +141,27 @@ def best_time(f, *args, reps=3):
         out = jax.block_until_ready(f(*args))
         best = min(best, time.perf_counter() - t0)
     return best, out
+
+
+def round_robin(fns, *args, reps=3):
+    """Time the compiled ``fns`` (a dict) in turn: ``reps`` rounds, each calling every
+    function once (after one warm-up call each), so that all of them see the same machine,
+    whose speed drifts by up to 2x over minutes when it is shared. Returns each function's
+    best time, its last result and its time in each round (for ratios within a round)."""
+    out = {k: jax.block_until_ready(f(*args)) for k, f in fns.items()}
+    rounds = {k: [] for k in fns}
+    for _ in range(reps):
+        for k, f in fns.items():
+            t0 = time.perf_counter()
+            out[k] = jax.block_until_ready(f(*args))
+            rounds[k].append(time.perf_counter() - t0)
+    return {k: min(v) for k, v in rounds.items()}, out, rounds
+
+
+def ratio_spread(rounds, base):
+    """Each function's time over ``base``'s within each round: ``(min, max)`` per key."""
+    return {k: (min(a / b for a, b in zip(v, rounds[base])),
+                max(a / b for a, b in zip(v, rounds[base]))) for k, v in rounds.items()}
 
 
 def final_np(flat):
@@ -472,15 +495,19 @@ def gradient_cost(quick, reps):
              ("forward mode (jacfwd)", jit(jax.jacfwd(lambda v: objective(v, 0))))]
     if quick:  # reverse mode compiles in ~20 s; the quick run checks forward mode only
         modes = [modes[0], modes[-1]]
-    out, rows, results = [], [], {}
+    out, rows, comps = [], [], {}
     for name, f in modes:
-        comp, tc = compile_timed(f, x)
-        tr, val = best_time(comp, x, reps=reps)
-        ma = comp.memory_analysis()
+        comps[name], tc = compile_timed(f, x)
+        ma = comps[name].memory_analysis()
         temp = getattr(ma, "temp_size_in_bytes", None) if ma is not None else None
-        results[name] = np.asarray(val)
-        out.append(dict(mode=name, batch=b, n_steps=n, compile_s=tc, run_s=tr,
-                        temp_bytes=temp))
+        out.append(dict(mode=name, batch=b, n_steps=n, compile_s=tc, temp_bytes=temp))
+    # the modes in turn, so that each ratio compares calls made seconds apart
+    best, results, rounds = round_robin(comps, x, reps=max(reps, 5))
+    spread = ratio_spread(rounds, modes[0][0])
+    for r in out:
+        r["run_s"] = best[r["mode"]]
+        r["over_forward_rounds"] = list(spread[r["mode"]])
+    results = {k: np.asarray(v) for k, v in results.items()}
     t_fwd = out[0]["run_s"]
     # all modes must give the same gradient, and it must match a central difference
     grads = [v for k, v in results.items() if k != "forward (value)"]
@@ -493,10 +520,14 @@ def gradient_cost(quick, reps):
         and all(np.allclose(gv, grads[0], rtol=1e-3, atol=1e-5 * scale) for gv in grads)
     for r in out:
         r["over_forward"] = r["run_s"] / t_fwd
+        lo, hi = r["over_forward_rounds"]
         rows.append([r["mode"], g(r["compile_s"]), g(r["run_s"]), g(r["over_forward"]),
+                     f"{lo:.2f}-{hi:.2f}",
                      f"{r['temp_bytes'] / 2**20:.2f}" if r["temp_bytes"] is not None else "-"])
-    table(f"Gradient of the tuning objective (float32, batch {b}, {n * DT:g} s, 4 gains)",
-          ["mode", "compile s", "run s", "x forward", "temp MiB"], rows)
+    table(f"Gradient of the tuning objective (float32, batch {b}, {n * DT:g} s, 4 gains; "
+          f"the modes timed in turn, {max(reps, 5)} rounds)",
+          ["mode", "compile s", "run s", "x forward", "x forward per round", "temp MiB"],
+          rows)
     print(f"  gradients of all modes agree: {agree}")
     return dict(rows=out, gradients_agree=bool(agree), central_difference=fd.tolist(),
                 gradient={k: v.tolist() for k, v in results.items()})
@@ -559,17 +590,23 @@ def realistic_rows(quick, reps, host_devices):
     x = jnp.log(jnp.array([100.0, 100.0], jnp.float32))
     grad_rows = []
     jit = functools.partial(jax.jit, compiler_options=jaxvs.compiler_options())
+    comps = {}
     for name, f in (("forward (value)", jit(ise)), ("jacfwd, 2 tangents", jit(
             jax.jacfwd(ise)))):
-        comp, tc = compile_timed(f, x)
-        tr, val = best_time(comp, x, reps=reps)
-        grad_rows.append(dict(mode=name, batch=gb, n_steps=gn, compile_s=tc, run_s=tr,
-                              finite=bool(np.all(np.isfinite(np.asarray(val))))))
+        comps[name], tc = compile_timed(f, x)
+        grad_rows.append(dict(mode=name, batch=gb, n_steps=gn, compile_s=tc))
+    best, vals, rounds = round_robin(comps, x, reps=max(reps, 5))
+    spread = ratio_spread(rounds, "forward (value)")
     for r in grad_rows:
+        r["run_s"] = best[r["mode"]]
+        r["finite"] = bool(np.all(np.isfinite(np.asarray(vals[r["mode"]]))))
         r["over_forward"] = r["run_s"] / grad_rows[0]["run_s"]
-    table(f"Gradient under realistic_scenario() (float32, batch {gb}, {gn * DT:g} s)",
-          ["mode", "compile s", "run s", "x forward", "finite"],
-          [[r["mode"], g(r["compile_s"]), g(r["run_s"]), g(r["over_forward"]), r["finite"]]
+        r["over_forward_rounds"] = list(spread[r["mode"]])
+    table(f"Gradient under realistic_scenario() (float32, batch {gb}, {gn * DT:g} s; timed "
+          f"in turn, {max(reps, 5)} rounds)",
+          ["mode", "compile s", "run s", "x forward", "x forward per round", "finite"],
+          [[r["mode"], g(r["compile_s"]), g(r["run_s"]), g(r["over_forward"]),
+            "{:.2f}-{:.2f}".format(*r["over_forward_rounds"]), r["finite"]]
            for r in grad_rows])
     return dict(forward=out, gradient=grad_rows)
 

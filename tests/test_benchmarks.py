@@ -113,3 +113,38 @@ def test_the_arithmetic_counter_refuses_bad_options(argv, capsys):
     with pytest.raises(SystemExit) as e:
         ops["main"](argv)
     assert e.value.code == 2 and f"{argv[0]} must be an integer >= 1" in capsys.readouterr().err
+
+
+def test_the_gradient_modes_are_timed_in_turn():
+    """``bench.round_robin`` calls every function once per round, in turn, and keeps each
+    one's best time; ``ratio_spread`` gives the ratio to the base within each round. Checked
+    with functions that record the order of their calls and stated times."""
+    import runpy
+
+    bench = runpy.run_path(str(ROOT / "benchmarks" / "bench.py"), run_name="bench")
+    calls = []
+
+    def f(name):
+        return lambda x: calls.append(name) or x + len(calls)
+
+    best, last, rounds = bench["round_robin"]({"a": f("a"), "b": f("b")}, 0, reps=3)
+    assert calls == ["a", "b"] * 4  # one warm-up call each, then 3 rounds in turn
+    assert last == {"a": 7, "b": 8} and set(best) == {"a", "b"}
+    assert all(len(v) == 3 and min(v) == best[k] for k, v in rounds.items())
+    spread = bench["ratio_spread"]({"f": [1.0, 2.0, 4.0], "g": [3.0, 4.0, 4.0]}, "f")
+    assert spread == {"f": (1.0, 1.0), "g": (1.0, 3.0)}
+
+
+@pytest.mark.parametrize("argv, what", [(["--batches", "4,0"], "--batches"),
+                                        (["--batches", "x"], "--batches"),
+                                        (["--steps", "0"], "--steps"),
+                                        (["--rounds", "-1"], "--rounds")])
+def test_the_crossover_script_refuses_bad_options(argv, what, capsys):
+    """``crossover.py`` names a bad option and its range before anything compiles."""
+    import runpy
+
+    cross = runpy.run_path(str(ROOT / "benchmarks" / "crossover.py"), run_name="crossover")
+    with pytest.raises(SystemExit) as e:
+        cross["main"](argv)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and what in err and ">= 1" in err

@@ -2,7 +2,8 @@
 
 The model (:mod:`jaxvs.model`) and the simulation (:mod:`jaxvs.sim`) use them through this
 interface only. Each is explained where it is defined, with what it bought
-(``benchmarks/README.md`` has the measurements) and how to delete it:
+(``docs/history/speed_work.md`` and ``docs/performance.md`` have the measurements) and how
+to delete it:
 
 - ``fusion``: :func:`materialize` and :func:`materialize_step`, fusion points (one XLA
   kernel computes a set of values once), and :func:`compiler_options` (XLA options for a

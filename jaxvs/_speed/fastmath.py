@@ -2,7 +2,7 @@
 
 Inside a large fusion, XLA's CPU code for float32 ``jnp.sin`` costs about five times the
 polynomial used here (10 ns against 1.8 ns per element in a chain of ten;
-``benchmarks/README.md``, "what was tried"; docs/model.md §8.2).
+``docs/history/speed_work.md``, "what was tried"; docs/model.md §8.2).
 :func:`sincos` reduces the argument once by ``pi/2`` (Cody–Waite, three parts) and evaluates
 the minimax polynomials of Cephes' ``sinf``/``cosf`` in plain multiply-adds, which XLA fuses
 and vectorises over runs. float64 (and any other dtype) keeps ``jnp.sin``/``jnp.cos``.

@@ -3,7 +3,7 @@
 Why: XLA's CPU fusion gives every output of a fusion its own kernel, and copies a shared
 elementwise subexpression into each consuming kernel. A closed-loop step left to it computes
 the trigonometry and the controller many times over (the ideal loop ran 2.85x slower, the
-realistic preset 4x, a feature pattern 2.3x; ``benchmarks/README.md``).
+realistic preset 4x, a feature pattern 2.3x; ``docs/history/speed_work.md``).
 
 What: :func:`materialize` marks a set of values that are computed together, in **one**
 kernel that writes them all, and read by later kernels. The kernel is a variadic ``reduce``
@@ -158,7 +158,7 @@ def materialize(values):
 def materialize_step(values, t):
     """:func:`materialize` whose tangents go through a conditional on the unbatched time
     ``t`` (s) instead of one kernel: for the new state at the end of a step, whose tangent
-    kernel would hold the whole step's tangent update (``benchmarks/README.md``)."""
+    kernel would hold the whole step's tangent update (``docs/history/speed_work.md``)."""
     leaves, treedef = jax.tree_util.tree_flatten(values)
     out = _cond_tangents([jnp.asarray(a) for a in leaves], jnp.asarray(t))
     return jax.tree_util.tree_unflatten(treedef, [checkpoint_name(a, NAME) for a in out])
@@ -178,7 +178,7 @@ def _cond_tangents_jvp(primals, tangents):
 def compiler_options() -> dict:
     """XLA options for programs that run the closed loop: on a CPU, 512-bit vectors
     (``xla_cpu_prefer_vector_width``; XLA's default is 256), which vectorise the loop's
-    kernels over 16 float32 runs (``benchmarks/README.md``); nothing elsewhere. Pass them to
+    kernels over 16 float32 runs (``docs/history/speed_work.md``); nothing elsewhere. Pass them to
     ``jax.jit(f, compiler_options=jaxvs.compiler_options())``; the tuner and ``jaxvs paper``
     do. At batch 4096 the results are bitwise those of the default width, but a batch of 8
     runs rounds differently from one of 16, so ``jaxvs.studies`` keeps the default width: its

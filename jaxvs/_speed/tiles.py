@@ -5,7 +5,7 @@ Tiles. Why: under ``vmap`` on a CPU, a batch of thousands of runs streams every 
 per-run constants and intermediate values from memory at each step; cut into tiles of
 :data:`TILE` runs that run one after the other, each over the whole horizon, a tile's values
 stay in the core's cache through all its steps (the ideal loop, batch 4096: 1.6x faster;
-``benchmarks/README.md``). What: :func:`tiled` wraps a per-run function ``f(sc, key)`` in
+``docs/history/speed_work.md``). What: :func:`tiled` wraps a per-run function ``f(sc, key)`` in
 ``jax.custom_batching.custom_vmap``: a batch larger than ``tile`` is padded (copies of its
 first run) to whole tiles and mapped with ``lax.map`` over ``vmap`` of a tile; smaller
 batches, other platforms and differentiation (its tangent rule is the plain batched
@@ -33,7 +33,7 @@ from jax.extend.core import Primitive
 from jax.interpreters import ad, mlir
 from jax.interpreters import batching
 
-TILE = 512  # runs per tile on a CPU (benchmarks/README.md)
+TILE = 512  # runs per tile on a CPU (docs/history/speed_work.md)
 
 
 def _pad(leaves, size):

@@ -116,7 +116,7 @@ def controller_rhs(P: Params, tr, dq, c: State, frame: Frame, f_img, t, held=Fal
                              c.controller, held)
     # The stage's derivative is a fusion point (one kernel, ``jaxvs._speed.fusion``), as the
     # continuous loop's ``dx`` is; without it the realistic preset ran 2.7x slower, its four
-    # largest kernels 2-3x longer (``benchmarks/README.md``).
+    # largest kernels 2-3x longer (``docs/history/speed_work.md``).
     dlaw, ddz, ddxo = materialize((dlaw, ddz, ddxo))
     zero = tuple(jnp.zeros_like(d) for d in dq)
     dc = State(q=zero, dq=zero, controller=dlaw, z=c.dz, dz=ddz, xi_o=c.dxi_o, dxi_o=ddxo)
@@ -266,7 +266,7 @@ def tick(P: Params, integrate, update, tc, dt, substeps, x: State, buf, k, noise
         zero = jnp.zeros((), x.q[0].dtype)
         noise = lax.cond(phase == 0, noise_of, lambda j: (zero, zero), j_now)
         # The noise pair is a fusion point (one kernel, ``jaxvs._speed.fusion``): without it
-        # a batch with per-run frame rates ran 1.5x slower (``benchmarks/README.md``).
+        # a batch with per-run frame rates ran 1.5x slower (``docs/history/speed_work.md``).
         noise = materialize(noise)
     taken = capture(P, x.q, t, noise)
     buf = _write(buf, j_now % n_slots, taken, phase == 0)
@@ -314,7 +314,7 @@ def tick(P: Params, integrate, update, tc, dt, substeps, x: State, buf, k, noise
     # The plant's state after the substeps is a fusion point of its own (one kernel,
     # ``jaxvs._speed.fusion``); left to XLA, the substeps' RK4 landed in the step's last
     # kernel beside the controller's update, and the realistic preset ran 2.4x slower
-    # (``benchmarks/README.md``).
+    # (``docs/history/speed_work.md``).
     y = materialize(y)
     x_next = c_next.replace(q=y.q, dq=y.dq)
     return x_next, buf, acc, P.arm.det_relative(det, P.kc_hat), in_view

@@ -328,11 +328,9 @@ def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Roll
     if checkpoint_every:
         # Under reverse mode a step keeps nothing but its carry (the state and the metrics)
         # and is recomputed in the backward pass: the forward pass then costs what it costs
-        # without reverse mode, where a step that kept the values of its fusion points (one
-        # kernel each, ``jaxvs._speed.fusion``) wrote about a hundred arrays a step and ran
-        # 6.8x slower, and one that kept every residual 15x (benchmarks/README.md,
-        # "Gradients"); the backward pass is as fast either way. ``remat`` stores one mask
-        # more (``jaxvs._speed.remat``).
+        # without reverse mode, where a step that stored more of its values for the backward
+        # pass made the forward pass slower (docs/performance.md, "Gradients": storing each
+        # stage's input, 1.6x). ``remat`` stores one mask more (``jaxvs._speed.remat``).
         body = remat(step)
 
     def run(carry, i0, length):

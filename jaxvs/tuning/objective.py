@@ -12,7 +12,7 @@ obstacle distance of eq. (1) (m). The zone term is the smooth (C¹) penalty for 
 obstacle's ``r``-zone; the ``m_k`` are optional user metrics of the :class:`~jaxvs.Rollout`.
 Default weights (:class:`Objective`) make each term of order 1 on the paper scenario over a
 5–6 s horizon that includes the first obstacle encounter (the figures behind them are in
-``benchmarks/README.md``).
+:class:`Objective`'s docstring).
 
 The batch objective over runs ``i = 1..n`` (the nominal scenario, or Monte Carlo plants for
 robust tuning) with ``V`` the runs that neither diverged nor gave a non-finite ``J_i``:
@@ -43,8 +43,9 @@ makes :func:`jaxvs.simulate` rematerialise chunks of ``c`` steps, so the stored 
 ``sqrt(n_steps)``). ``mode="forward"`` (``jax.jacfwd``): ``p`` tangents travel with the
 forward pass; nothing is stored along time (memory flat in the horizon, no checkpointing
 needed), cost ~``1 + p`` forward passes, but the tangents fill otherwise idle SIMD lanes.
-``mode="auto"`` picks forward when ``batch × p <= AUTO_FORWARD_MAX`` (192), the crossover
-measured on CPU (``benchmarks/README.md``, *Tuning gradients*).
+``mode="auto"`` picks forward when ``batch × p <= AUTO_FORWARD_MAX`` (192), inside the
+crossover band measured on CPU (forward mode faster up to 160–256, reverse from about 400:
+``python benchmarks/crossover.py``, docs/guides/tuning.md).
 
 Trajectory metrics: a user metric that needs the trajectory (``rollout.q``, …) needs
 ``Objective.save_every = k > 0``; then the saved samples (``n_steps / k`` of every trajectory
