@@ -91,6 +91,7 @@ from jaxvs._io import write_json  # noqa: E402
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import reference_c as rc  # noqa: E402
 import reference_numpy as ref  # noqa: E402
+from timing import ratio_spread, round_robin  # noqa: E402
 
 DT = 1e-3
 
@@ -141,27 +142,6 @@ def best_time(f, *args, reps=3):
         out = jax.block_until_ready(f(*args))
         best = min(best, time.perf_counter() - t0)
     return best, out
-
-
-def round_robin(fns, *args, reps=3):
-    """Time the compiled ``fns`` (a dict) in turn: ``reps`` rounds, each calling every
-    function once (after one warm-up call each), so that all of them see the same machine,
-    whose speed drifts by up to 2x over minutes when it is shared. Returns each function's
-    best time, its last result and its time in each round (for ratios within a round)."""
-    out = {k: jax.block_until_ready(f(*args)) for k, f in fns.items()}
-    rounds = {k: [] for k in fns}
-    for _ in range(reps):
-        for k, f in fns.items():
-            t0 = time.perf_counter()
-            out[k] = jax.block_until_ready(f(*args))
-            rounds[k].append(time.perf_counter() - t0)
-    return {k: min(v) for k, v in rounds.items()}, out, rounds
-
-
-def ratio_spread(rounds, base):
-    """Each function's time over ``base``'s within each round: ``(min, max)`` per key."""
-    return {k: (min(a / b for a, b in zip(v, rounds[base])),
-                max(a / b for a, b in zip(v, rounds[base]))) for k, v in rounds.items()}
 
 
 def final_np(flat):

@@ -1,14 +1,15 @@
 """Where forward-mode tuning gradients stop paying: reverse against forward mode by batch and
 the number of tuned scalars.
 
-    python benchmarks/crossover.py                          # batches 4,16,64; p 4,10,24
+    python benchmarks/crossover.py                          # batches 4,16,64; p 4,10,26
     python benchmarks/crossover.py --batches 8,32 --tune Lambda,K --steps 500
 
 For each batch size and gain set, :class:`jaxvs.tuning.BatchObjective` of the paper's
 scenario (float32, ``--steps`` steps of 1 ms, the tuner's default ``checkpoint_every``) over
 a batch of Monte Carlo plants (:func:`jaxvs.plant_batch`, seed 0, the tuner's kind of batch)
 is compiled in ``mode="reverse"`` and ``mode="forward"``; both gradients are then timed in
-turn (``--rounds`` rounds, each calling both once, best kept), so that their ratio compares
+turn (``--rounds`` rounds after a warm-up call, each calling both once, best kept;
+``timing.round_robin``), so that their ratio compares
 calls made seconds apart on a shared machine. Printed per row: ``batch``, ``p`` (tuned
 scalars), ``batch x p``, both times, forward / reverse (below 1: forward mode is faster),
 the lowest and highest ratio within a round, and the mode that ``mode="auto"`` picks
@@ -19,16 +20,18 @@ to agree first (relative 1e-3 of the largest entry).
 from __future__ import annotations
 
 import argparse
+import os
 import sys
-import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 import jaxvs
 from jaxvs.tuning import BatchObjective, Objective, parametrize
 from jaxvs.tuning.objective import AUTO_FORWARD_MAX
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from timing import ratio_spread, round_robin  # noqa: E402
 
 SETS = ("Lambda,K", "Lambda,K,Mm,Bb,Kk", "Lambda,K,Mm,Bb,Kk,L,b0,b1,Gamma")  # p = 4, 10, 26
 
@@ -79,23 +82,18 @@ def main(argv=None) -> int:
                 print(f"the two modes' gradients differ for {tune} at batch {b}",
                       file=sys.stderr)
                 return 1
-            times = {m: [] for m in objs}
-            for _ in range(args.rounds):
-                for m, o in objs.items():
-                    t0 = time.perf_counter()
-                    jax.block_until_ready(o.value_and_grad(par.init))
-                    times[m].append(time.perf_counter() - t0)
-            per = [f / r for f, r in zip(times["forward"], times["reverse"])]
-            rev, fwd = min(times["reverse"]), min(times["forward"])
+            best, _, rounds = round_robin({m: o.value_and_grad for m, o in objs.items()},
+                                          par.init, reps=args.rounds)
+            lo, hi = ratio_spread(rounds, "reverse")["forward"]
+            rev, fwd = best["reverse"], best["forward"]
             p = par.size
             auto = "forward" if b * p <= AUTO_FORWARD_MAX else "reverse"
             print(" | ".join([str(b), str(p), str(b * p), f"{rev:.4f}", f"{fwd:.4f}",
-                              f"{fwd / rev:.2f}", f"{min(per):.2f}-{max(per):.2f}", auto]),
+                              f"{fwd / rev:.2f}", f"{lo:.2f}-{hi:.2f}", auto]),
                   flush=True)
             jax.clear_caches()
     return 0
 
 
 if __name__ == "__main__":
-    jnp.zeros(())  # (start the backend before the first row's timing)
     sys.exit(main())
