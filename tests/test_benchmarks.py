@@ -151,10 +151,12 @@ def test_the_crossover_script_refuses_bad_options(argv, what, capsys):
     assert e.value.code == 2 and what in err and ">= 1" in err
 
 
-def test_the_compile_log_counts_a_program_compiled_again(tmp_path):
+def test_the_compile_log_counts_a_program_compiled_again(tmp_path, capsys):
     """benchmarks/compile_log.py as a plugin of a real pytest run: two tests compile one
     program (the caches cleared between them), a third another; the summary sees three
     compilations of two programs, one of them again in the same process."""
+    import runpy
+
     (tmp_path / "test_two.py").write_text(
         "import jax, jax.numpy as jnp\n"
         "def f(x):\n    return jnp.sin(x) * 2\n"
@@ -171,20 +173,14 @@ def test_the_compile_log_counts_a_program_compiled_again(tmp_path):
                            str(tmp_path / "test_two.py")],
                           cwd=tmp_path, env=env, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        import compile_log
-    finally:
-        sys.path.remove(str(ROOT / "benchmarks"))
-    rows = [r for r in compile_log.read(logs) if r["name"] == "jit_f"]
+    log = runpy.run_path(str(ROOT / "benchmarks" / "compile_log.py"), run_name="compile_log")
+    rows = [r for r in log["read"](logs) if r["name"] == "jit_f"]
     assert [r["test"].split("::")[1] for r in rows] == ["test_a", "test_b", "test_c"]
     assert rows[0]["key"] == rows[1]["key"] != rows[2]["key"]
-    s = compile_log.summary(rows)
+    s = log["summary"](rows)
     assert (s["compiles"], s["programs"], s["workers"]) == (3, 2, 1)
     assert s["again_s"] == s["again_same_worker_s"] == rows[1]["s"] > 0
-    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "compile_log.py"), str(logs)],
-                         capture_output=True, text=True)
-    assert out.returncode == 0 and "compiling a program again" in out.stdout
-    empty = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "compile_log.py"),
-                            str(tmp_path)], capture_output=True, text=True)
-    assert empty.returncode == 1 and "no compilations logged" in empty.stderr
+    assert log["main"]([str(logs)]) == 0
+    assert "compiling a program again" in capsys.readouterr().out
+    assert log["main"]([str(tmp_path)]) == 1
+    assert "no compilations logged" in capsys.readouterr().err
