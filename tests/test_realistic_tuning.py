@@ -177,15 +177,17 @@ def test_heldout_table_and_the_cost_of_tuning_over_the_forms():
 
 @pytest.mark.slow
 def test_tune_realistic_under_one_form_over_two_forms_and_its_diagnosis(tmp_path):
-    """--control-update rk4_held tunes under that form; --tune-control-updates rk4,euler also
-    over both at once (with its cost); the gain sets are evaluated under the
+    """--control-update rk4_held tunes under that form; --tune-control-updates rk4_held,euler
+    also over both at once (with its cost); the gain sets are evaluated under the
     --eval-control-updates forms on the same held-out plants, and the diagnosis runs under
-    each --diagnose-control-updates form."""
+    each --diagnose-control-updates form. The joint tuning's rk4_held group is the single
+    form's batch: its programs are those already compiled (no new value or gradient program
+    for it)."""
     out = tmp_path / "tr"
     assert run_script("tune_realistic", [
         "--out", out, "--horizons", "0.05", "--iters", "1", "--batch", "1", "--heldout", "1",
         "--eval-duration", "0.1", "--no-progress", "--tune", "b0,b1", "--slow-filter", "none",
-        "--control-update", "rk4_held", "--tune-control-updates", "rk4,euler",
+        "--control-update", "rk4_held", "--tune-control-updates", "rk4_held,euler",
         "--eval-control-updates", "rk4_held,euler",
         "--diagnose-control-updates", "rk4_held,euler"]) == 0
     s = json.loads((out / "summary.json").read_text())
@@ -196,7 +198,7 @@ def test_tune_realistic_under_one_form_over_two_forms_and_its_diagnosis(tmp_path
         assert set(table) == {"paper", "tuned", "tuned_all_forms"}
     assert s["table_by_form"]["rk4_held"]["paper"] != s["table_by_form"]["euler"]["paper"]
     joint = s["tune_all_forms"]
-    assert joint["control_updates"] == ["rk4", "euler"] and len(joint["stages"]) == 1
+    assert joint["control_updates"] == ["rk4_held", "euler"] and len(joint["stages"]) == 1
     cost = joint["cost"]["objective_difference"]
     assert set(cost) == {"rk4_held", "euler"}
     for form, d in cost.items():

@@ -14,7 +14,7 @@ from jaxvs._speed import fastmath, fusion as _fusion
 from jaxvs.sim import closed_loop, digital, rollout
 from jaxvs.model import two_link
 from jaxvs.model.planar import model as planar_model
-from jaxvs.model.features import square_pattern
+from jaxvs.model.features import centred_pattern
 
 
 def test_sincos_float32_accuracy():
@@ -232,13 +232,16 @@ def test_fusion_points_change_no_result(case):
     pattern's right-hand side. Against the same loop with every fusion point replaced by the
     identity (patched in for this test, the caches cleared), float64 runs over 0.5 s agree
     to 1e-12 relative: rounding only (quantisation off, so that no pixel flips;
-    docs/model.md §11)."""
+    docs/model.md §11). The pattern has two points: the loop without its fusion points
+    compiled in 14.5 s with two, 26.5 s with the square's four (the points' count changes
+    only the size of the right-hand side that the points are fused around)."""
     if case == "digital loop":
         sc = jaxvs.realistic_scenario(dtype="float64", duration=0.5)
         sc, key = sc.replace(sensor=sc.sensor.replace(quantize=0.0)), jax.random.key(2)
     else:
         sc = jaxvs.paper_scenario(dtype="float64", duration=0.5)
-        sc, key = sc.replace(pattern=square_pattern(sc)), None
+        pattern = centred_pattern(sc, np.array([[0.02, 0.01], [-0.02, -0.01]]))
+        sc, key = sc.replace(pattern=pattern), None
 
     def run():
         r = jaxvs.simulate(sc, save_every=0, key=key)
