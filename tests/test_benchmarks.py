@@ -105,6 +105,30 @@ ENTRY %main (x: f32[4]) -> (f32[4]) {
     assert ops["arithmetic"](compiled) >= 3
 
 
+def test_the_arithmetic_counter_splits_a_checkpointed_gradient_by_part():
+    """``hlo_ops.by_phase`` splits the arithmetic of a real compiled gradient with
+    ``simulate``'s checkpointing in miniature (a scan over checkpointed segments, each a scan
+    of rematerialised steps) into the parts of the reverse pass: each part has instructions,
+    and the parts add up to the whole count."""
+    import runpy
+
+    import jax
+    import jax.numpy as jnp
+    from jax import lax
+
+    ops = runpy.run_path(str(ROOT / "benchmarks" / "hlo_ops.py"), run_name="hlo_ops")
+    step = jax.checkpoint(lambda x, _: (jnp.sin(x) * x, None), prevent_cse=False)
+    segment = jax.checkpoint(lambda x, _: (lax.scan(step, x, None, length=5)[0], None))
+    f = lambda x: jnp.sum(lax.scan(segment, x, None, length=4)[0])  # noqa: E731
+    text = jax.jit(jax.grad(f)).lower(jnp.ones(4)).compile().as_text()
+    parts = ops["by_phase"](text)
+    assert sum(parts.values()) == ops["arithmetic"](text)
+    for part in ("forward pass", "segment recomputed", "step rematerialised",
+                 "transposed step"):
+        assert parts.get(part, 0) > 0, (part, parts)
+    assert ops["phase"]("jit(f)/mul") == "forward pass"
+
+
 @pytest.mark.parametrize("argv", [["--steps", "0"], ["--checkpoint-every", "-1"]])
 def test_the_arithmetic_counter_refuses_bad_options(argv, capsys):
     """``hlo_ops.py`` names a bad option and its range before anything compiles."""
