@@ -91,7 +91,7 @@ from jaxvs._io import write_json  # noqa: E402
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import reference_c as rc  # noqa: E402
 import reference_numpy as ref  # noqa: E402
-from timing import ratio_spread, round_robin  # noqa: E402
+from timing import ratio_spread, round_robin, span  # noqa: E402
 
 DT = 1e-3
 
@@ -500,9 +500,8 @@ def gradient_cost(quick, reps):
         and all(np.allclose(gv, grads[0], rtol=1e-3, atol=1e-5 * scale) for gv in grads)
     for r in out:
         r["over_forward"] = r["run_s"] / t_fwd
-        lo, hi = r["over_forward_rounds"]
         rows.append([r["mode"], g(r["compile_s"]), g(r["run_s"]), g(r["over_forward"]),
-                     f"{lo:.2f}-{hi:.2f}",
+                     span(r["over_forward_rounds"]),
                      f"{r['temp_bytes'] / 2**20:.2f}" if r["temp_bytes"] is not None else "-"])
     table(f"Gradient of the tuning objective (float32, batch {b}, {n * DT:g} s, 4 gains; "
           f"the modes timed in turn, {max(reps, 5)} rounds)",
@@ -586,7 +585,7 @@ def realistic_rows(quick, reps, host_devices):
           f"in turn, {max(reps, 5)} rounds)",
           ["mode", "compile s", "run s", "x forward", "x forward per round", "finite"],
           [[r["mode"], g(r["compile_s"]), g(r["run_s"]), g(r["over_forward"]),
-            "{:.2f}-{:.2f}".format(*r["over_forward_rounds"]), r["finite"]]
+            span(r["over_forward_rounds"]), r["finite"]]
            for r in grad_rows])
     return dict(forward=out, gradient=grad_rows)
 

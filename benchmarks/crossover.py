@@ -31,7 +31,7 @@ from jaxvs.tuning import BatchObjective, Objective, parametrize
 from jaxvs.tuning.objective import AUTO_FORWARD_MAX
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from timing import ratio_spread, round_robin  # noqa: E402
+from timing import ratio_spread, round_robin, span  # noqa: E402
 
 SETS = ("Lambda,K", "Lambda,K,Mm,Bb,Kk", "Lambda,K,Mm,Bb,Kk,L,b0,b1,Gamma")  # p = 4, 10, 26
 
@@ -84,12 +84,12 @@ def main(argv=None) -> int:
                 return 1
             best, _, rounds = round_robin({m: o.value_and_grad for m, o in objs.items()},
                                           par.init, reps=args.rounds)
-            lo, hi = ratio_spread(rounds, "reverse")["forward"]
+            lo_hi = ratio_spread(rounds, "reverse")["forward"]
             rev, fwd = best["reverse"], best["forward"]
             p = par.size
             auto = "forward" if b * p <= AUTO_FORWARD_MAX else "reverse"
             print(" | ".join([str(b), str(p), str(b * p), f"{rev:.4f}", f"{fwd:.4f}",
-                              f"{fwd / rev:.2f}", f"{lo:.2f}-{hi:.2f}", auto]),
+                              f"{fwd / rev:.2f}", span(lo_hi), auto]),
                   flush=True)
             jax.clear_caches()
     return 0

@@ -29,3 +29,9 @@ def ratio_spread(rounds, base):
     """Each function's time over ``base``'s within each round: ``(min, max)`` per key."""
     return {k: (min(a / b for a, b in zip(v, rounds[base])),
                 max(a / b for a, b in zip(v, rounds[base]))) for k, v in rounds.items()}
+
+
+def span(lo_hi):
+    """A ratio's ``(min, max)`` within the rounds (:func:`ratio_spread`) as the tables print
+    it: ``"0.59-0.63"``."""
+    return "{:.2f}-{:.2f}".format(*lo_hi)

@@ -142,8 +142,9 @@ def test_the_arithmetic_counter_refuses_bad_options(argv, capsys):
 
 def test_the_gradient_modes_are_timed_in_turn():
     """``bench.round_robin`` calls every function once per round, in turn, and keeps each
-    one's best time; ``ratio_spread`` gives the ratio to the base within each round. Checked
-    with functions that record the order of their calls and stated times."""
+    one's best time; ``ratio_spread`` gives the ratio to the base within each round (``span``
+    prints it). Checked with functions that record the order of their calls and stated
+    times."""
     import runpy
 
     bench = runpy.run_path(str(ROOT / "benchmarks" / "bench.py"), run_name="bench")
@@ -158,6 +159,7 @@ def test_the_gradient_modes_are_timed_in_turn():
     assert all(len(v) == 3 and min(v) == best[k] for k, v in rounds.items())
     spread = bench["ratio_spread"]({"f": [1.0, 2.0, 4.0], "g": [3.0, 4.0, 4.0]}, "f")
     assert spread == {"f": (1.0, 1.0), "g": (1.0, 3.0)}
+    assert bench["span"](spread["g"]) == "1.00-3.00"  # as both gradient tables print it
 
 
 @pytest.mark.parametrize("argv, what", [(["--batches", "4,0"], "--batches"),
