@@ -181,8 +181,8 @@ def test_tune_realistic_under_one_form_over_two_forms_and_its_diagnosis(tmp_path
     also over both at once (with its cost); the gain sets are evaluated under the
     --eval-control-updates forms on the same held-out plants, and the diagnosis runs under
     each --diagnose-control-updates form. The joint tuning's rk4_held group is the single
-    form's batch: its programs are those already compiled (no new value or gradient program
-    for it)."""
+    form's batch, so that its value and gradient programs are those already compiled (the
+    test compiled two programs fewer than over rk4,euler; docs/development.md)."""
     out = tmp_path / "tr"
     assert run_script("tune_realistic", [
         "--out", out, "--horizons", "0.05", "--iters", "1", "--batch", "1", "--heldout", "1",
