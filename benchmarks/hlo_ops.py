@@ -36,9 +36,12 @@ ARITH = ("add", "multiply", "subtract", "divide", "negate", "select", "maximum",
          "convert")
 
 
+OPCODE = re.compile(r"= \S+ ([\w\-]+)\(")  # an HLO instruction's opcode
+
+
 def arithmetic(hlo_text):
     """Number of arithmetic instructions (``ARITH``) in an HLO module's text."""
-    ops = collections.Counter(re.findall(r"= \S+ ([\w\-]+)\(", hlo_text))
+    ops = collections.Counter(OPCODE.findall(hlo_text))
     return sum(ops[k] for k in ARITH)
 
 
@@ -49,6 +52,9 @@ PHASES = (("step rematerialised", "checkpoint/while/body/closed_call/checkpoint/
                                   "rematted_computation"),
           ("segment recomputed", "checkpoint/rematted_computation/while"),
           ("transposed step", "checkpoint/while/body/closed_call/checkpoint/"))
+# every part, in the order of the reverse pass
+PARTS = ("forward pass", "segment recomputed", "step rematerialised", "transposed step",
+         "outside the steps")
 
 
 def phase(op_name):
@@ -65,7 +71,7 @@ def by_phase(hlo_text):
     """Arithmetic instructions (``ARITH``) of an HLO module's text by :func:`phase`."""
     out = collections.Counter()
     for line in hlo_text.splitlines():
-        m = re.search(r"= \S+ ([\w\-]+)\(", line)
+        m = OPCODE.search(line)
         if m and m.group(1) in ARITH:
             name = re.search(r'op_name="([^"]*)"', line)
             out[phase(name.group(1) if name else "")] += 1
@@ -101,8 +107,7 @@ def main(argv=None):
         print(f"  {name:32s} {k:7d} arithmetic instructions  ({k / base:.2f} x forward)")
     parts = by_phase(texts[f"reverse, checkpoint_every={c}"])
     print("  the gradient's by part of the reverse pass:")
-    for part in ("forward pass", "segment recomputed", "step rematerialised", "transposed step",
-                 "outside the steps"):
+    for part in PARTS:
         k = parts.get(part, 0)
         print(f"    {part:30s} {k:7d}  ({k / base:.2f} x the forward program)")
     return 0
