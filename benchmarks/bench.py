@@ -87,6 +87,8 @@ jax.config.update("jax_enable_x64", True)  # float64 rows; float32 scenarios sta
 
 import jaxvs  # noqa: E402
 from jaxvs._io import write_json  # noqa: E402
+from jaxvs._speed.remat import SEGMENT, segment  # noqa: E402
+from jaxvs.sim.rollout import loop_carry  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import reference_c as rc  # noqa: E402
@@ -433,7 +435,11 @@ def scipy_baseline(quick, fwd):
     return out
 
 
-TUNE_CKPT = jaxvs.Objective().checkpoint_every  # the tuner's default segment (250 steps)
+def tune_checkpoint(b, n):
+    """The tuner's default ``checkpoint_every`` for the benchmark's objective (``b`` runs,
+    ``n`` steps): one segment where every step's state fits (``jaxvs._speed.remat``)."""
+    ticks, size = loop_carry(scenario("float32", n))
+    return segment(ticks, b * size)
 
 
 def tuning_objective(b, n):
@@ -465,13 +471,16 @@ def gradient_cost(quick, reps):
     b = 4 if quick else 64
     n = 50 if quick else 2000
     c = 10 if quick else 50
+    tc = tune_checkpoint(b, n)
     objective, x = tuning_objective(b, n)
     jit = functools.partial(jax.jit, compiler_options=jaxvs.compiler_options())
     modes = [("forward (value)", jit(lambda v: objective(v, 0))),
              ("reverse, checkpoint_every=0", jit(jax.grad(lambda v: objective(v, 0)))),
              (f"reverse, checkpoint_every={c}", jit(jax.grad(lambda v: objective(v, c)))),
-             (f"reverse, checkpoint_every={TUNE_CKPT} (tune's default)",
-              jit(jax.grad(lambda v: objective(v, TUNE_CKPT)))),
+             (f"reverse, checkpoint_every={SEGMENT} (tune's default where the states do "
+              f"not fit)", jit(jax.grad(lambda v: objective(v, SEGMENT)))),
+             (f"reverse, checkpoint_every={tc} (tune's default here: every step's state "
+              f"stored)", jit(jax.grad(lambda v: objective(v, tc)))),
              ("forward mode (jacfwd)", jit(jax.jacfwd(lambda v: objective(v, 0))))]
     if quick:  # reverse mode compiles in ~20 s; the quick run checks forward mode only
         modes = [modes[0], modes[-1]]

@@ -63,7 +63,8 @@ def main(argv=None) -> int:
     base = jaxvs.paper_scenario(duration=args.steps * 1e-3, dtype="float32")
     objective = Objective(horizon=args.steps * 1e-3)
     print(f"jax {jax.__version__}, {jax.devices()[0].device_kind}, float32, {args.steps} steps, "
-          f"checkpoint_every={objective.checkpoint_every}, {args.rounds} rounds; "
+          f"checkpoint_every={objective.checkpoint_every} (None: every step's state stored "
+          f"where it fits), {args.rounds} rounds; "
           f"auto picks forward while batch x p <= {AUTO_FORWARD_MAX}", flush=True)
     head = ("batch", "p", "batch*p", "reverse s", "forward s", "fwd/rev", "per round", "auto")
     print(" | ".join(head), flush=True)

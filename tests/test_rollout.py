@@ -3,6 +3,7 @@ compilation,
 the paper's qualitative results, failure flags and noise keys."""
 
 import jax
+from jax.extend.core import jaxprs_in_params
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -130,6 +131,52 @@ def test_new_array_values_do_not_recompile():
     r = jaxvs.simulate(sc2, save_every=0)
     jax.block_until_ready(r)
     assert rollout.TRACE_COUNT[0] == before
+    # segments of the whole loop or longer are one program
+    jaxvs.simulate(sc, save_every=0, checkpoint_every=sc.n_steps)
+    before = rollout.TRACE_COUNT[0]
+    jaxvs.simulate(sc2, save_every=0, checkpoint_every=10 * sc.n_steps)
+    assert rollout.TRACE_COUNT[0] == before
+
+
+def _carry_of_the_loop(sc):
+    """The bytes of the carry of the closed loop's scan over steps, read from the traced
+    program (the scan with the most iterations), and its number of iterations."""
+    jaxpr = jax.make_jaxpr(lambda s: jaxvs.simulate(s, save_every=0))(sc)
+    scans = []
+
+    def walk(jx):
+        for e in jx.eqns:
+            if e.primitive.name == "scan":
+                carry = e.invars[e.params["num_consts"]:][:e.params["num_carry"]]
+                scans.append((e.params["length"],
+                              sum(v.aval.size * v.aval.dtype.itemsize for v in carry)))
+            for sub in jaxprs_in_params(e.params):
+                walk(sub)
+
+    walk(jaxpr.jaxpr)
+    return max(scans)
+
+
+def test_loop_carry_is_the_scans_carry_and_segment_stores_it_where_it_fits():
+    """``loop_carry`` against the carry of the traced program's loop (the paper's continuous
+    loop in float32 and float64, a digital loop), for one run and a batch; ``segment``'s
+    threshold at its boundary."""
+    from jaxvs._speed.remat import SEGMENT, STORE_EVERY_STEP_MAX, segment
+    from jaxvs.sim.batch import batch_scenarios
+
+    cases = [jaxvs.paper_scenario(dtype="float32", duration=0.02),
+             jaxvs.paper_scenario(dtype="float64", duration=0.02),
+             jaxvs.paper_scenario(dtype="float32", duration=0.02, control_period=0.002)]
+    sizes = []
+    for sc in cases:
+        ticks, size = rollout.loop_carry(sc)
+        assert (ticks, size) == _carry_of_the_loop(sc)
+        sizes.append(size)
+        assert rollout.loop_carry(batch_scenarios([sc] * 3)) == (ticks, 3 * size)
+    assert rollout.loop_carry(cases[2])[0] == cases[2].n_steps // cases[2].substeps == 10
+    assert sizes[0] < sizes[1] < 2 * sizes[0]  # the int32 status does not double
+    assert segment(100, STORE_EVERY_STEP_MAX // 100) == 100
+    assert segment(100, STORE_EVERY_STEP_MAX // 100 + 1) == SEGMENT
 
 
 @pytest.mark.slow

@@ -18,7 +18,9 @@ import jax
 import numpy as np
 import pytest
 
+from jaxvs._speed.remat import segment
 from jaxvs.sim import rollout
+from jaxvs.sim.batch import batch_scenarios
 from jaxvs.sim.scenario import paper_scenario
 from jaxvs.tuning import (BatchObjective, GainSpec, Objective, TuningError, evaluate,
                           grid_counts, grid_search, parametrize, tune)
@@ -57,7 +59,7 @@ def _parametrization():
 
 
 @functools.lru_cache(maxsize=None)
-def _grad(center, force_mode="refractory", mode="reverse", checkpoint_every=100):
+def _grad(center, force_mode="refractory", mode="reverse", checkpoint_every=None):
     obj = Objective(horizon=HORIZON, checkpoint_every=checkpoint_every)
     f = BatchObjective(_parametrization(), _batch(center, force_mode), obj, mode=mode)
     val, g, info = f.value_and_grad(_parametrization().init)
@@ -128,6 +130,10 @@ def test_reverse_matches_forward_mode():
 
 @pytest.mark.slow
 def test_checkpointed_equals_plain_gradient():
+    # the default checkpointing (``checkpoint_every=None``) stores every step's state here:
+    # one segment of the 600 steps (``jaxvs._speed.remat.segment``)
+    batch = batch_scenarios(_batch(NEAR), HORIZON)
+    assert segment(*rollout.loop_carry(batch)) == 600
     _, v_ck, g_ck, _ = _grad(NEAR)
     _, v_pl, g_pl, _ = _grad(NEAR, checkpoint_every=0)
     assert v_ck == pytest.approx(v_pl, rel=1e-13)

@@ -11,7 +11,7 @@ to delete it:
 - ``guard``: :func:`finite_cotangents`, which keeps a failed run's reverse pass from making
   a batch's gradient NaN (this one is for correctness of gradients, not speed);
 - ``remat``: :func:`remat` and :func:`keep`, what a checkpointed step recomputes in the
-  reverse pass and what it stores;
+  reverse pass and what it stores, and :func:`segment`, the tuner's segments;
 - ``fastmath``: :func:`sincos`, a vectorisable float32 sine and cosine;
 - ``tiles``: :func:`tiled`, batches in cache-sized tiles under ``vmap`` on a CPU, and
   :func:`spread`, per-run tangents and carries for shared inputs.
@@ -25,6 +25,7 @@ from .fusion import materialize_step as materialize_step
 from .guard import finite_cotangents as finite_cotangents
 from .remat import keep as keep
 from .remat import remat as remat
+from .remat import segment as segment
 from .tiles import TILE as TILE
 from .tiles import spread as spread
 from .tiles import tiled as tiled

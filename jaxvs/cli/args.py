@@ -476,9 +476,10 @@ def objective_options(p, remat="steps"):
     """A tuner's ``--checkpoint-every`` (in ``remat``: plant steps, or control ticks) and the
     objective's weights ``--w-ise``, ``--w-effort``, ``--w-zone``
     (:class:`jaxvs.tuning.Objective`)."""
-    p.add_argument("--checkpoint-every", type=integer(0), default=250,
-                   help=f"remat chunk ({remat}) for reverse mode; 0 = none (default: "
-                        f"%(default)s)")
+    p.add_argument("--checkpoint-every", type=integer(0), default=None,
+                   help=f"remat chunk ({remat}) for reverse mode; 0 = none (default: every "
+                        f"step's state stored where the batch's take at most 256 MiB, else "
+                        f"chunks of 250)")
     p.add_argument("--w-ise", type=nonnegative, default=1e-3,
                    help="weight of ISE, 1/(px^2 s) (default: %(default)g)")
     p.add_argument("--w-effort", type=nonnegative, default=1e-3,

@@ -14,6 +14,7 @@ import functools
 from typing import Any
 
 import jax
+import numpy as np
 import jax.numpy as jnp
 from jax import lax
 
@@ -141,6 +142,9 @@ def simulate(scenario: Scenario, *, save_every: int = 1, key=None, checkpoint_ev
       checkpoint_every: when > 0 and no trajectory is saved, the scan is split into chunks of
         this many steps (ticks) that are rematerialised under reverse mode (memory ~
         ``n / c + c`` states instead of ``n``); when saving, chunks are the save intervals.
+        Under reverse mode each step is rematerialised too; ``c >= n``: one chunk, every
+        step's state stored (``n`` states), each step recomputed once, the fastest
+        checkpointed gradient where it fits (:func:`loop_carry` gives the state's size).
       tile: under ``vmap`` on a CPU, a batch of more than ``tile`` runs runs in tiles of
         ``tile`` runs (a speed device, ``jaxvs._speed.tiles``: the results are bitwise the
         same for any tile size); default ``TILE`` (512) for the paper's arm, :data:`ARM_TILE`
@@ -164,6 +168,8 @@ def simulate(scenario: Scenario, *, save_every: int = 1, key=None, checkpoint_ev
     if tile is None:
         tile = TILE if scenario.plant.n_params == 7 else ARM_TILE
     save_every, checkpoint_every, tile = int(save_every), int(checkpoint_every), int(tile)
+    # segments of the whole loop or longer are one segment: one program for them all
+    checkpoint_every = min(checkpoint_every, _ticks(scenario))
     check_simulate_args(scenario, save_every, key)
     if is_concrete(scenario):
         check_unbatched(scenario)
@@ -217,7 +223,7 @@ def _continuous(sc, params, key, dtype, x0):
         t = i.astype(dtype) * dt
         return rhs(plant_step(params, t), x, t, noise_at(i))[1], t
 
-    return dict(x0=x0, n=sc.n_steps, advance=advance, observe=observe, state=lambda x: x)
+    return dict(x0=x0, n=_ticks(sc), advance=advance, observe=observe, state=lambda x: x)
 
 
 # The right-hand side traced once for the integrator's stages, which call it with arguments
@@ -258,7 +264,7 @@ def _digital(sc, params, key, dtype, x0):
         y = PlantState(x.q, x.dq)
         return observe_plant(params, y, x.xi_o, tr_tau, t), t
 
-    return dict(x0=(x0, buf0), n=sc.n_steps // m, advance=advance, observe=observe,
+    return dict(x0=(x0, buf0), n=_ticks(sc), advance=advance, observe=observe,
                 state=lambda xb: xb[0])
 
 
@@ -273,9 +279,36 @@ def _tick_torque(P, x, buf, k, t):
     return saturate_terms(P.tau_max, tau) if P.hardware else tau
 
 
-@functools.partial(jax.jit, static_argnums=(2, 3))
-def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Rollout:
-    TRACE_COUNT[0] += 1
+def _ticks(sc: Scenario) -> int:
+    """The loop's number of iterations: plant steps, or control ticks of a digital loop."""
+    return sc.n_steps if sc.control_period == 0 else sc.n_steps // sc.substeps
+
+
+def loop_carry(scenario: Scenario) -> tuple[int, int]:
+    """``(ticks, bytes)``: the closed loop's number of iterations (plant steps, or control
+    ticks of a digital loop) and the bytes of the carry it keeps between two (the state and
+    the metrics) for ``scenario`` (one run; a batch if every leaf has a leading run axis, as
+    ``jaxvs.batch_scenarios`` gives). What a checkpointed reverse pass stores per step
+    (``jaxvs._speed.remat.segment``). Traces only the loop's start, compiles nothing."""
+    batched = np.ndim(scenario.q0) == 2
+    runs = np.shape(scenario.q0)[0] if batched else 1
+    # one run's shapes only (nothing is computed, also when ``scenario`` holds tracers)
+    one = jax.tree_util.tree_map(
+        lambda a: jax.ShapeDtypeStruct(np.shape(a)[1:] if batched else np.shape(a),
+                                       jnp.result_type(a)), scenario)
+
+    def start(sc):
+        _, _, prog, acc0 = _start(_cast(sc), None)
+        return prog["x0"], acc0
+
+    shapes = jax.eval_shape(start, one)
+    size = sum(s.size * s.dtype.itemsize for s in jax.tree_util.tree_leaves(shapes))
+    return _ticks(one), int(size) * runs
+
+
+def _start(sc: Scenario, key):
+    """The loop's parameters, validity, program (``_continuous`` / ``_digital``) and initial
+    metrics."""
     dtype = jnp.dtype(sc.dtype)
     params = derive(sc)
     inf = jnp.asarray(jnp.inf, dtype)
@@ -289,6 +322,19 @@ def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Roll
         noise0 = (w[0], w[1])
     x_init = initial_state(params, sc, noise0)
     prog = (_continuous if sc.control_period == 0 else _digital)(sc, params, key, dtype, x_init)
+    acc0 = dict(ise=jnp.zeros((), dtype), effort=jnp.zeros((), dtype),
+                zone_penalty=jnp.zeros((), dtype), max_err2=jnp.full((), -1.0, dtype),
+                min_clearance=inf, max_tau=jnp.zeros((), dtype),
+                status=jnp.where(valid, 0, INVALID_INPUT).astype(jnp.int32),
+                t_fail=jnp.where(valid, inf, 0.0).astype(dtype))
+    return params, valid, prog, acc0
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3))
+def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Rollout:
+    TRACE_COUNT[0] += 1
+    dtype = jnp.dtype(sc.dtype)
+    params, valid, prog, acc0 = _start(sc, key)
     x0, n, advance, observe, state_of = (prog[k] for k in ("x0", "n", "advance", "observe",
                                                              "state"))
 
@@ -342,11 +388,6 @@ def _simulate(sc: Scenario, key, save_every: int, checkpoint_every: int) -> Roll
         out, t = observe(carry[0], i)
         return out, carry[1]["status"] == 0, t
 
-    acc0 = dict(ise=jnp.zeros((), dtype), effort=jnp.zeros((), dtype),
-                zone_penalty=jnp.zeros((), dtype), max_err2=jnp.full((), -1.0, dtype),
-                min_clearance=inf, max_tau=jnp.zeros((), dtype),
-                status=jnp.where(valid, 0, INVALID_INPUT).astype(jnp.int32),
-                t_fail=jnp.where(valid, inf, 0.0).astype(dtype))
     # The initial carry per run under ``vmap`` and with (zero) tangents under ``jvp`` from the
     # start, as the loop's carry is after one step anyway: the transformations of ``scan``
     # then reach their fixed point without processing the step a second time (tracing).

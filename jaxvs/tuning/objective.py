@@ -40,7 +40,11 @@ Reverse vs forward mode
 number ``p`` of tuned scalars; memory bounded by ``Objective.checkpoint_every = c``, which
 makes :func:`jaxvs.simulate` rematerialise chunks of ``c`` steps, so the stored state is
 ~``batch × (n_steps / c + c)`` steps instead of ``batch × n_steps`` (``c`` near
-``sqrt(n_steps)``). ``mode="forward"`` (``jax.jacfwd``): ``p`` tangents travel with the
+``sqrt(n_steps)``). The default, ``None``, stores every step's state (one chunk: each step
+recomputed once, no chunk recomputed, the fastest checkpointed gradient) where the batch's
+states of all steps take at most 256 MiB (``jaxvs._speed.remat.segment``; the paper's loop
+in float32 keeps 108 bytes per run and step: batch 64 over 20 s is 132 MiB), and chunks of
+250 steps beyond. ``mode="forward"`` (``jax.jacfwd``): ``p`` tangents travel with the
 forward pass; nothing is stored along time (memory flat in the horizon, no checkpointing
 needed), cost ~``1 + p`` forward passes, but the tangents fill otherwise idle SIMD lanes.
 ``mode="auto"`` picks forward when ``batch × p <= AUTO_FORWARD_MAX`` (192), inside the
@@ -74,7 +78,8 @@ from .._memory import ensure_room
 from ..model.controller import Gains
 from ..errors import ScenarioError, StudyError, TuningError
 from .._speed.fusion import compiler_options
-from ..sim.rollout import simulate
+from .._speed.remat import segment
+from ..sim.rollout import loop_carry, simulate
 from ..sim.scenario import validate
 from ..studies.axes import with_gains
 from .parametrization import GainParametrization
@@ -92,8 +97,10 @@ class Objective:
     ``(weight, fn)`` with ``fn(rollout) -> scalar`` for one run (needs ``save_every > 0`` if it
     reads the trajectory). ``horizon`` (s): simulated duration (default: the scenario's; must
     be a whole number of steps). ``diverged_loss``: ``P``, the charge per diverged run.
-    ``checkpoint_every``: remat chunk in steps for reverse mode (0: none; memory note in the
-    module docstring). ``save_every``: trajectory decimation passed to :func:`jaxvs.simulate`.
+    ``checkpoint_every``: remat chunk in steps (control ticks in a digital loop) for reverse
+    mode (0: none; ``None``, the default: every step's state stored where it fits, else
+    chunks of 250; memory note in the module docstring). ``save_every``: trajectory
+    decimation passed to :func:`jaxvs.simulate`.
     ``noise_seed``: pixel noise for a batch with ``sensor.pixel_noise > 0`` (a real camera,
     :func:`jaxvs.realistic_scenario`): run ``i`` of the batch draws its noise from
     ``fold_in(PRNGKey(noise_seed), i)``, the same at every evaluation (a fixed sample, so the
@@ -112,7 +119,7 @@ class Objective:
     extra: tuple = ()
     horizon: float | None = None
     diverged_loss: float = 100.0
-    checkpoint_every: int = 250
+    checkpoint_every: int | None = None
     save_every: int = 0
     noise_seed: int | None = None
 
@@ -127,8 +134,10 @@ class Objective:
                               f"got {self.horizon!r}")
         for name in ("checkpoint_every", "save_every"):
             v = getattr(self, name)
-            if not is_integer(v) or v < 0:
-                raise TuningError(f"Objective.{name} must be an integer >= 0, got {v!r}")
+            if (v is not None or name == "save_every") and (not is_integer(v) or v < 0):
+                raise TuningError(f"Objective.{name} must be an integer >= 0"
+                                  f"{' or None' if name == 'checkpoint_every' else ''}, "
+                                  f"got {v!r}")
         ns = self.noise_seed
         if ns is not None and (not is_integer(ns) or ns < 0):
             raise TuningError(f"Objective.noise_seed must be None or an integer >= 0, got {ns!r}")
@@ -224,12 +233,15 @@ def _run_losses(parametrization: GainParametrization, objective: Objective, para
     """Per-run ``J_i`` (n,) and metrics for tuned ``params``; where ``valid`` (n,) bool is
     given, masked runs use their own stop-gradient scenario gains (first ``where``)."""
 
+    ckpt = objective.checkpoint_every
+    if ckpt is None:  # every step's state stored where it fits (jaxvs._speed.remat.segment)
+        ckpt = segment(*loop_carry(batch))
+
     def one(sc, ok, key):
         tuned = parametrization.apply(params, sc)
         if ok is not None:
             tuned = parametrization.masked(tuned, sc, ok)
-        r = simulate(tuned, save_every=objective.save_every,
-                     checkpoint_every=objective.checkpoint_every, key=key)
+        r = simulate(tuned, save_every=objective.save_every, checkpoint_every=ckpt, key=key)
         return objective.run_loss(r), r.metrics
 
     keys = _noise_keys(objective, batch)
