@@ -471,7 +471,7 @@ def gradient_cost(quick, reps):
     b = 4 if quick else 64
     n = 50 if quick else 2000
     c = 10 if quick else 50
-    tc = tune_checkpoint(b, n)
+    seg = tune_checkpoint(b, n)
     objective, x = tuning_objective(b, n)
     jit = functools.partial(jax.jit, compiler_options=jaxvs.compiler_options())
     modes = [("forward (value)", jit(lambda v: objective(v, 0))),
@@ -479,8 +479,8 @@ def gradient_cost(quick, reps):
              (f"reverse, checkpoint_every={c}", jit(jax.grad(lambda v: objective(v, c)))),
              (f"reverse, checkpoint_every={SEGMENT} (tune's default where the states do "
               f"not fit)", jit(jax.grad(lambda v: objective(v, SEGMENT)))),
-             (f"reverse, checkpoint_every={tc} (tune's default here: every step's state "
-              f"stored)", jit(jax.grad(lambda v: objective(v, tc)))),
+             (f"reverse, checkpoint_every={seg} (tune's default here: every step's state "
+              f"stored)", jit(jax.grad(lambda v: objective(v, seg)))),
              ("forward mode (jacfwd)", jit(jax.jacfwd(lambda v: objective(v, 0))))]
     if quick:  # reverse mode compiles in ~20 s; the quick run checks forward mode only
         modes = [modes[0], modes[-1]]

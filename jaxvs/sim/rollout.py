@@ -288,7 +288,7 @@ def loop_carry(scenario: Scenario) -> tuple[int, int]:
     """``(ticks, bytes)``: the closed loop's number of iterations (plant steps, or control
     ticks of a digital loop) and the bytes of the carry it keeps between two (the state and
     the metrics) for ``scenario`` (one run; a batch if every leaf has a leading run axis, as
-    ``jaxvs.batch_scenarios`` gives). What a checkpointed reverse pass stores per step
+    ``jaxvs.sim.batch.batch_scenarios`` gives). What a checkpointed reverse pass stores per step
     (``jaxvs._speed.remat.segment``). Traces only the loop's start, compiles nothing."""
     batched = np.ndim(scenario.q0) == 2
     runs = np.shape(scenario.q0)[0] if batched else 1
