@@ -195,6 +195,12 @@ def test_bad_inputs_raise_before_compiling():
         BatchObjective(_parametrization(), sc, Objective(horizon=0.6005))
     with pytest.raises(TuningError, match="w_zone"):
         tune(sc, "Lambda", Objective(w_zone=-1.0), iters=1, progress=False)
+    for bad in (-1, 1.5, "auto"):
+        with pytest.raises(TuningError, match=r"^Objective\.checkpoint_every must be an integer "
+                                              r">= 0 or None, got "):
+            tune(sc, "Lambda", Objective(checkpoint_every=bad), iters=1, progress=False)
+    with pytest.raises(TuningError, match=r"^Objective\.save_every must be an integer >= 0, "):
+        tune(sc, "Lambda", Objective(save_every=None), iters=1, progress=False)
     with pytest.raises(TuningError, match="mode"):
         tune(sc, "Lambda", iters=1, mode="sideways", progress=False)
     assert rollout.TRACE_COUNT[0] == n0

@@ -77,8 +77,7 @@ from .._checks import is_finite_number, is_integer
 from .._memory import ensure_room
 from ..model.controller import Gains
 from ..errors import ScenarioError, StudyError, TuningError
-from .._speed.fusion import compiler_options
-from .._speed.remat import segment
+from .._speed import compiler_options, segment
 from ..sim.rollout import loop_carry, simulate
 from ..sim.scenario import validate
 from ..studies.axes import with_gains
@@ -132,12 +131,13 @@ class Objective:
                                              and self.horizon > 0):
             raise TuningError(f"Objective.horizon must be a positive number of seconds, "
                               f"got {self.horizon!r}")
-        for name in ("checkpoint_every", "save_every"):
-            v = getattr(self, name)
-            if (v is not None or name == "save_every") and (not is_integer(v) or v < 0):
-                raise TuningError(f"Objective.{name} must be an integer >= 0"
-                                  f"{' or None' if name == 'checkpoint_every' else ''}, "
-                                  f"got {v!r}")
+        v = self.checkpoint_every
+        if v is not None and (not is_integer(v) or v < 0):
+            raise TuningError(f"Objective.checkpoint_every must be an integer >= 0 or None, "
+                              f"got {v!r}")
+        if not is_integer(self.save_every) or self.save_every < 0:
+            raise TuningError(f"Objective.save_every must be an integer >= 0, got "
+                              f"{self.save_every!r}")
         ns = self.noise_seed
         if ns is not None and (not is_integer(ns) or ns < 0):
             raise TuningError(f"Objective.noise_seed must be None or an integer >= 0, got {ns!r}")
